@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io
+from . import _outputs, io
 from .cloud import PointCloud
 from .errors import ForestsegError, InvalidParameterError
 
@@ -56,6 +56,14 @@ def _params_path(out: Path) -> Path:
     return out.with_name(_PARAMS_FILE.format(stem=out.stem))
 
 
+def _writing(outputs, inputs, dirs=()):
+    """Check the outputs against the inputs (before any work) and return the transaction in which the command
+    writes them: all renamed into place at the end, or all removed."""
+    outputs = [Path(p) for p in outputs if p is not None]
+    _outputs.check_outputs(outputs, inputs, dirs=dirs)
+    return _outputs.transaction(files=outputs, dirs=dirs)
+
+
 def _read(path, min_points: int = 2):
     return io.read(path).check(min_points=min_points)
 
@@ -69,10 +77,15 @@ def _ground_algorithm(args):
 
 
 def cmd_ground(args):
-    from .preprocessing import GROUND, classify_ground, normalize_height
-
     out = _check_output(args.output)
     algorithm = _ground_algorithm(args)
+    with _writing([out, _params_path(out)], [args.input]):
+        _ground(args, out, algorithm)
+
+
+def _ground(args, out, algorithm):
+    from .preprocessing import GROUND, classify_ground, normalize_height
+
     progress = Progress(["read", "ground filter", "height above ground", "write"], args.quiet)
     progress.step("read")
     cloud = _read(args.input, min_points=3)
@@ -90,9 +103,14 @@ def cmd_ground(args):
 
 
 def cmd_height(args):
+    out = _check_output(args.output)
+    with _writing([out, _params_path(out)], [args.input]):
+        _height(args, out)
+
+
+def _height(args, out):
     from .preprocessing import normalize_height
 
-    out = _check_output(args.output)
     progress = Progress(["read", "height above ground", "write"], args.quiet)
     progress.step("read")
     cloud = _read(args.input)
@@ -126,7 +144,7 @@ def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
 
 
 def cmd_features(args):
-    from .features import PAPER_FEATURES, compute_features
+    from .features import PAPER_FEATURES
 
     names = [n.strip() for n in args.features.split(",") if n.strip()] if args.features else list(PAPER_FEATURES)
     if _tiling_requested(args):
@@ -135,13 +153,24 @@ def cmd_features(args):
 
         _check_features(names), _check_radius(args.radius)  # fail before starting a cluster
         inputs, outputs = _tiled_outputs(args)
-        summary = run_tiled(FeaturesStage(args.radius, tuple(names)), inputs, outputs, tile_size=args.tile_size,
-                            buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+        settings = [_params_path(o) for o in outputs]
+        with _writing([*outputs, *settings], inputs):
+            summary = run_tiled(FeaturesStage(args.radius, tuple(names)), inputs, outputs, tile_size=args.tile_size,
+                                buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+            _write_tiled_params(args, inputs, outputs, {"features": {"radius": args.radius, "features": names}},
+                                summary)
         _say(args, f"{len(outputs)} file(s), {summary['points']} points, {summary['tiles']} tiles of "
                    f"{summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
         return
     args.input = args.input[0]
     out = _check_output(args.output)
+    with _writing([out, _params_path(out)], [args.input]):
+        _features(args, out, names)
+
+
+def _features(args, out, names):
+    from .features import compute_features
+
     progress = Progress(["read", "features", "write"], args.quiet)
     progress.step("read")
     cloud = _read(args.input)
@@ -166,19 +195,26 @@ def cmd_layers(args):
     except ValueError:
         raise InvalidParameterError(f"layers: --heights must be two numbers like 0.5,2, got {args.heights!r}") from None
     names = [n.strip() for n in args.features.split(",") if n.strip()] if args.features else None
+    from .layers import OUTPUT_FILES
+
     if _tiling_requested(args):
         from .tiling import tiled_layers
 
         inputs, outputs = _tiled_outputs(args)
-        result = tiled_layers(inputs, outputs, Path(args.output), args.radius, width=args.width, min_points=args.min_points,
-                              heights=heights, height_ref=args.height_ref, features=names,
-                              asprs_classes=args.asprs_classes, tile_size=args.tile_size, buffer=args.buffer,
-                              workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+        tables = [Path(args.output) / n for n in OUTPUT_FILES if n != "layers.laz"]
+        with _writing([*outputs, *tables], inputs):
+            result = tiled_layers(inputs, outputs, Path(args.output), args.radius, width=args.width, min_points=args.min_points,
+                                  heights=heights, height_ref=args.height_ref, features=names,
+                                  asprs_classes=args.asprs_classes, tile_size=args.tile_size, buffer=args.buffer,
+                                  workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
     else:
         args.input = args.input[0]
-        result = vegetation_layers(_read(args.input), args.radius, width=args.width, min_points=args.min_points,
-                                   heights=heights, height_ref=args.height_ref, features=names,
-                                   out_dir=args.output, asprs_classes=args.asprs_classes, quiet=args.quiet)
+        if Path(args.output).exists() and not Path(args.output).is_dir():
+            raise InvalidParameterError(f"{args.output}: exists and is not a folder")
+        with _writing([Path(args.output) / n for n in OUTPUT_FILES], [args.input]):
+            result = vegetation_layers(_read(args.input), args.radius, width=args.width, min_points=args.min_points,
+                                       heights=heights, height_ref=args.height_ref, features=names,
+                                       out_dir=args.output, asprs_classes=args.asprs_classes, quiet=args.quiet)
     _report_layers(args, result)
 
 
@@ -190,8 +226,6 @@ def _report_layers(args, result):
 
 
 def cmd_trees(args):
-    from .trees import segment_trees
-
     from .pipeline import tree_algorithm
 
     algorithm = tree_algorithm(args.method, args.preset, args.seed)
@@ -199,14 +233,27 @@ def cmd_trees(args):
         from .tiling import TreesStage, run_tiled
 
         inputs, outputs = _tiled_outputs(args)
-        summary = run_tiled(TreesStage(algorithm), inputs, outputs, tile_size=args.tile_size, buffer=args.buffer,
-                            workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+        if args.trees_csv:
+            raise InvalidParameterError("trees: --trees-csv is not available for tiled runs yet")
+        settings = [_params_path(o) for o in outputs]
+        with _writing([*outputs, *settings], inputs):
+            summary = run_tiled(TreesStage(algorithm), inputs, outputs, tile_size=args.tile_size, buffer=args.buffer,
+                                workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+            _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},
+                                summary)
         _say(args, f"{len(outputs)} file(s), {summary['points']} points, {summary['tiles']} tiles of "
                    f"{summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
         return
     args.input = args.input[0]
     out = _check_output(args.output)
     trees_csv = Path(args.trees_csv) if args.trees_csv else None
+    with _writing([out, _params_path(out), trees_csv], [args.input]):
+        _trees(args, out, trees_csv, algorithm)
+
+
+def _trees(args, out, trees_csv, algorithm):
+    from .trees import segment_trees
+
     progress = Progress(["read", "segment trees", "write"], args.quiet)
     progress.step("read")
     cloud = _read(args.input)
@@ -262,8 +309,9 @@ def cmd_view(args):
     from .report import write_viewer
 
     out = _check_html(args.output)
-    cloud = _read(args.input)
-    write_viewer(cloud, out, color_by=args.color_by)
+    with _writing([out], [args.input]):
+        cloud = _read(args.input)
+        write_viewer(cloud, out, color_by=args.color_by)
     _say(args, f"{out}: viewer of {len(cloud)} points")
 
 
@@ -275,12 +323,18 @@ def _check_html(path) -> Path:
 
 
 def cmd_outliers(args):
-    from .preprocessing import NOISE, classify_outliers
-
-    out = _check_output(args.output)
     from .pipeline import outlier_algorithm
 
+    out = _check_output(args.output)
+
     algorithm = outlier_algorithm(args.method, args.k, args.multiplier, args.radius, args.min_neighbors)
+    with _writing([out, _params_path(out)], [args.input]):
+        _outliers(args, out, algorithm)
+
+
+def _outliers(args, out, algorithm):
+    from .preprocessing import NOISE, classify_outliers
+
     progress = Progress(["read", "outliers", "write"], args.quiet)
     progress.step("read")
     cloud = _read(args.input)
@@ -301,11 +355,16 @@ def cmd_outliers(args):
 
 
 def cmd_voxelize(args):
-    from .preprocessing import voxelize
-
     out = _check_output(args.output)
     if not (np.isfinite(args.size) and args.size > 0):
         raise InvalidParameterError(f"voxelize: --size must be a positive number, got {args.size}")
+    with _writing([out, _params_path(out)], [args.input]):
+        _voxelize(args, out)
+
+
+def _voxelize(args, out):
+    from .preprocessing import voxelize
+
     progress = Progress(["read", "voxelize", "write"], args.quiet)
     progress.step("read")
     cloud = _read(args.input)
@@ -324,10 +383,11 @@ def cmd_synth(args):
 
     out = _check_output(args.output)
     stems_csv = Path(args.stems_csv) if args.stems_csv else out.with_name(out.stem + "_stems.csv")
-    cloud, stems = make_plot(seed=args.seed, kind=args.kind, platform=args.platform, size=args.size,
-                             density=args.density)
-    io.write(cloud, out)
-    write_stems_csv(stems, stems_csv)
+    with _writing([out, stems_csv], []):
+        cloud, stems = make_plot(seed=args.seed, kind=args.kind, platform=args.platform, size=args.size,
+                                 density=args.density)
+        io.write(cloud, out)
+        write_stems_csv(stems, stems_csv)
     _say(args, f"{out}: {len(cloud)} points, {len(stems['treeID'])} trees; stems in {stems_csv}")
 
 
@@ -348,7 +408,10 @@ def cmd_demo(args):
     from .pipeline import run
     from .synth import make_plot, write_stems_csv
 
+    from .pipeline import check_out_dir
+
     out_dir = Path(args.output)
+    check_out_dir(out_dir, True, keep=("input",))  # a demo replaces an earlier demo, never the user's files
     cloud, stems = make_plot(seed=args.seed)
     inputs_dir = out_dir / "input"
     plot, reference = inputs_dir / "synthetic_plot.laz", inputs_dir / "reference.laz"
@@ -359,7 +422,8 @@ def cmd_demo(args):
     io.write(PointCloud(cloud.xyz, attrs), plot)
     write_stems_csv(stems, inputs_dir / "stems.csv")
     config, given = load_config(None)
-    summary = run([plot], out_dir, config, given, reference=reference, overwrite=True, quiet=args.quiet)
+    summary = run([plot], out_dir, config, given, reference=reference, overwrite=True, quiet=args.quiet,
+                  keep=("input",))
     print(summary["report"])
 
 
@@ -369,6 +433,16 @@ def _write_params(out: Path, args, config: dict, results: dict, progress: Progre
     inputs = {"input": str(args.input), "output": str(out)}
     write_config(_params_path(out), args.command, {**inputs, **config, "results": results,
                                                    "timings_s": progress.timings})
+
+
+def _write_tiled_params(args, inputs, outputs, config: dict, summary: dict) -> None:
+    """One settings file per output of a tiled run: what was computed, from which input, over which tiles."""
+    from ._config import write_config
+
+    tiling = {k: v for k, v in summary.items() if v is not None}
+    for path, out in zip(inputs, outputs):
+        write_config(_params_path(out), args.command, {"input": str(path), "output": str(out), **config,
+                                                      "tiling": tiling})
 
 
 def _say(args, message: str) -> None:
@@ -531,19 +605,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(error: BaseException) -> str:
+    """The message of any error as one line: the error boundary of the command line."""
+    if isinstance(error, ForestsegError):
+        text = str(error)
+    elif isinstance(error, OSError):
+        names = [str(n) for n in (error.filename, error.filename2) if n is not None]
+        reason = error.strerror or str(error) or type(error).__name__
+        text = f"{' -> '.join(names)}: {reason}" if names else reason
+    elif isinstance(error, MemoryError):
+        text = f"not enough memory ({error or 'allocation failed'}); try smaller tiles or a smaller input"
+    elif isinstance(error, RecursionError):
+        text = "input nested too deeply to parse"
+    else:
+        text = f"{type(error).__name__}: {error}"
+    return " ".join(text.split()) or type(error).__name__
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        args.func(args)
-    except ForestsegError as error:
+        with _outputs.signals_as_interrupts():
+            args.func(args)
+    except KeyboardInterrupt as error:  # Ctrl-C or SIGTERM: the temporaries are gone already
         if args.debug:
             raise
-        print(f"forestseg {args.command}: error: {error}", file=sys.stderr)
+        terminated = isinstance(error, _outputs.Terminated)
+        print(f"forestseg {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
+    except Exception as error:  # every error is one line and exit 2; --debug shows where it came from
+        if args.debug:
+            raise
+        print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"forestseg {args.command}: interrupted", file=sys.stderr)
-        return 130
     return 0
 
 

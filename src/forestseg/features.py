@@ -440,7 +440,7 @@ def _build_grid(xyz: np.ndarray, radius: float):
     return sxyz, order.astype(np.int64, copy=False), ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start
 
 
-def compute_features(xyz, radius, features=None, n_jobs=None) -> dict[str, np.ndarray]:
+def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = True) -> dict[str, np.ndarray]:
     """Geometric features of every point in a sphere of radius ``radius``, as CloudCompare defines them.
 
     Parameters
@@ -454,6 +454,9 @@ def compute_features(xyz, radius, features=None, n_jobs=None) -> dict[str, np.nd
         Names from ``FEATURE_NAMES``; default ``PAPER_FEATURES``.
     n_jobs : int, optional
         Threads to use (``None`` or ``-1``: all numba threads).
+    strict : bool, default=True
+        Raise when no point has 3 neighbours (a radius too small for the cloud, almost surely a mistake).
+        False returns the values anyway (all undefined, NaN): a small region of a tiled run may be that sparse.
 
     Returns
     -------
@@ -464,8 +467,8 @@ def compute_features(xyz, radius, features=None, n_jobs=None) -> dict[str, np.nd
     Raises
     ------
     InvalidParameterError
-        Bad radius, feature name or ``n_jobs``, or a radius so small that no point has 3 neighbours
-        (itself included).
+        Bad radius, feature name or ``n_jobs``, or (with ``strict``) a radius so small that no point has 3
+        neighbours (itself included).
     InputError, EmptyCloudError
         Coordinates of the wrong shape, non-finite, or no point at all.
     """
@@ -496,7 +499,7 @@ def compute_features(xyz, radius, features=None, n_jobs=None) -> dict[str, np.nd
     finally:
         numba.set_num_threads(previous)
 
-    if counts.max() < 3:
+    if strict and counts.max() < 3:
         raise InvalidParameterError(
             f"radius {r:g} is too small for this cloud: no point has 3 neighbours (itself included) within it"
         )

@@ -6,14 +6,13 @@ failed write never leaves a partial output file.
 from __future__ import annotations
 
 import contextlib
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
+from ._outputs import atomic_path  # the one atomic-write helper; re-exported for the writers
 from .cloud import PointCloud
 from .errors import InputError
 
@@ -216,25 +215,6 @@ def crs_key(header) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- writing
-@contextlib.contextmanager
-def atomic_path(path):
-    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; outputs get the usual permissions
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 def write(cloud: PointCloud, path) -> Path:
     """Write a cloud; the format follows the file extension. Returns the path written.
 
@@ -322,8 +302,31 @@ def _las_record(cloud: PointCloud, header, where):
         if name == "scan_angle_rank" and "scan_angle" in target and name not in target:
             record["scan_angle"] = np.round(np.asarray(values, dtype=np.float64) / 0.006).astype(np.int16)
         elif name in target:
-            record[name] = values
+            values = _fitting(values, np.asarray(record[name]).dtype, name, where)
+            try:
+                record[name] = values
+            except OverflowError as error:  # laspy's bound on bit fields (classification 0-31 in formats < 6)
+                raise InputError(f"{where}: field {name!r} does not fit LAS ({error})") from None
     return record
+
+
+def _fitting(values, dtype: np.dtype, name: str, where) -> np.ndarray:
+    """`values` for a LAS field of integer `dtype`, refused (not wrapped or truncated) when they do not fit:
+    classification 300 would become 44, -1 255, 2.7 2."""
+    values = np.asarray(values)
+    if dtype.kind not in "iu" or values.dtype.kind not in "iuf" or not values.size:
+        return values
+    if values.dtype.kind == "f":
+        bad = ~np.isfinite(values) | (values != np.round(values))
+        if bad.any():
+            raise InputError(f"{where}: field {name!r} holds non-integer values (e.g. {values[bad][0]!r}); "
+                             f"LAS stores it as {dtype}")
+    info = np.iinfo(dtype)
+    low, high = values.min(), values.max()
+    if low < info.min or high > info.max:
+        raise InputError(f"{where}: field {name!r} ranges {low:g} to {high:g}, outside what LAS stores "
+                         f"({dtype}: {info.min} to {info.max})")
+    return values.astype(dtype) if values.dtype != dtype else values
 
 
 def _write_las(cloud: PointCloud, tmp: Path) -> None:
@@ -331,7 +334,7 @@ def _write_las(cloud: PointCloud, tmp: Path) -> None:
 
     header = _las_header_for(cloud)
     las = laspy.LasData(header)
-    las.points = _las_record(cloud, header, tmp)
+    las.points = _las_record(cloud, header, cloud.source)
     if len(cloud):
         las.update_header()
     las.write(str(tmp), do_compress=tmp.suffix.lower() == ".laz")

@@ -659,6 +659,11 @@ def profile_figure(result: LayersResult):
     return fig
 
 
+# every file write_outputs may put in its folder (the CLI checks them against the inputs before any work)
+OUTPUT_FILES = ("layers.laz", "height_slices.csv", "vertical_slices.csv", "layers.csv", "summary.md",
+                "profile.png", "profile.svg", "layers.config.toml")
+
+
 def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
     """Write every output file of :func:`vegetation_layers` into ``out_dir``; returns name -> path.
 

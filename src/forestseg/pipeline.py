@@ -1,25 +1,27 @@
 """`forestseg run`: outliers -> ground -> height -> features and layers -> trees, with GIS outputs and a report.
 
 Everything is built in a temporary directory beside the output directory and moved into place at the end,
-so a failed run leaves nothing half-written.
+so a failed run leaves nothing half-written. The folder lists what it wrote in ``.forestseg-run.json``; a
+later run replaces only such a folder (with ``overwrite``) and refuses one holding any other file.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import io
+from . import _outputs, io
 from ._config import to_toml
 from .cloud import PointCloud
 from .errors import InputError, InvalidParameterError
 
 OUTPUT_FILES = ("cloud.laz", "trees.csv", "trees.gpkg", "chm.tif", "dtm.tif", "report.html", "config.toml")
+RUN_MARKER = ".forestseg-run.json"  # the files an earlier run wrote in its folder
 NOISE, GROUND = 7, 2
 
 
@@ -36,14 +38,43 @@ def _merge(clouds: list[PointCloud]) -> PointCloud:
     return PointCloud(np.vstack([c.xyz for c in clouds]), attrs, first.header, first.source)
 
 
-def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
+def _files_in(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if not p.is_dir() or p.is_symlink())
+
+
+def check_out_dir(out_dir, overwrite: bool, inputs=(), keep=()) -> None:
+    """Refuse an output folder that holds files no earlier run wrote (all of them are replaced), another
+    run's results without `overwrite`, or any of the `inputs` (outside the `keep` entries)."""
+    out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InvalidParameterError(f"{out_dir}: exists and is not a directory")
-    if out_dir.is_dir():
-        previous = [n for n in OUTPUT_FILES if (out_dir / n).exists()]
-        if previous and not overwrite:
-            raise InvalidParameterError(f"{out_dir}: holds another run's results ({', '.join(previous)}); "
-                                        "use --overwrite to replace them")
+    kept = [Path(os.path.realpath(out_dir / k)) for k in keep]
+    for path in inputs:
+        real = Path(os.path.realpath(path))
+        if any(k == real or k in real.parents for k in kept):
+            continue
+        if Path(os.path.realpath(out_dir)) in real.parents:
+            raise InvalidParameterError(f"{path}: the input lies in the output folder {out_dir}, whose contents "
+                                        "are replaced; choose another output folder")
+    _outputs.check_writable(out_dir.parent)
+    _outputs.clean_stale(out_dir.parent)
+    if not out_dir.is_dir():
+        return
+    present = [f for f in _files_in(out_dir) if f != RUN_MARKER and f.split(os.sep)[0] not in keep]
+    if not present:
+        return
+    try:
+        written = set(json.loads((out_dir / RUN_MARKER).read_text())["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        written = set()
+    foreign = [f for f in present if f not in written]
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise InvalidParameterError(f"{out_dir}: holds files forestseg run did not write ({shown}); "
+                                    "choose an empty or new folder")
+    if not overwrite:
+        raise InvalidParameterError(f"{out_dir}: holds another run's results ({', '.join(present[:5])}); "
+                                    "use --overwrite to replace them")
 
 
 CSF_KEYS = ("cloth_resolution", "rigidness", "class_threshold", "time_step", "iterations", "slope_smooth")
@@ -79,15 +110,18 @@ def _algorithms(config: dict, given: set):
 
 
 def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
-        quiet: bool = False) -> dict:
-    """Run the whole chain on `inputs` and write every product into `out_dir`. Returns a summary."""
+        quiet: bool = False, keep=()) -> dict:
+    """Run the whole chain on `inputs` and write every product into `out_dir`. Returns a summary.
+
+    `keep`: names of entries of `out_dir` that are part of the result set but written by the caller (the
+    demo's ``input`` folder); they stay in the folder."""
     from . import __version__
     from .layers import vegetation_layers
     from .preprocessing import classify_ground, classify_outliers, normalize_height
     from .trees import segment_trees
 
     out_dir = Path(out_dir)
-    _check_out_dir(out_dir, overwrite)
+    check_out_dir(out_dir, overwrite, [*inputs, *([reference] if reference else [])], keep)
     outliers, ground_algorithm, tree_algorithm = _algorithms(config, given)
     timings, counts = {}, {}
 
@@ -113,7 +147,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     counts["ground"] = int(np.count_nonzero(cloud["classification"] == GROUND))
     cloud = timed("height", normalize_height, cloud, config["ground"]["dtm_cell"])
     say("run: features and layers")
-    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent if out_dir.parent.exists() else None))
+    work = _outputs.temp_dir(out_dir)  # beside the output folder: the final renames stay on one file system
     try:
         lc = config["layers"]
         layers = timed("features and layers", vegetation_layers, cloud, config["features"]["radius"],
@@ -131,9 +165,12 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
 
             evaluation = evaluate_cloud(cloud, reference, positions=Path(reference).suffix.lower() == ".csv")
         _write_products(cloud, table, info, layers, evaluation, work, config, timings, counts, inputs, __version__)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for path in sorted(work.iterdir()):
-            os.replace(path, out_dir / path.name)
+        files = _files_in(work) + [f for k in keep for f in
+                                   ([k] if (out_dir / k).is_file() else
+                                    [str(Path(k) / g) for g in _files_in(out_dir / k)] if (out_dir / k).is_dir()
+                                    else [])]
+        (work / RUN_MARKER).write_text(json.dumps({"files": sorted(files)}, indent=1))
+        _outputs.replace_dir(work, out_dir, keep)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     say(f"run: report at {out_dir / 'report.html'}")

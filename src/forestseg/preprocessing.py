@@ -219,7 +219,7 @@ class CSF:
         # The cloth is built in single precision internally: centre the coordinates first.
         csf.setPointCloud(np.ascontiguousarray(xyz - xyz.min(axis=0)))
         ground, other = csf_module.VecInt(), csf_module.VecInt()
-        with _silenced_stdout():  # the C++ library prints its progress on stdout
+        with _silenced_stdout(), _one_openmp_thread():  # the C++ library prints its progress on stdout
             csf.do_filtering(ground, other, False)  # False: do not write cloth_nodes.txt
         mask = np.zeros(len(xyz), dtype=bool)
         mask[np.asarray(ground, dtype=np.int64)] = True
@@ -227,6 +227,7 @@ class CSF:
 
 
 _CSF_MODULE = None
+_OPENMP = []  # the OpenMP runtimes CSF may use (its bundled libgomp, else the system's)
 
 
 @contextlib.contextmanager
@@ -243,7 +244,7 @@ def _silenced_stdout():
 
 
 def _csf_single_threaded():
-    """Import CSF with its OpenMP runtime pinned to one thread: its parallel loop is racy."""
+    """Import CSF and find its OpenMP runtime (see :func:`_one_openmp_thread`)."""
     global _CSF_MODULE
     if _CSF_MODULE is None:
         import CSF as csf_module
@@ -251,11 +252,28 @@ def _csf_single_threaded():
         libs = glob.glob(os.path.join(os.path.dirname(csf_module.__file__), "cloth_simulation_filter.libs", "libgomp*"))
         for lib in libs or ["libgomp.so.1"]:
             try:
-                ctypes.CDLL(lib).omp_set_num_threads(1)
-            except OSError:
+                runtime = ctypes.CDLL(lib)
+                runtime.omp_get_max_threads.restype = ctypes.c_int
+                runtime.omp_set_num_threads.argtypes = [ctypes.c_int]
+                _OPENMP.append(runtime)
+            except (OSError, AttributeError):
                 continue
         _CSF_MODULE = csf_module
     return _CSF_MODULE
+
+
+@contextlib.contextmanager
+def _one_openmp_thread():
+    """CSF's parallel loop is racy: run it on one OpenMP thread. The OpenMP thread count is a per-thread
+    setting, so it is set around every call, in the calling thread (a Dask worker thread, say), and put back."""
+    previous = [runtime.omp_get_max_threads() for runtime in _OPENMP]
+    for runtime in _OPENMP:
+        runtime.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        for runtime, threads in zip(_OPENMP, previous):
+            runtime.omp_set_num_threads(threads)
 
 
 def classify_ground(cloud: PointCloud, algorithm=None) -> PointCloud:

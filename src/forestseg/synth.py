@@ -12,8 +12,6 @@ same seed always gives identical arrays, and the terrain alone can be rebuilt wi
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -768,17 +766,9 @@ def write_stems_csv(stems: dict[str, np.ndarray], path) -> Path:
     for row in zip(*cols):
         lines.append(",".join([str(int(row[0]))] + [f"{float(v):.4f}" for v in row[1:]]))
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
+    from ._outputs import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as fh:
             fh.write("\n".join(lines) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     return path

@@ -322,18 +322,13 @@ class LayersStage:
 
 
 def _features_or_none(xyz, radius, names, n_jobs):
-    """compute_features, also where no point of a (small) region has 3 neighbours, or there is no point:
-    three coincident dummy points far from every point make the check pass without changing any value."""
+    """compute_features, also where no point of a (small) region has 3 neighbours (not strict: a sparse
+    region is no mistake) or there is no point at all."""
     from .features import compute_features
 
     if len(xyz) == 0:
         return {f: np.zeros(0, np.int64 if f == "number_of_neighbors" else np.float64) for f in names}
-    try:
-        return compute_features(xyz, radius, names, n_jobs=n_jobs)
-    except InvalidParameterError:
-        far = xyz.max(axis=0) + 10.0 * float(radius) + 1.0
-        values = compute_features(np.vstack([xyz, np.tile(far, (3, 1))]), radius, names, n_jobs=n_jobs)
-        return {f: v[:len(xyz)] for f, v in values.items()}
+    return compute_features(xyz, radius, names, n_jobs=n_jobs, strict=False)
 
 
 # ----------------------------------------------------------------------------------------------- tasks
@@ -667,8 +662,10 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
                         scheduler=scheduler, work_dir=work_dir, retries=retries, quiet=quiet)
 
     stats = LayerStats(names, width, heights, extent["origin"])
-    for out in outputs:
-        for chunk in io.iter_chunks(out, CHUNK_POINTS):
+    from ._outputs import staged
+
+    for out in outputs:  # inside a CLI transaction the outputs are still temporaries: read those
+        for chunk in io.iter_chunks(staged(out), CHUNK_POINTS):
             cls, height, valid_idx, values = _layer_chunk(chunk, names, height_ref, extent["lowest"])
             stats.add(chunk.xyz, cls, height, valid_idx, values)
     source = f"{len(paths)} files" if len(paths) > 1 else str(paths[0])
@@ -678,7 +675,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
 
     for out in outputs:
         def chunks(out=out):
-            for chunk in io.iter_chunks(out, CHUNK_POINTS):
+            for chunk in io.iter_chunks(staged(out), CHUNK_POINTS):
                 cls, height, valid_idx, values = _layer_chunk(chunk, names, height_ref, extent["lowest"])
                 density_class = stats.point_density(chunk.xyz, cls, height)
                 stats.add_density(density_class, cls, height, valid_idx, values)

@@ -1,0 +1,280 @@
+"""Fault and misuse cases (issue 12): outputs that name inputs, partial outputs, signals, stale temporaries,
+values that do not fit LAS, OS errors; each case failed before its fix."""
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import forestseg
+from forestseg import io
+from forestseg.cli import main
+from forestseg.synth import make_plot
+
+SRC = str(Path(forestseg.__file__).resolve().parents[1])  # the forestseg under test, for subprocesses
+
+
+def _digest(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def _temporaries(folder) -> list[str]:
+    return sorted(p.name for p in Path(folder).rglob("*") if ".tmp" in p.name)
+
+
+@pytest.fixture(scope="module")
+def small_plot(tmp_path_factory):
+    cloud, _ = make_plot(seed=7, size=12.0, density=40, n_trees=4)
+    path = tmp_path_factory.mktemp("small") / "a.laz"
+    io.write(cloud, path)
+    return path
+
+
+@pytest.fixture
+def user_file(small_plot, tmp_path):
+    """A private copy of the small plot (the user's file, whose bytes must never change)."""
+    path = tmp_path / "a.laz"
+    path.write_bytes(small_plot.read_bytes())
+    return path
+
+
+# ----------------------------------------------------------------------------------------------- 1: outputs
+@pytest.mark.parametrize("spelling", ["same", "dot", "symlink", "hardlink"])
+@pytest.mark.parametrize("command", [["voxelize", "--size", "2"], ["ground"], ["outliers", "--action", "drop"]])
+def test_output_naming_the_input_is_refused(command, spelling, user_file, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    out = {"same": str(user_file), "dot": "./a.laz"}.get(spelling)
+    if spelling == "symlink":
+        os.symlink(user_file, tmp_path / "link.laz")
+        out = str(tmp_path / "link.laz")
+    elif spelling == "hardlink":
+        os.link(user_file, tmp_path / "hard.laz")
+        out = str(tmp_path / "hard.laz")
+    before = _digest(user_file)
+    code = main([command[0], str(user_file), "-o", out, "-q", *command[1:]])
+    assert code == 2
+    assert "is the input" in _one_error_line(capsys)
+    assert _digest(user_file) == before
+    assert _temporaries(tmp_path) == []
+
+
+def test_side_outputs_naming_the_input_or_each_other_are_refused(user_file, tmp_path, capsys):
+    before = _digest(user_file)
+    assert main(["trees", str(user_file), "-o", str(tmp_path / "o.laz"), "--method", "chm",
+                 "--trees-csv", str(user_file), "-q"]) == 2
+    assert "is the input" in _one_error_line(capsys)
+    assert _digest(user_file) == before and not (tmp_path / "o.laz").exists()
+    assert main(["synth", "-o", str(tmp_path / "s.laz"), "--stems-csv", str(tmp_path / "s.laz"),
+                 "--size", "5", "-q"]) == 2
+    assert "same file" in _one_error_line(capsys)
+    assert not (tmp_path / "s.laz").exists()
+
+
+def test_tiled_output_folder_holding_the_inputs_is_refused(user_file, tmp_path, capsys):
+    before = _digest(user_file)
+    assert main(["features", str(tmp_path), "-o", str(tmp_path), "--radius", "1", "--workers", "1", "-q"]) == 2
+    assert "is the input" in _one_error_line(capsys)
+    assert _digest(user_file) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.laz"]
+
+
+def test_run_refuses_a_folder_with_files_it_did_not_write(user_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.md").write_text("the user's own notes\n")
+    for extra in ([], ["--overwrite"]):
+        assert main(["run", str(user_file), "-o", str(out), "-q", *extra]) == 2
+        assert "did not write" in _one_error_line(capsys)
+    assert (out / "summary.md").read_text() == "the user's own notes\n"
+    assert sorted(p.name for p in out.iterdir()) == ["summary.md"]
+
+
+def test_run_refuses_an_input_inside_its_output_folder(user_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    inside = out / "b.laz"
+    inside.write_bytes(user_file.read_bytes())
+    assert main(["run", str(inside), "-o", str(out), "-q", "--overwrite"]) == 2
+    assert "lies in the output folder" in _one_error_line(capsys)
+
+
+def test_a_failing_later_write_leaves_no_output(user_file, tmp_path, capsys, monkeypatch):
+    """The cloud is written, then the settings file fails (disk full): neither may stay behind."""
+    import forestseg._config as config
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device", str(tmp_path / "o.config.toml"))
+
+    monkeypatch.setattr(config, "write_config", full_disk)
+    out = tmp_path / "o.laz"
+    assert main(["voxelize", str(user_file), "-o", str(out), "--size", "1", "-q"]) == 2
+    line = _one_error_line(capsys)
+    assert "No space left on device" in line and "o.config.toml" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.laz"]
+
+
+def test_output_that_is_a_folder_is_one_line(user_file, tmp_path, capsys):
+    (tmp_path / "o.laz").mkdir()
+    assert main(["voxelize", str(user_file), "-o", str(tmp_path / "o.laz"), "--size", "1", "-q"]) == 2
+    assert "is a folder" in _one_error_line(capsys)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_read_only_output_folder_is_one_line(user_file, tmp_path, capsys):
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        assert main(["voxelize", str(user_file), "-o", str(folder / "o.laz"), "--size", "1", "-q"]) == 2
+        assert "not writable" in _one_error_line(capsys)
+    finally:
+        folder.chmod(0o755)
+
+
+def test_stale_temporaries_of_a_dead_run_are_removed(user_file, tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".o.laz.{dead.pid}-0123abcd.tmp.laz"
+    stale.write_bytes(b"half a file")
+    mine = tmp_path / f".o.laz.{os.getpid()}-0123abcd.tmp.laz"  # a live process's: left alone
+    mine.write_bytes(b"in progress")
+    assert main(["voxelize", str(user_file), "-o", str(tmp_path / "o.laz"), "--size", "1", "-q"]) == 0
+    assert not stale.exists() and mine.exists()
+
+
+# ----------------------------------------------------------------------------------------------- signals
+_SLOW_WRITER = """
+import sys, time
+import forestseg
+from forestseg import io
+real = io._write_las
+def slow(cloud, tmp):
+    real(cloud, tmp)
+    print("written", flush=True)
+    time.sleep(60)
+io._write_las = slow
+from forestseg.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_signal_during_the_write_leaves_no_temporary(signum, code, user_file, tmp_path):
+    out = tmp_path / "out" / "o.laz"
+    env = {**os.environ, "PYTHONPATH": SRC}
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, "voxelize", str(user_file), "-o", str(out),
+                             "--size", "1", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+    assert proc.stdout.readline().strip() == "written"
+    assert _temporaries(out.parent)  # the temporary exists while the command runs
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert list(out.parent.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------- LAS fields
+@pytest.mark.parametrize("field, value", [("classification", 300), ("classification", -1),
+                                          ("classification", 2.7), ("intensity", -5), ("intensity", 70000)])
+def test_values_that_do_not_fit_a_las_field_are_an_error(field, value, tmp_path, capsys):
+    text = tmp_path / "pts.csv"
+    rows = [f"{x},{x % 3},{x % 5},{value if x == 4 else 1}" for x in range(10)]
+    text.write_text(f"x,y,z,{field}\n" + "\n".join(rows) + "\n")
+    out = tmp_path / "o.laz"
+    assert main(["voxelize", str(text), "-o", str(out), "--size", "0.1", "-q"]) == 2
+    line = _one_error_line(capsys)
+    assert field in line and "pts.csv" in line
+    assert not out.exists()
+
+
+def test_values_that_fit_are_written_exactly(tmp_path):
+    text = tmp_path / "pts.csv"
+    text.write_text("x,y,z,classification,intensity\n" + "\n".join(
+        f"{x},{x % 3},{x % 5},{255 if x == 4 else 2},{65535 if x == 5 else 0}" for x in range(10)) + "\n")
+    assert main(["voxelize", str(text), "-o", str(tmp_path / "o.laz"), "--size", "0.1", "-q"]) == 0
+    back = io.read(tmp_path / "o.laz")
+    assert sorted(set(back["classification"].tolist())) == [2, 255]
+    assert int(back["intensity"].max()) == 65535
+
+
+# ----------------------------------------------------------------------------------------------- issue 10
+def test_csf_runs_on_one_openmp_thread_in_any_thread(monkeypatch):
+    """The OpenMP thread count is per thread: a pin made once in the importing thread does not hold in a Dask
+    worker thread. Observe it from inside the filtering call, in a fresh thread."""
+    from forestseg import preprocessing
+    from forestseg.preprocessing import CSF, _csf_single_threaded
+
+    module = _csf_single_threaded()
+    if not preprocessing._OPENMP:
+        pytest.skip("no OpenMP runtime found for CSF")
+    if os.cpu_count() == 1:
+        pytest.skip("one core: OpenMP uses one thread anyway")
+    runtime = preprocessing._OPENMP[0]
+    seen = []
+    real = module.CSF
+
+    class Spy:
+        def __init__(self):
+            self._csf = real()
+            self.params = self._csf.params
+
+        def setPointCloud(self, xyz):
+            self._csf.setPointCloud(xyz)
+
+        def do_filtering(self, *args):
+            seen.append(runtime.omp_get_max_threads())
+            return self._csf.do_filtering(*args)
+
+    monkeypatch.setattr(module, "CSF", Spy)
+    xyz = np.random.default_rng(0).uniform(0, 10, (500, 3))
+    thread = threading.Thread(target=CSF().ground_mask, args=(xyz,))
+    thread.start()
+    thread.join()
+    assert seen == [1]
+
+
+def test_csf_from_several_threads_gives_identical_classes():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from forestseg.preprocessing import CSF
+
+    cloud, _ = make_plot(seed=2, size=15.0, density=60, n_trees=5)
+    csf = CSF()
+    expected = csf.ground_mask(cloud.xyz)
+    with ThreadPoolExecutor(4) as pool:
+        masks = list(pool.map(csf.ground_mask, [cloud.xyz] * 8))
+    assert all(np.array_equal(m, expected) for m in masks)
+
+
+def test_sparse_tile_features_use_no_fake_points(monkeypatch):
+    """A region where no point has 3 neighbours gets NaN features from the points it has, nothing added."""
+    import forestseg.features as features
+    from forestseg.tiling import _features_or_none
+
+    sizes = []
+    real = features.compute_features
+
+    def spy(xyz, *args, **kwargs):
+        sizes.append(len(xyz))
+        return real(xyz, *args, **kwargs)
+
+    monkeypatch.setattr(features, "compute_features", spy)
+    xyz = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [10, 10, 0]])
+    values = _features_or_none(xyz, 1.0, ("planarity", "number_of_neighbors"), 1)
+    assert sizes == [4]
+    assert np.isnan(values["planarity"]).all() and values["number_of_neighbors"].tolist() == [1, 1, 1, 1]
