@@ -157,3 +157,69 @@ def test_trees_and_evaluate_commands(tmp_path, capsys):
     assert by_position["method"] == "positions" and by_position["tp"] + by_position["fn"] == len(stems["treeID"])
     assert main(["evaluate", str(out), "--reference", str(source), "--reference-field", "nope"]) == 2
     assert "no field 'nope'" in capsys.readouterr().err
+
+
+def test_global_options_anywhere_and_python_dash_m(plot, tmp_path):
+    run = lambda *a: subprocess.run([sys.executable, "-m", "forestseg", *a], capture_output=True, text=True)
+    log = tmp_path / "log.txt"
+    result = run("-q", "--log-file", str(log), "trees", str(plot), "-o", str(tmp_path / "t.laz"), "--method", "chm")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout == "" and result.stderr == ""  # -q before the command is honoured
+    result = run("outliers", str(plot), "-o", str(tmp_path / "o.laz"), "-q")
+    assert result.returncode == 0 and result.stdout == ""
+    result = run("--debug", "info", str(tmp_path / "missing.laz"))
+    assert result.returncode != 0 and "Traceback" in result.stderr  # --debug before the command shows it
+
+
+def test_options_checked_before_reading(tmp_path, capsys):
+    missing = tmp_path / "never_read.laz"  # not there: a bad option must be reported first
+    for argv, word in ((["features", str(missing), "-o", str(tmp_path / "f.laz"), "--radius", "-1"], "--radius"),
+                       (["layers", str(missing), "-o", str(tmp_path / "l"), "--radius", "1", "--heights", "2,1"], "--heights"),
+                       (["outliers", str(missing), "-o", str(tmp_path / "o.laz"), "--method", "statistical",
+                         "--radius", "1"], "--radius"),
+                       (["run", str(missing), "-o", str(tmp_path / "r"), "--set", "features.radius=-1"], "features.radius"),
+                       (["ground", str(missing), "-o", str(tmp_path / "g.laz"), "--iterations", "2.5"], "--iterations")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert word in err and "never_read" not in err and len(err.strip().splitlines()) == 1, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_info_reads_like_pdal_summary(capsys):
+    from _data import shared_data
+
+    source = shared_data("lidR", "MixedConifer.laz")
+    assert main(["info", str(source)]) == 0
+    out = capsys.readouterr().out
+    assert "EPSG:26912" in out and "LAS 1.2, point format 1" in out and "3812921.09" in out
+    assert "2 ground 5820" in out and "points/m2" in out and "1.79769e+308" not in out
+    assert "treeID" in out and "extra bytes" in out and "max 205" in out
+
+
+def test_evaluate_counts_trees_without_no_data(capsys):
+    import json
+
+    from _data import shared_data
+
+    source = shared_data("lidR", "MixedConifer.laz")
+    assert main(["evaluate", str(source), "--reference", str(source), "--reference-field", "treeID"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["tp"] == 205 and "Warning" not in captured.err
+
+
+def test_demo_refuses_a_non_empty_folder(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("mine")
+    assert main(["demo", "-o", str(tmp_path), "-q"]) == 2
+    assert "--overwrite" in capsys.readouterr().err and (tmp_path / "keep.txt").read_text() == "mine"
+
+
+def test_every_help_has_an_example(capsys):
+    from forestseg.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices
+    for name, p in sub.items():
+        assert "example:" in (p.epilog or "") and f"forestseg {name}" in p.epilog, name
+        for action in p._actions:
+            if action.dest in ("input", "output"):
+                assert action.help, (name, action.dest)

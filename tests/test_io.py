@@ -150,3 +150,17 @@ def test_round_trip_of_every_shared_file_keeps_every_dimension(tmp_path):
 
 def test_public_api_exports():
     assert forestseg.read is io.read and forestseg.write is io.write
+
+
+def test_extra_bytes_no_data_reads_as_missing_and_writes_back(tmp_path):
+    from _data import shared_data
+
+    source = shared_data("lidR", "MixedConifer.laz")  # lidR writes "no tree" as the largest float64
+    cloud = io.read(source)
+    tree = cloud["treeID"]
+    assert np.isnan(tree).sum() > 0 and np.nanmax(tree) == 205
+    assert len(np.unique(tree[np.isfinite(tree)])) == 205
+    out = io.write(cloud, tmp_path / "same.laz")
+    original = laspy.read(source)
+    assert np.array_equal(np.asarray(laspy.read(out)["treeID"]), np.asarray(original["treeID"]))  # bit-exact
+    assert io.extra_no_data(laspy.read(out).header) == io.extra_no_data(original.header)

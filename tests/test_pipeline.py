@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from forestseg import PointCloud, io
-from forestseg._config import DEFAULTS, load_config
+from forestseg._config import default_config, load_config
 from forestseg.cli import main
 from forestseg.pipeline import OUTPUT_FILES
 from forestseg.synth import make_plot
@@ -13,12 +13,14 @@ from forestseg.synth import make_plot
 
 def test_default_config_round_trips(capsys):
     assert main(["config", "--default"]) == 0
-    assert tomllib.loads(capsys.readouterr().out) == DEFAULTS
+    text = capsys.readouterr().out
+    assert tomllib.loads(text) == default_config()
+    assert load_config(None)[0]["trees"]["method"] == "gae"
 
 
 @pytest.mark.parametrize("text, message", [
-    ("[ground]\nrigidness = 2\n\n[trees]\nepochs = 3\n", r":5: unknown key 'epochs' in \[trees\]"),
-    ("[ground]\nrigidness = 'soft'\n", r":2: \[ground\] rigidness must be int, got str"),
+    ("[ground]\nrigidness = 2\n\n[trees]\nmethod = 'chm'\nepochs = 3\n", r":6: unknown key 'epochs' in trees.method=chm"),
+    ("[ground]\nrigidness = 'soft'\n", r":2: \[ground\] rigidness must be one of 1, 2, 3, got 'soft'"),
     ("[grund]\nrigidness = 2\n", r":1: unknown section \[grund\]"),
     ("[ground\n", "not valid TOML"),
 ])

@@ -21,7 +21,7 @@ def test_statistical_outliers_match_brute_force():
     xyz = _blob()
     d = np.sort(cdist(xyz, xyz), axis=1)[:, 1:9]
     mean = d.mean(axis=1)
-    expected = mean > mean.mean() + 2.0 * mean.std()
+    expected = mean > mean.mean() + 2.0 * mean.std(ddof=1)  # PDAL: sample standard deviation
     got = StatisticalOutliers(k=8, multiplier=2.0).mask(xyz)
     assert np.array_equal(got, expected)
     assert got[:5].all()  # the far points are found

@@ -10,7 +10,12 @@ from .evaluation import match_instances, match_positions
 from .synth import make_plot
 from .trees import CHMSegmenter, GAESegmenter, segment_trees
 
-__version__ = "0.1.0"
+try:  # one version string: the package metadata's (pyproject.toml)
+    from importlib.metadata import PackageNotFoundError, version as _version
+
+    __version__ = _version("forestseg")
+except PackageNotFoundError:  # running from a source tree that was never installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "PointCloud", "compute_features", "FEATURE_NAMES", "PAPER_FEATURES", "read", "write", "iter_chunks",

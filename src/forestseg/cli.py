@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict
+import logging
 import sys
 import time
 from pathlib import Path
@@ -10,8 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from . import _outputs, io
+from ._params import add_arguments, given_arguments, params_of
 from .cloud import PointCloud
 from .errors import ForestsegError, InvalidParameterError
+
+log = logging.getLogger("forestseg")
 
 _PARAMS_FILE = "{stem}.config.toml"
 
@@ -70,20 +73,20 @@ def _read(path, min_points: int = 2):
 
 # ----------------------------------------------------------------------------------------------- commands
 def _ground_algorithm(args):
-    from .pipeline import CSF_KEYS
     from .preprocessing import CSF
 
-    return CSF.preset(args.preset, **{k: getattr(args, k) for k in CSF_KEYS if getattr(args, k) is not None})
+    return CSF.preset(args.preset, **given_arguments(args, CSF.PARAMS, "ground"))
 
 
 def cmd_ground(args):
     out = _check_output(args.output)
     algorithm = _ground_algorithm(args)
+    dtm_cell = _height_cell(args)
     with _writing([out, _params_path(out)], [args.input]):
-        _ground(args, out, algorithm)
+        _ground(args, out, algorithm, dtm_cell)
 
 
-def _ground(args, out, algorithm):
+def _ground(args, out, algorithm, dtm_cell):
     from .preprocessing import GROUND, classify_ground, normalize_height
 
     progress = Progress(["read", "ground filter", "height above ground", "write"], args.quiet)
@@ -93,39 +96,58 @@ def _ground(args, out, algorithm):
     cloud = classify_ground(cloud, algorithm)
     n_ground = int((cloud["classification"] == GROUND).sum())
     progress.step("height above ground")
-    cloud = normalize_height(cloud, cell=args.dtm_cell)
+    cloud = normalize_height(cloud, cell=dtm_cell)
     progress.step("write")
     io.write(cloud, out)
     progress.close()
-    _write_params(out, args, {"ground": {"csf": algorithm.params(), "dtm_cell": args.dtm_cell}},
+    _write_params(out, args, {"ground": {"use_existing": False, "preset": args.preset, **algorithm.params(),
+                                         "dtm_cell": dtm_cell}},
                   {"points": len(cloud), "ground_points": n_ground}, progress)
     _say(args, f"{out}: {n_ground} of {len(cloud)} points are ground")
 
 
+def _height_cell(args) -> float:
+    from .preprocessing import HEIGHT_PARAMS
+
+    return given_arguments(args, HEIGHT_PARAMS, args.command).get("dtm_cell", HEIGHT_PARAMS[0].default)
+
+
 def cmd_height(args):
     out = _check_output(args.output)
+    dtm_cell = _height_cell(args)
     with _writing([out, _params_path(out)], [args.input]):
-        _height(args, out)
+        _height(args, out, dtm_cell)
 
 
-def _height(args, out):
+def _height(args, out, dtm_cell):
     from .preprocessing import normalize_height
 
     progress = Progress(["read", "height above ground", "write"], args.quiet)
     progress.step("read")
     cloud = _read(args.input)
     progress.step("height above ground")
-    cloud = normalize_height(cloud, cell=args.dtm_cell)
+    cloud = normalize_height(cloud, cell=dtm_cell)
     progress.step("write")
     io.write(cloud, out)
     progress.close()
-    _write_params(out, args, {"height": {"dtm_cell": args.dtm_cell}}, {"points": len(cloud)}, progress)
+    _write_params(out, args, {"ground": {"dtm_cell": dtm_cell}}, {"points": len(cloud)}, progress)
     _say(args, f"{out}: HeightAboveGround added to {len(cloud)} points")
 
 
 def _tiling_requested(args) -> bool:
     return len(args.input) > 1 or any(getattr(args, n) is not None for n in ("tile_size", "buffer", "workers",
                                                                             "scheduler"))
+
+
+def _done_tiles(args, summary: dict) -> None:
+    """A tiled run that succeeded removes its work folder (tile results, manifest) unless --keep-work."""
+    import shutil
+
+    work = summary.get("work_dir")
+    if work and not args.keep_work:
+        shutil.rmtree(work, ignore_errors=True)
+    elif work:
+        log.info("tiles' work folder kept: %s", work)
 
 
 def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
@@ -144,14 +166,13 @@ def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
 
 
 def cmd_features(args):
-    from .features import PAPER_FEATURES
+    from .features import FEATURES_PARAMS, PAPER_FEATURES
 
-    names = [n.strip() for n in args.features.split(",") if n.strip()] if args.features else list(PAPER_FEATURES)
+    given = given_arguments(args, FEATURES_PARAMS, "features")
+    names, args.radius = given.get("features", list(PAPER_FEATURES)), given["radius"]
     if _tiling_requested(args):
-        from .features import _check_features, _check_radius
         from .tiling import FeaturesStage, run_tiled
 
-        _check_features(names), _check_radius(args.radius)  # fail before starting a cluster
         inputs, outputs = _tiled_outputs(args)
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
@@ -159,6 +180,7 @@ def cmd_features(args):
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
             _write_tiled_params(args, inputs, outputs, {"features": {"radius": args.radius, "features": names}},
                                 summary)
+        _done_tiles(args, summary)
         _say(args, f"{len(outputs)} file(s), {summary['points']} points, {summary['tiles']} tiles of "
                    f"{summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
         return
@@ -188,25 +210,26 @@ def _features(args, out, names):
 
 
 def cmd_layers(args):
-    from .layers import vegetation_layers
+    from ._params import check_values
+    from .features import FEATURES_PARAMS
+    from .layers import LAYERS_PARAMS, OUTPUT_FILES, vegetation_layers
 
-    try:
-        heights = tuple(float(h) for h in args.heights.split(","))
-    except ValueError:
-        raise InvalidParameterError(f"layers: --heights must be two numbers like 0.5,2, got {args.heights!r}") from None
-    names = [n.strip() for n in args.features.split(",") if n.strip()] if args.features else None
-    from .layers import OUTPUT_FILES
-
+    v = check_values("layers", LAYERS_PARAMS, given_arguments(args, LAYERS_PARAMS, "layers"))
+    f = given_arguments(args, FEATURES_PARAMS, "layers")
+    heights, names, args.radius = tuple(v["heights"]), f.get("features"), f["radius"]
+    args.width, args.min_points, args.height_ref = v["width"], v["min_points"], v["height_ref"]
     if _tiling_requested(args):
         from .tiling import tiled_layers
 
         inputs, outputs = _tiled_outputs(args)
         tables = [Path(args.output) / n for n in OUTPUT_FILES if n != "layers.laz"]
         with _writing([*outputs, *tables], inputs):
-            result = tiled_layers(inputs, outputs, Path(args.output), args.radius, width=args.width, min_points=args.min_points,
-                                  heights=heights, height_ref=args.height_ref, features=names,
-                                  asprs_classes=args.asprs_classes, tile_size=args.tile_size, buffer=args.buffer,
-                                  workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+            result = tiled_layers(inputs, outputs, Path(args.output), args.radius, width=args.width,
+                                  min_points=args.min_points, heights=heights, height_ref=args.height_ref,
+                                  features=names, asprs_classes=args.asprs_classes, tile_size=args.tile_size,
+                                  buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+        # tiled_layers works in run_tiled's default folder, .forestseg-<stage name> beside the first output
+        _done_tiles(args, {"work_dir": str(Path(outputs[0]).parent / ".forestseg-layers")})
     else:
         args.input = args.input[0]
         if Path(args.output).exists() and not Path(args.output).is_dir():
@@ -226,9 +249,7 @@ def _report_layers(args, result):
 
 
 def cmd_trees(args):
-    from .pipeline import tree_algorithm
-
-    algorithm = tree_algorithm(args.method, args.preset, args.seed)
+    algorithm = _method_algorithm(args, "trees")
     if _tiling_requested(args):
         from .tiling import TreesStage, run_tiled
 
@@ -241,7 +262,13 @@ def cmd_trees(args):
                                 workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
             _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},
                                 summary)
-        _say(args, f"{len(outputs)} file(s), {summary['points']} points, {summary['tiles']} tiles of "
+        _done_tiles(args, summary)
+        ids = set()
+        for path in outputs:  # tree ids are unique across the tiles and the files
+            ids.update(np.unique(np.asarray(io.read(path)["treeID"])).tolist())
+        n_trees = len(ids - {0})
+        _say(args, f"{len(outputs)} file(s), {summary['points']} points, "
+                   f"{'' if n_trees is None else f'{n_trees} trees, '}{summary['tiles']} tiles of "
                    f"{summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
         return
     args.input = args.input[0]
@@ -293,16 +320,21 @@ def cmd_run(args):
     from .pipeline import run
     from .tiling import expand_inputs
 
-    config, given = load_config(args.config)
+    sets = list(args.set or [])
+    for name in ("platform", "write_classes"):  # shortcuts for [run] keys
+        value = getattr(args, name)
+        if value is not None and value is not False:
+            sets.append(f"run.{name}={str(value).lower()}")
+    config, given = load_config(args.config, sets)  # every option checked before any data is read
     inputs = expand_inputs(args.input)
     run(inputs, args.output, config, given, reference=args.reference, overwrite=args.overwrite, quiet=args.quiet)
     print(Path(args.output) / "report.html")
 
 
 def cmd_config(args):
-    from ._config import DEFAULTS, to_toml
+    from ._config import default_config, markdown, to_toml
 
-    print(to_toml(DEFAULTS), end="")
+    print(markdown() if args.markdown else to_toml(default_config()), end="")
 
 
 def cmd_view(args):
@@ -323,11 +355,8 @@ def _check_html(path) -> Path:
 
 
 def cmd_outliers(args):
-    from .pipeline import outlier_algorithm
-
     out = _check_output(args.output)
-
-    algorithm = outlier_algorithm(args.method, args.k, args.multiplier, args.radius, args.min_neighbors)
+    algorithm = _method_algorithm(args, "outliers")
     with _writing([out, _params_path(out)], [args.input]):
         _outliers(args, out, algorithm)
 
@@ -348,16 +377,17 @@ def _outliers(args, out, algorithm):
     progress.step("write")
     io.write(result, out)
     progress.close()
-    _write_params(out, args, {"outliers": {"method": args.method, "action": args.action, **asdict(algorithm)}},
+    _write_params(out, args, {"outliers": {"method": args.method, "action": args.action, **algorithm.params()}},
                   {"points": len(cloud), "outliers": n_outliers}, progress)
     verb = "removed" if args.action == "drop" else "flagged as class 7"
     _say(args, f"{out}: {n_outliers} of {len(cloud)} points {verb}")
 
 
 def cmd_voxelize(args):
+    from .preprocessing import VOXEL_PARAMS
+
     out = _check_output(args.output)
-    if not (np.isfinite(args.size) and args.size > 0):
-        raise InvalidParameterError(f"voxelize: --size must be a positive number, got {args.size}")
+    args.voxel_size = given_arguments(args, VOXEL_PARAMS, "voxelize")["voxel_size"]
     with _writing([out, _params_path(out)], [args.input]):
         _voxelize(args, out)
 
@@ -369,11 +399,11 @@ def _voxelize(args, out):
     progress.step("read")
     cloud = _read(args.input)
     progress.step("voxelize")
-    voxels, _ = voxelize(cloud, args.size)
+    voxels, _ = voxelize(cloud, args.voxel_size)
     progress.step("write")
     io.write(voxels, out)
     progress.close()
-    _write_params(out, args, {"voxelize": {"voxel_size": args.size}},
+    _write_params(out, args, {"voxelize": {"voxel_size": args.voxel_size}},
                   {"points": len(cloud), "voxels": len(voxels)}, progress)
     _say(args, f"{out}: {len(voxels)} voxels from {len(cloud)} points")
 
@@ -383,35 +413,93 @@ def cmd_synth(args):
 
     out = _check_output(args.output)
     stems_csv = Path(args.stems_csv) if args.stems_csv else out.with_name(out.stem + "_stems.csv")
-    with _writing([out, stems_csv], []):
+    settings = _params_path(out)
+    with _writing([out, stems_csv, settings], []):
         cloud, stems = make_plot(seed=args.seed, kind=args.kind, platform=args.platform, size=args.size,
                                  density=args.density)
         io.write(cloud, out)
         write_stems_csv(stems, stems_csv)
+        from ._config import write_config
+
+        write_config(settings, "synth", {"output": str(out.resolve()), "stems_csv": str(stems_csv.resolve()),
+                                         "synth": {"seed": args.seed, "kind": args.kind, "platform": args.platform,
+                                                   "size": args.size, "density": args.density},
+                                         "results": {"points": len(cloud), "trees": len(stems["treeID"])}})
     _say(args, f"{out}: {len(cloud)} points, {len(stems['treeID'])} trees; stems in {stems_csv}")
 
 
+ASPRS_CLASSES = {0: "never classified", 1: "unclassified", 2: "ground", 3: "low vegetation",
+                 4: "medium vegetation", 5: "high vegetation", 6: "building", 7: "low noise",
+                 8: "model key point", 9: "water", 10: "rail", 11: "road surface", 12: "overlap",
+                 13: "wire guard", 14: "wire conductor", 15: "transmission tower", 16: "wire connector",
+                 17: "bridge deck", 18: "high noise"}
+
+
+def _crs_text(header) -> str:
+    try:
+        crs = header.parse_crs()
+    except Exception as error:  # a broken CRS record must not hide the rest of the summary
+        return f"unreadable ({type(error).__name__})"
+    if crs is None:
+        return "none"
+    code = crs.to_epsg()
+    return f"{crs.name}" + (f" (EPSG:{code})" if code else "")
+
+
 def cmd_info(args):
+    """A summary like `pdal info --summary`: format, CRS, bounds at full precision, density, classes and
+    the range of every field (no-data values of extra bytes count as missing)."""
+    from .pipeline import point_density
+
     cloud = io.read(args.input)
-    fields = [args.field] if args.field else cloud.field_names()
+    if args.field and args.field not in cloud.field_names():
+        cloud[args.field]  # one-line MissingDimensionError naming the known fields
     lines = [f"{args.input}: {len(cloud)} points"]
+    header = cloud.header
+    extra = set()
+    if header is not None:
+        extra = set(header.point_format.extra_dimension_names)
+        lines.append(f"  LAS {header.version}, point format {header.point_format.id}, "
+                     f"CRS {_crs_text(header)}")
+        lines.append(f"  scale {' '.join(repr(float(v)) for v in header.scales)}, "
+                     f"offset {' '.join(repr(float(v)) for v in header.offsets)}")
+    lo, hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
+    for axis, name in enumerate("xyz"):
+        lines.append(f"  {name}  {float(lo[axis])!r} .. {float(hi[axis])!r}")
+    density, spacing = point_density(cloud.xyz)
+    lines.append(f"  density {density:.2f} points/m2 of the occupied 1 m cells, spacing {spacing:.3f} m")
+    if "classification" in cloud.attrs and not args.field:
+        codes, counts = np.unique(np.asarray(cloud["classification"]), return_counts=True)
+        lines.append("  classes: " + ", ".join(f"{int(c)} {ASPRS_CLASSES.get(int(c), 'user')} {n}"
+                                               for c, n in zip(codes, counts)))
+    fields = [args.field] if args.field else cloud.field_names()
     for name in fields:
         values = np.asarray(cloud[name])
+        missing = int(np.isnan(values).sum()) if values.dtype.kind == "f" else 0
         finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
-        low, high = (finite.min(), finite.max()) if len(finite) else (np.nan, np.nan)
-        lines.append(f"  {name:<24} {str(values.dtype):<8} min {low:.6g}  max {high:.6g}")
+        if len(finite):
+            low, high = finite.min(), finite.max()
+            shown = (f"min {float(low)!r}  max {float(high)!r}" if name in ("x", "y", "z")
+                     else f"min {low:.10g}  max {high:.10g}")
+        else:
+            shown = "no values"
+        kind = "extra bytes" if name in extra else ""
+        tail = f"  ({missing} missing)" if missing else ""
+        lines.append(f"  {name:<24} {str(values.dtype):<8} {kind:<11} {shown}{tail}")
     print("\n".join(lines))
 
 
 def cmd_demo(args):
     from ._config import load_config
-    from .pipeline import run
+    from .pipeline import check_out_dir, run
     from .synth import make_plot, write_stems_csv
 
-    from .pipeline import check_out_dir
-
     out_dir = Path(args.output)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not args.overwrite:
+        raise InvalidParameterError(f"{out_dir}: exists and is not an empty folder; use --overwrite to replace "
+                                    "an earlier demo")
     check_out_dir(out_dir, True, keep=("input",))  # a demo replaces an earlier demo, never the user's files
+    config, given = load_config(None)
     cloud, stems = make_plot(seed=args.seed)
     inputs_dir = out_dir / "input"
     plot, reference = inputs_dir / "synthetic_plot.laz", inputs_dir / "reference.laz"
@@ -421,16 +509,35 @@ def cmd_demo(args):
     attrs["classification"] = np.ones(len(cloud), np.uint8)
     io.write(PointCloud(cloud.xyz, attrs), plot)
     write_stems_csv(stems, inputs_dir / "stems.csv")
-    config, given = load_config(None)
     summary = run([plot], out_dir, config, given, reference=reference, overwrite=True, quiet=args.quiet,
                   keep=("input",))
     print(summary["report"])
 
 
+def _method_algorithm(args, section: str):
+    """The outliers or trees algorithm of `--method`, from the flags its class declares (a flag that
+    belongs to another method is an error)."""
+    from ._config import OUTLIER_METHODS, TREE_METHODS, method_class
+
+    registry = OUTLIER_METHODS if section == "outliers" else TREE_METHODS
+    cls = method_class(registry, args.method)
+    own = [p for p in params_of(cls) if p.name not in _GLOBAL_NAMES]
+    names = {p.name for p in own}
+    for name in sorted({p.name for m in registry if registry[m] for p in params_of(method_class(registry, m))}
+                       - names - _GLOBAL_NAMES):
+        if getattr(args, name, None) is not None:
+            raise InvalidParameterError(f"{section}: --{name.replace('_', '-')} is not an option of method "
+                                        f"{args.method!r} ({cls.__name__}: {', '.join(sorted(names))})")
+    return cls(**given_arguments(args, own, section))
+
+
 def _write_params(out: Path, args, config: dict, results: dict, progress: Progress) -> None:
     from ._config import write_config
 
-    inputs = {"input": str(args.input), "output": str(out)}
+    def absolute(path):
+        return [str(Path(p).resolve()) for p in path] if isinstance(path, list) else str(Path(path).resolve())
+
+    inputs = {"input": absolute(args.input), "output": absolute(out)}
     write_config(_params_path(out), args.command, {**inputs, **config, "results": results,
                                                    "timings_s": progress.timings})
 
@@ -441,13 +548,49 @@ def _write_tiled_params(args, inputs, outputs, config: dict, summary: dict) -> N
 
     tiling = {k: v for k, v in summary.items() if v is not None}
     for path, out in zip(inputs, outputs):
-        write_config(_params_path(out), args.command, {"input": str(path), "output": str(out), **config,
+        write_config(_params_path(out), args.command, {"input": str(Path(path).resolve()),
+                                                      "output": str(Path(out).resolve()), **config,
                                                       "tiling": tiling})
 
 
 def _say(args, message: str) -> None:
     if not args.quiet:
         print(message)
+
+
+class _TqdmHandler(logging.Handler):
+    """Log records on their own line, above any progress bar."""
+
+    def emit(self, record):
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:  # logging must never raise
+            self.handleError(record)
+
+
+def _setup_logging(args) -> None:
+    """-q: warnings only; default: info; -v or --debug: debug. --log-file gets everything at debug level."""
+    for handler in list(log.handlers):
+        if getattr(handler, "_forestseg", False):
+            log.removeHandler(handler)
+            handler.close()
+    level = logging.WARNING if args.quiet else logging.DEBUG if (args.verbose or args.debug) else logging.INFO
+    console = _TqdmHandler(level)
+    console.setFormatter(logging.Formatter("forestseg: %(levelname)s: %(message)s" if level <= logging.DEBUG
+                                           else "forestseg: %(message)s"))
+    handlers = [console]
+    if args.log_file:
+        file_handler = logging.FileHandler(args.log_file, encoding="utf-8")
+        file_handler.setLevel(logging.DEBUG)
+        file_handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+        handlers.append(file_handler)
+    for handler in handlers:
+        handler._forestseg = True
+        log.addHandler(handler)
+    log.setLevel(logging.DEBUG)
+    log.propagate = False
 
 
 # ----------------------------------------------------------------------------------------------- parser
@@ -464,82 +607,118 @@ def _tiling_options(p) -> None:
     group.add_argument("--buffer", type=float, help="margin read around each tile, m [what the stage needs]")
     group.add_argument("--workers", type=int, help="local worker processes [one per core]")
     group.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    group.add_argument("--keep-work", action="store_true",
+                       help="keep the tiles' work folder (.forestseg-STAGE) after success, to resume or inspect")
+
+
+def _global_options(parser, suppress: bool) -> None:
+    """-q, -v, --debug, --log-file: accepted before and after the command (after it, the default is
+    SUPPRESS so that the sub-parser does not reset what was given before the command)."""
+    default = argparse.SUPPRESS if suppress else None
+    group = parser.add_argument_group("messages")
+    group.add_argument("-q", "--quiet", action="store_true", default=default if suppress else False,
+                       help="warnings and errors only: no progress bars or summaries")
+    group.add_argument("-v", "--verbose", action="store_true", default=default if suppress else False,
+                       help="more detail (debug messages)")
+    group.add_argument("--debug", action="store_true", default=default if suppress else False,
+                       help="debug messages and the traceback of errors")
+    group.add_argument("--log-file", default=default, metavar="PATH", help="also write every message to this file")
+
+
+_GLOBAL_NAMES = {"quiet", "verbose", "debug", "log_file"}  # taken by the message options
+_INPUT_HELP = "point cloud file (.las, .laz, .ply, .xyz, .txt, .csv)"
+_INPUTS_HELP = "point cloud file(s), folders (every cloud in them) or glob patterns"
+
+
+def _examples(*lines) -> str:
+    return "example:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+def _method_flags(p, registry: dict, title: str) -> None:
+    """The flags of every method's declared Params (a flag shared by two methods appears once)."""
+    from ._config import method_class
+
+    seen, params = set(), []
+    for method, target in registry.items():
+        if target is None:
+            continue
+        for param in params_of(method_class(registry, method)):
+            if param.name not in seen and param.name not in _GLOBAL_NAMES:
+                seen.add(param.name)
+                params.append(param)
+    add_arguments(p.add_argument_group(title), params)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from ._config import OUTLIER_METHODS, RUN_PARAMS, TREE_METHODS
+    from .features import FEATURES_PARAMS
+    from .layers import LAYERS_PARAMS
+    from .preprocessing import CSF, HEIGHT_PARAMS, VOXEL_PARAMS
 
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summaries")
-    common.add_argument("--debug", action="store_true", help="show the traceback of errors")
-
-    parser = argparse.ArgumentParser(prog="forestseg", parents=[common],
-                                     description="Individual trees and vegetation layers from forest LiDAR.")
+    parser = argparse.ArgumentParser(prog="forestseg", formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     description="Individual trees and vegetation layers from forest LiDAR.",
+                                     epilog=_examples("forestseg run plot.laz -o results",
+                                                      "forestseg info plot.laz"))
+    _global_options(parser, suppress=False)
     parser.add_argument("--version", action="version", version=f"forestseg {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def command(name, func, help_text):
-        p = sub.add_parser(name, parents=[common], help=help_text, description=help_text)
+    def command(name, func, help_text, *examples):
+        p = sub.add_parser(name, help=help_text, description=help_text, epilog=_examples(*examples),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        _global_options(p, suppress=True)
         p.set_defaults(func=func)
         return p
 
+    def output(p, what="output point cloud file (.laz, .las, .ply, .xyz, .txt, .csv); its settings are "
+                       "written beside it as NAME.config.toml"):
+        p.add_argument("-o", "--output", required=True, help=what)
+
     p = command("ground", cmd_ground, "Classify ground with the cloth simulation filter (2 ground, 1 other) "
-                                      "and add HeightAboveGround.")
-    p.add_argument("input")
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--preset", choices=["default", "flat", "steep"], default="default",
-                   help="CSF parameter set [default]")
-    p.add_argument("--cloth-resolution", type=_positive_float, help="cloth grid spacing, m [preset: 1.0]")
-    p.add_argument("--rigidness", type=int, choices=[1, 2, 3], help="cloth stiffness [preset: 1]")
-    p.add_argument("--class-threshold", type=_positive_float, help="max distance to the cloth for ground, m [0.5]")
-    p.add_argument("--time-step", type=_positive_float, help="simulation time step [0.65]")
-    p.add_argument("--iterations", type=int, help="max simulation iterations [500]")
-    p.add_argument("--slope-smooth", action=argparse.BooleanOptionalAction, default=None,
-                   help="post-process the cloth on steep slopes [preset: on]")
-    p.add_argument("--dtm-cell", type=_positive_float, default=0.5,
-                   help="ground thinning cell for the TIN behind HeightAboveGround, m [0.5]")
+                                      "and add HeightAboveGround.",
+                "forestseg ground plot.laz -o ground.laz --preset steep")
+    p.add_argument("input", help=_INPUT_HELP)
+    output(p)
+    p.add_argument("--preset", choices=list(CSF.PRESETS), default="default",
+                   help="CSF parameter set; the options below override it [default]")
+    add_arguments(p.add_argument_group("cloth simulation filter"), CSF.PARAMS)
+    add_arguments(p, HEIGHT_PARAMS)
 
-    p = command("height", cmd_height, "Add HeightAboveGround from the ground points (class 2) of the file.")
-    p.add_argument("input")
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--dtm-cell", type=_positive_float, default=0.5,
-                   help="ground thinning cell for the TIN, m [0.5]")
+    p = command("height", cmd_height, "Add HeightAboveGround from the ground points (class 2) of the file.",
+                "forestseg height classified.laz -o height.laz")
+    p.add_argument("input", help=_INPUT_HELP)
+    output(p)
+    add_arguments(p, HEIGHT_PARAMS)
 
-    p = command("features", cmd_features, "Per-point geometric features in a radius (CloudCompare definitions).")
-    p.add_argument("input", nargs="+", help="file(s), directories or glob patterns")
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--radius", type=float, required=True, help="neighbourhood radius, m")
-    p.add_argument("--features", help="comma-separated names [the paper's eight: roughness, volume_density, "
-                                      "normal_change_rate, planarity, linearity, sphericity, surface_variation, pca1]")
+    p = command("features", cmd_features, "Per-point geometric features in a radius (CloudCompare definitions).",
+                "forestseg features plot.laz -o features.laz --radius 0.5 --features planarity,linearity")
+    p.add_argument("input", nargs="+", help=_INPUTS_HELP)
+    output(p, "output file (one input) or folder (several inputs)")
+    add_arguments(p, FEATURES_PARAMS)
     _tiling_options(p)
 
     p = command("layers", cmd_layers, "Vegetation layers: mean features per height and vertical slice, "
-                                      "low / medium / high layers, profiles and tables in a directory.")
-    p.add_argument("input", nargs="+", help="file(s), directories or glob patterns")
-    p.add_argument("-o", "--output", required=True, help="output directory")
-    p.add_argument("--radius", type=float, required=True, help="feature neighbourhood radius, m")
-    p.add_argument("--width", type=float, default=0.5, help="slice width, m [0.5]")
-    p.add_argument("--min-points", type=int, default=1000, help="slices with fewer points are dropped [1000]")
-    p.add_argument("--heights", default="0.5,2", help="low/medium and medium/high borders, m [0.5,2]")
-    p.add_argument("--height-ref", choices=["ground", "lowest"], default="ground",
-                   help="ground: HeightAboveGround (ground classes, else CSF); lowest: from the lowest point, "
-                        "as in the paper [ground]")
-    p.add_argument("--features", help="comma-separated feature names [the paper's eight]")
+                                      "low / medium / high layers, profiles and tables in a directory.",
+                "forestseg layers plot.laz -o layers --radius 1 --min-points 200")
+    p.add_argument("input", nargs="+", help=_INPUTS_HELP)
+    output(p, "output folder (tables, profiles, layers.laz, summary.md)")
+    add_arguments(p, FEATURES_PARAMS + LAYERS_PARAMS)
     p.add_argument("--asprs-classes", action="store_true", help="set Classification 3/4/5 for low/medium/high")
     _tiling_options(p)
 
-    p = command("trees", cmd_trees, "Individual trees: treeID on every point (graph autoencoder or CHM baseline).")
-    p.add_argument("input", nargs="+", help="file(s), directories or glob patterns")
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--method", choices=["gae", "chm"], default="gae",
+    p = command("trees", cmd_trees, "Individual trees: treeID on every point (graph autoencoder or CHM baseline).",
+                "forestseg trees plot.laz -o trees.laz --method chm --trees-csv trees.csv")
+    p.add_argument("input", nargs="+", help=_INPUTS_HELP)
+    output(p, "output file (one input) or folder (several inputs)")
+    p.add_argument("--method", choices=list(TREE_METHODS), default="gae",
                    help="gae: graph-autoencoder link prediction; chm: CHM local maxima + region growing [gae]")
-    p.add_argument("--preset", choices=["default", "paper"], default="default",
-                   help="GAE configuration: the best measured here, or the published one [default]")
     p.add_argument("--trees-csv", help="write the per-tree table here")
-    p.add_argument("--seed", type=int, default=0, help="random seed [0]")
+    _method_flags(p, TREE_METHODS, "method options (each belongs to the method whose class declares it)")
     _tiling_options(p)
 
-    p = command("evaluate", cmd_evaluate, "Score a segmentation against a reference (JSON on stdout).")
+    p = command("evaluate", cmd_evaluate, "Score a segmentation against a reference (JSON on stdout).",
+                "forestseg evaluate trees.laz --reference stems.csv --table")
     p.add_argument("prediction", help="segmented cloud (treeID)")
     p.add_argument("--reference", required=True, help="reference cloud (with --reference-field) or stem CSV")
     p.add_argument("--field", default="treeID", help="tree id field of the prediction [treeID]")
@@ -552,24 +731,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-iou", type=_positive_float, default=0.5, help="instance matching: IoU threshold [0.5]")
     p.add_argument("--table", action="store_true", help="a readable table instead of JSON")
 
-    p = command("outliers", cmd_outliers, "Flag (class 7) or drop statistical outliers.")
-    p.add_argument("input")
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--method", choices=["statistical", "radius"], default="statistical",
-                   help="statistical: k-NN mean distance (PDAL/PCL/Open3D); radius: the GAE paper's [statistical]")
-    p.add_argument("--k", type=int, default=8, help="neighbours for the statistical method [8]")
-    p.add_argument("--multiplier", type=_positive_float, default=2.0, help="threshold in standard deviations [2.0]")
-    p.add_argument("--radius", type=_positive_float, default=1.0, help="neighbourhood radius of the radius method, m [1.0]")
-    p.add_argument("--min-neighbors", type=int, default=1, help="radius method: fewer neighbours is an outlier [1]")
+    p = command("outliers", cmd_outliers, "Flag (class 7) or drop outliers.",
+                "forestseg outliers plot.laz -o flagged.laz --method statistical --k 8 --multiplier 2")
+    p.add_argument("input", help=_INPUT_HELP)
+    output(p)
+    p.add_argument("--method", choices=[m for m in OUTLIER_METHODS if OUTLIER_METHODS[m]], default="isolated",
+                   help="isolated: points far from every other point; statistical: k-NN mean distance "
+                        "(PDAL/PCL/Open3D); radius: the GAE paper's [isolated]")
     p.add_argument("--action", choices=["flag", "drop"], default="flag", help="flag as class 7 or drop [flag]")
+    _method_flags(p, OUTLIER_METHODS, "method options (each belongs to the method whose class declares it)")
 
-    p = command("voxelize", cmd_voxelize, "Voxel-centroid downsampling (one point per occupied voxel).")
-    p.add_argument("input")
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--size", type=float, required=True, help="voxel edge length, m")
+    p = command("voxelize", cmd_voxelize, "Voxel-centroid downsampling (one point per occupied voxel).",
+                "forestseg voxelize plot.laz -o voxels.laz --voxel-size 0.25")
+    p.add_argument("input", help=_INPUT_HELP)
+    output(p)
+    add_arguments(p, VOXEL_PARAMS, aliases={"voxel_size": ["--size"]})
 
-    p = command("synth", cmd_synth, "Synthesise a forest plot with exact tree ids (treeID) and stem positions.")
-    p.add_argument("-o", "--output", required=True)
+    p = command("synth", cmd_synth, "Synthesise a forest plot with exact tree ids (treeID) and stem positions.",
+                "forestseg synth -o plot.laz --kind natural --platform tls --seed 1")
+    output(p, "output point cloud file; the stem table is written beside it")
     p.add_argument("--seed", type=int, default=0, help="random seed [0]")
     p.add_argument("--kind", choices=["plantation", "natural"], default="plantation", help="[plantation]")
     p.add_argument("--platform", choices=["backpack", "tls", "mls", "airborne", "als", "uav"], default="backpack",
@@ -578,30 +758,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--density", type=_positive_float, default=400.0, help="points per m2 [400]")
     p.add_argument("--stems-csv", help="stem table path [OUTPUT stem + _stems.csv]")
 
-    p = command("info", cmd_info, "Print the point count and the range of every field (or one field).")
-    p.add_argument("input")
+    p = command("info", cmd_info, "Summary of a point cloud file, like `pdal info --summary`: CRS, LAS version, "
+                                  "point format, bounds, class counts, density and every field's range.",
+                "forestseg info plot.laz", "forestseg info plot.laz --field treeID")
+    p.add_argument("input", help=_INPUT_HELP)
     p.add_argument("--field", help="only this field")
 
     p = command("run", cmd_run, "The whole chain: outliers, ground, height, features, layers, trees; GIS "
-                                "outputs and an HTML report in a directory.")
-    p.add_argument("input", nargs="+", help="file(s), directories or glob patterns")
-    p.add_argument("-o", "--output", required=True, help="output directory")
-    p.add_argument("--config", help="TOML configuration (see `forestseg config --default`)")
+                                "outputs and an HTML report in a directory. Defaults that depend on the data "
+                                "(feature radius, slice minimum, raster cell) are derived from it and reported.",
+                "forestseg run plot.laz -o results",
+                "forestseg run tiles/ -o results --set trees.method=chm --set layers.min_points=100",
+                "forestseg run plot.laz -o again --config results/config.toml --overwrite")
+    p.add_argument("input", nargs="+", help=_INPUTS_HELP + "; several inputs are merged into one plot")
+    output(p, "output folder (cloud.laz, trees.csv, trees.gpkg, chm.tif, dtm.tif, report.html, config.toml, "
+              "layer tables)")
+    p.add_argument("--config", help="TOML configuration (see `forestseg config --default`; a run's config.toml "
+                                    "reproduces it)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="set one option, e.g. trees.method=chm (repeatable; overrides --config)")
+    p.add_argument("--platform", choices=list(RUN_PARAMS[0].choices), default=None,
+                   help="scanner platform, instead of the one guessed from the data (= --set run.platform=...)")
+    p.add_argument("--write-classes", action="store_true", default=None,
+                   help="also rewrite Classification with forestseg's classes (originals kept in "
+                        "original_classification)")
     p.add_argument("--reference", help="reference trees: a cloud with treeID (same points) or a stem CSV")
     p.add_argument("--overwrite", action="store_true", help="replace another run's results in the directory")
 
-    p = command("config", cmd_config, "Print the configuration of `forestseg run`.")
-    p.add_argument("--default", action="store_true", required=True, help="the full default configuration")
+    p = command("config", cmd_config, "Print the configuration of `forestseg run`.",
+                "forestseg config --default > my.toml", "forestseg config --markdown")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--default", action="store_true", help="the full default configuration, as TOML")
+    what.add_argument("--markdown", action="store_true", help="every option as Markdown tables (the docs)")
 
-    p = command("view", cmd_view, "Interactive 3D viewer of a cloud, as one offline HTML file.")
-    p.add_argument("input")
+    p = command("view", cmd_view, "Interactive 3D viewer of a cloud, as one offline HTML file.",
+                "forestseg view results/cloud.laz -o view.html --color-by treeID")
+    p.add_argument("input", help=_INPUT_HELP)
     p.add_argument("-o", "--output", required=True, help="the .html file")
     p.add_argument("--color-by", help="field to colour by at first [treeID, else height]")
 
     p = command("demo", cmd_demo, "Synthesise a plot with its reference and run the whole chain on it "
-                                  "(prints the report's path).")
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--seed", type=int, default=0)
+                                  "(prints the report's path).",
+                "forestseg demo -o demo")
+    p.add_argument("-o", "--output", required=True, help="output folder (must be empty or new)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the plot [0]")
+    p.add_argument("--overwrite", action="store_true", help="replace the folder's contents")
     return parser
 
 
@@ -625,6 +826,7 @@ def _one_line(error: BaseException) -> str:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _setup_logging(args)
     try:
         with _outputs.signals_as_interrupts():
             args.func(args)

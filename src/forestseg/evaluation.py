@@ -251,6 +251,14 @@ def read_positions(path) -> dict:
     return found
 
 
+def tree_ids(values) -> np.ndarray:
+    """Tree ids as int64; missing values (NaN: a LAS "no data", e.g. lidR's "no tree") are 0, no tree."""
+    values = np.asarray(values)
+    if values.dtype.kind == "f":
+        values = np.where(np.isfinite(values), values, 0)
+    return values.astype(np.int64)
+
+
 def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: str = "treeID",
                    positions: bool = False, max_distance: float = 2.0, max_height_diff: float | None = 3.0,
                    min_iou: float = 0.5) -> dict:
@@ -263,7 +271,7 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
     from . import io
     from .trees import tree_table
 
-    predicted = np.asarray(cloud[field]).astype(np.int64)
+    predicted = tree_ids(cloud[field])
     hag = cloud["HeightAboveGround"] if "HeightAboveGround" in cloud.attrs else cloud.xyz[:, 2]
     hag = np.asarray(hag, dtype=np.float64)
     pred = tree_table(cloud.xyz, hag, predicted)
@@ -283,7 +291,7 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
         if len(ref_cloud) != len(cloud):
             raise InputError(f"{reference}: {len(ref_cloud)} points, the prediction has {len(cloud)}; "
                              "instance matching needs the same points")
-        ref_ids = np.asarray(ref_cloud[reference_field]).astype(np.int64)
+        ref_ids = tree_ids(ref_cloud[reference_field])
         result = match_instances(predicted, ref_ids, min_iou=min_iou)
         ref_table = tree_table(ref_cloud.xyz, hag, ref_ids)
         ref_xy = np.column_stack([ref_table["x"], ref_table["y"]])

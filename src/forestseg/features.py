@@ -38,6 +38,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from ._params import REQUIRED, Param
 from .errors import EmptyCloudError, InputError, InvalidParameterError
 
 FEATURE_NAMES = (
@@ -57,6 +58,13 @@ FEATURE_NAMES = (
     "number_of_neighbors",
 )
 PAPER_FEATURES = FEATURE_NAMES[:8]
+
+#: Options of the features stage (``forestseg features``, ``[features]`` of ``forestseg run``).
+FEATURES_PARAMS = (
+    Param("radius", float, REQUIRED, "neighbourhood radius of the features", unit="m", low=0, low_open=True),
+    Param("features", list, list(PAPER_FEATURES), "feature names (default: the paper's eight)",
+          choices=FEATURE_NAMES),
+)
 
 # feature indices inside the kernel
 (_ROUGH, _VDENS, _NCR, _PLAN, _LIN, _SPH, _SVAR, _PCA1, _PCA2, _ANI, _OMNI, _ENT, _VERT, _NNB) = range(14)

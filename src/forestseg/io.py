@@ -62,11 +62,30 @@ def _las_error(path: Path, error: Exception) -> InputError:
     return InputError(f"{path}: not a readable LAS/LAZ file ({message})")
 
 
+def extra_no_data(header) -> dict:
+    """Extra-bytes field name -> its "no data" value, for the fields whose record declares one (LAS 1.4
+    R15, options bit 0); lidR, for one, writes "no tree" as the largest float64."""
+    out = {}
+    for vlr in getattr(header, "vlrs", ()) if header is not None else ():
+        for struct in getattr(vlr, "extra_bytes_structs", ()):
+            if struct.options & 1:
+                name = struct.name.decode("ascii", "replace") if isinstance(struct.name, bytes) else str(struct.name)
+                out[name.rstrip("\x00")] = struct.no_data[0]
+    return out
+
+
 def _las_to_cloud(points, header, path: Path) -> PointCloud:
     attrs = {}
+    no_data = extra_no_data(header)
     for name in points.point_format.dimension_names:
         if name not in _XYZ_RAW:
-            attrs[name] = np.asarray(points[name]).copy()
+            values = np.asarray(points[name]).copy()
+            if name in no_data:  # "no data" reads as missing: NaN (integers become float64 to hold it)
+                missing = values == no_data[name]
+                if missing.any():
+                    values = values.astype(np.float64) if values.dtype.kind != "f" else values
+                    values[missing] = np.nan
+            attrs[name] = values
     xyz = np.column_stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)])
     return PointCloud(xyz, attrs, header, str(path))
 
@@ -268,10 +287,13 @@ def _las_header(cloud: PointCloud, new_fields: list[str]):
             header.evlrs = list(source.evlrs)
         if header.version.minor >= 4 and any(type(v).__name__ == "WktCoordinateSystemVlr" for v in header.vlrs):
             header.global_encoding.wkt = True
+        no_data = extra_no_data(source)
         for dim in source.point_format.extra_dimensions:
             if dim.name in cloud.attrs:  # a replaced field takes its new type (e.g. treeID -> int32)
                 dtype = _extra_type(cloud.attrs[dim.name])
-                header.add_extra_dim(laspy.ExtraBytesParams(dim.name, dtype, description=dim.description))
+                keep = dim.name in no_data and dtype.kind == "f"  # missing values are written back as no data
+                header.add_extra_dim(laspy.ExtraBytesParams(dim.name, dtype, description=dim.description,
+                                                            no_data=[no_data[dim.name]] if keep else None))
     return header
 
 
@@ -298,7 +320,10 @@ def _las_record(cloud: PointCloud, header, where):
     for axis, name in enumerate(_XYZ_RAW):
         record[name] = raw[:, axis].astype(np.int32)
     target = set(record.point_format.dimension_names)
+    no_data = extra_no_data(cloud.header)
     for name, values in cloud.attrs.items():
+        if name in no_data and np.asarray(values).dtype.kind == "f":
+            values = np.where(np.isnan(values), no_data[name], values)
         if name == "scan_angle_rank" and "scan_angle" in target and name not in target:
             record["scan_angle"] = np.round(np.asarray(values, dtype=np.float64) / 0.006).astype(np.int16)
         elif name in target:

@@ -41,9 +41,8 @@ from __future__ import annotations
 
 import csv
 import io as _io
+import logging
 import math
-import numbers
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,7 +50,8 @@ import numpy as np
 
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
-from .features import _check_features, _positive_number, compute_features
+from ._params import Param, check_values
+from .features import FEATURES_PARAMS, _check_features, compute_features
 from .preprocessing import GROUND, NOISE_CLASSES, classify_ground, normalize_height
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
@@ -60,6 +60,17 @@ DENSITY_THRESHOLDS = (1.0 / 3.0, 2.0 / 3.0)  # vegetation fraction limits meadow
 ASPRS_VEGETATION = (3, 4, 5)  # low, medium, high vegetation
 MIN_NEIGHBORS = 3  # number_of_neighbors (the point itself included) needed to be used: >= 2 other points
 MAX_SLICES = 10_000_000
+
+#: Options of the layers stage (``forestseg layers``, ``[layers]`` of ``forestseg run``); the feature radius
+#: and names are :data:`forestseg.features.FEATURES_PARAMS`.
+LAYERS_PARAMS = (
+    Param("width", float, 0.5, "slice width, horizontal and vertical", unit="m", low=0, low_open=True),
+    Param("min_points", int, 1000, "slices with fewer points are dropped (the paper's 1000)", low=1),
+    Param("heights", list, [0.5, 2.0], "low|medium and medium|high layer borders", unit="m", item=float,
+          length=2, increasing=True),
+    Param("height_ref", str, "ground", "ground: height above ground; lowest: above the lowest point (the paper)",
+          choices=("ground", "lowest")),
+)
 
 OUTPUT_FILES = ("height_slices.csv", "vertical_slices.csv", "layers.csv", "layers.laz", "profile.png",
                 "profile.svg", "summary.md", "layers.config.toml")
@@ -86,25 +97,20 @@ class LayersResult:
 
 # ----------------------------------------------------------------------------------------------- checks
 def _check_params(radius, width, min_points, heights, height_ref):
-    radius = _positive_number("radius", radius)
-    width = _positive_number("width", width)
-    if isinstance(min_points, bool) or not isinstance(min_points, (numbers.Integral, np.integer)) or min_points < 1:
-        raise InvalidParameterError(f"min_points must be an integer >= 1, got {min_points!r}")
-    try:
-        h = tuple(float(v) for v in heights)
-    except (TypeError, ValueError):
-        raise InvalidParameterError(f"heights must be two numbers (low|medium, medium|high), got {heights!r}") from None
-    if len(h) != 2 or not all(math.isfinite(v) for v in h) or not h[0] < h[1]:
-        raise InvalidParameterError(f"heights must be two increasing finite numbers, got {heights!r}")
-    if height_ref not in ("ground", "lowest"):
-        raise InvalidParameterError(f"height_ref must be 'ground' or 'lowest', got {height_ref!r}")
-    return radius, width, int(min_points), h
+    radius = FEATURES_PARAMS[0].check(radius, "layers")
+    v = check_values("layers", LAYERS_PARAMS, dict(width=width, min_points=min_points,
+                                                   heights=list(heights) if isinstance(heights, tuple) else heights,
+                                                   height_ref=height_ref))
+    return radius, v["width"], v["min_points"], tuple(v["heights"])
 
 
 # ----------------------------------------------------------------------------------------------- helpers
+log = logging.getLogger(__name__)
+
+
 def _log(quiet: bool, message: str) -> None:
     if not quiet:
-        print(f"layers: {message}", file=sys.stderr, flush=True)
+        log.info("layers: %s", message)
 
 
 def _classification(cloud: PointCloud) -> np.ndarray:

@@ -10,11 +10,11 @@ import ctypes
 import glob
 import os
 import sys
-from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._params import REQUIRED, Configurable, Param
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError, NoGroundError
 
@@ -24,10 +24,15 @@ UNCLASSIFIED = 1
 NOISE_CLASSES = (7, 18)  # ASPRS low and high noise
 
 
-def _positive(owner: str, **values) -> None:
-    for name, value in values.items():
-        if not (isinstance(value, (int, float, np.number)) and np.isfinite(value) and value > 0):
-            raise InvalidParameterError(f"{owner}: {name} must be a positive number, got {value!r}")
+#: Options of the height-above-ground step (``forestseg height``, ``[ground]`` of ``forestseg run``).
+HEIGHT_PARAMS = (
+    Param("dtm_cell", float, 0.5, "ground thinning cell for the TIN behind HeightAboveGround", unit="m",
+          low=0, low_open=True),
+)
+#: Options of voxel downsampling (``forestseg voxelize``).
+VOXEL_PARAMS = (
+    Param("voxel_size", float, REQUIRED, "voxel edge length", unit="m", low=0, low_open=True),
+)
 
 
 def _chunks(n: int, size: int):
@@ -36,29 +41,50 @@ def _chunks(n: int, size: int):
 
 
 # ----------------------------------------------------------------------------------------------- outliers
-@dataclass(frozen=True)
-class StatisticalOutliers:
+class IsolatedOutliers(Configurable):
+    """Isolated points only: a point is noise when its `k`-th nearest neighbour is farther than both
+    `min_distance` and `spacing_factor` times the median `k`-th neighbour distance of the cloud.
+
+    Birds, multipath returns far below ground and specks in the air are alone; canopy points, even at sparse
+    crown tops, are not. The statistical filters of PDAL and lidR take the sparse tail of any cloud as noise:
+    on the spanner ALS clip PDAL's defaults (mean_k 8, multiplier 2) flag 4.9 % of the points, 1 442 of them
+    vendor vegetation, lidR's ``sor()`` (k 10, m 3) 2.3 %; this filter flags 0 there (3 of 391 k on the UAS
+    clip, 0 on MixedConifer). Parameters: :attr:`PARAMS`.
+    """
+
+    PARAMS = (
+        Param("k", int, 3, "neighbours that an inlier has nearby", low=1),
+        Param("min_distance", float, 2.0, "a point closer than this to its k-th neighbour is never noise",
+              unit="m", low=0),
+        Param("spacing_factor", float, 10.0, "... nor one closer than this many median k-th neighbour distances",
+              low=0),
+    )
+    family = "outliers"
+
+    def mask(self, xyz: np.ndarray) -> np.ndarray:
+        if len(xyz) <= self.k:
+            raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={self.k} needed")
+        tree = cKDTree(xyz)
+        kth = np.empty(len(xyz))
+        for start, stop in _chunks(len(xyz), 500_000):
+            distance, _ = tree.query(xyz[start:stop], k=self.k + 1)  # the first neighbour is the point itself
+            kth[start:stop] = distance[:, -1]
+        return kth > max(self.min_distance, self.spacing_factor * float(np.median(kth)))
+
+
+class StatisticalOutliers(Configurable):
     """k-NN statistical outlier filter, as in PCL, Open3D and PDAL's ``filters.outlier``.
 
     For every point the mean distance to its `k` nearest neighbours is computed; points whose mean exceeds
-    the global mean of those means plus `multiplier` standard deviations are outliers.
-
-    Parameters
-    ----------
-    k : int, default=8
-        Neighbours per point (PDAL's ``mean_k``).
-    multiplier : float, default=2.0
-        Threshold in standard deviations (PDAL's ``multiplier``, Open3D's ``std_ratio``).
+    the global mean of those means plus `multiplier` sample standard deviations (n - 1, as PDAL) are outliers.
+    Parameters: :attr:`PARAMS`.
     """
 
-    k: int = 8
-    multiplier: float = 2.0
+    PARAMS = (
+        Param("k", int, 8, "neighbours per point (PDAL's mean_k)", low=1),
+        Param("multiplier", float, 2.0, "threshold in standard deviations (PDAL's multiplier)", low=0, low_open=True),
+    )
     family = "outliers"
-
-    def __post_init__(self):
-        if not isinstance(self.k, (int, np.integer)) or self.k < 1:
-            raise InvalidParameterError(f"StatisticalOutliers: k must be an integer >= 1, got {self.k!r}")
-        _positive("StatisticalOutliers", multiplier=self.multiplier)
 
     def mask(self, xyz: np.ndarray) -> np.ndarray:
         if len(xyz) <= self.k:
@@ -68,37 +94,24 @@ class StatisticalOutliers:
         for start, stop in _chunks(len(xyz), 500_000):
             distance, _ = tree.query(xyz[start:stop], k=self.k + 1)  # the first neighbour is the point itself
             mean_distance[start:stop] = distance[:, 1:].mean(axis=1)
-        threshold = mean_distance.mean() + self.multiplier * mean_distance.std()
+        threshold = mean_distance.mean() + self.multiplier * mean_distance.std(ddof=1)  # PDAL: sample std
         return mean_distance > threshold
 
 
-@dataclass(frozen=True)
-class RadiusOutliers:
+class RadiusOutliers(Configurable):
     """The GAE paper's outlier filter (Section 2.1.1): statistics of distances within a radius.
 
     For every point the mean distance µd to the neighbours within `radius` is computed; with µ and σ the
     mean and standard deviation of µd over the cloud, points with µd > µ + `multiplier`·σ are outliers,
-    and so are points with fewer than `min_neighbors` neighbours in the radius.
-
-    Parameters
-    ----------
-    radius : float, default=1.0
-        Neighbourhood radius in metres.
-    multiplier : float, default=2.0
-        The paper's n.
-    min_neighbors : int, default=1
-        Points with fewer neighbours (itself excluded) are outliers.
+    and so are points with fewer than `min_neighbors` neighbours in the radius. Parameters: :attr:`PARAMS`.
     """
 
-    radius: float = 1.0
-    multiplier: float = 2.0
-    min_neighbors: int = 1
+    PARAMS = (
+        Param("radius", float, 1.0, "neighbourhood radius", unit="m", low=0, low_open=True),
+        Param("multiplier", float, 2.0, "the paper's n: threshold in standard deviations", low=0, low_open=True),
+        Param("min_neighbors", int, 1, "points with fewer neighbours (itself excluded) are outliers", low=0),
+    )
     family = "outliers"
-
-    def __post_init__(self):
-        _positive("RadiusOutliers", radius=self.radius, multiplier=self.multiplier)
-        if not isinstance(self.min_neighbors, (int, np.integer)) or self.min_neighbors < 0:
-            raise InvalidParameterError(f"RadiusOutliers: min_neighbors must be an integer >= 0, got {self.min_neighbors!r}")
 
     def mask(self, xyz: np.ndarray) -> np.ndarray:
         tree = cKDTree(xyz)
@@ -121,7 +134,7 @@ class RadiusOutliers:
 
 def classify_outliers(cloud: PointCloud, algorithm=None, action: str = "flag") -> PointCloud:
     """Find outliers; ``action="flag"`` sets their Classification to 7 (noise), ``"drop"`` removes them."""
-    algorithm = StatisticalOutliers() if algorithm is None else algorithm
+    algorithm = IsolatedOutliers() if algorithm is None else algorithm
     _check_family(algorithm, "outliers", "classify_outliers")
     if action not in ("flag", "drop"):
         raise InvalidParameterError(f"classify_outliers: action must be 'flag' or 'drop', got {action!r}")
@@ -149,63 +162,33 @@ def _classification(cloud: PointCloud) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------- ground
-_CSF_PRESETS = {
-    # The defaults: a soft cloth with slope post-processing. On the ISPRS filter-test samples it gives
-    # total errors of 4.2 % (samp12) and 10.3 % (samp54), against 7.7 % and 15.6 % without slope smoothing.
-    "default": dict(cloth_resolution=1.0, rigidness=1, class_threshold=0.5, time_step=0.65, iterations=500,
-                    slope_smooth=True),
-    # Flat forest floor: the CSF authors' stiff cloth for flat terrain, finer grid.
-    "flat": dict(cloth_resolution=0.5, rigidness=3, class_threshold=0.5, time_step=0.65, iterations=500,
-                 slope_smooth=False),
-    # Steep terrain (lidR book settings): a larger time step lets the cloth follow slopes; 16 % on samp11
-    # against 32 % for the defaults, at the cost of more vegetation taken as ground on gentle terrain.
-    "steep": dict(cloth_resolution=1.0, rigidness=1, class_threshold=1.0, time_step=1.0, iterations=500,
-                  slope_smooth=True),
-}
-
-
-@dataclass(frozen=True)
-class CSF:
+class CSF(Configurable):
     """Cloth simulation ground filter (Zhang et al. 2016) through the ``cloth-simulation-filter`` package.
 
-    Parameters
-    ----------
-    cloth_resolution : float, default=1.0
-        Cloth grid spacing in metres.
-    rigidness : int, default=1
-        1 (soft, follows slopes), 2 or 3 (stiff, flat terrain).
-    class_threshold : float, default=0.5
-        Points closer than this to the cloth (metres) are ground.
-    time_step : float, default=0.65
-    iterations : int, default=500
-    slope_smooth : bool, default=True
-        Post-process the cloth on steep slopes.
-
-    ``CSF.preset("flat" | "steep" | "default")`` gives the presets listed in ``_CSF_PRESETS``.
+    Parameters: :attr:`PARAMS`; ``CSF.preset("flat" | "steep" | "default")`` applies :attr:`PRESETS`.
     """
 
-    cloth_resolution: float = 1.0
-    rigidness: int = 1
-    class_threshold: float = 0.5
-    time_step: float = 0.65
-    iterations: int = 500
-    slope_smooth: bool = True
+    PARAMS = (
+        Param("cloth_resolution", float, 1.0, "cloth grid spacing", unit="m", low=0, low_open=True),
+        Param("rigidness", int, 1, "cloth stiffness: 1 soft (follows slopes), 2 or 3 stiff (flat terrain)",
+              choices=(1, 2, 3)),
+        Param("class_threshold", float, 0.5, "points closer than this to the cloth are ground", unit="m",
+              low=0, low_open=True),
+        Param("time_step", float, 0.65, "simulation time step", low=0, low_open=True),
+        Param("iterations", int, 500, "maximum simulation iterations", low=1),
+        Param("slope_smooth", bool, True, "post-process the cloth on steep slopes"),
+    )
+    PRESETS = {
+        # The defaults: a soft cloth with slope post-processing. On the ISPRS filter-test samples it gives
+        # total errors of 4.2 % (samp12) and 10.3 % (samp54), against 7.7 % and 15.6 % without slope smoothing.
+        "default": {},
+        # Flat forest floor: the CSF authors' stiff cloth for flat terrain, finer grid.
+        "flat": dict(cloth_resolution=0.5, rigidness=3, slope_smooth=False),
+        # Steep terrain (lidR book settings): a larger time step lets the cloth follow slopes; 16 % on samp11
+        # against 32 % for the defaults, at the cost of more vegetation taken as ground on gentle terrain.
+        "steep": dict(class_threshold=1.0, time_step=1.0),
+    }
     family = "ground"
-
-    def __post_init__(self):
-        _positive("CSF", cloth_resolution=self.cloth_resolution, class_threshold=self.class_threshold,
-                  time_step=self.time_step, iterations=self.iterations)
-        if self.rigidness not in (1, 2, 3):
-            raise InvalidParameterError(f"CSF: rigidness must be 1, 2 or 3, got {self.rigidness!r}")
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> "CSF":
-        if name not in _CSF_PRESETS:
-            raise InvalidParameterError(f"CSF: unknown preset {name!r} (choose from {', '.join(_CSF_PRESETS)})")
-        return cls(**{**_CSF_PRESETS[name], **overrides})
-
-    def params(self) -> dict:
-        return asdict(self)
 
     def ground_mask(self, xyz: np.ndarray) -> np.ndarray:
         csf_module = _csf_single_threaded()
@@ -328,7 +311,7 @@ def ground_model(ground_xyz: np.ndarray, cell: float = 0.5):
 
 def height_above_ground(cloud: PointCloud, cell: float = 0.5) -> np.ndarray:
     """Height of every point above the ground points (class 2), float32."""
-    _positive("height_above_ground", cell=cell)
+    cell = HEIGHT_PARAMS[0].check(cell, "height_above_ground")
     ground = _classification(cloud) == GROUND
     if not ground.any():
         raise NoGroundError(f"{cloud.source}: no ground points (class 2); run `forestseg ground` first")
@@ -357,7 +340,7 @@ def voxel_downsample(xyz: np.ndarray, voxel_size: float, origin=None):
     counts : (m,) int64
         Points per voxel.
     """
-    _positive("voxel_downsample", voxel_size=voxel_size)
+    voxel_size = VOXEL_PARAMS[0].check(voxel_size, "voxel_downsample")
     xyz = np.asarray(xyz, dtype=np.float64)
     if len(xyz) == 0:
         raise EmptyCloudError("voxel_downsample: no points")

@@ -1,0 +1,77 @@
+"""`forestseg run` with no options on the real files of shared/data: every run finishes with trees, layers and a
+report, keeps the vendor classes bit-exact and reports the defaults it derived from the data.
+
+The tree method is the CHM one (`--set trees.method=chm`) to keep the file fast; the default method (GAE) runs
+on two small files.
+"""
+import tomllib
+
+import laspy
+import numpy as np
+import pytest
+
+from _data import shared_data
+from forestseg import io
+from forestseg._config import load_config
+from forestseg.cli import main
+
+pytestmark = pytest.mark.slow
+
+REAL_FILES = [
+    ("spanner_4platforms", "ALS_Clip.laz"), ("spanner_4platforms", "UAS_Clip.laz"),
+    ("spanner_4platforms", "MLS_Clip.laz"), ("spanner_4platforms", "TLS_Clip.laz"),
+    ("lidR", "MixedConifer.laz"), ("lidR", "Topography.laz"), ("lidR", "Megaplot.laz"),
+    ("lasR_bcts", "bcts_1.laz"), ("treeiso", "LPine1_demo.laz"), ("TreeLS", "pine_plot.laz"),
+    ("pyfor", "test.laz"), ("isprs_filtertest", "samp11.laz"), ("isprs_filtertest", "samp12.laz"),
+    ("isprs_filtertest", "samp54.laz"), ("flanders_reference_trees", "SA1_merged_reference.laz"),
+    ("singletrees", "TreeLS", "pine.laz"), ("singletrees", "AdTree", "tree1.xyz"),
+]
+
+
+def _run(source, out, *extra):
+    code = main(["run", str(source), "-o", str(out), "-q", *extra])
+    assert code == 0, f"{source}: exit {code}"
+    return tomllib.loads((out / "config.toml").read_text())
+
+
+def _check_products(source, out, settings):
+    for name in ("cloud.laz", "trees.csv", "trees.gpkg", "chm.tif", "report.html", "config.toml"):
+        assert (out / name).exists(), name
+    assert "layers" in settings.get("skipped", {}) or (out / "layers.csv").exists()
+    assert not (out / "layers.laz").exists()  # one cloud per run
+    written = laspy.read(out / "cloud.laz")
+    original = io.read(source)
+    assert len(written.points) == len(original)  # every point kept
+    names = set(written.point_format.dimension_names)
+    assert {"forestseg_class", "treeID", "layer", "HeightAboveGround"} <= names
+    if "classification" in original.attrs:  # vendor classes untouched, bit-exact
+        assert np.array_equal(np.asarray(written.classification), original["classification"])
+    derived = settings["derived"]
+    assert derived["platform"] in ("als", "dense") and derived["density_per_m2"] > 0
+    assert settings["features"]["radius"] == derived["features.radius"] == (1.0 if derived["platform"] == "als" else 0.5)
+    assert settings["layers"]["min_points"] == derived["layers.min_points"]
+    assert settings["raster"]["cell"] == derived["raster.cell"]
+    assert settings["inputs"] == [str(source.resolve())]
+
+
+@pytest.mark.parametrize("parts", REAL_FILES, ids=lambda p: p[-1])
+def test_run_with_no_options_finishes_on_real_files(parts, tmp_path):
+    source = shared_data(*parts)
+    out = tmp_path / "out"
+    settings = _run(source, out, "--set", "trees.method=chm")
+    _check_products(source, out, settings)
+    # the settings load as a configuration and name the same values (a rerun with them is the same run)
+    config, _ = load_config(out / "config.toml")
+    for section in ("features", "layers", "raster", "trees", "ground"):
+        assert config[section] == {k: v for k, v in settings[section].items()}, section
+
+
+@pytest.mark.parametrize("parts", [("lidR", "MixedConifer.laz"), ("spanner_4platforms", "ALS_Clip.laz")],
+                         ids=lambda p: p[-1])
+def test_run_with_the_default_tree_method(parts, tmp_path):
+    source = shared_data(*parts)
+    out = tmp_path / "out"
+    settings = _run(source, out)
+    _check_products(source, out, settings)
+    assert settings["trees"]["method"] == "gae" and "trees" not in settings.get("skipped", {})
+    assert np.asarray(laspy.read(out / "cloud.laz")["treeID"]).max() > 5
