@@ -223,3 +223,14 @@ def test_every_help_has_an_example(capsys):
         for action in p._actions:
             if action.dest in ("input", "output"):
                 assert action.help, (name, action.dest)
+
+
+def test_tiled_work_folder_removed_after_success_unless_kept(plot, tmp_path, capsys):
+    out = tmp_path / "t.laz"
+    assert main(["trees", str(plot), "-o", str(out), "--method", "chm", "--tile-size", "15", "--workers", "1"]) == 0
+    assert not (tmp_path / ".forestseg-trees").exists()
+    assert " trees, " in capsys.readouterr().out  # the closing line counts the trees
+    kept = tmp_path / "kept"
+    assert main(["features", str(plot), "-o", str(kept / "f.laz"), "--radius", "0.5", "--tile-size", "15",
+                 "--workers", "1", "--keep-work", "-q"]) == 0
+    assert (kept / ".forestseg-features" / "manifest.json").exists()

@@ -78,3 +78,100 @@ def test_view_command(small_plot, tmp_path, capsys):
     assert "<canvas" in html and "Content-Security-Policy" in html and "https://" not in html
     assert main(["view", str(plot), "-o", str(tmp_path / "v2.html"), "--color-by", "colour"]) == 2
     assert "no field 'colour'" in capsys.readouterr().err and not (tmp_path / "v2.html").exists()
+
+
+def _classified(tmp_path, name="classified.laz", seed=5):
+    """A plot with vendor classes: ground 2, water 9 on some ground, vegetation 3/4/5 by height, 7 on a few."""
+    from forestseg import classify_ground, normalize_height
+
+    cloud, _ = make_plot(seed=seed, density=40)
+    attrs = {k: v for k, v in cloud.attrs.items() if k != "treeID"}
+    cloud = normalize_height(classify_ground(PointCloud(cloud.xyz, attrs)))
+    h = np.asarray(cloud["HeightAboveGround"])
+    cls = np.where(cloud["classification"] == 2, 2, np.where(h < 0.5, 3, np.where(h < 2, 4, 5))).astype(np.uint8)
+    cls[np.flatnonzero(cls == 2)[:50]] = 9
+    cls[np.flatnonzero(cls == 5)[:20]] = 7
+    attrs = {k: v for k, v in cloud.attrs.items() if k != "HeightAboveGround"}
+    attrs["classification"] = cls
+    return io.write(PointCloud(cloud.xyz, attrs, cloud.header), tmp_path / name)
+
+
+def test_run_keeps_vendor_classes_unless_asked(small_plot, tmp_path):
+    _, _, config = small_plot
+    source = _classified(tmp_path)
+    vendor = laspy.read(source).classification
+    out = tmp_path / "keep"
+    assert main(["run", str(source), "-o", str(out), "--config", str(config), "-q"]) == 0
+    las = laspy.read(out / "cloud.laz")
+    assert np.array_equal(las.classification, vendor)  # water stays water, 3/4/5 stay as the vendor set them
+    ours = np.asarray(las["forestseg_class"])
+    assert set(np.unique(ours)) <= {1, 2, 3, 4, 5, 7, 9} and (ours[np.asarray(vendor) == 7] == 7).all()
+    rewritten = tmp_path / "rewrite"
+    assert main(["run", str(source), "-o", str(rewritten), "--config", str(config), "--write-classes", "-q"]) == 0
+    las = laspy.read(rewritten / "cloud.laz")
+    assert np.array_equal(np.asarray(las["original_classification"]), vendor)
+    assert np.array_equal(las.classification, np.asarray(las["forestseg_class"]))
+
+
+def test_ground_is_decided_per_input(small_plot, tmp_path):
+    plot, _, config = small_plot
+    cloud = io.read(plot)
+    plot = io.write(cloud.with_fields(classification=np.ones(len(cloud), np.uint8)), tmp_path / "unclassified.laz")
+    classified = _classified(tmp_path, seed=6)
+    out = tmp_path / "both"
+    assert main(["run", str(classified), str(plot), "-o", str(out), "--config", str(config), "-q"]) == 0
+    settings = tomllib.loads((out / "config.toml").read_text())
+    assert [i["ground_from"] for i in settings["derived"]["inputs"]] == ["file", "csf"]
+    las = laspy.read(out / "cloud.laz")
+    n_first = len(laspy.read(classified).points)
+    assert (np.asarray(las["forestseg_class"])[n_first:] == 2).mean() > 0.05  # the second input got ground
+
+
+def test_outliers_action_is_read(small_plot, tmp_path):
+    plot, _, config = small_plot
+    cloud = io.read(plot)  # its 72 noise points unlabelled: the filter has to find them
+    cls = np.where(cloud["classification"] == 7, 1, cloud["classification"]).astype(np.uint8)
+    plot = io.write(cloud.with_fields(classification=cls), tmp_path / "unlabelled.laz")
+    kept, dropped = tmp_path / "kept", tmp_path / "dropped"
+    base = ["--config", str(config), "--set", "outliers.method=statistical", "-q"]
+    assert main(["run", str(plot), "-o", str(kept), *base]) == 0
+    assert main(["run", str(plot), "-o", str(dropped), *base, "--set", "outliers.action=drop"]) == 0
+    n_kept, n_dropped = len(laspy.read(kept / "cloud.laz").points), len(laspy.read(dropped / "cloud.laz").points)
+    flagged = int((np.asarray(laspy.read(kept / "cloud.laz")["forestseg_class"]) == 7).sum())
+    assert n_kept == len(laspy.read(plot).points) and flagged > 0 and n_dropped == n_kept - flagged
+    assert np.array_equal(laspy.read(kept / "cloud.laz").classification, cls)  # flagged in forestseg_class only
+
+
+def test_a_stage_that_cannot_run_is_skipped_with_a_warning(small_plot, tmp_path, capsys):
+    plot, _, config = small_plot
+    out = tmp_path / "skip"
+    code = main(["run", str(plot), "-o", str(out), "--config", str(config), "--set", "layers.min_points=10000000",
+                 "--set", "trees.min_height=500"])
+    assert code == 0
+    err = capsys.readouterr().err
+    assert "layers skipped" in err and "trees skipped" in err
+    settings = tomllib.loads((out / "config.toml").read_text())
+    assert set(settings["skipped"]) == {"layers", "trees"}
+    assert (out / "report.html").exists() and (out / "cloud.laz").exists() and (out / "trees.csv").exists()
+
+
+def test_outputs_one_cloud_chm_not_negative_table_to_the_cm_and_reproducible(small_plot, tmp_path):
+    import rasterio
+
+    plot, _, config = small_plot
+    out = tmp_path / "first"
+    assert main(["run", str(plot), "-o", str(out), "--config", str(config), "-q"]) == 0
+    assert not (out / "layers.laz").exists() and not (out / "layers.config.toml").exists()
+    with rasterio.open(out / "chm.tif") as chm:
+        grid = chm.read(1, masked=True)
+    assert grid.min() >= 0
+    text = (out / "trees.csv").read_text().splitlines()
+    assert all(len(cell.split(".")[1]) <= 2 for row in text[1:] for cell in row.split(",") if "." in cell)
+    settings = tomllib.loads((out / "config.toml").read_text())
+    assert settings["inputs"] == [str(plot.resolve())] and ".tmp" not in (out / "config.toml").read_text()
+    again = tmp_path / "again"
+    assert main(["run", str(plot), "-o", str(again), "--config", str(out / "config.toml"), "-q"]) == 0
+    assert (again / "trees.csv").read_text() == (out / "trees.csv").read_text()
+    first, second = laspy.read(out / "cloud.laz"), laspy.read(again / "cloud.laz")
+    for name in ("treeID", "layer", "forestseg_class"):
+        assert np.array_equal(np.asarray(first[name]), np.asarray(second[name])), name

@@ -48,7 +48,12 @@ def _check_products(source, out, settings):
         assert np.array_equal(np.asarray(written.classification), original["classification"])
     derived = settings["derived"]
     assert derived["platform"] in ("als", "dense") and derived["density_per_m2"] > 0
-    assert settings["features"]["radius"] == derived["features.radius"] == (1.0 if derived["platform"] == "als" else 0.5)
+    radius = settings["features"]["radius"]
+    assert radius == derived["features.radius"]
+    if derived["spacing_m"] <= 0.5:  # the paper's radii, unless the points are sparser than 2 per radius
+        assert radius == (1.0 if derived["platform"] == "als" else 0.5)
+    else:
+        assert radius >= 2 * derived["spacing_m"]
     assert settings["layers"]["min_points"] == derived["layers.min_points"]
     assert settings["raster"]["cell"] == derived["raster.cell"]
     assert settings["inputs"] == [str(source.resolve())]

@@ -467,7 +467,7 @@ def cmd_info(args):
     for axis, name in enumerate("xyz"):
         lines.append(f"  {name}  {float(lo[axis])!r} .. {float(hi[axis])!r}")
     density, spacing = point_density(cloud.xyz)
-    lines.append(f"  density {density:.2f} points/m2 of the occupied 1 m cells, spacing {spacing:.3f} m")
+    lines.append(f"  density {density:.2f} points/m2 of the occupied area, spacing {spacing:.3f} m")
     if "classification" in cloud.attrs and not args.field:
         codes, counts = np.unique(np.asarray(cloud["classification"]), return_counts=True)
         lines.append("  classes: " + ", ".join(f"{int(c)} {ASPRS_CLASSES.get(int(c), 'user')} {n}"

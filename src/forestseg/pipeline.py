@@ -37,6 +37,7 @@ RUN_MARKER = ".forestseg-run.json"  # the files an earlier run wrote in its fold
 NOISE, GROUND, UNCLASSIFIED = 7, 2, 1
 SPARSE_DENSITY = 100.0  # points per m2: below it, a cloud is sparse airborne data (feature radius 1 m)
 RASTER_CELLS = (0.25, 0.5, 1.0, 2.0)
+SPARSE_RADII = (1.5, 2.0, 3.0, 5.0)  # feature radii for clouds sparser than the paper's ALS
 STAGES = ("read", "outliers", "ground", "height", "features and layers", "trees", "write")
 
 
@@ -94,11 +95,18 @@ def check_out_dir(out_dir, overwrite: bool, inputs=(), keep=()) -> None:
 
 # ----------------------------------------------------------------------------------------------- derived
 def point_density(xyz: np.ndarray) -> tuple[float, float]:
-    """(points per m2 of the occupied 1 m cells, mean point spacing 1/sqrt(density) in m)."""
-    cells = np.floor(xyz[:, :2] - xyz[:, :2].min(axis=0)).astype(np.int64)
+    """(points per m2 of the occupied area, mean point spacing 1/sqrt(density) in m).
+
+    The occupied area is the area of the grid cells holding a point (gaps and an irregular outline do not
+    count); the cells are 1 m, or larger where the points are sparser than about one per 4 m2, so that a
+    cell is not mistaken for empty between two points."""
+    xy = xyz[:, :2] - xyz[:, :2].min(axis=0)
+    span = xy.max(axis=0)
+    cell = max(1.0, 2.0 * math.sqrt(max(float(span[0] * span[1]), 1e-12) / len(xy)))
+    cells = np.floor(xy / cell).astype(np.int64)
     keys = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
-    area = max(len(np.unique(keys)), 1)
-    density = len(xyz) / area
+    area = len(np.unique(keys)) * cell * cell
+    density = len(xy) / area
     return float(density), float(1.0 / math.sqrt(density))
 
 
@@ -107,7 +115,8 @@ def derive_defaults(cloud: PointCloud, height: np.ndarray, vegetation: np.ndarra
 
     * platform: "als" below :data:`SPARSE_DENSITY` points per m2, else "dense" (ULS, MLS, TLS);
     * features.radius: 1 m for sparse airborne data, 0.5 m for dense data (the vegetation-layer paper's
-      choice for ALS and for MLS / ULS);
+      choice for ALS and for MLS / ULS), raised to the first of 1.5, 2, 3, 5 m that is at least twice the point
+      spacing where the points are sparser still (a sphere must hold a few points for the eigen features);
     * layers.min_points: 10 % of the vegetation points of an average height slice, within [10, 1000] (the
       paper's 1000 suits its dense scans; a sparse or small cloud would keep no slice);
     * raster.cell: the smallest of 0.25, 0.5, 1, 2 m that is at least twice the point spacing (fewer
@@ -120,7 +129,10 @@ def derive_defaults(cloud: PointCloud, height: np.ndarray, vegetation: np.ndarra
     derived = {"points": len(cloud), "density_per_m2": round(density, 2), "spacing_m": round(spacing, 3),
                "platform": platform}
     if config["features"]["radius"] == AUTO:
-        derived["features.radius"] = 1.0 if platform == "als" else 0.5
+        radius = 1.0 if platform == "als" else 0.5
+        if radius < 2.0 * spacing:
+            radius = next((r for r in SPARSE_RADII if r >= 2.0 * spacing), SPARSE_RADII[-1])
+        derived["features.radius"] = radius
     if config["layers"]["min_points"] == AUTO:
         h = height[vegetation & np.isfinite(height)]
         width = config["layers"]["width"]
@@ -356,7 +368,7 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     table = _rounded(table)
     io.write_table_csv(table, work / "trees.csv")
     crowns = report.crown_polygons(cloud.xyz[:, :2], np.asarray(out_cloud["treeID"]))
-    report.write_gpkg(work / "trees.gpkg", {"trees": table, "crowns": crowns}, crs)
+    report.write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
     cell = config["raster"]["cell"]
     extent = report.grid_extent(cloud.xyz[:, :2], cell)  # CHM and DTM on one grid
     signal = ~np.isin(cloud["classification"], (NOISE, 18))
