@@ -285,7 +285,7 @@ def _trees(args, out, trees_csv, algorithm):
     progress.step("read")
     cloud = _read(args.input)
     progress.step("segment trees")
-    labelled, table, info = segment_trees(cloud, algorithm, return_info=True)
+    labelled, table, info = segment_trees(cloud, algorithm, return_info=True, platform=args.platform)
     progress.step("write")
     io.write(labelled, out)
     if trees_csv:
@@ -715,6 +715,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gae: graph-autoencoder link prediction; chm: CHM local maxima + region growing [gae]")
     p.add_argument("--trees-csv", help="write the per-tree table here")
     _method_flags(p, TREE_METHODS, "method options (each belongs to the method whose class declares it)")
+    p.add_argument("--platform", choices=["als", "uls", "mls", "tls"], default=None,
+                   help="the scanner; measured from the point density when not given")
     _tiling_options(p)
 
     p = command("evaluate", cmd_evaluate, "Score a segmentation against a reference (JSON on stdout).",

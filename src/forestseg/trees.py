@@ -49,8 +49,8 @@ __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canop
            "locate_tops", "locate_tops_points", "TABLE_FIELDS"]
 
 #: Columns of the per-tree table returned by :func:`segment_trees` (and :func:`tree_table`).
-TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "crown_area", "crown_diameter",
-                "n_points")
+TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh", "crown_base_height",
+                "crown_area", "crown_diameter", "n_points")
 
 
 def _number(owner, name, value, low=None, high=None, low_open=False, integer=False, none_ok=False):
@@ -68,6 +68,159 @@ def _number(owner, name, value, low=None, high=None, low_open=False, integer=Fal
         rng += "" if high is None else f" and <= {high}"
         raise InvalidParameterError(f"{owner}: {name} must be {kind}{rng}, got {value!r}")
 
+
+
+# ====================================================================================== what the data holds
+_OFFSETS_3D = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)]
+_OFFSETS_2D = [(dx, dy) for dx in (-2, -1, 0, 1, 2) for dy in (-2, -1, 0, 1, 2) if (dx, dy) > (0, 0)]
+DENSE_POINTS_PER_M2 = 100.0  # ground-based and dense drone scans; below it, airborne
+
+
+def _cells(coords: np.ndarray, size: float):
+    """Integer cell of every point and one int64 key per cell (a row-major index over the cells' box
+    with a one-cell margin, so that neighbour keys are key + offset)."""
+    ijk = np.floor(coords / size).astype(np.int64)
+    ijk -= ijk.min(axis=0) - 1
+    dims = ijk.max(axis=0) + 2
+    key = ijk[:, 0]
+    for a in range(1, coords.shape[1]):
+        key = key * dims[a] + ijk[:, a]
+    return key, dims
+
+
+def _cell_components(key: np.ndarray, dims: np.ndarray, offsets) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Connected components of the occupied cells (keys) under the given neighbour offsets.
+    Returns (unique keys, component of every unique key, component of every input key)."""
+    ukey, inv = np.unique(key, return_inverse=True)
+    rows, cols = [], []
+    for off in offsets:
+        step = 0
+        for a, d in enumerate(off):
+            step = step * dims[a] + d
+        pos = np.minimum(np.searchsorted(ukey, ukey + step), len(ukey) - 1)
+        hit = ukey[pos] == ukey + step
+        rows.append(np.flatnonzero(hit))
+        cols.append(pos[hit])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    m = len(ukey)
+    _, comp = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, m)), directed=False)
+    return ukey, comp, comp[inv.ravel()]
+
+
+def measure_cloud(xyz: np.ndarray) -> dict:
+    """What tree segmentation needs to know of a cloud, measured from it: points per m² of the area it
+    covers (occupied 1 m cells), the mean point spacing that implies, and the platform class it suggests
+    (``"dense"`` -- ground-based or dense drone scans, stems visible -- or ``"airborne"``)."""
+    key, _ = _cells(xyz[:, :2], 1.0)
+    density = len(xyz) / max(len(np.unique(key)), 1)
+    return {"points_per_m2": float(density), "spacing_m": float(1.0 / np.sqrt(max(density, 1e-9))),
+            "platform": "dense" if density >= DENSE_POINTS_PER_M2 else "airborne"}
+
+
+def isolated_points(xyz: np.ndarray, cell: float, min_points: int = 10) -> np.ndarray:
+    """Points of small groups apart from everything else: connected components of the occupied voxels of
+    edge `cell` (26-neighbourhood) holding fewer than `min_points` points. Catches the unclassified noise
+    of raw scans (single returns in the air, birds, multipath clusters above the canopy) at any density."""
+    if len(xyz) == 0:
+        return np.zeros(0, dtype=bool)
+    key, dims = _cells(xyz, cell)
+    _, _, comp = _cell_components(key, dims, _OFFSETS_3D)
+    return np.bincount(comp)[comp] < min_points
+
+
+def lower_envelope(xyz: np.ndarray, cell: float = 1.0, window: float = 20.0):
+    """The lowest points of a cloud as a surface. Per `cell` the lowest z; the cells whose lowest point is
+    within 1 m of the lowest over `window` metres fit a plane; the surface is that plane plus the minimum
+    over `window` of the cells' heights above it. Returns (surface elevation under every point, share of the
+    occupied cells whose lowest point lies more than 2 m above the surface). A cloud that has its ground
+    has a small share (the lowest point of nearly every cell is ground); a cloud of trees alone (no ground
+    scanned, or ground removed) a large one: under crowns the lowest point is the crown's underside, and
+    the surface passes through the stems' bases."""
+    key, _ = _cells(xyz[:, :2], cell)
+    ukey, inv = np.unique(key, return_inverse=True)
+    inv = inv.ravel()
+    low = np.full(len(ukey), np.inf)
+    np.minimum.at(low, inv, xyz[:, 2])
+    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    ij -= ij.min(axis=0)
+    cij = np.zeros((len(ukey), 2), dtype=np.int64)
+    cij[inv] = ij
+    size = max(1, int(round(window / cell)))
+    grid = np.full(tuple(cij.max(axis=0) + 1), np.inf)
+
+    def windowed_min(values):
+        grid[cij[:, 0], cij[:, 1]] = values
+        return ndimage.minimum_filter(grid, size=size, mode="nearest")[cij[:, 0], cij[:, 1]]
+
+    base = low - windowed_min(low) <= 1.0
+    a = np.column_stack([cij.astype(np.float64) * cell, np.ones(len(ukey))])
+    coef, *_ = np.linalg.lstsq(a[base], low[base], rcond=None)
+    resid = low - a @ coef
+    env = windowed_min(resid)
+    raised = float(np.mean(resid - env > 2.0))
+    return (a @ coef + env)[inv], raised
+
+
+STEM_BAND = (0.5, 2.0)  # m above ground: below most crowns, above grass and most shrubs
+
+
+def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0.1, layer: float = 0.1,
+               min_fill: float = 0.6, max_width: float = 3.0, min_cells: int = 3, merge_distance: float = 1.0):
+    """Stems seen in a height band: a stem is the one thing in a forest that fills a narrow column of
+    space from bottom to top. Points between `band` metres above ground are binned into `cell`-wide
+    columns and `layer`-thick layers; columns with at least `min_fill` of their layers occupied are stem
+    columns (grass and shrubs fill the lowest layers only, foliage and branches a few), and stem columns
+    within two cells of each other form one stem when it is at most `max_width` across; stems whose
+    centres are within `merge_distance` of each other are one stem.
+
+    Returns (stem label of every point, 0 = none; centres (n, 2) of the stems)."""
+    sel = np.flatnonzero((hag >= band[0]) & (hag < band[1]))
+    labels = np.zeros(len(xyz), dtype=np.int64)
+    if len(sel) == 0:
+        return labels, np.zeros((0, 2))
+    n_layers = int(np.ceil((band[1] - band[0]) / layer))
+    lay = np.minimum(((hag[sel] - band[0]) / layer).astype(np.int64), n_layers - 1)
+    ckey, dims = _cells(xyz[sel, :2], cell)
+    col_layer = np.unique(ckey * n_layers + lay)
+    cols, fill = np.unique(col_layer // n_layers, return_counts=True)
+    stem_cols = cols[fill >= min_fill * n_layers]
+    if len(stem_cols) == 0:
+        return labels, np.zeros((0, 2))
+    ukey, comp, _ = _cell_components(stem_cols, dims, _OFFSETS_2D)
+    of_point = np.full(len(sel), -1, dtype=np.int64)
+    pos = np.minimum(np.searchsorted(ukey, ckey), len(ukey) - 1)
+    on = ukey[pos] == ckey
+    of_point[on] = comp[pos[on]]
+    nc = int(comp.max()) + 1
+    pts = xyz[sel[on], :2]
+    c = of_point[on]
+    lo = np.full((nc, 2), np.inf)
+    hi = np.full((nc, 2), -np.inf)
+    for a in range(2):
+        np.minimum.at(lo[:, a], c, pts[:, a])
+        np.maximum.at(hi[:, a], c, pts[:, a])
+    n_cells = np.bincount(comp, minlength=nc)
+    good = (n_cells >= min_cells) & (np.hypot(*(hi - lo).T) <= max_width)
+    new = np.zeros(nc + 1, dtype=np.int64)
+    new[np.flatnonzero(good)] = np.arange(1, int(good.sum()) + 1)
+    labels[sel] = new[of_point]  # of_point = -1 maps to new[-1] = 0
+    centres = _centres(xyz[sel, :2], labels[sel])
+    if len(centres) > 1 and merge_distance > 0:
+        # pieces of one stem (an occluded ring seen as arcs, a branch whorl beside the stem) are one stem
+        pairs = cKDTree(centres).query_pairs(merge_distance, output_type="ndarray")
+        m = len(centres)
+        _, group = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                                                   shape=(m, m)), directed=False)
+        labels[sel] = np.concatenate([[0], group + 1])[labels[sel]]
+        centres = _centres(xyz[sel, :2], labels[sel])
+    return labels, centres
+
+
+def _centres(xy: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Mean xy of each label 1..max (rows 0..max-1)."""
+    count = np.maximum(np.bincount(label), 1)
+    return np.column_stack([np.bincount(label, weights=xy[:, a], minlength=len(count)) / count
+                            for a in range(2)])[1:]
 
 # ================================================================================================ CHM
 def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 0.5, fill_passes: int = 2,
@@ -285,7 +438,7 @@ _GAE_PRESETS = {
                   max_edge_length=None, node_features="xyz", hidden_channels=32, out_channels=16,
                   lr=0.01, epochs=250, max_train_edges=2_000_000, partition="components", threshold=0.5,
                   edge_cost="gae", horizontal_weight=1.0, cost_floor=0.05, stem_seeds=False, max_stem_offset=3.0,
-                  min_stem_fraction=0.5,
+                  crown_ratio=0.35, join_distance=0.0,
                   min_tree_height=2.0,
                   min_tree_voxels=5, attach_low_points=False),
     # Measured best on the synthetic plots (see benchmarks/trees.py).
@@ -293,7 +446,7 @@ _GAE_PRESETS = {
                     max_edge_length=1.0, node_features="geometric", hidden_channels=32, out_channels=16,
                     lr=0.01, epochs=30, max_train_edges=1_000_000, partition="seeded", threshold=0.5,
                     edge_cost="gae", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True, max_stem_offset=3.0,
-                    min_stem_fraction=0.75,
+                    crown_ratio=0.5, join_distance=3.0,
                     min_tree_height=2.0,
                     min_tree_voxels=5, attach_low_points=True),
 }
@@ -391,7 +544,8 @@ class GAESegmenter:
     cost_floor: float | None = None
     stem_seeds: bool | None = None
     max_stem_offset: float | None = None
-    min_stem_fraction: float | None = None
+    crown_ratio: float | None = None
+    join_distance: float | None = None
     min_tree_height: float | None = None
     min_tree_voxels: int | None = None
     attach_low_points: bool | None = None
@@ -417,7 +571,8 @@ class GAESegmenter:
         _number(o, "horizontal_weight", cfg["horizontal_weight"], low=0)
         _number(o, "cost_floor", cfg["cost_floor"], low=0)
         _number(o, "max_stem_offset", cfg["max_stem_offset"], low=0)
-        _number(o, "min_stem_fraction", cfg["min_stem_fraction"], low=0)
+        _number(o, "crown_ratio", cfg["crown_ratio"], low=0)
+        _number(o, "join_distance", cfg["join_distance"], low=0)
         _number(o, "min_tree_height", cfg["min_tree_height"], low=0)
         _number(o, "min_tree_voxels", cfg["min_tree_voxels"], low=1, integer=True)
         _number(o, "n_jobs", self.n_jobs, low=1, integer=True, none_ok=True)
@@ -450,9 +605,18 @@ class GAESegmenter:
         if not (ctx.hag[veg] >= cfg["min_tree_height"]).any():
             raise EmptyCloudError(f"segment_trees: no vegetation point above min_tree_height="
                                   f"{cfg['min_tree_height']:g} m")
+        stem_of = np.zeros(len(ctx.xyz), dtype=np.int64)
+        use_stems = cfg["stem_seeds"] and ctx.info.get("platform") == "dense"
+        if use_stems:
+            # stems are searched low, where even small trees with low crowns show them; their points join
+            # the graph below the understorey cut, so each stem reaches up into its crown
+            stem_of, _ = find_stems(ctx.xyz, np.where(ctx.vegetation(-np.inf), ctx.hag, -1.0))
+            veg = veg | (stem_of > 0)
         idx = np.flatnonzero(veg)
         centroids, vox, counts = voxel_downsample(ctx.xyz[idx], cfg["voxel_size"])
         vhag = np.bincount(vox, weights=ctx.hag[idx]) / counts
+        vstem = np.zeros(len(centroids), dtype=np.int64)
+        np.maximum.at(vstem, vox, stem_of[idx])
         keep = np.ones(len(centroids), dtype=bool)
         if cfg["outliers"] and len(centroids) > 2:
             keep = ~RadiusOutliers(radius=4.0 * cfg["voxel_size"], multiplier=2.0).mask(centroids)
@@ -461,7 +625,7 @@ class GAESegmenter:
         if len(nodes) <= k:
             raise EmptyCloudError(f"segment_trees: {len(nodes)} voxel(s) of vegetation, more than k={k} needed "
                                   f"(lower k or voxel_size)")
-        xyz, hag = centroids[nodes], vhag[nodes]
+        xyz, hag, node_stem = centroids[nodes], vhag[nodes], vstem[nodes]
         src, dst, length = _knn_edges(xyz, k, cfg["graph"], cfg["max_edge_length"])
         x = _node_features(xyz, hag, cfg["node_features"], cfg["voxel_size"])
         t0 = time.perf_counter()
@@ -474,7 +638,7 @@ class GAESegmenter:
             _, node_label = connected_components(adj, directed=False)
             node_label = node_label + 1
         else:
-            node_label = self._seeded(xyz, hag, src, dst, length, prob, cfg, ctx)
+            node_label = self._seeded(xyz, hag, src, dst, prob, node_stem, cfg, ctx)
         node_label = _filter_segments(node_label, hag, cfg["min_tree_height"], cfg["min_tree_voxels"])
 
         voxel_label = np.zeros(len(centroids), dtype=np.int64)
@@ -485,52 +649,82 @@ class GAESegmenter:
             labels = _attach_low_points(ctx, labels, low, cfg["voxel_size"])
         return labels
 
-    def _seeded(self, xyz, hag, src, dst, length, prob, cfg, ctx):
-        # tree tops from the CHM of the points (not of the voxels: finer, as CHMSegmenter sees it); the
-        # seed node of a top is the node nearest to the highest point of the top's cell
+    def _seeded(self, xyz, hag, src, dst, prob, node_stem, cfg, ctx):
+        """Seeds -- the stems found, and the CHM tree tops that no stem explains -- grow trees along the
+        cheapest paths of the graph; graph pieces no seed reaches join the nearest tree."""
         veg = ctx.vegetation(cfg["min_tree_height"])
-        pts_xyz, pts_hag = ctx.xyz[veg], ctx.hag[veg]
-        tops, chm, _, cell = CHMSegmenter(min_height=cfg["min_tree_height"]).tops(pts_xyz[:, :2], pts_hag)
-        cell_key = cell[:, 0] * chm.shape[1] + cell[:, 1]
-        top_key = tops[:, 0] * chm.shape[1] + tops[:, 1]
-        order = np.lexsort((-pts_hag, cell_key))
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = cell_key[order[1:]] != cell_key[order[:-1]]
-        highest = dict(zip(cell_key[order[first]].tolist(), order[first].tolist()))
-        apex = np.asarray([highest[key] for key in top_key.tolist()], dtype=np.int64)
-        if len(apex):
-            _, top_nodes = cKDTree(xyz).query(pts_xyz[apex])
-            top_nodes = np.unique(np.asarray(top_nodes, dtype=np.int64))
-        else:
-            top_nodes = np.zeros(0, dtype=np.int64)
+        top_nodes = _top_nodes(ctx.xyz[veg], ctx.hag[veg], xyz, cfg["min_tree_height"])
         d = xyz[dst] - xyz[src]
         cost = cfg["horizontal_weight"] * np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2])
         if cfg["edge_cost"] == "gae":
             cost = cost * (1.0 - prob + cfg["cost_floor"])
         cost = cost + 1e-9  # csgraph drops explicit zeros
         graph = csr_matrix((cost, (src, dst)), shape=(len(xyz),) * 2)
-
-        stem_nodes = stem_label = np.zeros(0, dtype=np.int64)
-        if cfg["stem_seeds"]:
-            stem_nodes, stem_label = _stem_seeds(xyz, hag, cfg["voxel_size"])
-        n_stems = int(stem_label.max()) if len(stem_label) else 0
-        ctx.info.update(n_tops=len(tops), n_stems=n_stems)
-        if len(top_nodes) == 0 and n_stems == 0:
-            return np.zeros(len(xyz), dtype=np.int64)
-        if n_stems and n_stems >= cfg["min_stem_fraction"] * len(top_nodes):
-            # a top with a seen stem within max_stem_offset belongs to a stem's tree; the others (trees
-            # whose stem was not seen) seed trees of their own
+        n = len(xyz)
+        stem_nodes = np.flatnonzero(node_stem > 0)
+        n_stems = len(np.unique(node_stem[stem_nodes]))
+        ctx.info.update(n_tops=len(top_nodes), n_stems=n_stems)
+        if n_stems:
+            # a top reached from a stem, no farther from it than a crown reaches, is that stem's tree (broad
+            # and many-topped crowns stay one tree); the others are trees whose stem was not seen
+            _, stem_label = np.unique(node_stem[stem_nodes], return_inverse=True)
+            stem_label = stem_label.ravel() + 1
+            of_stem = _multi_source(graph, stem_nodes, stem_label, n)
             count = np.maximum(np.bincount(stem_label), 1)
             centre = np.column_stack([np.bincount(stem_label, weights=xyz[stem_nodes, a]) / count
-                                      for a in range(2)])[1:]
-            nearest, _ = cKDTree(centre).query(xyz[top_nodes, :2])
-            extra = top_nodes[nearest > cfg["max_stem_offset"]]
+                                      for a in range(2)])
+            owner = of_stem[top_nodes]
+            offset = np.hypot(*(xyz[top_nodes, :2] - centre[owner]).T)
+            reach = np.maximum(cfg["max_stem_offset"], cfg["crown_ratio"] * hag[top_nodes])
+            # a top no stem reaches is a tree only if its graph piece comes down to where stems are seen;
+            # a floating piece of crown (a gap in the scan) joins the nearest tree instead
+            _, piece = connected_components(graph, directed=False)
+            piece_low = np.full(piece.max() + 1, np.inf)
+            np.minimum.at(piece_low, piece, hag)
+            grounded = piece_low[piece[top_nodes]] <= STEM_BAND[1] + 1.0
+            extra = top_nodes[((owner == 0) & grounded) | ((owner > 0) & (offset > reach))]
             ctx.info.update(n_tops_without_stem=len(extra))
-            nodes = np.concatenate([stem_nodes, extra])
+            seeds = np.concatenate([stem_nodes, extra])
             labels = np.concatenate([stem_label, n_stems + 1 + np.arange(len(extra))])
-            return _multi_source(graph, nodes, labels, len(xyz))
-        ctx.info.update(stems_used=False)
-        return _multi_source(graph, top_nodes, np.arange(1, len(top_nodes) + 1), len(xyz))
+        else:
+            seeds, labels = top_nodes, np.arange(1, len(top_nodes) + 1)
+        if len(seeds) == 0:
+            return np.zeros(n, dtype=np.int64)
+        node_label = _multi_source(graph, seeds, labels, n)
+        return _join_nearest(xyz, hag, node_label, cfg["min_tree_height"], cfg["join_distance"])
+
+
+def _top_nodes(pts_xyz, pts_hag, node_xyz, min_height):
+    """Graph nodes of the CHM tree tops: the node nearest to the highest point of each top's cell."""
+    if not len(pts_xyz):
+        return np.zeros(0, dtype=np.int64)
+    tops, chm, _, cell = CHMSegmenter(min_height=min_height).tops(pts_xyz[:, :2], pts_hag)
+    cell_key = cell[:, 0] * chm.shape[1] + cell[:, 1]
+    top_key = tops[:, 0] * chm.shape[1] + tops[:, 1]
+    order = np.lexsort((-pts_hag, cell_key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = cell_key[order[1:]] != cell_key[order[:-1]]
+    highest = np.full(int(cell_key.max()) + 1, -1, dtype=np.int64)
+    highest[cell_key[order[first]]] = order[first]
+    apex = highest[top_key]
+    if not len(apex):
+        return np.zeros(0, dtype=np.int64)
+    _, nodes = cKDTree(node_xyz).query(pts_xyz[apex])
+    return np.unique(np.asarray(nodes, dtype=np.int64))
+
+
+def _join_nearest(xyz, hag, label, min_height, max_distance):
+    """Nodes no seed reached (graph pieces cut off by gaps in sparse or occluded scans) take the label of
+    the nearest labelled node within `max_distance` (m), so no crown is left without a tree."""
+    lost = np.flatnonzero((label == 0) & (hag >= min_height))
+    done = np.flatnonzero(label > 0)
+    if not len(lost) or not len(done):
+        return label
+    dist, near = cKDTree(xyz[done]).query(xyz[lost], distance_upper_bound=max_distance)
+    hit = np.isfinite(dist)
+    out = label.copy()
+    out[lost[hit]] = label[done[near[hit]]]
+    return out
 
 
 def _multi_source(graph, nodes, labels, n):
@@ -539,33 +733,6 @@ def _multi_source(graph, nodes, labels, n):
     of = np.zeros(n, dtype=np.int64)
     of[nodes] = labels
     return np.where(sources >= 0, of[np.maximum(sources, 0)], 0)
-
-
-def _stem_seeds(xyz, hag, voxel_size, band=(2.0, 3.5), link=None, max_width=1.0, min_voxels=4):
-    """Stems seen in the band `band` (m above ground): 2D clusters of nodes (single linkage at `link`)
-    at most `max_width` wide that fill most of the band's height. Returns (nodes, stem label 1..n)."""
-    link = 1.5 * voxel_size if link is None else link
-    sel = np.flatnonzero((hag >= band[0]) & (hag <= band[1]))
-    if len(sel) < min_voxels:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(xyz[sel, :2]).query_pairs(link, output_type="ndarray")
-    m = len(sel)
-    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
-    _, comp = connected_components(adj, directed=False)
-    nc = comp.max() + 1
-    count = np.bincount(comp, minlength=nc)
-    lo = np.full((nc, 3), np.inf)
-    hi = np.full((nc, 3), -np.inf)
-    pts = np.column_stack([xyz[sel, :2], hag[sel]])
-    for a in range(3):
-        np.minimum.at(lo[:, a], comp, pts[:, a])
-        np.maximum.at(hi[:, a], comp, pts[:, a])
-    width = np.hypot(hi[:, 0] - lo[:, 0], hi[:, 1] - lo[:, 1])
-    good = (count >= min_voxels) & (width <= max_width) & (hi[:, 2] - lo[:, 2] >= 0.6 * (band[1] - band[0]))
-    new = np.zeros(nc, dtype=np.int64)
-    new[good] = np.arange(1, int(good.sum()) + 1)
-    keep = new[comp] > 0
-    return sel[keep], new[comp][keep]
 
 
 def _knn_edges(xyz, k, graph, max_edge_length):
@@ -742,33 +909,68 @@ def _attach_low_points(ctx, labels, low, voxel_size):
 
 # ================================================================================================ verb
 class _Context:
-    """What the verb prepared for an algorithm: coordinates, noise/ground masks, height above ground."""
+    """What the verb prepared for an algorithm: coordinates, noise/ground masks, height above ground, and
+    what was measured of the data (``info``: density, platform, ground source, isolated points)."""
 
-    def __init__(self, xyz, noise, ground, hag):
+    def __init__(self, xyz, noise, ground, hag, info=None):
         self.xyz, self.noise, self.ground, self.hag = xyz, noise, ground, hag
-        self.info: dict = {}
+        self.info: dict = dict(info or {})
 
     def vegetation(self, min_height: float) -> np.ndarray:
         return ~self.noise & ~self.ground & (self.hag >= min_height)
 
 
-def _prepare(cloud: PointCloud) -> _Context:
+#: Share of raised cells (see :func:`lower_envelope`) above which a cloud is taken as trees without ground.
+TREE_ONLY_SHARE = 0.6
+
+
+def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
+    """Noise, ground and heights for the segmenters, from what the cloud holds.
+
+    Noise: classes 7 and 18, and the isolated points of :func:`isolated_points` (raw scans arrive with
+    their noise unclassified; tree tops must not be found on it). Ground: class 2 when present; else a
+    cloud of trees alone (:func:`lower_envelope`) has no ground and its heights are measured from its
+    lowest points; else CSF. The cloud's own ``HeightAboveGround`` is used when present."""
     classification = _classification(cloud)
+    xyz = cloud.xyz
     noise = np.isin(classification, NOISE_CLASSES)
+    measured = measure_cloud(xyz[~noise]) if (~noise).any() else measure_cloud(xyz)
+    if platform is not None:
+        measured["platform"] = platform
     ground = classification == GROUND
+    cand = np.flatnonzero(~noise & ~ground)
+    cell = 0.5 if measured["platform"] == "dense" else float(np.clip(2.5 * measured["spacing_m"], 0.5, 2.0))
+    isolated = np.zeros(len(cloud), dtype=bool)
+    isolated[cand] = isolated_points(xyz[cand], cell)
+    noise = noise | isolated
+    measured.update(n_isolated=int(isolated.sum()), isolation_cell_m=cell)
+    hag = None
+    if "HeightAboveGround" in cloud.attrs:
+        hag = np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
+        measured["ground"] = "HeightAboveGround field"
     if not ground.any():
         cand = np.flatnonzero(~noise)
         if len(cand) < 3:
             raise EmptyCloudError(f"segment_trees: {cloud.source}: fewer than 3 points that are not noise")
-        ground = np.zeros(len(cloud), dtype=bool)
-        ground[cand] = CSF().ground_mask(cloud.xyz[cand])
-    if "HeightAboveGround" in cloud.attrs:
-        hag = np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
+        surface, raised = lower_envelope(xyz[cand])
+        measured["raised_cell_share"] = raised
+        if raised > TREE_ONLY_SHARE:
+            measured.setdefault("ground", "none (trees alone): heights above the lowest points")
+            if hag is None:
+                hag = np.zeros(len(cloud))
+                hag[cand] = np.maximum(xyz[cand, 2] - surface, 0.0)
+                hag[noise] = -1.0
+        else:
+            ground = np.zeros(len(cloud), dtype=bool)
+            ground[cand] = CSF().ground_mask(xyz[cand])
+            measured.setdefault("ground", "CSF")
     else:
+        measured.setdefault("ground", "class 2")
+    if hag is None:
         if not ground.any():
             raise EmptyCloudError(f"segment_trees: {cloud.source}: no ground point found")
-        hag = cloud.xyz[:, 2] - ground_model(cloud.xyz[ground])(cloud.xyz[:, :2])
-    return _Context(cloud.xyz, noise, ground, hag)
+        hag = xyz[:, 2] - ground_model(xyz[ground])(xyz[:, :2])
+    return _Context(xyz, noise, ground, hag, measured)
 
 
 def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
@@ -801,14 +1003,52 @@ def _apex_index(group: np.ndarray, hag: np.ndarray, n_groups: int) -> np.ndarray
     return apex
 
 
-def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=(0.3, 2.0),
-               min_stem_points: int = 3) -> dict[str, np.ndarray]:
-    """Per-tree attributes, as a dict of columns (:data:`TABLE_FIELDS`), one row per tree id > 0.
+def _circle_fits(xy: np.ndarray, group: np.ndarray, n: int):
+    """Least-squares circle (Kasa fit: x² + y² + D x + E y + F = 0) through the points of each group,
+    all groups at once from per-group sums. Returns centres (n, 2), radii (n,) and the RMS distance of the
+    points to their circle (n,); NaN where a group has fewer than 3 points or a degenerate fit."""
+    count = np.bincount(group, minlength=n).astype(np.float64)
+    safe = np.maximum(count, 1.0)
+    mean = np.column_stack([np.bincount(group, weights=xy[:, a], minlength=n) / safe for a in range(2)])
+    u, v = (xy - mean[group]).T  # centred per group: well conditioned
+    w = u * u + v * v
 
-    ``x, y`` is the stem position: the mean xy of the tree's points between ``stem_band`` metres above
-    ground when it has at least `min_stem_points` there, else the apex. ``apex_*`` is the highest point
-    (``apex_z`` absolute), ``height`` its height above ground, ``crown_area`` the area of the convex hull
-    of the tree's xy (m²), ``crown_diameter`` the diameter of the disc of that area.
+    def s(values):
+        return np.bincount(group, weights=values, minlength=n)
+
+    suu, svv, suv, su, sv = s(u * u), s(v * v), s(u * v), s(u), s(v)
+    a = np.stack([np.stack([suu, suv, su], -1), np.stack([suv, svv, sv], -1), np.stack([su, sv, count], -1)], 1)
+    rhs = -np.stack([s(u * w), s(v * w), s(w)], -1)
+    centre = np.full((n, 2), np.nan)
+    radius = np.full(n, np.nan)
+    ok = count >= 3
+    ok[ok] = np.abs(np.linalg.det(a[ok])) > 1e-12
+    if ok.any():
+        d, e, f = np.linalg.solve(a[ok], rhs[ok][..., None])[..., 0].T
+        cu, cv = -d / 2.0, -e / 2.0
+        r2 = cu * cu + cv * cv - f
+        centre[ok] = mean[ok] + np.column_stack([cu, cv])
+        radius[ok] = np.sqrt(np.where(r2 > 0, r2, np.nan))
+    dist = np.hypot(*(xy - centre[group]).T) - radius[group]
+    rms = np.sqrt(np.bincount(group, weights=np.nan_to_num(dist * dist, nan=0.0), minlength=n) / safe)
+    rms[~np.isfinite(radius)] = np.nan
+    return centre, radius, rms
+
+
+def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=(0.3, 2.0),
+               min_stem_points: int = 3, dbh_band=(1.2, 1.4), crown_offset: float = 1.0) -> dict[str, np.ndarray]:
+    """Per-tree attributes, as a dict of columns (:data:`TABLE_FIELDS`), one row per tree id > 0, lengths
+    in metres rounded to the centimetre.
+
+    ``dbh`` is the diameter of the circle fitted to the tree's points between `dbh_band` metres above
+    ground (breast height, 1.3 m), where at least 5 points are there and the fit is plausible (points
+    within 20 % of the radius of the circle on average, diameter under 3 m); NaN where the stem is not
+    seen (airborne data). ``x, y`` is the stem position: that circle's centre, else the mean xy of the
+    tree's points between ``stem_band`` metres above ground when it has at least `min_stem_points`
+    there, else the apex. ``apex_*`` is the highest point (``apex_z`` absolute), ``height`` its height
+    above ground, ``crown_base_height`` the height of the tree's lowest point more than `crown_offset`
+    (m) plus the stem radius from the stem axis, ``crown_area`` the area of the convex hull of the tree's
+    xy (m²), ``crown_diameter`` the diameter of the disc of that area.
     """
     tree_id = np.asarray(tree_id)
     mask = tree_id > 0
@@ -824,6 +1064,18 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     has_stem = n_stem >= min_stem_points
     x = np.where(has_stem, sx / np.maximum(n_stem, 1), pts[apex, 0] if n else 0.0)
     y = np.where(has_stem, sy / np.maximum(n_stem, 1), pts[apex, 1] if n else 0.0)
+    breast = (h >= dbh_band[0]) & (h <= dbh_band[1])
+    centre, radius, rms = _circle_fits(pts[breast, :2], group[breast], n)
+    n_breast = np.bincount(group[breast], minlength=n)
+    fitted = (n_breast >= 5) & (radius < 1.5) & (rms <= 0.2 * radius)
+    dbh = np.where(fitted, 2.0 * radius, np.nan)
+    x = np.where(fitted, centre[:, 0], x)
+    y = np.where(fitted, centre[:, 1], y)
+    off = np.hypot(pts[:, 0] - x[group], pts[:, 1] - y[group]) if n else np.zeros(0)
+    in_crown = off > crown_offset + np.nan_to_num(dbh / 2.0)[group] if n else np.zeros(0, dtype=bool)
+    crown_base = np.full(n, np.inf)
+    np.minimum.at(crown_base, group[in_crown], h[in_crown])
+    crown_base[~np.isfinite(crown_base)] = np.nan
     area = np.zeros(n)
     order = np.argsort(group, kind="stable")
     bounds = np.searchsorted(group[order], np.arange(n + 1))
@@ -834,16 +1086,23 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
                 area[t] = ConvexHull(sel).volume  # the "volume" of a 2D hull is its area
             except QhullError:
                 area[t] = 0.0
+    cm = lambda v: np.round(v, 2)  # noqa: E731 -- centimetres: the precision of a field measurement
     return {
-        "treeID": ids.astype(np.int32), "x": x, "y": y,
-        "apex_x": pts[apex, 0] if n else np.zeros(0), "apex_y": pts[apex, 1] if n else np.zeros(0),
-        "apex_z": pts[apex, 2] if n else np.zeros(0), "height": h[apex] if n else np.zeros(0),
-        "crown_area": area, "crown_diameter": 2.0 * np.sqrt(area / np.pi),
+        "treeID": ids.astype(np.int32), "x": cm(x), "y": cm(y),
+        "apex_x": cm(pts[apex, 0]) if n else np.zeros(0), "apex_y": cm(pts[apex, 1]) if n else np.zeros(0),
+        "apex_z": cm(pts[apex, 2]) if n else np.zeros(0), "height": cm(h[apex]) if n else np.zeros(0),
+        "dbh": cm(dbh), "crown_base_height": cm(crown_base),
+        "crown_area": cm(area), "crown_diameter": cm(2.0 * np.sqrt(area / np.pi)),
         "n_points": np.bincount(group, minlength=n).astype(np.int64),
     }
 
 
-def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", return_info: bool = False):
+#: ``platform`` choices of :func:`segment_trees`, and the data class each one means.
+PLATFORMS = {"als": "airborne", "uls": "dense", "mls": "dense", "tls": "dense"}
+
+
+def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", return_info: bool = False,
+                  platform: str | None = None):
     """Segment individual trees.
 
     Parameters
@@ -855,7 +1114,11 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     attribute : str, default="treeID"
         Name of the output field.
     return_info : bool, default=False
-        Also return a dict of diagnostics (number of tops, graph size, training throughput...).
+        Also return a dict of diagnostics: what was measured of the data (``points_per_m2``,
+        ``spacing_m``, ``platform``, ``ground``, ``n_isolated``), number of stems and tops, graph size...
+    platform : {"als", "uls", "mls", "tls"} or None, default=None
+        The scanner, when known; None measures it from the point density (airborne below
+        :data:`DENSE_POINTS_PER_M2` points per m², else ground-based or dense drone, whose stems are seen).
 
     Returns
     -------
@@ -878,9 +1141,12 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     _check_family(algorithm, "its", "segment_trees")
     if not isinstance(attribute, str) or not attribute:
         raise InvalidParameterError(f"segment_trees: attribute must be a non-empty string, got {attribute!r}")
+    if platform is not None and platform not in PLATFORMS:
+        raise InvalidParameterError(f"segment_trees: platform must be one of {', '.join(PLATFORMS)}, "
+                                    f"got {platform!r}")
     cloud.check()
     t0 = time.perf_counter()
-    ctx = _prepare(cloud)
+    ctx = _prepare(cloud, None if platform is None else PLATFORMS[platform])
     min_h = getattr(algorithm, "min_height", None)
     if min_h is None:
         min_h = algorithm.config()["min_tree_height"]
