@@ -131,8 +131,10 @@ def test_tree_table_stem_position_and_hull():
     assert (t["x"][1], t["y"][1]) == (10.0, 10.0)  # the apex
     assert (t["apex_x"][0], t["apex_y"][0], t["apex_z"][0], t["height"][0]) == (0, 2, 12, 12)
     assert t["crown_area"][0] == pytest.approx(4.0) and t["crown_area"][1] == 0.0
-    assert t["crown_diameter"][0] == pytest.approx(2 * np.sqrt(4 / np.pi))
+    assert t["crown_diameter"][0] == round(2 * np.sqrt(4 / np.pi), 2)  # lengths to the centimetre
     assert t["n_points"].tolist() == [7, 2]
+    # crown base: the lowest point more than 1 m from the stem axis; no DBH without points at 1.3 m
+    assert t["crown_base_height"][0] == 10.0 and np.isnan(t["dbh"]).all()
 
 
 def test_ground_by_csf_when_no_class_2():

@@ -1,0 +1,203 @@
+"""Trees on real data: every forestseg method and the peers a user would pick, on every real reference.
+
+    PYTHONPATH=src python benchmarks/real_trees.py                      # everything (about an hour here)
+    PYTHONPATH=src python benchmarks/real_trees.py --datasets mixed-0.25 tree-only --methods gae chm
+    bash benchmarks/peers/setup.sh                                      # first, for the peer rows
+
+Data (../shared/data, or $FORESTSEG_SHARED_DATA), scorer in the `scorer` column:
+  {conifer,broadleaf,mixed}-{0.1,0.25,0.4}  real single-tree scans of singletrees/ composed at that crown
+                        overlap, on a sloped undulating ground with grass, shrubs and unclassified noise;
+                        every point class 1, as from the scanner (forestseg.composite.compose_plot).
+                        IoU: FOR-instance point matching, IoU >= 0.5, exact ids.
+  {mixed,broadleaf}-0.25-als  the same plots seen by a simulated discrete-return ALS (10 pulses/m²,
+                        ~14 pts/m²). IoU, and pos: stems >= 10 m matched within 3 m (Hungarian).
+  tree-only             three big broadleaf TLS trees (ITSMe), no ground, no understorey. IoU.
+  synthetic-noisy       forestseg synth --kind natural --density 5500 --seed 11, classes set to 1. IoU.
+  flanders-SA{2,3}      ALS, manual per-point element_id: single trees (element_type 1) are the reference;
+                        a segment counts against precision only when most of its points are on them. IoU.
+  mixedconifer          lidR/MixedConifer.laz against lidR's own treeID: agreement, not accuracy. IoU.
+  lpine, pine-plot, spanner-{ALS,UAS,MLS,TLS}   no reference: counts only.
+Every row: trees found / reference, precision, recall, F1, coverage (mean best IoU per reference tree),
+share of the vegetation points above 2 m that belong to a tree, wall time and peak memory of the run (a
+child process per row; the peers in their own venvs, see benchmarks/peers/).
+
+Methods: gae (the default), gae-no-prob (edge costs without the decoded probability: the ablation),
+chm (CHMSegmenter), gae-paper (the published preset; slow: 250 epochs on a K=250 graph, only with
+--with-paper), and the installed peers.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "src"))
+sys.path.insert(0, str(HERE))
+
+import _realdata as R  # noqa: E402
+
+FORESTSEG = {
+    "gae": {},
+    "gae-no-prob": {"edge_cost": "length"},
+    "chm": None,
+    "gae-paper": {"preset": "paper"},
+}
+PEERS = ["pointtree-treex", "pointtree-coarsetofine", "3dfin", "3dfin-retuned", "skimage-watershed"]
+
+
+def _file(*parts):
+    from forestseg import read
+
+    return read(str(R.SHARED.joinpath(*parts)))
+
+
+def _flanders(area):
+    cloud = _file("flanders_reference_trees", f"SA{area}_merged_reference.laz")
+    ref = np.where(np.asarray(cloud["element_type"]) == 1, np.asarray(cloud["element_id"]), 0).astype(np.int64)
+    keep = {k: v for k, v in cloud.attrs.items() if k not in ("element_id", "element_type")}
+    from forestseg import PointCloud
+
+    return PointCloud(cloud.xyz, keep, header=cloud.header, source=cloud.source), ref, None
+
+
+def _mixedconifer():
+    cloud = _file("lidR", "MixedConifer.laz")
+    ref = np.asarray(cloud["treeID"], dtype=np.float64)
+    ref = np.where(np.isfinite(ref) & (ref < 1e9), ref, 0).astype(np.int64)  # lidR's "no tree" no-data
+    from forestseg import PointCloud
+
+    attrs = {k: v for k, v in cloud.attrs.items() if k != "treeID"}
+    return PointCloud(cloud.xyz, attrs, header=cloud.header, source=cloud.source), ref, None
+
+
+def _unlabelled(*parts):
+    return lambda: (_file(*parts), None, None)
+
+
+DATASETS = {f"{kind}-{ov:g}": (lambda kind=kind, ov=ov: R.composed(kind, ov), "IoU")
+            for kind in R.SETS for ov in R.OVERLAPS}
+DATASETS.update({
+    "mixed-0.25-als": (lambda: R.composed_airborne("mixed", 0.25), "IoU+pos"),
+    "broadleaf-0.25-als": (lambda: R.composed_airborne("broadleaf", 0.25), "IoU+pos"),
+    "tree-only": (R.tree_only, "IoU"),
+    "synthetic-noisy": (R.noisy_synthetic, "IoU"),
+    "flanders-SA2": (lambda: _flanders(2), "IoU, single trees"),
+    "flanders-SA3": (lambda: _flanders(3), "IoU, single trees"),
+    "mixedconifer": (_mixedconifer, "agreement IoU"),
+    "lpine": (_unlabelled("treeiso", "LPine1_demo.laz"), "counts"),
+    "pine-plot": (_unlabelled("TreeLS", "pine_plot.laz"), "counts"),
+    **{f"spanner-{p}": (_unlabelled("spanner_4platforms", f"{p}_Clip.laz"), "counts")
+       for p in ("ALS", "UAS", "MLS", "TLS")},
+})
+
+
+def _score(pred, ref, stems, scorer, xyz, hag, veg):
+    from forestseg.evaluation import match_instances, match_positions
+
+    row = {"trees": int(len(np.unique(pred[pred > 0])))}
+    above = veg & (hag >= 2.0)
+    row["in_tree"] = float(((pred > 0) & above).sum() / max(above.sum(), 1))
+    if ref is None:
+        return row
+    pred = pred.copy()
+    if scorer.endswith("single trees"):  # segments mostly off the single trees are not judged
+        ids, inv = np.unique(pred, return_inverse=True)
+        on = np.bincount(inv.ravel(), weights=(ref > 0).astype(float)) / np.bincount(inv.ravel())
+        pred[on[inv.ravel()] < 0.5] = 0
+    m = match_instances(pred, ref)
+    row.update(ref=int(m["n_ref"]), precision=m["precision"], recall=m["recall"], f1=m["f1"],
+               coverage=m["coverage"])
+    if "pos" in scorer and stems is not None:
+        from forestseg.trees import tree_table
+
+        table = tree_table(xyz, hag, pred)
+        tall_ref = stems["height"] >= 10.0
+        tall = table["height"] >= 10.0
+        p = match_positions(np.column_stack([table["x"], table["y"]])[tall], None,
+                            np.column_stack([stems["x"], stems["y"]])[tall_ref], max_distance=3.0)
+        row.update(pos_f1=p["f1"], pos_precision=p["precision"], pos_recall=p["recall"])
+    return row
+
+
+def run_case(method: str, dataset: str) -> dict:
+    from forestseg.trees import CHMSegmenter, GAESegmenter, _prepare, segment_trees
+
+    load, scorer = DATASETS[dataset]
+    cloud, ref, stems = load()
+    ctx = _prepare(cloud)  # heights and vegetation for the in-tree share, the same for every method
+    veg = ~ctx.noise & ~ctx.ground
+    t0 = time.perf_counter()
+    if method in FORESTSEG:
+        kw = FORESTSEG[method]
+        algo = CHMSegmenter() if kw is None else GAESegmenter(**kw)
+        out, _, info = segment_trees(cloud, algo, return_info=True)
+        pred = np.asarray(out["treeID"], dtype=np.int64)
+        seconds = time.perf_counter() - t0
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        extra = {k: info[k] for k in ("platform", "points_per_m2", "ground", "n_stems", "n_tops") if k in info}
+    else:
+        from _peers import run_peer
+
+        cls = np.asarray(cloud["classification"]) if "classification" in cloud.attrs else None
+        pred, seconds, peak, info = run_peer(method, cloud.xyz, classification=cls, hag=ctx.hag,
+                                             retuned=method.endswith("retuned"))
+        extra = {}
+    row = {"method": method, "dataset": dataset, "scorer": scorer, "points": len(cloud), "time_s": seconds,
+           "peak_mb": peak / 2**20, **extra}
+    row.update(_score(pred, ref, stems, scorer, cloud.xyz, ctx.hag, veg))
+    return row
+
+
+def _fmt(r):
+    def f(key, spec=".2f"):
+        return format(r[key], spec) if key in r and r[key] is not None else "-"
+
+    found = f"{r['trees']}/{r['ref']}" if "ref" in r else f"{r['trees']}"
+    pos = f" (pos {f('pos_f1')})" if "pos_f1" in r else ""
+    return (f"| {r['dataset']} | {r['method']} | {r['scorer']} | {found} | {f('precision')} | {f('recall')} | "
+            f"{f('f1')}{pos} | {f('coverage')} | {f('in_tree')} | {r['time_s']:.1f} | {r['peak_mb']:.0f} |")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=list(DATASETS))
+    parser.add_argument("--methods", nargs="+", default=None, choices=list(FORESTSEG) + PEERS,
+                        help="default: gae, gae-no-prob, chm and every installed peer")
+    parser.add_argument("--with-paper", action="store_true", help="also the paper preset (slow)")
+    parser.add_argument("--json", type=Path, help="also write the rows as JSON")
+    parser.add_argument("--case", nargs=2, help=argparse.SUPPRESS)  # child mode: METHOD DATASET
+    args = parser.parse_args(argv)
+    if args.case:
+        print(json.dumps(run_case(*args.case)))
+        return
+    if args.methods is None:
+        from _peers import available_peers
+
+        args.methods = ["gae", "gae-no-prob", "chm"] + (["gae-paper"] if args.with_paper else []) + \
+            [p for p in PEERS if p in available_peers()]
+    print("| data | method | scorer | trees/ref | P | R | F1 | coverage | in tree | time s | peak MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for dataset in args.datasets:
+        for method in args.methods:
+            proc = subprocess.run([sys.executable, __file__, "--case", method, dataset], capture_output=True,
+                                  text=True)
+            if proc.returncode != 0:
+                last = (proc.stderr.strip().splitlines() or ["?"])[-1]
+                print(f"| {dataset} | {method} | FAILED: {last[:150]} |", flush=True)
+                continue
+            rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            print(_fmt(rows[-1]), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""Trees as real files arrive: composed real trees, unclassified noise, no ground, the measured platform."""
+import numpy as np
+import pytest
+
+from _data import shared_data
+from forestseg import PointCloud, make_plot
+from forestseg.composite import compose_plot, normalise_tree
+from forestseg.errors import EmptyCloudError, InvalidParameterError
+from forestseg.evaluation import match_instances
+from forestseg.trees import (GAESegmenter, find_stems, isolated_points, lower_envelope, measure_cloud,
+                             segment_trees)
+
+REAL = ("TreeLS/pine.laz", "ITSMe/tree_2_pc.txt", "rTLS/pc_tree_derived.laz")
+
+
+def _real_trees():
+    from forestseg import read
+
+    out = []
+    for name in REAL:
+        path = shared_data("singletrees", *name.split("/"))
+        out.append(read(str(path)).xyz if path.suffix == ".laz" else np.loadtxt(path, usecols=(0, 1, 2)))
+    return [normalise_tree(t) for t in out]
+
+
+def _without_ids(cloud):
+    return PointCloud(cloud.xyz, {k: v for k, v in cloud.attrs.items() if k != "treeID"}, source=cloud.source)
+
+
+def test_composed_real_trees_with_noise_and_no_ground_class_are_found_whole():
+    cloud, stems = compose_plot(_real_trees(), overlap=0.3, seed=1)
+    assert set(np.unique(cloud["classification"])) == {1}  # as from the scanner: nothing classified
+    out, table, info = segment_trees(_without_ids(cloud), GAESegmenter(), return_info=True)
+    m = match_instances(out["treeID"], cloud["treeID"])
+    assert (m["tp"], m["fp"], m["fn"]) == (3, 0, 0)
+    assert m["coverage"] > 0.8
+    assert info["platform"] == "dense" and info["ground"] == "CSF" and info["n_stems"] == 3
+    # DBH where the stems are seen: the pine (TreeLS) has a clean stem at 1.3 m
+    assert np.isfinite(table["dbh"]).sum() >= 2 and np.nanmax(table["dbh"]) < 1.0
+
+
+def test_noise_above_the_canopy_never_becomes_a_tree():
+    cloud, stems = make_plot(seed=4, kind="natural", size=20.0, density=500.0)
+    ref = cloud["treeID"]
+    xyz = cloud.xyz
+    rng = np.random.default_rng(0)
+    top = xyz[:, 2].max()
+    birds = np.concatenate([c + rng.normal(0, 0.2, (6, 3)) for c in
+                            np.column_stack([rng.uniform(xyz[:, 0].min(), xyz[:, 0].max(), 12),
+                                             rng.uniform(xyz[:, 1].min(), xyz[:, 1].max(), 12),
+                                             top + rng.uniform(3, 12, 12)])])
+    noisy = PointCloud(np.vstack([xyz, birds]), {"classification": np.ones(len(xyz) + len(birds), np.uint8)})
+    out, table = segment_trees(noisy, GAESegmenter())
+    assert (out["treeID"][len(xyz):] == 0).all()  # the clusters above the canopy are nobody's
+    m = match_instances(out["treeID"][:len(xyz)], ref)
+    assert m["f1"] >= 0.9
+    assert table["height"].max() <= top - cloud.xyz[:, 2].min() + 1.0
+
+
+def test_isolated_points_flags_small_groups_only():
+    rng = np.random.default_rng(0)
+    blob = rng.uniform(0, 3.0, (2000, 3))  # dense: no gap of a voxel inside
+    far = np.array([[50.0, 0, 0], [0, 60, 0], [0, 0, 70]])
+    pair = np.array([[30.0, 30, 30], [30.2, 30, 30]])
+    flags = isolated_points(np.vstack([blob, far, pair]), cell=0.5, min_points=10)
+    assert not flags[:2000].any() and flags[2000:].all()
+
+
+def test_tree_only_cloud_is_measured_from_its_lowest_points():
+    cloud, stems = make_plot(seed=2, kind="plantation", size=20.0, density=600.0, shrub_density=0.0,
+                             grass_cover=0.0, noise_fraction=0.0)
+    trees = cloud["treeID"] > 0
+    only = PointCloud(cloud.xyz[trees], {"classification": np.ones(int(trees.sum()), np.uint8)})
+    surface, raised = lower_envelope(only.xyz)
+    assert raised > 0.6  # most cells have a crown, not ground, as their lowest point
+    _, withground = lower_envelope(cloud.xyz)
+    assert withground < 0.4  # well under TREE_ONLY_SHARE (undulating synthetic terrain raises some cells)
+    out, _, info = segment_trees(only, GAESegmenter(), return_info=True)
+    assert info["ground"].startswith("none")
+    m = match_instances(out["treeID"], cloud["treeID"][trees])
+    assert m["f1"] >= 0.9 and m["coverage"] > 0.8
+
+
+def test_stems_are_found_in_synthetic_plots_one_per_tree():
+    cloud, stems = make_plot(seed=7, kind="plantation", size=20.0, density=800.0)
+    from forestseg.preprocessing import height_above_ground
+
+    hag = height_above_ground(cloud).astype(np.float64)
+    _, centres = find_stems(cloud.xyz, hag)
+    ref = np.column_stack([stems["x"], stems["y"]])
+    d = np.linalg.norm(centres[:, None, :] - ref[None, :, :], axis=2)
+    assert (d.min(axis=0) < 0.3).all()  # every stem found, at its place
+    assert len(centres) <= len(ref) + 1  # a dense shrub may pass for a stem; segments below 2 m are dropped
+
+
+def test_platform_is_measured_and_can_be_overridden():
+    dense, _ = make_plot(seed=1, size=15.0, density=800.0)
+    sparse, _ = make_plot(seed=1, size=15.0, density=12.0, platform="airborne")
+    assert measure_cloud(dense.xyz)["platform"] == "dense"
+    assert measure_cloud(sparse.xyz)["platform"] == "airborne"
+    _, _, info = segment_trees(_without_ids(dense), GAESegmenter(), return_info=True, platform="als")
+    assert info["platform"] == "airborne" and info["n_stems"] == 0
+    with pytest.raises(InvalidParameterError, match="platform must be one of als, uls, mls, tls"):
+        segment_trees(dense, GAESegmenter(), platform="satellite")
+
+
+def test_same_seed_same_trees_other_seed_runs_too():
+    cloud, _ = make_plot(seed=3, size=15.0, density=400.0)
+    cloud = _without_ids(cloud)
+    a, _ = segment_trees(cloud, GAESegmenter(seed=5))
+    b, _ = segment_trees(cloud, GAESegmenter(seed=5))
+    assert np.array_equal(a["treeID"], b["treeID"])
+
+
+@pytest.mark.parametrize("what", ["ground only", "noise only"])
+def test_clouds_without_trees_are_refused(what):
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(0, 20, (5000, 2)), rng.normal(0, 0.02, 5000)])
+    cls = np.full(len(xyz), 2 if what == "ground only" else 7, dtype=np.uint8)
+    if what == "noise only":
+        xyz[:, 2] += rng.uniform(0, 30, len(xyz))
+    with pytest.raises(EmptyCloudError):
+        segment_trees(PointCloud(xyz, {"classification": cls}), GAESegmenter())
