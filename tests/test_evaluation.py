@@ -111,3 +111,65 @@ def test_instances_errors():
         match_instances([1], [1], min_iou=0)
     r = match_instances([0, 0], [0, 0])
     assert r["tp"] == 0 and r["f1"] == 0.0 and r["coverage"] == 0.0
+
+
+# ------------------------------------------------------------------------------------------ evaluate_cloud
+from forestseg.cloud import PointCloud  # noqa: E402
+from forestseg.evaluation import evaluate_cloud  # noqa: E402
+
+
+def _las(cloud, path):
+    """The cloud written to LAS and read back: the reference is a file, as on the command line."""
+    from forestseg import io
+
+    return io.write(cloud, path)
+
+
+@pytest.fixture(scope="module")
+def small_plot():
+    from forestseg.synth import make_plot
+
+    return make_plot(seed=5, size=14.0, density=60, n_trees=4, noise_fraction=0.0)
+
+
+def test_evaluate_cloud_pairs_points_by_coordinates(small_plot, tmp_path):
+    cloud, _ = small_plot
+    cloud = cloud.with_fields(HeightAboveGround=(cloud.xyz[:, 2] - 100.0).astype(np.float32))
+    order = np.random.default_rng(1).permutation(len(cloud))
+    reference = _las(cloud.subset(order), tmp_path / "ref.las")  # the same points in another order
+    r = evaluate_cloud(cloud, reference)["table"]
+    assert r["method"] == "instances"
+    assert (r["tp"], r["fp"], r["fn"]) == (4, 0, 0) and r["f1"] == 1.0
+
+
+def test_evaluate_cloud_rejects_other_points_of_the_same_count(small_plot, tmp_path):
+    cloud, _ = small_plot
+    moved = _las(PointCloud(cloud.xyz + [0.5, 0.0, 0.0], dict(cloud.attrs)), tmp_path / "moved.las")
+    with pytest.raises(InputError, match="moved.las.*same points"):
+        evaluate_cloud(cloud, moved)
+
+
+def test_evaluate_cloud_reference_table_uses_reference_heights(tmp_path):
+    xyz = np.array([[10.0, 0.0, 0.0], [10.0, 0.2, 0.1], [10.2, 0.0, 0.2], [12.0, 0.0, 0.3]])
+    ids = np.array([1, 1, 1, 1])
+    # the reference's heights put three points in the stem band (position: their mean); the prediction's
+    # heights would make the crown point the position (the apex)
+    reference = _las(PointCloud(xyz, {"treeID": ids, "HeightAboveGround": np.array([1.0, 1.0, 1.0, 8.0])}),
+                     tmp_path / "ref.las")
+    cloud = PointCloud(xyz, {"treeID": np.zeros(4, int), "HeightAboveGround": np.array([4.0, 4.0, 4.0, 9.0])})
+    out = evaluate_cloud(cloud, reference)
+    assert out["table"]["fn"] == 1
+    np.testing.assert_allclose(out["missed_xy"], [[30.2 / 3, 0.2 / 3]], atol=0.006)  # the table is in cm
+
+
+@pytest.mark.parametrize("ground", ["class 2", "CSF"])
+def test_evaluate_cloud_without_height_field_computes_heights(small_plot, tmp_path, ground):
+    from forestseg.synth import write_stems_csv
+
+    cloud, stems = small_plot  # ground near z = 100 m, no HeightAboveGround field
+    assert "HeightAboveGround" not in cloud.attrs
+    if ground == "CSF":
+        cloud = PointCloud(cloud.xyz, {"treeID": cloud["treeID"]})
+    csv = write_stems_csv(stems, tmp_path / "stems.csv")
+    r = evaluate_cloud(cloud, csv, positions=True)["table"]
+    assert (r["tp"], r["fp"], r["fn"]) == (4, 0, 0)

@@ -17,6 +17,8 @@ Undefined ratios (0 / 0, e.g. precision with no prediction) are reported as 0.0.
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
@@ -24,7 +26,10 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError, InvalidParameterError
 
-__all__ = ["match_positions", "match_instances", "detection_scores"]
+__all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "pair_points",
+           "read_positions", "tree_ids"]
+
+log = logging.getLogger(__name__)
 
 
 def _ratio(num: float, den: float) -> float:
@@ -259,22 +264,75 @@ def tree_ids(values) -> np.ndarray:
     return values.astype(np.int64)
 
 
+def _quantum(cloud) -> float:
+    """The coordinate resolution of a cloud: its LAS scale, else 1 µm (text, PLY and arrays)."""
+    header = cloud.header
+    scales = getattr(header, "scales", None)
+    return float(np.max(scales)) if scales is not None else 1e-6
+
+
+def pair_points(cloud, reference, name="reference") -> np.ndarray:
+    """For every point of `cloud`, the index of the point of `reference` at the same coordinates.
+
+    Coordinates are compared on the coarser of the two files' LAS scales, so the same points written with
+    other scales or offsets still pair. Points at identical coordinates pair in their file order. Raises
+    :class:`InputError` when the two clouds are not the same points.
+
+    >>> from forestseg.cloud import PointCloud
+    >>> a = PointCloud(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]))
+    >>> pair_points(a, a.subset([2, 0, 1])).tolist()
+    [1, 2, 0]
+    """
+    if len(reference) != len(cloud):
+        raise InputError(f"{name}: {len(reference)} points, the prediction has {len(cloud)}; "
+                         "instance matching needs the same points")
+    if len(cloud) == 0:
+        return np.zeros(0, dtype=np.int64)
+    quantum = max(_quantum(cloud), _quantum(reference))
+    origin = np.minimum(cloud.xyz.min(axis=0), reference.xyz.min(axis=0))
+    keys = [np.rint((c.xyz - origin) / quantum).astype(np.int64) for c in (cloud, reference)]
+    orders = [np.lexsort((k[:, 2], k[:, 1], k[:, 0])) for k in keys]  # stable: ties keep the file order
+    differ = np.any(keys[0][orders[0]] != keys[1][orders[1]], axis=1)
+    if differ.any():
+        raise InputError(f"{name}: {int(differ.sum())} of {len(cloud)} points are not at the coordinates of a "
+                         "prediction point; instance matching needs the same points")
+    index = np.empty(len(cloud), dtype=np.int64)
+    index[orders[0]] = orders[1]
+    return index
+
+
+def _tree_heights(cloud) -> np.ndarray:
+    """Heights above ground: the cloud's own field, else from its ground class or CSF, never absolute z."""
+    from .preprocessing import ensure_height
+
+    cloud, source = ensure_height(cloud)
+    log.info("evaluate: %s: heights from %s", cloud.source, source)
+    return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
+
+
 def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: str = "treeID",
                    positions: bool = False, max_distance: float = 2.0, max_height_diff: float | None = 3.0,
                    min_iou: float = 0.5) -> dict:
     """Score the trees of a segmented cloud against a reference file.
 
-    `reference` is a stem CSV (``positions=True``: the GAE paper's matching) or a cloud with the same points
-    and a `reference_field` of tree ids (point IoU matching). Returns ``table`` (the scalar scores and the
-    method) and the positions of the matched and missed reference trees and of the false predicted ones.
+    `reference` is a stem CSV (``positions=True``: the GAE paper's matching) or a cloud of the same points,
+    in any order, with a `reference_field` of tree ids (point IoU matching; points are paired by their
+    coordinates, :func:`pair_points`). Tree heights are each cloud's ``HeightAboveGround``, else computed
+    from its ground points (class 2), else after CSF. Returns ``table`` (the scalar scores and the method)
+    and the positions of the matched and missed reference trees and of the false predicted ones.
     """
     from . import io
     from .trees import tree_table
 
     predicted = tree_ids(cloud[field])
-    hag = cloud["HeightAboveGround"] if "HeightAboveGround" in cloud.attrs else cloud.xyz[:, 2]
-    hag = np.asarray(hag, dtype=np.float64)
-    pred = tree_table(cloud.xyz, hag, predicted)
+    if not positions:  # the cheap checks of the reference before any height is computed
+        ref_cloud = io.read(reference)
+        if ref_cloud.header is not None and cloud.header is not None and \
+                io.crs_key(ref_cloud.header) != io.crs_key(cloud.header):
+            raise InputError(f"{reference}: the reference is in another CRS than the prediction")
+        same = pair_points(cloud, ref_cloud, str(reference))
+        ref_ids = tree_ids(ref_cloud[reference_field])
+    pred = tree_table(cloud.xyz, _tree_heights(cloud), predicted)
     pred_xy = np.column_stack([pred["x"], pred["y"]])
     if positions:
         ref = read_positions(reference)
@@ -284,16 +342,8 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
         pred_rows, ref_rows = result["pairs"][:, 0], result["pairs"][:, 1]  # row indices
         method = "positions"
     else:
-        ref_cloud = io.read(reference)
-        if ref_cloud.header is not None and cloud.header is not None and \
-                io.crs_key(ref_cloud.header) != io.crs_key(cloud.header):
-            raise InputError(f"{reference}: the reference is in another CRS than the prediction")
-        if len(ref_cloud) != len(cloud):
-            raise InputError(f"{reference}: {len(ref_cloud)} points, the prediction has {len(cloud)}; "
-                             "instance matching needs the same points")
-        ref_ids = tree_ids(ref_cloud[reference_field])
-        result = match_instances(predicted, ref_ids, min_iou=min_iou)
-        ref_table = tree_table(ref_cloud.xyz, hag, ref_ids)
+        result = match_instances(predicted, ref_ids[same], min_iou=min_iou)
+        ref_table = tree_table(ref_cloud.xyz, _tree_heights(ref_cloud), ref_ids)
         ref_xy = np.column_stack([ref_table["x"], ref_table["y"]])
         # pairs hold tree ids; table rows are in increasing id order
         pred_rows = np.searchsorted(pred["treeID"], result["pairs"][:, 0])

@@ -52,7 +52,7 @@ from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from ._params import Param, check_values
 from .features import FEATURES_PARAMS, _check_features, compute_features
-from .preprocessing import GROUND, NOISE_CLASSES, classify_ground, normalize_height
+from .preprocessing import GROUND, NOISE_CLASSES, ensure_height
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
 DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``density_class``
@@ -126,13 +126,8 @@ def _heights(cloud: PointCloud, height_ref: str, quiet: bool):
         noise = np.isin(_classification(cloud), NOISE_CLASSES)
         lowest = z[~noise].min() if (~noise).any() else z.min()  # a low noise point must not shift zero
         return cloud, z - lowest, "HeightAboveLowest"
-    if "HeightAboveGround" in cloud.attrs:
-        return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround"
-    if not (_classification(cloud) == GROUND).any():
-        _log(quiet, "no ground points (class 2): classifying ground with CSF")
-        cloud = classify_ground(cloud)
-    _log(quiet, "height above ground from the ground points")
-    cloud = normalize_height(cloud)
+    cloud, source = ensure_height(cloud)
+    _log(quiet, f"height above ground from: {source}")
     return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround"
 
 

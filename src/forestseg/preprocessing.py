@@ -324,6 +324,28 @@ def normalize_height(cloud: PointCloud, cell: float = 0.5) -> PointCloud:
     return cloud.with_fields(HeightAboveGround=height_above_ground(cloud, cell))
 
 
+def ensure_height(cloud: PointCloud, cell: float = 0.5, ground=None) -> tuple[PointCloud, str]:
+    """The cloud with a ``HeightAboveGround`` field, and where its heights came from.
+
+    The one rule "the cloud's own heights, else its ground points (class 2), else CSF ground, then a TIN":
+    a field already there is kept as it is; without ground points `ground` (default :class:`CSF`) classifies
+    them first, so the returned cloud may also have new ground classes. Never absolute z.
+
+    Returns
+    -------
+    cloud : PointCloud
+        A new cloud (the input is not modified) with ``HeightAboveGround``.
+    source : str
+        ``"HeightAboveGround field"``, ``"class 2"`` or ``"CSF"``.
+    """
+    if "HeightAboveGround" in cloud.attrs:
+        return cloud, "HeightAboveGround field"
+    source = "class 2"
+    if not (_classification(cloud) == GROUND).any():
+        cloud, source = classify_ground(cloud, ground), "CSF"
+    return normalize_height(cloud, cell), source
+
+
 # ----------------------------------------------------------------------------------------------- voxels
 def voxel_downsample(xyz: np.ndarray, voxel_size: float, origin=None):
     """Voxel-centroid downsampling (the GAE paper's Eq. 1).
