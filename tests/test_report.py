@@ -103,6 +103,21 @@ def test_chm_grid_known_answer():
     assert np.isnan(grid[1, 1]) and np.isfinite(grid).sum() == 8
 
 
+def test_chm_grid_is_the_segmenters_chm(plot):
+    # chm.tif is drawn from chm_grid: cell for cell the CHM that the tree segmenters (trees.CHMSegmenter,
+    # the GAE's tops) use, filling included, only north up (342 of 4420 cells differed with a second CHM)
+    from forestseg.trees import canopy_height_model
+
+    cloud, hag = plot["cloud"], plot["hag"]
+    grid, xmin, ymax = report.chm_grid(cloud.xyz, hag, 0.5)
+    chm, origin, _ = canopy_height_model(cloud.xyz[:, :2], hag, 0.5)
+    row0 = int(round((origin[1] - (ymax - grid.shape[0] * 0.5)) / 0.5))
+    col0 = int(round((origin[0] - xmin) / 0.5))
+    inner = grid[::-1][row0:row0 + chm.shape[0], col0:col0 + chm.shape[1]]
+    assert inner.shape == chm.shape and np.isfinite(chm).sum() > 1000
+    np.testing.assert_array_equal(inner, chm.astype(np.float32))
+
+
 def test_dtm_grid_plane_and_shared_extent():
     rng = np.random.default_rng(1)
     xy = rng.uniform(0, 20, (2000, 2)) + [500000.0, 4000000.0]
@@ -505,3 +520,49 @@ def test_viewer_interaction_in_chromium(browser, plot, tmp_path):
     legends = result["legends"]  # one per field: categorical (value count) or a colour ramp with its range
     assert len(legends) == 3 and legends[0].startswith("treeID (26 values)"), legends
     assert legends[1].startswith("HeightAboveGround") and legends[2].startswith("intensity"), legends
+
+
+# A DOM just big enough for the viewer script, so that node runs it without a browser.
+_NODE_DOM = r"""
+function El(tag) { this.tag = tag; this.children = []; this.style = {}; this.textContent = ""; this.value = "0";
+  this.listeners = {}; this.clientWidth = 64; this.clientHeight = 48; }
+El.prototype.appendChild = function (c) { this.children.push(c); return c; };
+El.prototype.addEventListener = function (k, f) { this.listeners[k] = f; };
+El.prototype.getContext = function () { return { createImageData: function (w, h) {
+  return { data: new Uint8ClampedArray(w * h * 4) }; }, putImageData: function () {} }; };
+Object.defineProperty(El.prototype, "textContent", { get: function () { return this._t || ""; },
+  set: function (v) { this._t = v; if (v === "") this.children = []; } });
+var payload = require("fs").readFileSync(process.argv[2], "utf8");
+var parts = { "script.fsv-data": Object.assign(new El("script"), { textContent: payload }),
+  "canvas": new El("canvas"), "select.fsv-field": new El("select"), "select.fsv-size": new El("select"),
+  ".fsv-legend": new El("div"), ".fsv-info": new El("span") };
+parts["select.fsv-size"].value = "2";
+var root = { querySelector: function (s) { return parts[s]; }, querySelectorAll: function () { return []; } };
+global.window = { devicePixelRatio: 1, addEventListener: function () {}, requestAnimationFrame: function () {} };
+global.document = { readyState: "complete", createElement: function (t) { return new El(t); },
+  createTextNode: function (t) { return { textContent: t }; }, querySelectorAll: function () { return [root]; } };
+global.atob = function (b) { return Buffer.from(b, "base64").toString("binary"); };
+"""
+
+
+def test_viewer_colours_come_from_the_python_palette(tmp_path):
+    # the one palette: the legend swatches the script draws are the colours Python's palette gives
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("needs node to run the viewer script")
+    rng = np.random.default_rng(2)
+    ids = rng.integers(0, 7, 500)
+    payload = report._viewer_payload(rng.normal(size=(500, 3)), {"treeID": ids}, 1000, 0, "treeID")
+    (tmp_path / "payload.json").write_text(json.dumps(payload))
+    script = tmp_path / "run.js"
+    script.write_text(_NODE_DOM + report._VIEWER_JS +
+                      'console.log(JSON.stringify(parts[".fsv-legend"].children.slice(1).map(function (s) {'
+                      ' return [s.children[1].textContent, s.children[0].style.background]; })));')
+    out = subprocess.run([node, str(script), str(tmp_path / "payload.json")], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    swatches = json.loads(out.stdout)
+    assert [int(v) for v, _ in swatches] == sorted(np.unique(ids).tolist())
+    expect = np.rint(report._category_rgb(np.unique(ids)) * 255).astype(int)
+    assert [c for _, c in swatches] == [f"rgb({r},{g},{b})" for r, g, b in expect]
+    assert expect[0].tolist() == [158, 163, 173]  # id 0 (no tree) is grey

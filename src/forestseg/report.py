@@ -30,6 +30,7 @@ import numpy as np
 
 from .errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError, MissingDimensionError
 from .io import atomic_path
+from .raster import cell_size, chm_grid, crown_polygons, dtm_grid, grid_extent
 
 __all__ = [
     "crs_wkt", "grid_extent", "chm_grid", "dtm_grid", "write_geotiff", "crown_polygons", "write_gpkg",
@@ -110,128 +111,6 @@ def _pyproj_crs(wkt: str):
         raise InputError(f"report: not a valid CRS definition ({str(error).splitlines()[0]})") from None
 
 
-# ================================================================================================ grids
-def _cell_size(cell) -> float:
-    try:
-        value = float(cell)
-    except (TypeError, ValueError):
-        value = float("nan")
-    if not (math.isfinite(value) and value > 0):
-        raise InvalidParameterError(f"report: cell must be a number > 0 (metres), got {cell!r}")
-    return value
-
-
-def grid_extent(xy: np.ndarray, cell: float = 0.5) -> tuple[float, float, int, int]:
-    """``(xmin, ymax, rows, cols)`` of the grid of `cell`-sized cells aligned on multiples of `cell` that
-    covers the points; pass it as ``extent`` so that several grids (CHM, DTM) share one geotransform."""
-    cell = _cell_size(cell)
-    xy = np.asarray(xy, dtype=np.float64)
-    if len(xy) == 0:
-        raise EmptyCloudError("report: no points to grid")
-    xmin = math.floor(float(xy[:, 0].min()) / cell) * cell
-    ymax = (math.floor(float(xy[:, 1].max()) / cell) + 1) * cell
-    cols = int(math.floor((float(xy[:, 0].max()) - xmin) / cell)) + 1
-    rows = int(math.floor((ymax - float(xy[:, 1].min())) / cell)) + 1
-    return xmin, ymax, max(rows, 1), max(cols, 1)
-
-
-def _cells(xy, xmin, ymax, rows, cols, cell):
-    c = np.floor((xy[:, 0] - xmin) / cell).astype(np.int64)
-    r = np.floor((ymax - xy[:, 1]) / cell).astype(np.int64)
-    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-    return r, c, inside
-
-
-def _fill_single_holes(grid: np.ndarray) -> np.ndarray:
-    """Empty cells whose four edge neighbours all hold a value take the mean of their valid 8 neighbours."""
-    empty = np.isnan(grid)
-    if not empty.any():
-        return grid
-    padded = np.pad(grid, 1, constant_values=np.nan)
-    rows, cols = grid.shape
-    shifts = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)]
-    stack = np.stack([padded[1 + dr:1 + dr + rows, 1 + dc:1 + dc + cols] for dr, dc in shifts])
-    valid = ~np.isnan(stack)
-    edges = [i for i, (dr, dc) in enumerate(shifts) if dr == 0 or dc == 0]
-    hole = empty & valid[edges].all(axis=0)
-    total = np.where(valid, stack, 0.0).sum(axis=0)
-    out = grid.copy()
-    out[hole] = (total[hole] / valid.sum(axis=0)[hole]).astype(grid.dtype)
-    return out
-
-
-def chm_grid(xyz: np.ndarray, height: np.ndarray | None = None, cell: float = 0.5, *, fill_holes: bool = True,
-             extent: tuple | None = None) -> tuple[np.ndarray, float, float]:
-    """Canopy height model: the highest height above ground per cell.
-
-    Parameters
-    ----------
-    xyz : (n, 2+) array
-        Point coordinates (only x, y are used when `height` is given).
-    height : (n,) array, optional
-        Height above ground of every point (``HeightAboveGround``); default: ``xyz[:, 2]`` (a normalised
-        cloud).
-    cell : float, default=0.5
-        Cell size (m).
-    fill_holes : bool, default=True
-        Fill single-cell holes (an empty cell whose 4 edge neighbours hold values gets the mean of its valid
-        8 neighbours).
-    extent : (xmin, ymax, rows, cols), optional
-        Grid to use (see :func:`grid_extent`); points outside it are ignored. Default: the points' extent.
-
-    Returns
-    -------
-    grid : (rows, cols) float32 array
-        Row 0 is the northern edge. Empty cells are NaN (:func:`write_geotiff` writes them as nodata).
-    xmin, ymax : float
-        Coordinates of the grid's north-west corner.
-    """
-    cell = _cell_size(cell)
-    xyz = np.asarray(xyz, dtype=np.float64)
-    if xyz.ndim != 2 or xyz.shape[1] < (2 if height is not None else 3):
-        raise InputError(f"chm: coordinates must have shape (n, 3) or (n, 2) with heights, got {xyz.shape}")
-    values = xyz[:, 2] if height is None else np.asarray(height, dtype=np.float64)
-    if len(values) != len(xyz):
-        raise InputError(f"chm: {len(values)} heights for {len(xyz)} points")
-    if len(xyz) == 0:
-        raise EmptyCloudError("chm: no points")
-    xmin, ymax, rows, cols = grid_extent(xyz[:, :2], cell) if extent is None else extent
-    rows, cols = int(rows), int(cols)
-    r, c, inside = _cells(xyz[:, :2], xmin, ymax, rows, cols, cell)
-    inside &= np.isfinite(values)
-    flat = np.full(rows * cols, -np.inf)
-    np.maximum.at(flat, r[inside] * cols + c[inside], values[inside])
-    grid = flat.reshape(rows, cols)
-    grid[~np.isfinite(grid)] = np.nan
-    grid = grid.astype(np.float32)
-    if fill_holes:
-        grid = _fill_single_holes(grid)
-    return grid, float(xmin), float(ymax)
-
-
-def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None = None
-             ) -> tuple[np.ndarray, float, float]:
-    """Digital terrain model: the ground TIN (:func:`forestseg.preprocessing.ground_model`, nearest ground
-    point outside its hull) sampled at every cell centre. Returns ``(grid float32, xmin, ymax)`` like
-    :func:`chm_grid`; `extent` defaults to the ground points' extent."""
-    from .preprocessing import ground_model
-
-    cell = _cell_size(cell)
-    ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
-    if ground_xyz.ndim != 2 or ground_xyz.shape[1] < 3:
-        raise InputError(f"dtm: ground coordinates must have shape (n, 3), got {ground_xyz.shape}")
-    if len(ground_xyz) == 0:
-        raise EmptyCloudError("dtm: no ground points")
-    xmin, ymax, rows, cols = grid_extent(ground_xyz[:, :2], cell) if extent is None else extent
-    rows, cols = int(rows), int(cols)
-    elevation = ground_model(ground_xyz, cell)
-    cx = xmin + (np.arange(cols) + 0.5) * cell
-    cy = ymax - (np.arange(rows) + 0.5) * cell
-    gx, gy = np.meshgrid(cx, cy)
-    z = elevation(np.column_stack([gx.ravel(), gy.ravel()]))
-    return np.asarray(z, dtype=np.float32).reshape(rows, cols), float(xmin), float(ymax)
-
-
 # ============================================================================================== GeoTIFF
 def write_geotiff(path, grid: np.ndarray, xmin: float, ymax: float, cell: float, crs_wkt: str | None = None,
                   nodata: float = NODATA) -> Path:
@@ -253,7 +132,7 @@ def write_geotiff(path, grid: np.ndarray, xmin: float, ymax: float, cell: float,
     rasterio = _require("rasterio", "writing GeoTIFF")
     from affine import Affine  # a rasterio dependency
 
-    cell = _cell_size(cell)
+    cell = cell_size(cell)
     grid = np.asarray(grid)
     if grid.ndim != 2 or grid.size == 0:
         raise InputError(f"geotiff: the grid must be a non-empty 2D array, got shape {grid.shape}")
@@ -278,59 +157,6 @@ def write_geotiff(path, grid: np.ndarray, xmin: float, ymax: float, cell: float,
 
 
 # ============================================================================================ GeoPackage
-def _ring_of_box(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]], [lo[0], lo[1]]])
-
-
-def crown_polygons(xy: np.ndarray, tree_ids: np.ndarray, min_size: float = 0.2) -> dict[int, np.ndarray]:
-    """Crown outline of every tree: the convex hull of its points in plan view.
-
-    Parameters
-    ----------
-    xy : (n, 2+) array
-        Point coordinates (only x, y are used).
-    tree_ids : (n,) int array
-        Tree id of every point; ids <= 0 (not a tree) are ignored.
-    min_size : float, default=0.2
-        Trees with fewer than 3 distinct points, or only collinear ones, get their bounding box grown by
-        ``min_size / 2`` on every side (a small square for a single point), so the polygon still holds them.
-
-    Returns
-    -------
-    dict of int -> (k, 2) float64 array
-        Closed ring (first vertex repeated last), counter-clockwise, per tree id, in increasing id order.
-    """
-    from scipy.spatial import ConvexHull, QhullError
-
-    xy = np.asarray(xy, dtype=np.float64)
-    ids = np.asarray(tree_ids)
-    if len(ids) != len(xy):
-        raise InputError(f"crowns: {len(ids)} tree ids for {len(xy)} points")
-    keep = ids > 0
-    pts, ids = xy[keep, :2], ids[keep]
-    order = np.argsort(ids, kind="stable")
-    pts, ids = pts[order], ids[order]
-    unique, starts = np.unique(ids, return_index=True)
-    stops = np.append(starts[1:], len(ids))
-    half = float(min_size) / 2.0
-    out: dict[int, np.ndarray] = {}
-    for tree, start, stop in zip(unique.tolist(), starts.tolist(), stops.tolist()):
-        sel = np.unique(pts[start:stop], axis=0)
-        ring = None
-        if len(sel) >= 3:
-            try:
-                hull = ConvexHull(sel)
-                if hull.volume > 1e-12:
-                    ring = sel[hull.vertices]  # 2D hulls are counter-clockwise
-            except QhullError:  # all points collinear
-                ring = None
-        if ring is None:
-            out[int(tree)] = _ring_of_box(sel.min(axis=0) - half, sel.max(axis=0) + half)
-        else:
-            out[int(tree)] = np.vstack([ring, ring[:1]])
-    return out
-
-
 def _srs_record(crs_wkt: str | None):
     """(srs_id, srs_name, organization, organization_coordsys_id, definition) for gpkg_spatial_ref_sys."""
     if not crs_wkt:
@@ -505,9 +331,14 @@ def _is_categorical(name: str, values: np.ndarray) -> bool:
     return bool(_ID_LIKE.search(name)) or len(np.unique(values[: 200_000])) <= 32
 
 
+#: The continuous colour ramp (viridis stops, 0-255) of the viewer; the JavaScript gets it as data.
+RAMP = ((68, 1, 84), (71, 45, 123), (59, 82, 139), (44, 114, 142), (33, 145, 140), (40, 174, 128),
+        (94, 201, 98), (173, 220, 48), (253, 231, 37))
+
+
 def _category_rgb(values: np.ndarray, id_like: bool = True) -> np.ndarray:
-    """The viewer's categorical palette (golden-ratio hues) as (n, 3) floats in [0, 1]; 0 is grey for id
-    fields. Kept identical to the JavaScript ``catColor``."""
+    """The one categorical palette (golden-ratio hues) as (n, 3) floats in [0, 1]; 0 is grey for id
+    fields. The figures use it, and the viewer gets each category's colour from it as data."""
     v = np.asarray(values, dtype=np.float64)
     hue = np.mod(v * 0.618033988749895 + 0.13, 1.0)
     light = np.where(np.mod(v, 2) == 0, 0.50, 0.62)
@@ -570,6 +401,9 @@ def _viewer_payload(xyz, fields: Mapping[str, np.ndarray], max_points: int, seed
             cats, counts = np.unique(sub, return_counts=True)
             item["categories"] = cats[np.argsort(-counts, kind="stable")][:24].astype(float).tolist()
             item["nCategories"] = int(len(cats))
+            rgb = np.rint(_category_rgb(cats, bool(_ID_LIKE.search(name))) * 255).astype(np.uint8)
+            item["palette"] = _b64(cats.astype(np.float64))  # category values, as the points' data
+            item["paletteRGB"] = base64.b64encode(rgb.tobytes()).decode("ascii")
         if len(finite):
             lo_v, hi_v = np.percentile(finite.astype(np.float64), [2, 98]) if item["kind"] == "continuous" else \
                 (float(finite.min()), float(finite.max()))
@@ -584,7 +418,7 @@ def _viewer_payload(xyz, fields: Mapping[str, np.ndarray], max_points: int, seed
         color_by = next((c for c in ("treeID", "layer", "HeightAboveGround", "z") if c in names),
                         names[0] if names else None)
     return {"xyz": _b64(pts - centre), "n": int(len(pts)), "total": int(n), "radius": radius,
-            "centre": centre.tolist(), "fields": out_fields, "colorBy": color_by}
+            "centre": centre.tolist(), "fields": out_fields, "colorBy": color_by, "ramp": [list(c) for c in RAMP]}
 
 
 _VIEWER_CSS = """
@@ -612,29 +446,29 @@ _VIEWER_CSS = """
 _VIEWER_JS = r"""
 (function () {
   "use strict";
-  var VIRIDIS = [[68,1,84],[71,45,123],[59,82,139],[44,114,142],[33,145,140],[40,174,128],[94,201,98],
-                 [173,220,48],[253,231,37]];
+  var VIRIDIS = [[128, 128, 128], [128, 128, 128]];  // replaced by the page's ramp (forestseg.report.RAMP)
   function ramp(t) {
     if (!(t >= 0)) t = 0; if (t > 1) t = 1;
     var s = t * (VIRIDIS.length - 1), i = Math.min(Math.floor(s), VIRIDIS.length - 2), f = s - i;
     var a = VIRIDIS[i], b = VIRIDIS[i + 1];
     return [a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f, a[2] + (b[2] - a[2]) * f];
   }
-  function catColor(v, idLike) {
-    if (idLike && v === 0) return [158, 163, 173];
-    var h = ((v * 0.618033988749895 + 0.13) % 1 + 1) % 1, l = (Math.abs(v) % 2 === 0) ? 0.50 : 0.62;
-    var c = (1 - Math.abs(2 * l - 1)) * 0.72, hp = h * 6, x = c * (1 - Math.abs(hp % 2 - 1));
-    var s = Math.floor(hp) % 6, r = 0, g = 0, b = 0;
-    if (s === 0) { r = c; g = x; } else if (s === 1) { r = x; g = c; } else if (s === 2) { g = c; b = x; }
-    else if (s === 3) { g = x; b = c; } else if (s === 4) { r = x; b = c; } else { r = c; b = x; }
-    var m = l - c / 2;
-    return [(r + m) * 255, (g + m) * 255, (b + m) * 255];
-  }
-  function decode(b64) {
+  function bytes(b64) {
     var bin = atob(b64), n = bin.length, u = new Uint8Array(n);
     for (var i = 0; i < n; i++) u[i] = bin.charCodeAt(i);
-    return new Float32Array(u.buffer);
+    return u;
   }
+  function decode(b64) { return new Float32Array(bytes(b64).buffer); }
+  // The colour of every category comes with the field, from Python's palette (forestseg.report).
+  function palette(f) {
+    if (!f.colors) {
+      var vals = decode(f.palette), rgb = bytes(f.paletteRGB);
+      f.colors = {};
+      for (var j = 0; j < vals.length; j++) f.colors[vals[j]] = [rgb[3 * j], rgb[3 * j + 1], rgb[3 * j + 2]];
+    }
+    return f.colors;
+  }
+  function catColor(f, v) { return palette(f)[v] || [200, 200, 200]; }
   function fmt(v) {
     var a = Math.abs(v);
     return (a !== 0 && (a >= 1e5 || a < 1e-2)) ? v.toExponential(2) : (+v.toFixed(2)).toString();
@@ -647,6 +481,7 @@ _VIEWER_JS = r"""
     var select = root.querySelector("select.fsv-field"), sizeSel = root.querySelector("select.fsv-size");
     var legend = root.querySelector(".fsv-legend"), info = root.querySelector(".fsv-info");
     var pos = decode(data.xyz), n = data.n, R = data.radius;
+    if (data.ramp && data.ramp.length > 1) VIRIDIS = data.ramp;
     var fields = data.fields;
     var col = new Uint8Array(n * 3);
     var Z0 = 1.3, view = { yaw: -0.65, elev: 0.45, zoom: Z0, panX: 0, panY: 0 };
@@ -668,7 +503,7 @@ _VIEWER_JS = r"""
       if (f.kind === "category") {
         var cache = {};
         for (i = 0; i < n; i++) {
-          c = cache[v[i]]; if (!c) c = cache[v[i]] = catColor(v[i], f.idLike);
+          c = cache[v[i]]; if (!c) c = cache[v[i]] = catColor(f, v[i]);
           col[3 * i] = c[0]; col[3 * i + 1] = c[1]; col[3 * i + 2] = c[2];
         }
         var title = document.createElement("div");
@@ -676,7 +511,7 @@ _VIEWER_JS = r"""
         var shown = f.categories.slice(0, 12).sort(function (a, b) { return a - b; });
         shown.forEach(function (val) {
           var s = document.createElement("span"), sw = document.createElement("i");
-          s.className = "fsv-sw"; sw.style.background = rgbCss(catColor(val, f.idLike));
+          s.className = "fsv-sw"; sw.style.background = rgbCss(catColor(f, Math.fround(val)));
           s.appendChild(sw); s.appendChild(document.createTextNode(fmt(val))); legend.appendChild(s);
         });
         if (f.nCategories > shown.length) legend.appendChild(document.createTextNode(" …"));

@@ -38,12 +38,13 @@ import numpy as np
 from scipy import ndimage
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
-from scipy.spatial import ConvexHull, QhullError, cKDTree
+from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from .preprocessing import (CSF, GROUND, NOISE_CLASSES, RadiusOutliers, _check_family, _classification,
                             ground_model, voxel_downsample)
+from .raster import canopy_height_model, hull_areas  # noqa: F401 -- canopy_height_model re-exported here
 
 __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model",
            "locate_tops", "locate_tops_points", "TABLE_FIELDS"]
@@ -223,36 +224,6 @@ def _centres(xy: np.ndarray, label: np.ndarray) -> np.ndarray:
                             for a in range(2)])[1:]
 
 # ================================================================================================ CHM
-def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 0.5, fill_passes: int = 2,
-                        origin=None):
-    """Grid of the highest ``height`` per cell; empty cells with >= 3 filled 8-neighbours take their mean,
-    `fill_passes` times (small gaps only). Returns ``(chm, origin, cell_rc)``: the (rows, cols) float64
-    grid (NaN where empty, row = y index), the grid origin (x, y) and the (row, col) of every input point."""
-    xy = np.asarray(xy, dtype=np.float64)
-    if origin is None:  # cells on multiples of the resolution: the same grid in every tile
-        origin = np.floor(xy.min(axis=0) / resolution) * resolution
-    origin = np.asarray(origin, dtype=np.float64)
-    cols = np.floor((xy[:, 0] - origin[0]) / resolution).astype(np.int64)
-    rows = np.floor((xy[:, 1] - origin[1]) / resolution).astype(np.int64)
-    shape = (int(rows.max()) + 1, int(cols.max()) + 1)
-    chm = np.full(shape[0] * shape[1], -np.inf)
-    np.maximum.at(chm, rows * shape[1] + cols, np.asarray(height, dtype=np.float64))
-    chm = chm.reshape(shape)
-    chm[~np.isfinite(chm)] = np.nan
-    kernel = np.ones((3, 3))
-    kernel[1, 1] = 0
-    for _ in range(fill_passes):
-        empty = np.isnan(chm)
-        if not empty.any():
-            break
-        valid = (~empty).astype(np.float64)
-        total = ndimage.convolve(np.where(empty, 0.0, chm), kernel, mode="constant")
-        count = ndimage.convolve(valid, kernel, mode="constant")
-        fill = empty & (count >= 3)
-        chm[fill] = total[fill] / count[fill]
-    return chm, origin, np.column_stack([rows, cols])
-
-
 def _disk(radius_cells: float) -> np.ndarray:
     r = int(np.floor(radius_cells))
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
@@ -1076,16 +1047,7 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     crown_base = np.full(n, np.inf)
     np.minimum.at(crown_base, group[in_crown], h[in_crown])
     crown_base[~np.isfinite(crown_base)] = np.nan
-    area = np.zeros(n)
-    order = np.argsort(group, kind="stable")
-    bounds = np.searchsorted(group[order], np.arange(n + 1))
-    for t in range(n):  # one hull per tree (Qhull has no batched form)
-        sel = pts[order[bounds[t]:bounds[t + 1]], :2]
-        if len(sel) >= 3:
-            try:
-                area[t] = ConvexHull(sel).volume  # the "volume" of a 2D hull is its area
-            except QhullError:
-                area[t] = 0.0
+    area = hull_areas(pts[:, :2], group, n)  # the area of the crown polygon of trees.gpkg
     cm = lambda v: np.round(v, 2)  # noqa: E731 -- centimetres: the precision of a field measurement
     return {
         "treeID": ids.astype(np.int32), "x": cm(x), "y": cm(y),

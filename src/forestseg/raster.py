@@ -1,0 +1,253 @@
+"""The one grid of forestseg: cells on multiples of the cell size, the canopy height model (CHM), the
+digital terrain model (DTM) and the convex hulls of trees in plan view.
+
+One definition of each, shared by the tree segmenters (:mod:`forestseg.trees`), the run's ``chm.tif`` and
+``dtm.tif`` and the crown polygons of ``trees.gpkg``, so that the CHM written is the CHM that was segmented
+and a crown's area is the area of the polygon drawn.
+
+Conventions: cell ``(row, col)`` of :func:`canopy_height_model` covers ``[x0 + col·c, x0 + (col+1)·c) ×
+[y0 + row·c, y0 + (row+1)·c)``, row 0 in the south; the map grids (:func:`chm_grid`, :func:`dtm_grid`) are
+the same cells with row 0 in the north, as GeoTIFF stores them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import EmptyCloudError, InputError, InvalidParameterError
+
+__all__ = ["cell_size", "grid_extent", "canopy_height_model", "chm_grid", "dtm_grid", "hull_rings",
+           "ring_area", "hull_areas", "crown_polygons"]
+
+
+def cell_size(cell) -> float:
+    """`cell` as a float, or a one-line error when it is not a finite number > 0."""
+    try:
+        value = float(cell)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if isinstance(cell, bool) or not (math.isfinite(value) and value > 0):
+        raise InvalidParameterError(f"report: cell must be a number > 0 (metres), got {cell!r}")
+    return value
+
+
+def grid_extent(xy: np.ndarray, cell: float = 0.5) -> tuple[float, float, int, int]:
+    """``(xmin, ymax, rows, cols)`` of the grid of `cell`-sized cells aligned on multiples of `cell` that
+    covers the points; pass it as ``extent`` so that several grids (CHM, DTM) share one geotransform.
+
+    >>> grid_extent(np.array([[0.2, 0.3], [1.7, 2.1]]), 1.0)
+    (0.0, 3.0, 3, 2)
+    """
+    cell = cell_size(cell)
+    xy = np.asarray(xy, dtype=np.float64)
+    if len(xy) == 0:
+        raise EmptyCloudError("report: no points to grid")
+    xmin = math.floor(float(xy[:, 0].min()) / cell) * cell
+    ymax = (math.floor(float(xy[:, 1].max()) / cell) + 1) * cell
+    cols = int(math.floor((float(xy[:, 0].max()) - xmin) / cell)) + 1
+    rows = int(math.floor((ymax - float(xy[:, 1].min())) / cell)) + 1
+    return xmin, ymax, max(rows, 1), max(cols, 1)
+
+
+# ================================================================================================ CHM
+def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 0.5, fill_passes: int = 2,
+                        origin=None, shape=None):
+    """Grid of the highest ``height`` per cell; empty cells with >= 3 filled 8-neighbours take their mean,
+    `fill_passes` times (small gaps only). Returns ``(chm, origin, cell_rc)``: the (rows, cols) float64
+    grid (NaN where empty, row = y index), the grid origin (x, y) and the (row, col) of every input point.
+
+    `origin` defaults to the points' minimum floored to a multiple of `resolution` (the same grid in every
+    tile); `shape` (rows, cols) defaults to the cells the points reach, and points outside it must not exist.
+
+    >>> chm, origin, rc = canopy_height_model(np.array([[0.2, 0.2], [1.2, 0.4]]), np.array([3.0, 5.0]), 1.0)
+    >>> chm.tolist(), origin.tolist(), rc.tolist()
+    ([[3.0, 5.0]], [0.0, 0.0], [[0, 0], [0, 1]])
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    if origin is None:  # cells on multiples of the resolution: the same grid in every tile
+        origin = np.floor(xy.min(axis=0) / resolution) * resolution
+    origin = np.asarray(origin, dtype=np.float64)
+    cols = np.floor((xy[:, 0] - origin[0]) / resolution).astype(np.int64)
+    rows = np.floor((xy[:, 1] - origin[1]) / resolution).astype(np.int64)
+    if shape is None:
+        shape = (int(rows.max()) + 1, int(cols.max()) + 1)
+    shape = (int(shape[0]), int(shape[1]))
+    chm = np.full(shape[0] * shape[1], -np.inf)
+    np.maximum.at(chm, rows * shape[1] + cols, np.asarray(height, dtype=np.float64))
+    chm = chm.reshape(shape)
+    chm[~np.isfinite(chm)] = np.nan
+    kernel = np.ones((3, 3))
+    kernel[1, 1] = 0
+    for _ in range(fill_passes):
+        empty = np.isnan(chm)
+        if not empty.any():
+            break
+        valid = (~empty).astype(np.float64)
+        total = ndimage.convolve(np.where(empty, 0.0, chm), kernel, mode="constant")
+        count = ndimage.convolve(valid, kernel, mode="constant")
+        fill = empty & (count >= 3)
+        chm[fill] = total[fill] / count[fill]
+    return chm, origin, np.column_stack([rows, cols])
+
+
+def chm_grid(xyz: np.ndarray, height: np.ndarray | None = None, cell: float = 0.5, *, fill_holes: bool = True,
+             extent: tuple | None = None, fill_passes: int = 2) -> tuple[np.ndarray, float, float]:
+    """Canopy height model as a map: :func:`canopy_height_model` (the CHM the tree segmenters use) on the
+    grid `extent`, north up.
+
+    Parameters
+    ----------
+    xyz : (n, 2+) array
+        Point coordinates (only x, y are used when `height` is given).
+    height : (n,) array, optional
+        Height above ground of every point (``HeightAboveGround``); default: ``xyz[:, 2]`` (a normalised
+        cloud).
+    cell : float, default=0.5
+        Cell size (m).
+    fill_holes : bool, default=True
+        Fill small gaps as the segmenters do (`fill_passes` passes of :func:`canopy_height_model`); False:
+        no filling.
+    extent : (xmin, ymax, rows, cols), optional
+        Grid to use (see :func:`grid_extent`); points outside it are ignored. Default: the points' extent.
+    fill_passes : int, default=2
+        Filling passes when `fill_holes` (the default of :class:`~forestseg.trees.CHMSegmenter`).
+
+    Returns
+    -------
+    grid : (rows, cols) float32 array
+        Row 0 is the northern edge. Empty cells are NaN (GeoTIFF writers write them as nodata).
+    xmin, ymax : float
+        Coordinates of the grid's north-west corner.
+    """
+    cell = cell_size(cell)
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] < (2 if height is not None else 3):
+        raise InputError(f"chm: coordinates must have shape (n, 3) or (n, 2) with heights, got {xyz.shape}")
+    values = xyz[:, 2] if height is None else np.asarray(height, dtype=np.float64)
+    if len(values) != len(xyz):
+        raise InputError(f"chm: {len(values)} heights for {len(xyz)} points")
+    if len(xyz) == 0:
+        raise EmptyCloudError("chm: no points")
+    xmin, ymax, rows, cols = grid_extent(xyz[:, :2], cell) if extent is None else extent
+    rows, cols = int(rows), int(cols)
+    origin = (float(xmin), float(ymax) - rows * cell)
+    c = np.floor((xyz[:, 0] - origin[0]) / cell)
+    r = np.floor((xyz[:, 1] - origin[1]) / cell)
+    keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols) & np.isfinite(values)
+    if keep.any():
+        chm, _, _ = canopy_height_model(xyz[keep, :2], values[keep], cell, fill_passes if fill_holes else 0,
+                                        origin=origin, shape=(rows, cols))
+    else:
+        chm = np.full((rows, cols), np.nan)
+    return chm[::-1].astype(np.float32), float(xmin), float(ymax)
+
+
+def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None = None
+             ) -> tuple[np.ndarray, float, float]:
+    """Digital terrain model: the ground TIN (:func:`forestseg.preprocessing.ground_model`, nearest ground
+    point outside its hull) sampled at every cell centre. Returns ``(grid float32, xmin, ymax)`` like
+    :func:`chm_grid`; `extent` defaults to the ground points' extent."""
+    from .preprocessing import ground_model
+
+    cell = cell_size(cell)
+    ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
+    if ground_xyz.ndim != 2 or ground_xyz.shape[1] < 3:
+        raise InputError(f"dtm: ground coordinates must have shape (n, 3), got {ground_xyz.shape}")
+    if len(ground_xyz) == 0:
+        raise EmptyCloudError("dtm: no ground points")
+    xmin, ymax, rows, cols = grid_extent(ground_xyz[:, :2], cell) if extent is None else extent
+    rows, cols = int(rows), int(cols)
+    elevation = ground_model(ground_xyz, cell)
+    cx = xmin + (np.arange(cols) + 0.5) * cell
+    cy = ymax - (np.arange(rows) + 0.5) * cell
+    gx, gy = np.meshgrid(cx, cy)
+    z = elevation(np.column_stack([gx.ravel(), gy.ravel()]))
+    return np.asarray(z, dtype=np.float32).reshape(rows, cols), float(xmin), float(ymax)
+
+
+# ============================================================================================== hulls
+def hull_rings(xy: np.ndarray, labels: np.ndarray, box: float | None = None) -> dict[int, np.ndarray | None]:
+    """Convex hull in plan view of the points of every label > 0.
+
+    Returns, per label in increasing order, the closed counter-clockwise ring (first vertex repeated last).
+    A label with fewer than 3 distinct points, or only collinear ones, has no hull: None, or with `box` its
+    bounding box grown by ``box / 2`` on every side.
+
+    >>> ring = hull_rings(np.array([[0, 0], [2, 0], [2, 2], [0, 2], [1, 1]]), np.array([1, 1, 1, 1, 1]))[1]
+    >>> len(ring), ring_area(ring)
+    (5, 4.0)
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    xy = np.asarray(xy, dtype=np.float64)
+    ids = np.asarray(labels)
+    if len(ids) != len(xy):
+        raise InputError(f"crowns: {len(ids)} tree ids for {len(xy)} points")
+    keep = ids > 0
+    pts, ids = xy[keep, :2], ids[keep]
+    order = np.argsort(ids, kind="stable")
+    pts, ids = pts[order], ids[order]
+    unique, starts = np.unique(ids, return_index=True)
+    stops = np.append(starts[1:], len(ids))
+    out: dict[int, np.ndarray | None] = {}
+    for label, start, stop in zip(unique.tolist(), starts.tolist(), stops.tolist()):  # Qhull has no batched form
+        sel = np.unique(pts[start:stop], axis=0)
+        ring = None
+        if len(sel) >= 3:
+            try:
+                hull = ConvexHull(sel)
+                if hull.volume > 1e-12:  # the "volume" of a 2D hull is its area
+                    ring = sel[hull.vertices]  # 2D hulls are counter-clockwise
+            except QhullError:  # all points collinear
+                ring = None
+        if ring is not None:
+            out[int(label)] = np.vstack([ring, ring[:1]])
+        elif box is not None:
+            out[int(label)] = _ring_of_box(sel.min(axis=0) - box / 2.0, sel.max(axis=0) + box / 2.0)
+        else:
+            out[int(label)] = None
+    return out
+
+
+def ring_area(ring: np.ndarray | None) -> float:
+    """Area of a closed ring (shoelace formula); 0 for None."""
+    if ring is None:
+        return 0.0
+    x, y = ring[:, 0], ring[:, 1]
+    return float(abs(0.5 * np.sum(x[:-1] * y[1:] - x[1:] * y[:-1])))
+
+
+def hull_areas(xy: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
+    """Area of the convex hull of the points of each group ``0..n-1`` (0 where there is no area)."""
+    rings = hull_rings(xy, np.asarray(group, dtype=np.int64) + 1)
+    area = np.zeros(n)
+    for label, ring in rings.items():
+        area[label - 1] = ring_area(ring)
+    return area
+
+
+def _ring_of_box(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]], [lo[0], lo[1]]])
+
+
+def crown_polygons(xy: np.ndarray, tree_ids: np.ndarray, min_size: float = 0.2) -> dict[int, np.ndarray]:
+    """Crown outline of every tree: the convex hull of its points in plan view (:func:`hull_rings`).
+
+    Parameters
+    ----------
+    xy : (n, 2+) array
+        Point coordinates (only x, y are used).
+    tree_ids : (n,) int array
+        Tree id of every point; ids <= 0 (not a tree) are ignored.
+    min_size : float, default=0.2
+        Trees with fewer than 3 distinct points, or only collinear ones, get their bounding box grown by
+        ``min_size / 2`` on every side (a small square for a single point), so the polygon still holds them.
+
+    Returns
+    -------
+    dict of int -> (k, 2) float64 array
+        Closed ring (first vertex repeated last), counter-clockwise, per tree id, in increasing id order.
+    """
+    return hull_rings(xy, tree_ids, box=float(min_size))
