@@ -545,6 +545,12 @@ global.atob = function (b) { return Buffer.from(b, "base64").toString("binary");
 """
 
 
+def _viewer_js() -> str:
+    from importlib.resources import files
+
+    return files("forestseg.report").joinpath("viewer.js").read_text(encoding="utf-8")
+
+
 def test_viewer_colours_come_from_the_python_palette(tmp_path):
     # the one palette: the legend swatches the script draws are the colours Python's palette gives
     node = shutil.which("node")
@@ -552,10 +558,10 @@ def test_viewer_colours_come_from_the_python_palette(tmp_path):
         pytest.skip("needs node to run the viewer script")
     rng = np.random.default_rng(2)
     ids = rng.integers(0, 7, 500)
-    payload = report._viewer_payload(rng.normal(size=(500, 3)), {"treeID": ids}, 1000, 0, "treeID")
+    payload = report.viewer_payload(rng.normal(size=(500, 3)), {"treeID": ids}, 1000, 0, "treeID")
     (tmp_path / "payload.json").write_text(json.dumps(payload))
     script = tmp_path / "run.js"
-    script.write_text(_NODE_DOM + report._VIEWER_JS +
+    script.write_text(_NODE_DOM + _viewer_js() +
                       'console.log(JSON.stringify(parts[".fsv-legend"].children.slice(1).map(function (s) {'
                       ' return [s.children[1].textContent, s.children[0].style.background]; })));')
     out = subprocess.run([node, str(script), str(tmp_path / "payload.json")], capture_output=True, text=True,
@@ -563,6 +569,6 @@ def test_viewer_colours_come_from_the_python_palette(tmp_path):
     assert out.returncode == 0, out.stderr
     swatches = json.loads(out.stdout)
     assert [int(v) for v, _ in swatches] == sorted(np.unique(ids).tolist())
-    expect = np.rint(report._category_rgb(np.unique(ids)) * 255).astype(int)
+    expect = np.rint(report.category_rgb(np.unique(ids)) * 255).astype(int)
     assert [c for _, c in swatches] == [f"rgb({r},{g},{b})" for r, g, b in expect]
     assert expect[0].tolist() == [158, 163, 173]  # id 0 (no tree) is grey
