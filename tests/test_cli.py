@@ -234,3 +234,36 @@ def test_tiled_work_folder_removed_after_success_unless_kept(plot, tmp_path, cap
     assert main(["features", str(plot), "-o", str(kept / "f.laz"), "--radius", "0.5", "--tile-size", "15",
                  "--workers", "1", "--keep-work", "-q"]) == 0
     assert (kept / ".forestseg-features" / "manifest.json").exists()
+
+
+def test_every_command_writes_settings_that_run_accepts(plot, tmp_path):
+    import tomllib
+
+    from forestseg._config import load_config
+
+    commands = {
+        "ground": (["ground", str(plot), "-o", str(tmp_path / "g.laz")], tmp_path / "g.config.toml"),
+        "height": (["height", str(tmp_path / "g.laz"), "-o", str(tmp_path / "h.laz")], tmp_path / "h.config.toml"),
+        "outliers": (["outliers", str(plot), "-o", str(tmp_path / "o.laz")], tmp_path / "o.config.toml"),
+        "voxelize": (["voxelize", str(plot), "-o", str(tmp_path / "v.laz"), "--voxel-size", "1"], tmp_path / "v.config.toml"),
+        "features": (["features", str(plot), "-o", str(tmp_path / "f.laz"), "--radius", "0.7"], tmp_path / "f.config.toml"),
+        "layers": (["layers", str(plot), "-o", str(tmp_path / "l"), "--radius", "0.7", "--min-points", "50"],
+                   tmp_path / "l" / "layers.config.toml"),
+        "trees": (["trees", str(plot), "-o", str(tmp_path / "t.laz"), "--method", "chm", "--th-seed", "0.4"],
+                  tmp_path / "t.config.toml"),
+        "synth": (["synth", "-o", str(tmp_path / "s.laz"), "--density", "20"], tmp_path / "s.config.toml"),
+    }
+    for name, (argv, settings) in commands.items():
+        assert main([*argv, "-q"]) == 0, name
+        data = tomllib.loads(settings.read_text())
+        assert data["forestseg_version"] and data["command"] == name
+        for key in ("input", "output"):
+            if key in data:
+                assert data[key].startswith("/") and ".tmp" not in data[key], (name, data[key])
+        config, given = load_config(settings)  # `run --config` takes it
+        if name == "features":
+            assert config["features"]["radius"] == 0.7
+        if name == "layers":
+            assert config["layers"]["min_points"] == 50 and config["features"]["radius"] == 0.7
+        if name == "trees":
+            assert config["trees"]["method"] == "chm" and config["trees"]["th_seed"] == 0.4

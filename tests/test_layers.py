@@ -296,8 +296,9 @@ def test_files_written_and_parse_back(tmp_path):
     summary = (out / "summary.md").read_text()
     assert "| planarity |" in summary and "detected" in summary
     config = tomllib.loads((out / "layers.config.toml").read_text())
-    assert config["command"] == "layers" and config["radius"] == 1.0 and config["heights"] == [0.5, 2.0]
-    assert config["min_points"] == 100 and config["height_ref"] == "ground"
+    assert config["command"] == "layers" and config["features"]["radius"] == 1.0
+    assert config["layers"]["heights"] == [0.5, 2.0]
+    assert config["layers"]["min_points"] == 100 and config["layers"]["height_ref"] == "ground"
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary files left
 
 

@@ -68,7 +68,7 @@ def test_run_with_no_options_finishes_on_real_files(parts, tmp_path):
     # the settings load as a configuration and name the same values (a rerun with them is the same run)
     config, _ = load_config(out / "config.toml")
     for section in ("features", "layers", "raster", "trees", "ground"):
-        assert config[section] == {k: v for k, v in settings[section].items()}, section
+        assert {k: v for k, v in config[section].items() if v is not None} == settings[section], section
 
 
 @pytest.mark.parametrize("parts", [("lidR", "MixedConifer.laz"), ("spanner_4platforms", "ALS_Clip.laz")],

@@ -21,7 +21,7 @@ from .errors import InvalidParameterError
 
 #: run-wide options
 RUN_PARAMS = (
-    Param("platform", str, AUTO, "scanner platform; auto: from the point density and the height range",
+    Param("platform", str, AUTO, "scanner platform; auto: als below 100 points/m2, else dense (uls, mls, tls)",
           choices=(AUTO, "als", "uls", "mls", "tls")),
     Param("write_classes", bool, False, "also rewrite Classification (originals kept in original_classification)"),
 )
@@ -42,7 +42,7 @@ TREE_METHODS = {
 SECTIONS = ("run", "outliers", "ground", "features", "layers", "trees", "raster")
 #: informational keys and sections that written settings carry and that loading ignores
 INFO_KEYS = ("forestseg_version", "command", "created", "inputs", "input", "output", "reference", "stems_csv")
-INFO_SECTIONS = ("results", "timings_s", "derived", "skipped", "tiling", "synth")
+INFO_SECTIONS = ("results", "timings_s", "derived", "skipped", "tiling", "synth", "voxelize")
 
 
 def method_class(registry: dict, method: str):
@@ -67,7 +67,7 @@ def section_params(section: str, method: str | None = None) -> tuple:
     if section == "run":
         return RUN_PARAMS
     if section == "outliers":
-        head = (Param("method", str, "isolated", "isolated: points far from all others or far above the canopy; "
+        head = (Param("method", str, "isolated", "isolated: points far from every other point (birds, specks, multipath); "
                       "statistical: PDAL filters.outlier; radius: the GAE paper's; none: skip",
                       choices=tuple(OUTLIER_METHODS)),
                 Param("action", str, "flag", "flag: forestseg_class 7 (and Classification with write_classes); "

@@ -697,6 +697,16 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
         with atomic_path(out_dir / name) as tmp:
             Path(tmp).write_bytes(data)
         files[name] = out_dir / name
-    config = {**result.params, "borders_detected": list(result.borders_detected), "out_dir": str(out_dir)}
+    # the sections of `forestseg run` (so that `run --config layers.config.toml` takes these settings), then
+    # what was measured
+    p = result.params
+    source = p.get("source")
+    config = {"input": str(Path(source).resolve()) if source and Path(source).exists() else source,
+              "output": str(out_dir.resolve()),
+              "features": {"radius": p["radius"], "features": list(p["features"])},
+              "layers": {k: p[k] for k in ("width", "min_points", "heights", "height_ref") if k in p},
+              "results": {**{k: v for k, v in p.items() if k not in ("radius", "features", "width", "min_points",
+                                                                     "heights", "height_ref", "source")},
+                          "borders_detected": list(result.borders_detected)}}
     files["layers.config.toml"] = write_config(out_dir / "layers.config.toml", "layers", config)
     return files
