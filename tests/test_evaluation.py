@@ -173,3 +173,39 @@ def test_evaluate_cloud_without_height_field_computes_heights(small_plot, tmp_pa
     csv = write_stems_csv(stems, tmp_path / "stems.csv")
     r = evaluate_cloud(cloud, csv, positions=True)["table"]
     assert (r["tp"], r["fp"], r["fn"]) == (4, 0, 0)
+
+
+# ------------------------------------------------------------------------------------------ read_positions
+def test_read_positions_aliases_case_and_optional_height(tmp_path):
+    from forestseg.evaluation import read_positions
+
+    path = tmp_path / "field.csv"
+    path.write_text("TreeNo,Field_Xpj,FIELD_YPJ,dbh\n1,500010.5,4000020.25,0.3\n2,500011,4000021,0.4\n")
+    found = read_positions(path)
+    assert set(found) == {"x", "y"}  # no height column: none invented
+    np.testing.assert_array_equal(found["x"], [500010.5, 500011.0])
+    np.testing.assert_array_equal(found["y"], [4000020.25, 4000021.0])
+    path.write_text("x,y,Ht\n1,2,17.5\n")
+    np.testing.assert_array_equal(read_positions(path)["height"], [17.5])
+
+
+@pytest.mark.parametrize("text, message", [
+    ("", "no rows"),
+    ("x,y\n", "no rows"),
+    ("x,northing\n1,2\n", None),
+    ("east,y\n1,2\n", "no x column"),
+    ("x,y\n1,abc\n", "column 'y' is not numeric"),
+])
+def test_read_positions_errors_name_the_file(tmp_path, text, message):
+    from forestseg.evaluation import read_positions
+
+    path = tmp_path / "stems.csv"
+    path.write_text(text)
+    if message is None:
+        assert read_positions(path)["y"].tolist() == [2.0]
+        return
+    with pytest.raises(InputError, match=message) as error:
+        read_positions(path)
+    assert str(path) in str(error.value) and "\n" not in str(error.value)
+    with pytest.raises(InputError, match="cannot read"):
+        read_positions(tmp_path / "missing.csv")

@@ -128,3 +128,32 @@ def test_isprs_total_error_with_defaults(name, limit):
 @pytest.mark.slow
 def test_steep_preset_helps_on_steep_isprs_sample():
     assert _total_error("samp11", CSF.preset("steep")) < _total_error("samp11", CSF())
+
+
+_CSF_AFTER_TORCH = """
+import sys
+import numpy as np
+import torch  # noqa: F401 -- its OpenMP runtime becomes the process's global one
+from forestseg.preprocessing import CSF
+from forestseg.synth import make_plot
+
+cloud, _ = make_plot(seed=3, size=12.0, density=40, n_trees=4)
+xyz = cloud.xyz[cloud["classification"] != 7]
+masks = [CSF().ground_mask(xyz) for _ in range(12)]
+print(sum(int((m != masks[0]).sum()) for m in masks))
+"""
+
+
+def test_csf_is_deterministic_after_torch_is_imported():
+    # torch's libgomp is global once imported and CSF's parallel loop binds to it; with only CSF's own
+    # runtime pinned, the ground classes of repeated calls differed (2 runs in 4, up to 184 points)
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("torch")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, "-c", _CSF_AFTER_TORCH], capture_output=True, text=True, env=env,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "0"

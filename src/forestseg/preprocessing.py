@@ -245,17 +245,34 @@ def _csf_single_threaded():
     return _CSF_MODULE
 
 
+def _openmp_runtimes() -> list:
+    """CSF's bundled OpenMP runtime and the one the process's global scope resolves ``omp_*`` to. Once
+    torch is imported its libgomp is global, and CSF's parallel loops bind to it, not to the bundled one:
+    pinning only the bundled runtime left CSF on two threads (ground classes differed between calls)."""
+    runtimes = list(_OPENMP)
+    try:
+        process = ctypes.CDLL(None)
+        process.omp_get_max_threads.restype = ctypes.c_int
+        process.omp_set_num_threads.argtypes = [ctypes.c_int]
+        runtimes.append(process)
+    except (OSError, AttributeError):  # no OpenMP runtime in the global scope
+        pass
+    return runtimes
+
+
 @contextlib.contextmanager
 def _one_openmp_thread():
     """CSF's parallel loop is racy: run it on one OpenMP thread. The OpenMP thread count is a per-thread
-    setting, so it is set around every call, in the calling thread (a Dask worker thread, say), and put back."""
-    previous = [runtime.omp_get_max_threads() for runtime in _OPENMP]
-    for runtime in _OPENMP:
+    setting, so it is set around every call, in the calling thread (a Dask worker thread, say), and put back;
+    the runtimes are looked up at every call, as a library imported later (torch) can change them."""
+    runtimes = _openmp_runtimes()
+    previous = [runtime.omp_get_max_threads() for runtime in runtimes]
+    for runtime in runtimes:
         runtime.omp_set_num_threads(1)
     try:
         yield
     finally:
-        for runtime, threads in zip(_OPENMP, previous):
+        for runtime, threads in reversed(list(zip(runtimes, previous))):
             runtime.omp_set_num_threads(threads)
 
 
