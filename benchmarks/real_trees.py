@@ -21,9 +21,10 @@ Every row: trees found / reference, precision, recall, F1, coverage (mean best I
 share of the vegetation points above 2 m that belong to a tree, wall time and peak memory of the run (a
 child process per row; the peers in their own venvs, see benchmarks/peers/).
 
-Methods: gae (the default), gae-no-prob (edge costs without the decoded probability: the ablation),
-chm (CHMSegmenter), gae-paper (the published preset; slow: 250 epochs on a K=250 graph, only with
---with-paper), and the installed peers.
+Methods: gae (the default preset: seeded geodesic cut on edge lengths), gae-learned (edge costs scaled
+by the autoencoder's decoded probabilities, trained against the edges between the seeds' first trees),
+gae-uniform (the same with the paper's uniform random negatives), chm (CHMSegmenter), gae-paper (the
+published preset; slow: 250 epochs on a K=250 graph, only with --with-paper), and the installed peers.
 """
 from __future__ import annotations
 
@@ -44,8 +45,9 @@ sys.path.insert(0, str(HERE))
 import _realdata as R  # noqa: E402
 
 FORESTSEG = {
-    "gae": {},
-    "gae-no-prob": {"edge_cost": "length"},
+    "gae": {},  # the default: seeded geodesic cut, no training
+    "gae-learned": {"preset": "learned"},  # + decoded probabilities, crown negatives
+    "gae-uniform": {"preset": "learned", "negatives": "uniform"},  # + decoded probabilities, uniform negatives
     "chm": None,
     "gae-paper": {"preset": "paper"},
 }
@@ -59,9 +61,13 @@ def _file(*parts):
 
 
 def _flanders(area):
+    """Vegetation points only (no ground): heights above the lowest points, as a user would give them."""
+    from forestseg.trees import lower_envelope
+
     cloud = _file("flanders_reference_trees", f"SA{area}_merged_reference.laz")
     ref = np.where(np.asarray(cloud["element_type"]) == 1, np.asarray(cloud["element_id"]), 0).astype(np.int64)
     keep = {k: v for k, v in cloud.attrs.items() if k not in ("element_id", "element_type")}
+    keep["HeightAboveGround"] = np.maximum(cloud.xyz[:, 2] - lower_envelope(cloud.xyz)[0], 0.0)
     from forestseg import PointCloud
 
     return PointCloud(cloud.xyz, keep, header=cloud.header, source=cloud.source), ref, None
@@ -169,7 +175,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=list(DATASETS))
     parser.add_argument("--methods", nargs="+", default=None, choices=list(FORESTSEG) + PEERS,
-                        help="default: gae, gae-no-prob, chm and every installed peer")
+                        help="default: gae, gae-learned, gae-uniform, chm and every installed peer")
     parser.add_argument("--with-paper", action="store_true", help="also the paper preset (slow)")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
     parser.add_argument("--case", nargs=2, help=argparse.SUPPRESS)  # child mode: METHOD DATASET
@@ -180,7 +186,7 @@ def main(argv=None):
     if args.methods is None:
         from _peers import available_peers
 
-        args.methods = ["gae", "gae-no-prob", "chm"] + (["gae-paper"] if args.with_paper else []) + \
+        args.methods = ["gae", "gae-learned", "gae-uniform", "chm"] + (["gae-paper"] if args.with_paper else []) + \
             [p for p in PEERS if p in available_peers()]
     print("| data | method | scorer | trees/ref | P | R | F1 | coverage | in tree | time s | peak MB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

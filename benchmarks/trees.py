@@ -14,16 +14,16 @@ peak memory (MB), GAE training throughput (positive + negative edges per second)
 Rows (methods):
   chm                    CHMSegmenter(): CHM 0.5 m, variable-window lmf, dalponte2016-like growing
   gae-paper              GAESegmenter("paper"): 2D KNN K=250, threshold 0.5, connected components
-  gae-default            GAESegmenter(): the default preset
+  gae-default            GAESegmenter(): the default preset (seeded geodesic cut on edge lengths)
+  gae-learned            GAESegmenter("learned"): the default + the autoencoder's decoded probabilities
 Ablations of the default preset, one design choice switched off each:
-  no-gae                 edge cost without the decoded probability (edge_cost="length")
   keep-understory        understory_height=False (every non-ground point in the graph)
   isotropic              horizontal_weight=1 (plain 3D edge length)
   xyz-features           node_features="xyz" (no HAG, verticality, linearity)
   2d-graph               graph="2d" (the paper's 2D KNN, k=12)
   components             the paper's partition (p > 0.5, connected components) on the default graph
   no-stems               stem_seeds=False (CHM tops are the only seeds)
-  epochs-100             100 training epochs instead of the default 30 (30 measured as good on both backpack plots)
+  epochs-100             100 training epochs (with components: the paper's partition on the default graph)
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ METHODS = {
     "chm": ("chm", {}),
     "gae-paper": ("gae", {"preset": "paper"}),
     "gae-default": ("gae", {}),
-    "no-gae": ("gae", {"edge_cost": "length"}),
+    "gae-learned": ("gae", {"preset": "learned"}),
     "keep-understory": ("gae", {"understory_height": False}),
     "isotropic": ("gae", {"horizontal_weight": 1.0}),
     "xyz-features": ("gae", {"node_features": "xyz"}),

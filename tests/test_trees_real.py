@@ -7,7 +7,7 @@ from forestseg import PointCloud, make_plot
 from forestseg.composite import compose_plot, normalise_tree
 from forestseg.errors import EmptyCloudError, InvalidParameterError
 from forestseg.evaluation import match_instances
-from forestseg.trees import (GAESegmenter, find_stems, isolated_points, lower_envelope, measure_cloud,
+from forestseg.trees import (TREE_ONLY_SHARE, GAESegmenter, find_stems, isolated_points, lower_envelope, measure_cloud,
                              segment_trees)
 
 REAL = ("TreeLS/pine.laz", "ITSMe/tree_2_pc.txt", "rTLS/pc_tree_derived.laz")
@@ -72,9 +72,9 @@ def test_tree_only_cloud_is_measured_from_its_lowest_points():
     trees = cloud["treeID"] > 0
     only = PointCloud(cloud.xyz[trees], {"classification": np.ones(int(trees.sum()), np.uint8)})
     surface, raised = lower_envelope(only.xyz)
-    assert raised > 0.6  # most cells have a crown, not ground, as their lowest point
+    assert raised > TREE_ONLY_SHARE  # most cells have a crown, not ground, as their lowest point
     _, withground = lower_envelope(cloud.xyz)
-    assert withground < 0.4  # well under TREE_ONLY_SHARE (undulating synthetic terrain raises some cells)
+    assert withground < TREE_ONLY_SHARE  # real scans with ground: 0.00-0.08 (spanner MLS/TLS, bcts, flanders)
     out, _, info = segment_trees(only, GAESegmenter(), return_info=True)
     assert info["ground"].startswith("none")
     m = match_instances(out["treeID"], cloud["treeID"][trees])

@@ -5,10 +5,10 @@ Two families of methods behind one verb (lidR style, algorithm objects with ``fa
 * :class:`GAESegmenter` -- the graph autoencoder of Fekry et al. (2023): a graph of voxel centroids is
   encoded by a two-layer GCN, the inner-product decoder gives the probability of every graph edge, and
   trees are read off the decoded graph. ``preset="paper"`` follows the paper (2D KNN with K=250, global
-  0.5 threshold, connected components); ``preset="default"`` is the configuration measured best on the
-  synthetic plots (understory removed, 3D KNN graph with geometric node features, decoded probabilities
-  scaling the edge costs of a seeded shortest-path cut whose seeds are the stems seen 2-3.5 m above
-  ground and the canopy-height-model tree tops without a stem nearby).
+  0.5 threshold, connected components); ``preset="default"`` is the configuration measured on real
+  scans (``benchmarks/real_trees.py``): understory removed, 3D KNN graph with geometric node features,
+  decoded probabilities scaling the edge costs of a seeded shortest-path cut whose seeds are the stems
+  seen 0.5-2 m above ground and the canopy-height-model tree tops that no stem explains.
 
   Why not the paper's partition: a graph autoencoder trained to reconstruct the KNN graph learns to give
   every graph edge a high probability -- on the synthetic plots > 0.5 for all edges, same-tree and
@@ -16,9 +16,11 @@ Two families of methods behind one verb (lidR style, algorithm objects with ``fa
 * :class:`CHMSegmenter` -- the raster baseline: canopy height model, variable-window local maxima
   (lidR ``lmf``) and seeded region growing of crowns (lidR ``dalponte2016``).
 
-The verb owns the shared work: noise classes (7, 18) are never trees; ground comes from class 2 when the
-cloud has it, else from :class:`~forestseg.preprocessing.CSF`; ``HeightAboveGround`` is taken from the
-cloud when present, else computed against the ground points. It returns a new cloud with ``treeID``
+The verb owns the shared work: noise classes (7, 18) and isolated points (:func:`isolated_points`: raw
+scans arrive with their noise unclassified) are never trees; ground comes from class 2 when the cloud has
+it; a cloud of trees alone (:func:`lower_envelope`) is measured from its lowest points; else ground comes
+from :class:`~forestseg.preprocessing.CSF`; ``HeightAboveGround`` is taken from the cloud when present.
+What it measured (density, platform, ground source) is in the returned info. It returns a new cloud with ``treeID``
 (int32, 0 = not a tree) and ``HeightAboveGround`` (float32) and a per-tree table (dict of columns).
 
 References
@@ -129,37 +131,41 @@ def isolated_points(xyz: np.ndarray, cell: float, min_points: int = 10) -> np.nd
     return np.bincount(comp)[comp] < min_points
 
 
-def lower_envelope(xyz: np.ndarray, cell: float = 1.0, window: float = 20.0):
-    """The lowest points of a cloud as a surface. Per `cell` the lowest z; the cells whose lowest point is
-    within 1 m of the lowest over `window` metres fit a plane; the surface is that plane plus the minimum
-    over `window` of the cells' heights above it. Returns (surface elevation under every point, share of the
-    occupied cells whose lowest point lies more than 2 m above the surface). A cloud that has its ground
-    has a small share (the lowest point of nearly every cell is ground); a cloud of trees alone (no ground
-    scanned, or ground removed) a large one: under crowns the lowest point is the crown's underside, and
-    the surface passes through the stems' bases."""
+def lower_envelope(xyz: np.ndarray, cell: float = 2.0, window: float = 10.0, rise: float = 2.0,
+                   max_slope: float = 1.0):
+    """Whether a cloud holds its ground, from its lowest points. Per `cell` the lowest z; a cell is
+    *raised* when a cell within `window` metres has a lowest point more than ``rise + max_slope x
+    distance`` below it -- no terrain climbs like that (45 degrees by default), crowns over stem bases do.
+
+    Returns (elevation under every point of a TIN through the lowest points of the cells that are not
+    raised, share of the occupied cells that are raised). A cloud that has its ground has a small share:
+    the lowest point of nearly every cell is ground, on steep slopes too. A cloud of trees alone (no ground
+    scanned, or ground removed) has a large one -- under crowns the lowest point is the crown's underside --
+    and its TIN passes through the stems' bases."""
     key, _ = _cells(xyz[:, :2], cell)
     ukey, inv = np.unique(key, return_inverse=True)
     inv = inv.ravel()
-    low = np.full(len(ukey), np.inf)
-    np.minimum.at(low, inv, xyz[:, 2])
-    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    first = np.full(len(ukey), -1, dtype=np.int64)
+    order = np.lexsort((xyz[:, 2], inv))
+    starts = np.concatenate([[True], inv[order][1:] != inv[order][:-1]])
+    first[inv[order][starts]] = order[starts]  # index of the lowest point of each cell
+    low = xyz[first, 2]
+    ij = np.floor(xyz[first, :2] / cell).astype(np.int64)
     ij -= ij.min(axis=0)
-    cij = np.zeros((len(ukey), 2), dtype=np.int64)
-    cij[inv] = ij
-    size = max(1, int(round(window / cell)))
-    grid = np.full(tuple(cij.max(axis=0) + 1), np.inf)
-
-    def windowed_min(values):
-        grid[cij[:, 0], cij[:, 1]] = values
-        return ndimage.minimum_filter(grid, size=size, mode="nearest")[cij[:, 0], cij[:, 1]]
-
-    base = low - windowed_min(low) <= 1.0
-    a = np.column_stack([cij.astype(np.float64) * cell, np.ones(len(ukey))])
-    coef, *_ = np.linalg.lstsq(a[base], low[base], rcond=None)
-    resid = low - a @ coef
-    env = windowed_min(resid)
-    raised = float(np.mean(resid - env > 2.0))
-    return (a @ coef + env)[inv], raised
+    grid = np.full(tuple(ij.max(axis=0) + 1), np.inf)
+    grid[ij[:, 0], ij[:, 1]] = low
+    reach = int(np.floor(window / cell))
+    padded = np.pad(grid, reach, constant_values=np.inf)
+    floor = np.full(grid.shape, np.inf)  # lowest "neighbour + slope allowance" of every cell
+    for dx in range(-reach, reach + 1):
+        for dy in range(-reach, reach + 1):
+            dist = cell * np.hypot(dx, dy)
+            if 0 < dist <= window:
+                shifted = padded[reach + dx:reach + dx + grid.shape[0], reach + dy:reach + dy + grid.shape[1]]
+                np.minimum(floor, shifted + max_slope * dist, out=floor)
+    raised = grid[ij[:, 0], ij[:, 1]] - floor[ij[:, 0], ij[:, 1]] > rise
+    base = xyz[first[~raised]]
+    return ground_model(base, cell)(xyz[:, :2]), float(raised.mean())
 
 
 STEM_BAND = (0.5, 2.0)  # m above ground: below most crowns, above grass and most shrubs
@@ -409,20 +415,25 @@ _GAE_PRESETS = {
                   max_edge_length=None, node_features="xyz", hidden_channels=32, out_channels=16,
                   lr=0.01, epochs=250, max_train_edges=2_000_000, partition="components", threshold=0.5,
                   edge_cost="gae", horizontal_weight=1.0, cost_floor=0.05, stem_seeds=False, max_stem_offset=3.0,
-                  crown_ratio=0.35, join_distance=0.0,
+                  crown_ratio=0.35, join_distance=0.0, negatives="uniform",
                   min_tree_height=2.0,
                   min_tree_voxels=5, attach_low_points=False),
-    # Measured best on the synthetic plots (see benchmarks/trees.py).
+    # Measured best on real scans (benchmarks/real_trees.py): the seeded geodesic cut on edge lengths.
+    # The autoencoder's decoded probabilities did not help there (with uniform or crown negatives,
+    # README "Trees on real data"), so the default does not train it; "learned" does.
     "default": dict(voxel_size=0.25, outliers=False, understory_height=1.5, graph="3d", k=12,
                     max_edge_length=1.0, node_features="geometric", hidden_channels=32, out_channels=16,
                     lr=0.01, epochs=30, max_train_edges=1_000_000, partition="seeded", threshold=0.5,
-                    edge_cost="gae", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True, max_stem_offset=3.0,
-                    crown_ratio=0.5, join_distance=3.0,
-                    min_tree_height=2.0,
-                    min_tree_voxels=5, attach_low_points=True),
+                    edge_cost="length", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True,
+                    max_stem_offset=3.0, crown_ratio=0.5, join_distance=3.0, negatives="crowns",
+                    min_tree_height=2.0, min_tree_voxels=5, attach_low_points=True),
 }
+# The default with the autoencoder: edge costs scaled by the decoded probabilities, learned against the
+# edges that join two different trees of the seeds' first cut.
+_GAE_PRESETS["learned"] = dict(_GAE_PRESETS["default"], edge_cost="gae")
 _CHOICES = {"graph": ("2d", "3d"), "node_features": ("xyz", "geometric"),
-            "partition": ("components", "seeded"), "edge_cost": ("gae", "length")}
+            "partition": ("components", "seeded"), "edge_cost": ("gae", "length"),
+            "negatives": ("uniform", "crowns")}
 
 
 @dataclass(frozen=True)
@@ -433,8 +444,10 @@ class GAESegmenter:
 
     Parameters
     ----------
-    preset : {"default", "paper"}, default="default"
-        ``"paper"``: the published method. ``"default"``: the best configuration measured here.
+    preset : {"default", "learned", "paper"}, default="default"
+        ``"paper"``: the published method. ``"default"``: the configuration measured best on real scans
+        (seeded geodesic cut on edge lengths, no training). ``"learned"``: the default with edge costs
+        scaled by the autoencoder's decoded probabilities (``edge_cost="gae"``, ``negatives="crowns"``).
     seed : int, default=0
         Seeds torch and numpy; the same seed gives the same treeID.
     voxel_size : float, optional
@@ -475,13 +488,20 @@ class GAESegmenter:
     cost_floor : float, optional
         Added to ``1 - p`` so that edges the decoder is sure of still cost their length.
     stem_seeds : bool, optional
-        Also seed the cut with stems seen 2-3.5 m above ground (narrow vertical clusters of nodes): finds
-        trees under the canopy that the CHM misses. A CHM top with a stem within `max_stem_offset` (m,
-        horizontally) belongs to a stem's tree; the other tops seed trees of their own. Stems are used
-        only where at least `min_stem_fraction` x as many stems as tops are seen (ground-based scans;
-        airborne data, whose stems are sparse, keep the CHM tops alone).
-    max_stem_offset, min_stem_fraction : float, optional
+        On dense data (ground-based or dense drone scans, measured or given as ``platform``), seed the cut
+        with the stems of :func:`find_stems` (columns filled 0.5-2 m above ground): every tree whose stem
+        is seen gets exactly one seed, however many tops its crown has. A CHM top reached from a stem and
+        within ``max(max_stem_offset, crown_ratio x top height)`` of it belongs to that stem's tree; the
+        other tops (trees whose stem was not seen) seed trees of their own. Airborne data keep the tops.
+    max_stem_offset, crown_ratio : float, optional
         See `stem_seeds`.
+    negatives : {"uniform", "crowns"}, optional
+        The autoencoder's negative pairs: uniform random node pairs (the paper), or half of them the graph
+        edges that join two different trees when the seeds grow without the decoder ("crowns": the pairs
+        that matter for telling trees apart; those edges are then no positives).
+    join_distance : float, optional
+        Graph nodes no seed reaches (pieces cut off by gaps in the scan) at least `min_tree_height` high
+        join the tree of the nearest reached node within this distance (m); 0: they stay no tree.
     min_tree_height : float, optional
         Segments lower than this (m) are not trees; also the lowest tree top.
     min_tree_voxels : int, optional
@@ -516,6 +536,7 @@ class GAESegmenter:
     stem_seeds: bool | None = None
     max_stem_offset: float | None = None
     crown_ratio: float | None = None
+    negatives: str | None = None
     join_distance: float | None = None
     min_tree_height: float | None = None
     min_tree_voxels: int | None = None
@@ -599,17 +620,31 @@ class GAESegmenter:
         xyz, hag, node_stem = centroids[nodes], vhag[nodes], vstem[nodes]
         src, dst, length = _knn_edges(xyz, k, cfg["graph"], cfg["max_edge_length"])
         x = _node_features(xyz, hag, cfg["node_features"], cfg["voxel_size"])
-        t0 = time.perf_counter()
-        prob, stats = _train_and_decode(x, src, dst, len(xyz), cfg, self.seed, self.n_jobs, self.verbose)
-        ctx.info.update(stats, n_nodes=len(xyz), n_edges=len(src), train_time_s=time.perf_counter() - t0)
-
+        n = len(xyz)
         if cfg["partition"] == "components":
+            prob = self._learn(x, src, dst, n, None, ctx)
             on = prob > cfg["threshold"]
-            adj = coo_matrix((np.ones(int(on.sum())), (src[on], dst[on])), shape=(len(xyz),) * 2)
+            adj = coo_matrix((np.ones(int(on.sum())), (src[on], dst[on])), shape=(n, n))
             _, node_label = connected_components(adj, directed=False)
             node_label = node_label + 1
         else:
-            node_label = self._seeded(xyz, hag, src, dst, prob, node_stem, cfg, ctx)
+            d = xyz[dst] - xyz[src]
+            cost = cfg["horizontal_weight"] * np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) + 1e-9  # csgraph drops 0
+            graph = csr_matrix((cost, (src, dst)), shape=(n, n))
+            seeds, seed_label = self._seeds(xyz, hag, graph, node_stem, cfg, ctx)
+            if cfg["edge_cost"] == "gae" and len(seeds):
+                cross = None
+                if cfg["negatives"] == "crowns":
+                    # the trees the seeds grow without the decoder say which neighbours lie in different
+                    # crowns: those edges are the negatives that matter, the others the positives
+                    first = _multi_source(graph, seeds, seed_label, n)
+                    cross = (first[src] != first[dst]) & (first[src] > 0) & (first[dst] > 0)
+                prob = self._learn(x, src, dst, n, cross, ctx)
+                graph = csr_matrix((cost * (1.0 - prob + cfg["cost_floor"]), (src, dst)), shape=(n, n))
+            node_label = np.zeros(n, dtype=np.int64)
+            if len(seeds):
+                node_label = _multi_source(graph, seeds, seed_label, n)
+                node_label = _join_nearest(xyz, hag, node_label, cfg["min_tree_height"], cfg["join_distance"])
         node_label = _filter_segments(node_label, hag, cfg["min_tree_height"], cfg["min_tree_voxels"])
 
         voxel_label = np.zeros(len(centroids), dtype=np.int64)
@@ -620,49 +655,44 @@ class GAESegmenter:
             labels = _attach_low_points(ctx, labels, low, cfg["voxel_size"])
         return labels
 
-    def _seeded(self, xyz, hag, src, dst, prob, node_stem, cfg, ctx):
-        """Seeds -- the stems found, and the CHM tree tops that no stem explains -- grow trees along the
-        cheapest paths of the graph; graph pieces no seed reaches join the nearest tree."""
+    def _learn(self, x, src, dst, n, cross, ctx):
+        """Train the autoencoder on the graph and decode every graph edge's probability. `cross` (bool per
+        edge, or None for uniform random negatives) marks the edges to learn as negatives."""
+        t0 = time.perf_counter()
+        prob, stats = _train_and_decode(x, src, dst, n, self.config(), self.seed, self.n_jobs, self.verbose,
+                                        cross)
+        ctx.info.update(stats, n_nodes=n, n_edges=len(src), train_time_s=time.perf_counter() - t0)
+        return prob
+
+    def _seeds(self, xyz, hag, graph, node_stem, cfg, ctx):
+        """Seed nodes and their tree labels: the stems found, and the CHM tree tops that no stem explains."""
         veg = ctx.vegetation(cfg["min_tree_height"])
         top_nodes = _top_nodes(ctx.xyz[veg], ctx.hag[veg], xyz, cfg["min_tree_height"])
-        d = xyz[dst] - xyz[src]
-        cost = cfg["horizontal_weight"] * np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2])
-        if cfg["edge_cost"] == "gae":
-            cost = cost * (1.0 - prob + cfg["cost_floor"])
-        cost = cost + 1e-9  # csgraph drops explicit zeros
-        graph = csr_matrix((cost, (src, dst)), shape=(len(xyz),) * 2)
         n = len(xyz)
         stem_nodes = np.flatnonzero(node_stem > 0)
         n_stems = len(np.unique(node_stem[stem_nodes]))
         ctx.info.update(n_tops=len(top_nodes), n_stems=n_stems)
-        if n_stems:
-            # a top reached from a stem, no farther from it than a crown reaches, is that stem's tree (broad
-            # and many-topped crowns stay one tree); the others are trees whose stem was not seen
-            _, stem_label = np.unique(node_stem[stem_nodes], return_inverse=True)
-            stem_label = stem_label.ravel() + 1
-            of_stem = _multi_source(graph, stem_nodes, stem_label, n)
-            count = np.maximum(np.bincount(stem_label), 1)
-            centre = np.column_stack([np.bincount(stem_label, weights=xyz[stem_nodes, a]) / count
-                                      for a in range(2)])
-            owner = of_stem[top_nodes]
-            offset = np.hypot(*(xyz[top_nodes, :2] - centre[owner]).T)
-            reach = np.maximum(cfg["max_stem_offset"], cfg["crown_ratio"] * hag[top_nodes])
-            # a top no stem reaches is a tree only if its graph piece comes down to where stems are seen;
-            # a floating piece of crown (a gap in the scan) joins the nearest tree instead
-            _, piece = connected_components(graph, directed=False)
-            piece_low = np.full(piece.max() + 1, np.inf)
-            np.minimum.at(piece_low, piece, hag)
-            grounded = piece_low[piece[top_nodes]] <= STEM_BAND[1] + 1.0
-            extra = top_nodes[((owner == 0) & grounded) | ((owner > 0) & (offset > reach))]
-            ctx.info.update(n_tops_without_stem=len(extra))
-            seeds = np.concatenate([stem_nodes, extra])
-            labels = np.concatenate([stem_label, n_stems + 1 + np.arange(len(extra))])
-        else:
-            seeds, labels = top_nodes, np.arange(1, len(top_nodes) + 1)
-        if len(seeds) == 0:
-            return np.zeros(n, dtype=np.int64)
-        node_label = _multi_source(graph, seeds, labels, n)
-        return _join_nearest(xyz, hag, node_label, cfg["min_tree_height"], cfg["join_distance"])
+        if not n_stems:
+            return top_nodes, np.arange(1, len(top_nodes) + 1)
+        # a top reached from a stem, no farther from it than a crown reaches, is that stem's tree (broad
+        # and many-topped crowns stay one tree); the others are trees whose stem was not seen
+        _, stem_label = np.unique(node_stem[stem_nodes], return_inverse=True)
+        stem_label = stem_label.ravel() + 1
+        of_stem = _multi_source(graph, stem_nodes, stem_label, n)
+        count = np.maximum(np.bincount(stem_label), 1)
+        centre = np.column_stack([np.bincount(stem_label, weights=xyz[stem_nodes, a]) / count for a in range(2)])
+        owner = of_stem[top_nodes]
+        offset = np.hypot(*(xyz[top_nodes, :2] - centre[owner]).T)
+        reach = np.maximum(cfg["max_stem_offset"], cfg["crown_ratio"] * hag[top_nodes])
+        # a top no stem reaches is a tree only if its graph piece comes down to where stems are seen; a
+        # floating piece of crown (a gap in the scan) joins the nearest tree instead
+        _, piece = connected_components(graph, directed=False)
+        piece_low = np.full(piece.max() + 1, np.inf)
+        np.minimum.at(piece_low, piece, hag)
+        grounded = piece_low[piece[top_nodes]] <= STEM_BAND[1] + 1.0
+        extra = top_nodes[((owner == 0) & grounded) | ((owner > 0) & (offset > reach))]
+        ctx.info.update(n_tops_without_stem=len(extra))
+        return np.concatenate([stem_nodes, extra]), np.concatenate([stem_label, n_stems + 1 + np.arange(len(extra))])
 
 
 def _top_nodes(pts_xyz, pts_hag, node_xyz, min_height):
@@ -737,21 +767,23 @@ def _node_features(xyz, hag, kind, voxel_size):
     return np.column_stack(cols).astype(np.float32)
 
 
-def _train_and_decode(x, src, dst, n, cfg, seed, n_jobs, verbose):
+def _train_and_decode(x, src, dst, n, cfg, seed, n_jobs, verbose, cross=None):
     """Train the GAE on the graph (src, dst) and decode the probability of every graph edge.
 
-    Torch's thread count and deterministic-algorithms flag are restored afterwards."""
+    Positives are the graph's edges; negatives uniform random node pairs, or, where `cross` (bool per
+    edge) is given, half of them the edges it marks (which are then no positives). Torch's thread count
+    and deterministic-algorithms flag are restored afterwards."""
     import torch
 
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     try:
-        return _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose)
+        return _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
 
 
-def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose):
+def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross):
     try:
         import torch
         import torch.nn.functional as F
@@ -814,7 +846,11 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose):
     feat = torch.from_numpy(x)
     pos_all = torch.from_numpy(np.stack([src, dst]))
     e = pos_all.shape[1]
-    m = min(e, cfg["max_train_edges"])
+    cross = np.zeros(e, dtype=bool) if cross is None else np.asarray(cross, dtype=bool)
+    pos_train = pos_all[:, torch.from_numpy(np.flatnonzero(~cross))]
+    neg_pool = pos_all[:, torch.from_numpy(np.flatnonzero(cross))]
+    e_pos = pos_train.shape[1]
+    m = min(e_pos, cfg["max_train_edges"])
     losses = []
     t0 = time.perf_counter()
     for epoch in range(cfg["epochs"]):
@@ -823,8 +859,11 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             z = model.encode(feat, adj_t)
-        pos = pos_all if m == e else pos_all[:, torch.randint(0, e, (m,), generator=gen)]
+        pos = pos_train if m == e_pos else pos_train[:, torch.randint(0, e_pos, (m,), generator=gen)]
         neg = torch.randint(0, n, (2, m), generator=gen)  # uniform pairs: ~k/n of them are true edges
+        if neg_pool.shape[1]:  # half of the negatives from the pairs that matter
+            half = m // 2
+            neg[:, :half] = neg_pool[:, torch.randint(0, neg_pool.shape[1], (half,), generator=gen)]
         logits = torch.cat([model.decode(z, pos, sigmoid=False), model.decode(z, neg, sigmoid=False)])
         target = torch.cat([torch.ones(m), torch.zeros(m)])
         loss = F.binary_cross_entropy_with_logits(logits, target)
@@ -892,7 +931,7 @@ class _Context:
 
 
 #: Share of raised cells (see :func:`lower_envelope`) above which a cloud is taken as trees without ground.
-TREE_ONLY_SHARE = 0.6
+TREE_ONLY_SHARE = 0.45
 
 
 def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
@@ -924,13 +963,12 @@ def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
         if len(cand) < 3:
             raise EmptyCloudError(f"segment_trees: {cloud.source}: fewer than 3 points that are not noise")
         surface, raised = lower_envelope(xyz[cand])
-        measured["raised_cell_share"] = raised
+        measured["raised_cell_share"] = round(raised, 3)
         if raised > TREE_ONLY_SHARE:
-            measured.setdefault("ground", "none (trees alone): heights above the lowest points")
+            measured.setdefault("ground", "none (trees alone): heights above the stem bases")
             if hag is None:
-                hag = np.zeros(len(cloud))
+                hag = np.full(len(cloud), -1.0)  # noise: below every tree
                 hag[cand] = np.maximum(xyz[cand, 2] - surface, 0.0)
-                hag[noise] = -1.0
         else:
             ground = np.zeros(len(cloud), dtype=bool)
             ground[cand] = CSF().ground_mask(xyz[cand])
