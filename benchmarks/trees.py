@@ -19,11 +19,11 @@ Rows (methods):
 Ablations of the default preset, one design choice switched off each:
   keep-understory        understory_height=False (every non-ground point in the graph)
   isotropic              horizontal_weight=1 (plain 3D edge length)
-  xyz-features           node_features="xyz" (no HAG, verticality, linearity)
+  xyz-features           the learned preset with node_features="xyz" (no HAG, verticality, linearity)
   2d-graph               graph="2d" (the paper's 2D KNN, k=12)
   components             the paper's partition (p > 0.5, connected components) on the default graph
   no-stems               stem_seeds=False (CHM tops are the only seeds)
-  epochs-100             100 training epochs (with components: the paper's partition on the default graph)
+  epochs-100             the learned preset with 100 training epochs instead of 30
 """
 from __future__ import annotations
 
@@ -45,11 +45,11 @@ METHODS = {
     "gae-learned": ("gae", {"preset": "learned"}),
     "keep-understory": ("gae", {"understory_height": False}),
     "isotropic": ("gae", {"horizontal_weight": 1.0}),
-    "xyz-features": ("gae", {"node_features": "xyz"}),
+    "xyz-features": ("gae", {"preset": "learned", "node_features": "xyz"}),
     "2d-graph": ("gae", {"graph": "2d"}),
     "components": ("gae", {"partition": "components"}),
     "no-stems": ("gae", {"stem_seeds": False}),
-    "epochs-100": ("gae", {"epochs": 100}),
+    "epochs-100": ("gae", {"preset": "learned", "epochs": 100}),
 }
 DATASETS = {  # name -> make_plot arguments (seed 7 plantation backpack is the issue's target plot)
     "plantation-backpack": dict(seed=7, kind="plantation", platform="backpack"),
