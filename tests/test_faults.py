@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ import forestseg
 from forestseg import io
 from forestseg.cli import main
 from forestseg.synth import make_plot
+from forestseg.tiling import FeaturesStage
 
 SRC = str(Path(forestseg.__file__).resolve().parents[1])  # the forestseg under test, for subprocesses
 
@@ -278,3 +280,169 @@ def test_sparse_tile_features_use_no_fake_points(monkeypatch):
     values = _features_or_none(xyz, 1.0, ("planarity", "number_of_neighbors"), 1)
     assert sizes == [4]
     assert np.isnan(values["planarity"]).all() and values["number_of_neighbors"].tolist() == [1, 1, 1, 1]
+
+
+# ----------------------------------------------------------------------------------------------- 2: tiles
+TILED = ["--radius", "0.5", "--tile-size", "4", "--workers", "1", "-q"]
+
+
+def _values(path) -> dict:
+    import laspy
+
+    las = laspy.read(path)
+    return {n: np.asarray(las[n]) for n in las.point_format.dimension_names}
+
+
+def _assert_same_values(a, b):
+    va, vb = _values(a), _values(b)
+    assert list(va) == list(vb)
+    for name in va:
+        assert np.array_equal(va[name], vb[name], equal_nan=va[name].dtype.kind == "f"), name
+
+
+@pytest.fixture(scope="module")
+def clean_tiled(small_plot, tmp_path_factory):
+    """The tiled features of the small plot from a clean run: what every interrupted run must end with."""
+    out = tmp_path_factory.mktemp("clean") / "a.laz"
+    assert main(["features", str(small_plot), "-o", str(out), *TILED]) == 0
+    return out
+
+
+def test_tiled_rerun_after_the_input_changed_recomputes(user_file, tmp_path, clean_tiled):
+    out = tmp_path / "out" / "a.laz"
+    assert main(["features", str(user_file), "-o", str(out), *TILED]) == 0
+    # new z values, same point count and bounds (the extreme points keep theirs)
+    cloud = io.read(user_file)
+    z = cloud.xyz[:, 2]
+    keep = (z == z.min()) | (z == z.max())
+    cloud.xyz[~keep, 2] = z.min() + (z[~keep] - z.min()) * 0.5
+    io.write(cloud, tmp_path / "changed.laz")
+    os.replace(tmp_path / "changed.laz", user_file)
+    assert main(["features", str(user_file), "-o", str(out), *TILED]) == 0
+    fresh = tmp_path / "fresh" / "a.laz"
+    assert main(["features", str(user_file), "-o", str(fresh), *TILED]) == 0
+    _assert_same_values(out, fresh)
+
+
+def test_a_second_run_on_the_same_outputs_stops_at_once(small_plot, tmp_path, capsys):
+    from forestseg.tiling import FeaturesStage, _locked, default_work_dir
+
+    out = tmp_path / "a.laz"
+    with _locked(default_work_dir(FeaturesStage(0.5), [out])):  # a run in progress on these outputs
+        assert main(["features", str(small_plot), "-o", str(out), *TILED]) == 2
+        assert "another forestseg run" in _one_error_line(capsys)
+    assert not out.exists()
+    # other outputs in the same folder have their own work folder: never shared, never mixed
+    assert default_work_dir(FeaturesStage(0.5), [tmp_path / "b.laz"]) != default_work_dir(FeaturesStage(0.5), [out])
+
+
+def test_work_folder_is_absolute_and_in_the_output_folder(tmp_path, monkeypatch):
+    from forestseg.tiling import FeaturesStage, default_work_dir
+
+    monkeypatch.chdir(tmp_path)
+    work = default_work_dir(FeaturesStage(0.5), ["rel/a.laz"])
+    assert work.is_absolute() and work.parent == tmp_path / "rel"
+
+
+@pytest.mark.parametrize("damage", ["manifest", "tile"])
+def test_corrupt_manifest_or_truncated_tile_is_recomputed(damage, small_plot, tmp_path, clean_tiled, capsys):
+    out = tmp_path / "a.laz"
+    assert main(["features", str(small_plot), "-o", str(out), *TILED]) == 0
+    (work,) = tmp_path.glob(".forestseg-features-*")
+    if damage == "manifest":
+        (work / "manifest.json").write_text('{"config": [1, 2')
+    else:
+        tile = sorted((work / "tiles").glob("*.npz"), key=lambda p: p.stat().st_size)[-1]
+        tile.write_bytes(tile.read_bytes()[: tile.stat().st_size // 2])
+    out.unlink()
+    assert main(["features", str(small_plot), "-o", str(out), *TILED]) == 0
+    assert "Traceback" not in capsys.readouterr().err
+    _assert_same_values(out, clean_tiled)
+
+
+@pytest.mark.parametrize("option, value", [("--workers", "-1"), ("--workers", "0"), ("--workers", "100000"),
+                                           ("--tile-size", "0.001"), ("--buffer", "nan"),
+                                           ("--scheduler", "foo")])
+def test_tiling_options_refused_before_any_work(option, value, small_plot, tmp_path, capsys):
+    args = ["features", str(small_plot), "-o", str(tmp_path / "a.laz"), "--radius", "0.5", "-q"]
+    assert main([*args, option, value]) == 2
+    line = _one_error_line(capsys)
+    assert option.strip("-").replace("-", " ").split()[0] in line
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
+def test_killed_tiled_run_then_rerun_equals_a_clean_run(signum, small_plot, tmp_path, clean_tiled):
+    out = tmp_path / "a.laz"
+    command = [sys.executable, "-m", "forestseg.cli", "features", str(small_plot), "-o", str(out), *TILED]
+    env = {**os.environ, "PYTHONPATH": SRC}
+    proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    # a moment of the run picked at random (seeded): after the first few finished tiles
+    wait_for = int(np.random.default_rng(signum).integers(1, 4))
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if len(list(tmp_path.glob(".forestseg-features-*/tiles/*.npz"))) >= wait_for:
+            break
+        time.sleep(0.05)
+    if signum == signal.SIGKILL:
+        os.killpg(proc.pid, signum)  # the command and its Dask workers, as an OOM killer or `kill -9 -PGID`
+    else:
+        proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    assert b"Traceback" not in err
+    assert main(["features", str(small_plot), "-o", str(out), *TILED]) == 0
+    _assert_same_values(out, clean_tiled)
+    assert _temporaries(tmp_path) == []
+
+
+@dataclass(frozen=True)
+class KillWorkerOnce(FeaturesStage):
+    """Kills its own worker process (SIGKILL by PID) on the first tile it runs while the marker exists."""
+
+    marker: str = ""
+
+    def run(self, cloud, owned, core):
+        if os.path.exists(self.marker):
+            os.unlink(self.marker)
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().run(cloud, owned, core)
+
+
+def test_a_dask_worker_killed_by_pid_mid_run(small_plot, tmp_path, clean_tiled):
+    import cloudpickle
+
+    from forestseg.tiling import run_tiled
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    marker = tmp_path / "kill-now"
+    marker.write_text("x")
+    out = tmp_path / "a.laz"
+    run_tiled(KillWorkerOnce(0.5, marker=str(marker)), [small_plot], [out], tile_size=4.0, workers=1, retries=2,
+              quiet=True)
+    assert not marker.exists()  # the worker was killed once
+    _assert_same_values(out, clean_tiled)
+
+
+# ----------------------------------------------------------------------------------------------- disk full
+def test_full_disk_is_one_line_and_leaves_nothing(small_plot, tmp_path):
+    mount = tmp_path / "small_disk"
+    mount.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        cloud, _ = make_plot(seed=1, size=30.0, density=100)
+        big = io.write(cloud, tmp_path / "big.laz")
+        env = {**os.environ, "PYTHONPATH": SRC}
+        result = subprocess.run([sys.executable, "-m", "forestseg.cli", "voxelize", str(big), "-o",
+                                 str(mount / "v.xyz"), "--size", "0.01", "-q"], env=env, capture_output=True,
+                                text=True, timeout=300)
+        assert result.returncode == 2
+        err = result.stderr.strip().splitlines()
+        assert len(err) == 1 and "No space left on device" in err[0], err
+        assert list(mount.iterdir()) == []
+    finally:
+        subprocess.run(["umount", str(mount)], check=False)

@@ -151,8 +151,9 @@ def _done_tiles(args, summary: dict) -> None:
 
 
 def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
-    from .tiling import expand_inputs
+    from .tiling import check_tiling, expand_inputs
 
+    check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler)
     inputs = expand_inputs(args.input)
     if len(inputs) == 1 and not Path(args.output).is_dir() and Path(args.output).suffix:
         return inputs, [_check_output(args.output)]

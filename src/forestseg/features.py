@@ -448,6 +448,38 @@ def _build_grid(xyz: np.ndarray, radius: float):
     return sxyz, order.astype(np.int64, copy=False), ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start
 
 
+# Work refused up front: more neighbour pairs than this (all points' neighbourhoods together) is hours of
+# compute, almost always a radius in the wrong unit.
+MAX_NEIGHBOR_PAIRS = 2e10
+
+
+def mean_neighbors(xyz, radius: float, sample: int = 256, seed: int = 0) -> float:
+    """Estimated mean number of points within `radius` of a point (itself included), from `sample` seeded
+    query points against a subsample of at most 200 000 points: cheap, for refusing runaway radii."""
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    n = len(xyz)
+    if n == 0:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    base = xyz if n <= 200_000 else xyz[rng.choice(n, 200_000, replace=False)]
+    queries = xyz[rng.choice(n, min(sample, n), replace=False)]
+    counts = cKDTree(base).query_ball_point(queries, float(radius), return_length=True)
+    return float(np.mean(counts)) * n / len(base)
+
+
+def check_neighbor_work(xyz, radius: float, what: str) -> float:
+    """Refuse a radius whose neighbourhoods hold more than MAX_NEIGHBOR_PAIRS pairs; returns the mean."""
+    mean = mean_neighbors(xyz, radius)
+    pairs = mean * len(xyz)
+    if pairs > MAX_NEIGHBOR_PAIRS:
+        raise InvalidParameterError(
+            f"{what}: radius {radius:g} gives about {mean:.3g} neighbours per point, {pairs:.3g} pairs over "
+            f"{len(xyz)} points (limit {MAX_NEIGHBOR_PAIRS:.0e}); use a smaller radius or thin the cloud first")
+    return mean
+
+
 def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = True) -> dict[str, np.ndarray]:
     """Geometric features of every point in a sphere of radius ``radius``, as CloudCompare defines them.
 
@@ -485,6 +517,7 @@ def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = 
     threads = _check_n_jobs(n_jobs)
     xyz = _check_xyz(xyz)
     n = len(xyz)
+    check_neighbor_work(xyz, r, "features")
 
     wanted = [FEATURE_NAMES.index(name) for name in names]
     slot = np.full(len(FEATURE_NAMES), -1, dtype=np.int64)
@@ -501,9 +534,13 @@ def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = 
     previous = numba.get_num_threads()
     numba.set_num_threads(threads)
     try:
+        # groups of blocks, one compiled call each: Ctrl-C / SIGTERM (handled between calls) stop a long run
+        nblocks = len(block_start) - 1
+        step = max(threads * 8, -(-nblocks // 64))
         with numba.parallel_chunksize(1):
-            _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, r * r, slot, out,
-                    counts, vdens_coef, need_eig)
+            for first in range(0, nblocks, step):
+                _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
+                        block_start[first:first + step + 1], r * r, slot, out, counts, vdens_coef, need_eig)
     finally:
         numba.set_num_threads(previous)
 

@@ -74,6 +74,98 @@ def extra_no_data(header) -> dict:
     return out
 
 
+def check_las_header(path, header) -> None:
+    """Refuse a LAS/LAZ header that the file contradicts, before any point is decoded.
+
+    - scales must be positive and finite (a zero scale puts every point on the offset);
+    - LAS 1.4: a non-zero legacy point count equals the 64-bit one; the points by return never sum to more
+      than the point count (an edited count);
+    - uncompressed: the point records between the header and the EVLRs are exactly the point count;
+    - LAZ: the chunk table is sane (its offset inside the file, the chunk count that the point count needs,
+      the chunk sizes summing to the compressed data) before lazrs reads any chunk: a damaged table would
+      make it allocate without bound and abort the process.
+    """
+    import struct
+
+    path = Path(path)
+    scales, offsets = np.asarray(header.scales, float), np.asarray(header.offsets, float)
+    if not (np.isfinite(scales).all() and (scales > 0).all() and np.isfinite(offsets).all()):
+        raise InputError(f"{path}: invalid header scale {scales.tolist()} / offset {offsets.tolist()} "
+                         "(scales must be positive)")
+    count = int(header.point_count)
+    size = path.stat().st_size
+    start = int(header.offset_to_point_data)
+    with open(path, "rb") as handle:
+        raw = handle.read(375)
+        if len(raw) < 227:
+            raise InputError(f"{path}: truncated LAS header")
+        minor = raw[25]
+        legacy = struct.unpack_from("<I", raw, 107)[0]
+        by_return = sum(struct.unpack_from("<5I", raw, 111))
+        if minor >= 4 and len(raw) >= 375:
+            count64 = struct.unpack_from("<Q", raw, 247)[0]
+            if legacy and legacy != count64:
+                raise InputError(f"{path}: the header's point counts disagree (legacy {legacy}, LAS 1.4 {count64})")
+            by_return = sum(struct.unpack_from("<15Q", raw, 255))
+        if by_return > count:
+            raise InputError(f"{path}: the header counts {by_return} points by return but {count} points in all")
+        if size < start:
+            raise InputError(f"{path}: truncated file (point data would start at byte {start}, the file has {size})")
+        record = int(header.point_format.size)
+        evlr = int(getattr(header, "start_of_first_evlr", 0) or 0)
+        compressed = header.point_format.id >= 128 or any(type(v).__name__ == "LasZipVlr" for v in header.vlrs) \
+            or path.suffix.lower() == ".laz"
+        if not compressed:
+            end = evlr if start < evlr <= size else size
+            held = (end - start) // record
+            if held != count:
+                raise InputError(f"{path}: the header says {count} points, the file holds {held}")
+            return
+        _check_chunk_table(path, header, handle, start, size, count)
+
+
+def _check_chunk_table(path, header, handle, start, size, count) -> None:
+    import struct
+
+    import lazrs
+
+    vlr = next((v for v in header.vlrs if type(v).__name__ == "LasZipVlr"), None)
+    if vlr is None or count == 0:
+        return
+    try:
+        laz = lazrs.LazVlr(vlr.record_data_bytes())
+    except Exception as error:  # lazrs's own error type
+        raise InputError(f"{path}: invalid LAZ record ({error})") from None
+    handle.seek(start)
+    head = handle.read(8)
+    if len(head) < 8:
+        raise InputError(f"{path}: truncated file (no LAZ data)")
+    table_at = struct.unpack("<q", head)[0]
+    if table_at == -1:  # written by a streaming compressor: no table, lazrs reads the chunks in sequence
+        return
+    if not start + 8 <= table_at <= size - 8:
+        raise InputError(f"{path}: damaged LAZ chunk table (offset {table_at} outside the file of {size} bytes)")
+    handle.seek(table_at)
+    version, n_chunks = struct.unpack("<II", handle.read(8))
+    fixed = not laz.uses_variable_size_chunks()
+    chunk = laz.chunk_size()
+    expected = -(-count // chunk) if fixed and chunk else None
+    if version != 0 or n_chunks == 0 or n_chunks > size or (expected is not None and n_chunks != expected):
+        raise InputError(f"{path}: damaged LAZ chunk table ({n_chunks} chunks for {count} points"
+                         + (f" in chunks of {chunk}" if fixed else "") + ")")
+    handle.seek(start)
+    try:
+        table = lazrs.read_chunk_table(handle, laz)
+    except Exception as error:
+        raise InputError(f"{path}: damaged LAZ chunk table ({error})") from None
+    if table is None:
+        return
+    points = [int(p) for p, _ in table]
+    sizes = [int(b) for _, b in table]
+    if min(sizes) <= 0 or sum(sizes) != table_at - start - 8 or (not fixed and sum(points) != count):
+        raise InputError(f"{path}: damaged LAZ chunk table (the chunk sizes do not match the compressed data)")
+
+
 def _las_to_cloud(points, header, path: Path) -> PointCloud:
     attrs = {}
     no_data = extra_no_data(header)
@@ -94,7 +186,11 @@ def _read_las(path: Path) -> PointCloud:
     import laspy
 
     try:
-        las = laspy.read(path)
+        with laspy.open(path) as reader:
+            check_las_header(path, reader.header)
+            las = reader.read()
+    except InputError:
+        raise
     except Exception as error:  # laspy, lazrs and numpy all raise their own types for broken files
         raise _las_error(path, error) from None
     if len(las.points) != las.header.point_count:
@@ -111,6 +207,7 @@ def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
         raise InputError(f"{path}: chunked reading needs a LAS/LAZ file")
     try:
         with laspy.open(path) as reader:
+            check_las_header(path, reader.header)
             for points in reader.chunk_iterator(chunk_size):
                 yield _las_to_cloud(points, reader.header, path)
     except InputError:
@@ -160,11 +257,17 @@ def _read_npy(path: Path) -> PointCloud:
         missing = [n for n in "xyz" if n not in data.dtype.names]
         if missing:
             raise InputError(f"{path}: structured array lacks field(s) {', '.join(missing)}")
+        for name in data.dtype.names:  # strings, objects, sub-arrays: no point field
+            field = data.dtype.fields[name][0]
+            if field.shape or field.kind not in "biuf":
+                raise InputError(f"{path}: field {name!r} has dtype {field}; point fields must be numbers")
         xyz = np.column_stack([data[n].astype(np.float64) for n in "xyz"])
         attrs = {n: np.ascontiguousarray(data[n]) for n in data.dtype.names if n not in "xyz"}
         return PointCloud(xyz, attrs, None, str(path))
     if data.ndim != 2 or data.shape[1] < 3:
         raise InputError(f"{path}: expected an (n, 3+) array or a structured array, got shape {data.shape}")
+    if data.dtype.kind not in "biuf":
+        raise InputError(f"{path}: array of dtype {data.dtype}; point coordinates must be numbers")
     attrs = {f"field_{i}": data[:, i].copy() for i in range(3, data.shape[1])}
     return PointCloud(data[:, :3].astype(np.float64), attrs, None, str(path))
 
@@ -177,6 +280,13 @@ _PLY_TYPES = {
 
 
 def _read_ply(path: Path) -> PointCloud:
+    try:
+        return _parse_ply(path)
+    except (ValueError, IndexError, UnicodeDecodeError) as error:  # a malformed header or body
+        raise InputError(f"{path}: not a readable PLY file ({str(error).splitlines()[0] if str(error) else error!r})") from None
+
+
+def _parse_ply(path: Path) -> PointCloud:
     with open(path, "rb") as handle:
         if handle.readline().strip() != b"ply":
             raise InputError(f"{path}: not a PLY file (no 'ply' magic line)")
@@ -193,8 +303,12 @@ def _read_ply(path: Path) -> PointCloud:
             if words[0] == "format":
                 fmt = words[1]
             elif words[0] == "element":
+                if len(words) != 3 or not words[2].isdigit():
+                    raise InputError(f"{path}: malformed PLY header line {line.strip()[:60]!r}")
                 elements.append([words[1], int(words[2]), []])
             elif words[0] == "property" and elements:
+                if len(words) < 3:
+                    raise InputError(f"{path}: malformed PLY header line {line.strip()[:60]!r}")
                 if words[1] == "list":
                     elements[-1][2].append((words[-1], None))
                 elif words[1] in _PLY_TYPES:
@@ -207,11 +321,19 @@ def _read_ply(path: Path) -> PointCloud:
         if any(dtype is None for _, dtype in props):
             raise InputError(f"{path}: list properties on PLY vertices are not supported")
         if fmt == "ascii":
-            data = np.loadtxt(handle, max_rows=count, ndmin=2, dtype=np.float64)
+            data = np.loadtxt(handle, max_rows=count, ndmin=2, dtype=np.float64) if count else np.zeros((0, 0))
+            if len(data) != count:  # the header promised more vertices than the file has rows
+                raise InputError(f"{path}: the PLY header says {count} vertices, the file has {len(data)} rows")
+            if count and data.shape[1] != len(props):
+                raise InputError(f"{path}: PLY rows have {data.shape[1]} values for {len(props)} properties")
+            if len(elements) == 1 and handle.read().strip():
+                raise InputError(f"{path}: the PLY file has more rows than the {count} vertices of its header")
             columns = {name: data[:, i] for i, (name, _) in enumerate(props)}
         elif fmt in ("binary_little_endian", "binary_big_endian"):
             order = "<" if fmt == "binary_little_endian" else ">"
             dtype = np.dtype([(name, order + code) for name, code in props])
+            if dtype.itemsize * count > path.stat().st_size:  # before reading: a lying count allocates
+                raise InputError(f"{path}: the PLY header says {count} vertices, more than the file can hold")
             raw = handle.read(dtype.itemsize * count)
             if len(raw) < dtype.itemsize * count:
                 raise InputError(f"{path}: truncated PLY file")

@@ -81,7 +81,8 @@ class StatisticalOutliers(Configurable):
     """
 
     PARAMS = (
-        Param("k", int, 8, "neighbours per point (PDAL's mean_k)", low=1),
+        # at most 1000: k neighbours of every point beyond that is memory and time that run away
+        Param("k", int, 8, "neighbours per point (PDAL's mean_k)", low=1, high=1000),
         Param("multiplier", float, 2.0, "threshold in standard deviations (PDAL's multiplier)", low=0, low_open=True),
     )
     family = "outliers"
@@ -91,7 +92,7 @@ class StatisticalOutliers(Configurable):
             raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={self.k} needed")
         tree = cKDTree(xyz)
         mean_distance = np.empty(len(xyz))
-        for start, stop in _chunks(len(xyz), 500_000):
+        for start, stop in _chunks(len(xyz), max(1, 2**26 // (self.k + 1))):  # about 1 GB of results at a time
             distance, _ = tree.query(xyz[start:stop], k=self.k + 1)  # the first neighbour is the point itself
             mean_distance[start:stop] = distance[:, 1:].mean(axis=1)
         threshold = mean_distance.mean() + self.multiplier * mean_distance.std(ddof=1)  # PDAL: sample std
@@ -114,10 +115,13 @@ class RadiusOutliers(Configurable):
     family = "outliers"
 
     def mask(self, xyz: np.ndarray) -> np.ndarray:
+        from .features import check_neighbor_work
+
+        mean = check_neighbor_work(xyz, self.radius, "RadiusOutliers")
         tree = cKDTree(xyz)
         total = np.zeros(len(xyz))
         count = np.zeros(len(xyz), dtype=np.int64)
-        for start, stop in _chunks(len(xyz), 100_000):
+        for start, stop in _chunks(len(xyz), int(np.clip(2**25 / max(mean, 1.0), 1, 100_000))):  # bounded pairs
             pairs = cKDTree(xyz[start:stop]).sparse_distance_matrix(tree, self.radius, output_type="ndarray")
             rows, cols = pairs["i"], pairs["j"]
             keep = cols != rows + start  # the point itself
@@ -169,7 +173,8 @@ class CSF(Configurable):
     """
 
     PARAMS = (
-        Param("cloth_resolution", float, 1.0, "cloth grid spacing", unit="m", low=0, low_open=True),
+        # finer than 1 cm only multiplies the cloth's cells (and crashes the C++ library)
+        Param("cloth_resolution", float, 1.0, "cloth grid spacing", unit="m", low=0.01),
         Param("rigidness", int, 1, "cloth stiffness: 1 soft (follows slopes), 2 or 3 stiff (flat terrain)",
               choices=(1, 2, 3)),
         Param("class_threshold", float, 0.5, "points closer than this to the cloth are ground", unit="m",
@@ -189,8 +194,16 @@ class CSF(Configurable):
         "steep": dict(class_threshold=1.0, time_step=1.0),
     }
     family = "ground"
+    MAX_CLOTH_CELLS = 25_000_000  # about 5 GB in the C++ library; larger extents are tiled instead
 
     def ground_mask(self, xyz: np.ndarray) -> np.ndarray:
+        # the C++ library aborts the process (bad_alloc, length_error) on a cloth it cannot allocate
+        extent = np.ptp(xyz[:, :2], axis=0) if len(xyz) else np.zeros(2)
+        cells = float(np.prod(extent / float(self.cloth_resolution) + 3.0))
+        if cells > self.MAX_CLOTH_CELLS:
+            raise InvalidParameterError(
+                f"CSF: a cloth over {extent[0]:.6g} x {extent[1]:.6g} m at {self.cloth_resolution:g} m has about "
+                f"{cells:.3g} cells (at most {self.MAX_CLOTH_CELLS:.3g}); use a coarser cloth_resolution or tiles")
         csf_module = _csf_single_threaded()
         csf = csf_module.CSF()
         csf.params.bSloopSmooth = bool(self.slope_smooth)

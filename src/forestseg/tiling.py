@@ -6,13 +6,23 @@ files itself (chunked LAS/LAZ reading), so point arrays never travel through the
 values of the points it owns to ``tiles/{key}.npz`` atomically. A manifest records the finished tiles, so a
 run that is interrupted resumes without redoing them. Assembly then streams every input file once and writes
 one output per input, with exactly that file's points and the new fields.
+
+Resuming is safe: the work folder (``.forestseg-<stage>-<digest of the outputs>`` in the output folder, one per
+output set) is locked for the whole run, so a second run on the same outputs stops with an error instead of
+mixing its tiles in; the manifest records the settings and each input by content (size, modification time and
+a hash), and every tile file carries the digest of those, so a changed input or setting recomputes, and a
+corrupt manifest or a truncated tile is detected and recomputed.
 """
 from __future__ import annotations
 
+import contextlib
 import glob
+import hashlib
 import json
+import logging
 import math
 import os
+import re
 import shutil
 import sys
 import warnings
@@ -27,6 +37,14 @@ from .errors import ForestsegError, InputError, InvalidParameterError
 
 DEFAULT_POINTS_PER_TILE = 4_000_000
 CHUNK_POINTS = 1_000_000
+# Bounds refused up front (the estimate is in the message): more tiles than this is a unit mistake
+# (tile size in km for m), more workers than this oversubscribes any machine.
+MAX_TILES = 100_000
+MAX_WORKERS_PER_CORE = 4
+FULL_HASH_BYTES = 256 * 2**20  # inputs up to this size are hashed whole (about 0.5 s); larger: head and tail
+HASH_SAMPLE_BYTES = 4 * 2**20
+
+log = logging.getLogger(__name__)
 
 
 class TileError(ForestsegError):
@@ -39,6 +57,24 @@ class InputFile:
     n_points: int
     bounds: tuple  # xmin, ymin, xmax, ymax
     crs: str  # the CRS records' bytes, hex, for comparison
+    content: str = ""  # size, mtime and hash (see fingerprint): a changed file means recompute
+
+
+def fingerprint(path) -> str:
+    """Identify a file by content: size, modification time (ns) and a BLAKE2 hash of the whole file when it
+    is at most FULL_HASH_BYTES, else of its first and last HASH_SAMPLE_BYTES (the LAS header, the VLRs, the
+    LAZ chunk table and the EVLRs: any rewrite of the points changes them or the size or mtime)."""
+    st = os.stat(path)
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as handle:
+        if st.st_size <= FULL_HASH_BYTES:
+            for block in iter(lambda: handle.read(2**20), b""):
+                digest.update(block)
+        else:
+            digest.update(handle.read(HASH_SAMPLE_BYTES))
+            handle.seek(st.st_size - HASH_SAMPLE_BYTES)
+            digest.update(handle.read(HASH_SAMPLE_BYTES))
+    return f"{st.st_size}:{st.st_mtime_ns}:{digest.hexdigest()}"
 
 
 def expand_inputs(specs) -> list[Path]:
@@ -76,8 +112,12 @@ def scan_inputs(paths) -> list[InputFile]:
         try:
             with laspy.open(path) as reader:
                 header = reader.header
+                io.check_las_header(path, header)
                 bounds = (float(header.mins[0]), float(header.mins[1]), float(header.maxs[0]), float(header.maxs[1]))
-                inputs.append(InputFile(str(path), int(header.point_count), bounds, io.crs_key(header)))
+                inputs.append(InputFile(os.path.abspath(path), int(header.point_count), bounds,
+                                        io.crs_key(header), fingerprint(path)))
+        except InputError:
+            raise
         except Exception as error:
             raise InputError(f"{path}: not a readable LAS/LAZ file ({str(error).splitlines()[0]})") from None
         if inputs[-1].n_points == 0:
@@ -356,31 +396,60 @@ def run_tile(job: dict) -> dict:
             arrays["priority"] = result.priority
         arrays.update({f"value_{name}": v for name, v in result.values.items()})
         n_ids = result.n_ids
+    arrays["digest"] = np.frombuffer(job.get("digest", "").encode(), np.uint8)  # settings + inputs it came from
     with io.atomic_path(out) as tmp:
         with open(tmp, "wb") as handle:
             np.savez(handle, **arrays)
+        size = os.path.getsize(tmp)
     import resource
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the worker process, so far
     return {"key": f"{key[0]}_{key[1]}", "points": int(owned.sum()), "read": len(cloud), "n_ids": n_ids,
-            "worker_peak_mb": round(peak_mb, 1)}
+            "worker_peak_mb": round(peak_mb, 1), "bytes": size}
 
 
 # ----------------------------------------------------------------------------------------------- engine
+def config_digest(config: dict) -> str:
+    return hashlib.blake2b(json.dumps(config, sort_keys=True).encode(), digest_size=16).hexdigest()
+
+
+def _tile_ok(path: Path, digest: str, size) -> bool:
+    """A finished tile file is trusted only when it has its recorded size, opens, and carries the digest of
+    this run's settings and inputs (a truncated or foreign file is recomputed)."""
+    try:
+        if size is not None and path.stat().st_size != size:
+            return False
+        with np.load(path) as tile:
+            return bytes(tile["digest"]).decode() == digest and {"file_index", "point_index"} <= set(tile.files)
+    except Exception:  # zipfile, numpy and OS errors: any unreadable tile is redone
+        return False
+
+
 class _Manifest:
     """``manifest.json`` in the work directory: the run's configuration and its finished tiles."""
 
     def __init__(self, work_dir: Path, config: dict):
         self.path = work_dir / "manifest.json"
         self.config = json.loads(json.dumps(config))  # as it reads back: tuples become lists
+        self.digest = config_digest(self.config)
         self.done: dict[str, dict] = {}
+        tiles = work_dir / "tiles"
+        old = {}
         if self.path.exists():
-            old = json.loads(self.path.read_text())
-            if old.get("config") == self.config:
-                self.done = {k: v for k, v in old.get("done", {}).items()
-                             if (work_dir / "tiles" / f"{k}.npz").exists()}
-            else:  # another job's state: start again
-                shutil.rmtree(work_dir / "tiles", ignore_errors=True)
+            try:
+                old = json.loads(self.path.read_text())
+                if not isinstance(old, dict) or not isinstance(old.get("done", {}), dict):
+                    raise ValueError("not a manifest")
+            except (OSError, ValueError) as error:
+                log.warning("%s: unreadable manifest (%s); recomputing every tile", self.path, error)
+                old = {}
+        if old.get("config") == self.config:
+            for key, info in old.get("done", {}).items():
+                if isinstance(info, dict) and _tile_ok(tiles / f"{key}.npz", self.digest, info.get("bytes")):
+                    self.done[key] = info
+        else:  # another job's state (or none): start again
+            shutil.rmtree(tiles, ignore_errors=True)
+        tiles.mkdir(parents=True, exist_ok=True)
         self.save()
 
     def save(self):
@@ -401,9 +470,70 @@ def _client(workers, scheduler, quiet):
             raise ForestsegError(f"scheduler {scheduler} does not answer ({error})") from None
         return client, None
     workers = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
-                           silence_logs=logging.CRITICAL)
+    # scheduler and dashboard on the loopback interface only: a local run serves nothing to the network
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
+
+
+_SCHEDULER = re.compile(r"^(tcp|tls|ucx|ws|wss)://[^\s/]+:\d+/?$")
+
+
+def check_tiling(tile_size=None, buffer=None, workers=None, scheduler=None) -> None:
+    """Refuse tiling options no run can use, before any file is read."""
+    if tile_size is not None and not (isinstance(tile_size, (int, float)) and math.isfinite(tile_size)
+                                      and tile_size > 0):
+        raise InvalidParameterError(f"tiling: tile size must be a positive number, got {tile_size!r}")
+    if buffer is not None and not (isinstance(buffer, (int, float)) and math.isfinite(buffer) and buffer >= 0):
+        raise InvalidParameterError(f"tiling: buffer must be a number >= 0, got {buffer!r}")
+    limit = MAX_WORKERS_PER_CORE * (os.cpu_count() or 1)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or not 1 <= workers <= limit):
+        raise InvalidParameterError(f"tiling: workers must be an integer from 1 to {limit} "
+                                    f"({MAX_WORKERS_PER_CORE} per core), got {workers!r}")
+    if scheduler is not None and not _SCHEDULER.match(str(scheduler)):
+        raise InvalidParameterError(f"tiling: scheduler must be an address like tcp://host:8786, got {scheduler!r}")
+
+
+def count_tiles(inputs, tile_size: float) -> int:
+    """How many tiles the inputs' bounds span (an upper bound of len(tile_keys)), without listing them."""
+    total = 0
+    for item in inputs:
+        xmin, ymin, xmax, ymax = item.bounds
+        total += ((math.floor(xmax / tile_size) - math.floor(xmin / tile_size) + 1)
+                  * (math.floor(ymax / tile_size) - math.floor(ymin / tile_size) + 1))
+    return total
+
+
+def default_work_dir(stage, outputs) -> Path:
+    """``.forestseg-<stage>-<digest>`` in the first output's folder, one per set of outputs (absolute)."""
+    outputs = [Path(os.path.abspath(p)) for p in outputs]
+    digest = hashlib.blake2b("\n".join(map(str, outputs)).encode(), digest_size=6).hexdigest()
+    return outputs[0].parent / f".forestseg-{stage.name}-{digest}"
+
+
+@contextlib.contextmanager
+def _locked(work_dir: Path):
+    """An exclusive lock on the work folder for the whole run: a second run on it stops at once (exit 2)."""
+    import fcntl
+
+    work_dir.mkdir(parents=True, exist_ok=True)
+    handle = open(work_dir / "lock", "a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            owner = handle.read().strip() or "?"
+            raise InvalidParameterError(f"{work_dir}: another forestseg run (pid {owner}) is writing these "
+                                        "outputs; wait for it to end or choose another -o") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        yield
+    finally:
+        handle.close()  # releases the lock
 
 
 def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=None, scheduler=None,
@@ -424,19 +554,31 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
     scheduler : str, default=None
         Address of a running Dask scheduler (``tcp://host:port``).
     work_dir : path, default=None
-        Where tile results and the manifest live (default: ``.forestseg-<stage>`` beside the first output).
+        Where tile results and the manifest live (default: :func:`default_work_dir`, in the output folder and
+        one per set of outputs). It is locked during the run: a second run on it raises at once.
     """
-    from tqdm import tqdm
-
     paths = [Path(p) for p in inputs]
-    outputs = [Path(p) for p in outputs]
+    outputs = [Path(os.path.abspath(p)) for p in outputs]
     if len(paths) != len(outputs):
         raise InvalidParameterError("run_tiled: one output per input is needed")
+    check_tiling(tile_size, buffer, workers, scheduler)
     files = scan_inputs(paths)
     if tile_size is None:
         tile_size = default_tile_size(files)
-    if not (np.isfinite(tile_size) and tile_size > 0):
-        raise InvalidParameterError(f"tiling: tile size must be a positive number, got {tile_size}")
+    n_tiles = count_tiles(files, tile_size)
+    if n_tiles > MAX_TILES:
+        raise InvalidParameterError(f"tiling: tile size {tile_size:g} m makes about {n_tiles:.3g} tiles over these "
+                                    f"inputs (at most {MAX_TILES}); use larger tiles")
+    work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
+    with _locked(work_dir):
+        return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet)
+
+
+def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet) -> dict:
+    from tqdm import tqdm
+
+    from ._outputs import clean_stale
+
     need = stage.buffer
     if buffer is None:
         buffer = need
@@ -444,15 +586,14 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         warnings.warn(f"tiling: buffer {buffer} m is smaller than the {need} m the {stage.name} stage needs; "
                       f"using {need} m", stacklevel=2)
         buffer = need
-    work_dir = Path(work_dir) if work_dir else outputs[0].parent / f".forestseg-{stage.name}"
-    (work_dir / "tiles").mkdir(parents=True, exist_ok=True)
     config = {"inputs": [asdict(f) for f in files], "tile_size": tile_size, "buffer": buffer,
               "stage": stage.params()}
     manifest = _Manifest(work_dir, config)
+    clean_stale(work_dir / "tiles")  # temporaries of workers that were killed
     keys = tile_keys(files, tile_size)
     todo = [k for k in keys if f"{k[0]}_{k[1]}" not in manifest.done]
     jobs = [{"key": k, "tile_size": tile_size, "buffer": buffer, "inputs": files, "stage": stage,
-             "work_dir": str(work_dir)} for k in todo]
+             "work_dir": str(work_dir), "digest": manifest.digest} for k in todo]
     errors = {}
     if jobs:
         client, cluster = _client(workers, scheduler, quiet)
@@ -482,10 +623,19 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
     if errors:
         listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
         raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")
-    _assemble(files, outputs, work_dir, keys, tile_size, buffer, stage, manifest.done, quiet)
+    try:
+        _assemble(files, outputs, work_dir, keys, tile_size, buffer, stage, manifest.done, quiet)
+    except _BadTile as error:  # damaged after it was checked: forget it, so that the rerun recomputes it
+        manifest.done.pop(error.args[0], None)
+        manifest.save()
+        raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
     peaks = [t.get("worker_peak_mb", 0.0) for t in manifest.done.values()]
     return {"tiles": len(keys), "tile_size": tile_size, "buffer": buffer, "work_dir": str(work_dir),
             "points": sum(f.n_points for f in files), "worker_peak_mb": max(peaks, default=0.0)}
+
+
+class _BadTile(Exception):
+    """(tile name, reason): a finished tile's file cannot be read."""
 
 
 def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, done: dict, quiet):
@@ -511,25 +661,29 @@ def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, do
             x0, y0, x1, y1 = _tile_region(key, tile_size)
             if not _overlaps(item.bounds, (x0 - buffer, y0 - buffer, x1 + buffer, y1 + buffer)):
                 continue
-            with np.load(work_dir / "tiles" / f"{name}.npz") as tile:
-                mine = tile["file_index"] == file_index
-                if not mine.any():
+            try:
+                with np.load(work_dir / "tiles" / f"{name}.npz") as archive:
+                    tile = {n: archive[n] for n in archive.files}  # reads (and checks) every array now
+            except Exception as error:  # zipfile, numpy and OS errors alike
+                raise _BadTile(name, f"{type(error).__name__}: {error}") from None
+            mine = tile["file_index"] == file_index
+            if not mine.any():
+                continue
+            index = tile["point_index"][mine]
+            priority = tile["priority"][mine] if "priority" in tile else np.zeros(len(index), np.uint8)
+            better = priority < best[index]
+            index = index[better]
+            best[index] = priority[better]
+            for field in tile:
+                if not field.startswith("value_"):
                     continue
-                index = tile["point_index"][mine]
-                priority = tile["priority"][mine] if "priority" in tile.files else np.zeros(len(index), np.uint8)
-                better = priority < best[index]
-                index = index[better]
-                best[index] = priority[better]
-                for field in tile.files:
-                    if not field.startswith("value_"):
-                        continue
-                    column = tile[field][mine][better]
-                    if field[len("value_"):] in stage.id_fields:
-                        column = np.where(column > 0, column + offsets[name], 0).astype(column.dtype)
-                    if field not in values:
-                        fill = np.nan if column.dtype.kind == "f" else 0
-                        values[field] = disk_array(f"{file_index}.{field}", column.dtype, fill)
-                    values[field][index] = column
+                column = tile[field][mine][better]
+                if field[len("value_"):] in stage.id_fields:
+                    column = np.where(column > 0, column + offsets[name], 0).astype(column.dtype)
+                if field not in values:
+                    fill = np.nan if column.dtype.kind == "f" else 0
+                    values[field] = disk_array(f"{file_index}.{field}", column.dtype, fill)
+                values[field][index] = column
         missing = int(np.count_nonzero(best == 255))
         if missing:
             raise TileError(f"{item.path}: {missing} points belong to no finished tile")
@@ -650,6 +804,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
 
     radius, width, min_points, heights = _check_params(radius, width, min_points, heights, height_ref)
     names = tuple(_check_features(features))
+    check_tiling(tile_size, buffer, workers, scheduler)  # before the first pass over the data
     paths = [Path(p) for p in inputs]
     outputs = [Path(p) for p in outputs]
     if len(paths) != len(outputs):
