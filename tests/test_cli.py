@@ -228,12 +228,12 @@ def test_every_help_has_an_example(capsys):
 def test_tiled_work_folder_removed_after_success_unless_kept(plot, tmp_path, capsys):
     out = tmp_path / "t.laz"
     assert main(["trees", str(plot), "-o", str(out), "--method", "chm", "--tile-size", "15", "--workers", "1"]) == 0
-    assert not (tmp_path / ".forestseg-trees").exists()
+    assert not list(tmp_path.glob(".forestseg-trees*"))
     assert " trees, " in capsys.readouterr().out  # the closing line counts the trees
     kept = tmp_path / "kept"
     assert main(["features", str(plot), "-o", str(kept / "f.laz"), "--radius", "0.5", "--tile-size", "15",
                  "--workers", "1", "--keep-work", "-q"]) == 0
-    assert (kept / ".forestseg-features" / "manifest.json").exists()
+    assert len(list(kept.glob(".forestseg-features-*/manifest.json"))) == 1
 
 
 def test_every_command_writes_settings_that_run_accepts(plot, tmp_path):

@@ -283,7 +283,7 @@ def test_sparse_tile_features_use_no_fake_points(monkeypatch):
 
 
 # ----------------------------------------------------------------------------------------------- 2: tiles
-TILED = ["--radius", "0.5", "--tile-size", "4", "--workers", "1", "-q"]
+TILED = ["--radius", "0.5", "--tile-size", "4", "--workers", "1", "-q", "--keep-work"]
 
 
 def _values(path) -> dict:
@@ -446,3 +446,198 @@ def test_full_disk_is_one_line_and_leaves_nothing(small_plot, tmp_path):
         assert list(mount.iterdir()) == []
     finally:
         subprocess.run(["umount", str(mount)], check=False)
+
+
+# ----------------------------------------------------------------------------------------------- 3: headers
+def _patched(source: Path, target: Path, offset: int, fmt: str, value) -> Path:
+    import struct
+
+    data = bytearray(source.read_bytes())
+    struct.pack_into(fmt, data, offset, value)
+    target.write_bytes(bytes(data))
+    return target
+
+
+@pytest.fixture(scope="module")
+def las_and_laz(small_plot, tmp_path_factory):
+    root = tmp_path_factory.mktemp("headers")
+    cloud = io.read(small_plot)
+    return io.write(cloud, root / "p.las"), io.write(cloud, root / "p.laz"), len(cloud)
+
+
+@pytest.mark.parametrize("kind", ["las", "laz"])
+def test_a_lying_point_count_is_refused(kind, las_and_laz, tmp_path, capsys):
+    import laspy
+
+    source = las_and_laz[0 if kind == "las" else 1]
+    minor = laspy.open(source).header.version.minor
+    offset = 247 if minor >= 4 else 107  # the point count the reader believes
+    bad = _patched(source, tmp_path / f"lie.{kind}", offset, "<Q" if minor >= 4 else "<I", 1000)
+    if minor >= 4:  # the legacy count too, as an editor would
+        bad = _patched(bad, bad, 107, "<I", 1000)
+    for command in (["voxelize", str(bad), "-o", str(tmp_path / "o.laz"), "--size", "1"],
+                    ["features", str(bad), "-o", str(tmp_path / "t.laz"), *TILED]):
+        assert main([*command, "-q"]) == 2
+        assert "points" in _one_error_line(capsys)
+    assert not (tmp_path / "o.laz").exists() and not (tmp_path / "t.laz").exists()
+
+
+def test_zero_scale_is_refused(las_and_laz, tmp_path, capsys):
+    bad = _patched(las_and_laz[1], tmp_path / "zero.laz", 131, "<d", 0.0)  # x scale factor
+    assert main(["voxelize", str(bad), "-o", str(tmp_path / "o.laz"), "--size", "1", "-q"]) == 2
+    assert "scale" in _one_error_line(capsys)
+
+
+def test_damaged_laz_chunk_table_is_one_line_not_an_abort(las_and_laz, tmp_path):
+    """Flipped bytes in the chunk table once made lazrs panic or allocate without bound (exit 134)."""
+    import struct
+
+    import laspy
+
+    source = las_and_laz[1]
+    data = source.read_bytes()
+    start = laspy.open(source).header.offset_to_point_data
+    table = struct.unpack_from("<q", data, start)[0]
+    env = {**os.environ, "PYTHONPATH": SRC}
+    for position in (start + 3, table + 4, table + 9, table + 12):
+        damaged = bytearray(data)
+        damaged[position] ^= 0xFF
+        bad = tmp_path / "flip.laz"
+        bad.write_bytes(bytes(damaged))
+        result = subprocess.run([sys.executable, "-m", "forestseg.cli", "info", str(bad)], env=env,
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode in (0, 2), (position, result.returncode, result.stderr[-300:])
+        if result.returncode == 2:
+            assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("case", ["fewer_rows", "more_rows", "bad_count", "short_property", "huge_binary"])
+def test_ply_header_checked_against_the_data(case, tmp_path, capsys):
+    rows = "\n".join(f"{i} {i % 7} {i % 3}" for i in range(100)) + "\n"
+    head = {"fewer_rows": "element vertex 500", "more_rows": "element vertex 50", "bad_count": "element vertex x",
+            "short_property": "element vertex 100", "huge_binary": "element vertex 100000000000"}[case]
+    fmt = "binary_little_endian 1.0" if case == "huge_binary" else "ascii 1.0"
+    props = "property float x\nproperty float y\n" + ("property float\n" if case == "short_property"
+                                                        else "property float z\n")
+    path = tmp_path / "c.ply"
+    path.write_text(f"ply\nformat {fmt}\n{head}\n{props}end_header\n{rows}")
+    assert main(["voxelize", str(path), "-o", str(tmp_path / "o.laz"), "--size", "1", "-q"]) == 2
+    assert "c.ply" in _one_error_line(capsys)
+
+
+def test_npy_with_strings_or_sub_arrays_is_one_line(tmp_path, capsys):
+    for name, array in [("s.npy", np.array([["a", "b", "c"]] * 5)),
+                        ("sub.npy", np.zeros(5, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("v", "f8", (2,))])),
+                        ("str_field.npy", np.zeros(5, dtype=[("x", "f8"), ("y", "f8"), ("z", "U3")]))]:
+        np.save(tmp_path / name, array)
+        assert main(["info", str(tmp_path / name)]) == 2
+        assert name in _one_error_line(capsys)
+
+
+# ----------------------------------------------------------------------------------------------- 4: limits
+def test_csf_cloth_it_cannot_allocate_is_refused_not_an_abort(tmp_path):
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(0, 1e6, 105), rng.uniform(0, 1e6, 105), rng.uniform(0, 5, 105)])
+    path = tmp_path / "wide.xyz"
+    np.savetxt(path, xyz)
+    env = {**os.environ, "PYTHONPATH": SRC}
+    for extra in ([], ["--cloth-resolution", "0.001"]):
+        result = subprocess.run([sys.executable, "-m", "forestseg.cli", "ground", str(path), "-o",
+                                 str(tmp_path / "g.laz"), "-q", *extra], env=env, capture_output=True, text=True,
+                                timeout=120)
+        assert result.returncode == 2, result.stderr[-300:]
+        assert "cloth" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("command", [["outliers", "--k", "30000"],
+                                     ["outliers", "--method", "radius", "--radius", "1e6"],
+                                     ["features", "--radius", "1000"]])
+def test_runaway_neighbourhoods_are_refused_with_the_estimate(command, user_file, tmp_path, capsys, monkeypatch):
+    import forestseg.features as features
+
+    monkeypatch.setattr(features, "MAX_NEIGHBOR_PAIRS", 1e7)  # the small plot stands in for a large cloud
+    assert main([command[0], str(user_file), "-o", str(tmp_path / "o.laz"), *command[1:], "-q"]) == 2
+    line = _one_error_line(capsys)
+    assert ("1000" in line) if "--k" in command else ("neighbours per point" in line)
+    assert not (tmp_path / "o.laz").exists()
+
+
+def test_feature_kernel_runs_in_interruptible_blocks(monkeypatch):
+    """Signals are handled between compiled calls only: a large cloud must take several calls."""
+    import forestseg.features as features
+
+    calls = []
+    real = features._kernel
+
+    def counting(*args):
+        calls.append(len(args[7]) - 1)  # blocks in this call
+        return real(*args)
+
+    monkeypatch.setattr(features, "_kernel", counting)
+    xyz = np.random.default_rng(0).uniform(0, 20, (400_000, 3))
+    features.compute_features(xyz, 0.3, ["planarity"], n_jobs=1)
+    assert len(calls) > 8
+
+
+def test_tiny_raster_cell_is_refused_before_the_stages(user_file, tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text("[raster]\ncell = 0.0001\n")
+    assert main(["run", str(user_file), "-o", str(tmp_path / "out"), "--config", str(config), "-q"]) == 2
+    assert "raster.cell" in _one_error_line(capsys)
+    assert not (tmp_path / "out").exists()
+
+
+# ----------------------------------------------------------------------------------------------- 6, 7
+def test_evaluate_json_has_null_not_nan(tmp_path, capsys):
+    import json
+
+    cloud, stems = make_plot(seed=3, size=10.0, density=20, n_trees=2)
+    prediction = io.write(cloud.with_fields(treeID=np.zeros(len(cloud), np.int32)), tmp_path / "p.laz")
+    reference = tmp_path / "stems.csv"
+    reference.write_text("x,y\n" + "\n".join(f"{x},{y}" for x, y in zip(stems["x"], stems["y"])) + "\n")
+    assert main(["evaluate", str(prediction), "--reference", str(reference), "--positions"]) == 0
+    text = capsys.readouterr().out
+    assert "NaN" not in text
+    report = json.loads(text)
+    assert None in report.values()
+
+
+def test_local_dask_cluster_listens_on_loopback_only(monkeypatch):
+    import distributed
+
+    from forestseg import tiling
+
+    seen = {}
+
+    class Fake:
+        def __init__(self, **kwargs):
+            seen.update(kwargs)
+            raise RuntimeError("stop here")
+
+    monkeypatch.setattr(distributed, "LocalCluster", Fake)
+    with pytest.raises(RuntimeError, match="stop here"):
+        tiling._client(1, None, True)
+    assert seen["host"] == "127.0.0.1" and str(seen["dashboard_address"]).startswith("127.0.0.1")
+
+
+def test_hostile_file_names_in_summary_and_settings(small_plot, tmp_path):
+    import tomllib
+
+    name = "a`<img src=x onerror=alert(1)>`\nb.laz"
+    hostile = tmp_path / name
+    hostile.write_bytes(small_plot.read_bytes())
+    out = tmp_path / "layers"
+    assert main(["layers", str(hostile), "-o", str(out), "--radius", "0.5", "--min-points", "10", "-q"]) == 0
+    summary = (out / "summary.md").read_text()
+    assert "<img" not in summary and "`<" not in summary
+    settings = tomllib.loads((out / "layers.config.toml").read_text())
+    assert name in json_dump(settings)
+    voxels = tmp_path / "v.laz"
+    assert main(["voxelize", str(hostile), "-o", str(voxels), "--size", "1", "-q"]) == 0
+    assert tomllib.loads((tmp_path / "v.config.toml").read_text())["input"] == str(hostile)
+
+
+def json_dump(value) -> str:
+    import json
+
+    return json.dumps(value, ensure_ascii=False).replace("\\n", "\n")

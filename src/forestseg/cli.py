@@ -229,8 +229,7 @@ def cmd_layers(args):
                                   min_points=args.min_points, heights=heights, height_ref=args.height_ref,
                                   features=names, asprs_classes=args.asprs_classes, tile_size=args.tile_size,
                                   buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
-        # tiled_layers works in run_tiled's default folder, .forestseg-<stage name> beside the first output
-        _done_tiles(args, {"work_dir": str(Path(outputs[0]).parent / ".forestseg-layers")})
+        _done_tiles(args, result.params["tiling"])
     else:
         args.input = args.input[0]
         if Path(args.output).exists() and not Path(args.output).is_dir():
@@ -312,8 +311,22 @@ def cmd_evaluate(args):
         width = max(len(k) for k in report)
         print("\n".join(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}"
                         for k, v in report.items()))
-    else:
-        print(json.dumps(report, indent=1))
+    else:  # JSON has no NaN: an undefined score (no pair, no tree) is null
+        print(json.dumps(_json_ready(report), indent=1, allow_nan=False))
+
+
+def _json_ready(value):
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_ready(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 def cmd_run(args):
@@ -841,6 +854,11 @@ def main(argv=None) -> int:
         return 143 if terminated else 130
     except Exception as error:  # every error is one line and exit 2; --debug shows where it came from
         if args.debug:
+            raise
+        print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
+        return 2
+    except BaseException as error:  # a panic in a compiled library (pyo3's PanicException) is no Exception
+        if args.debug or isinstance(error, (SystemExit, GeneratorExit)):
             raise
         print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2

@@ -164,6 +164,18 @@ def _check_chunk_table(path, header, handle, start, size, count) -> None:
     sizes = [int(b) for _, b in table]
     if min(sizes) <= 0 or sum(sizes) != table_at - start - 8 or (not fixed and sum(points) != count):
         raise InputError(f"{path}: damaged LAZ chunk table (the chunk sizes do not match the compressed data)")
+    if header.point_format.id >= 6:  # layered chunks (LAZ 1.4) begin with a raw point and their point count
+        record = int(header.point_format.size)
+        held, at = 0, start + 8
+        for chunk_bytes in sizes:
+            handle.seek(at + record)
+            word = handle.read(4)
+            if len(word) < 4:
+                raise InputError(f"{path}: truncated LAZ chunk")
+            held += struct.unpack("<I", word)[0]
+            at += chunk_bytes
+        if held != count:
+            raise InputError(f"{path}: the header says {count} points, the file's chunks hold {held}")
 
 
 def _las_to_cloud(points, header, path: Path) -> PointCloud:

@@ -593,6 +593,14 @@ def _md_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+def _md_text(text: str) -> str:
+    """Any text (a file name) as literal Markdown: HTML characters as entities, Markdown punctuation escaped,
+    one line. A name with backticks could otherwise leave a code span and inject HTML."""
+    text = " ".join(str(text).split())
+    text = text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+    return "".join("\\" + ch if ch in "\\`*_{}[]()#+-.!|~" else ch for ch in text)
+
+
 def summary_markdown(result: LayersResult) -> str:
     """The paper's Tab. 2 (layers) and Tab. 3 (density classes) as Markdown, with the borders."""
     p, names = result.params, result.features
@@ -600,7 +608,7 @@ def summary_markdown(result: LayersResult) -> str:
     h1, h2 = result.borders_fixed
     ranges = [f"≤ {h1:g} m", f"{h1:g} – {h2:g} m", f"≥ {h2:g} m"]
     lines = ["# Vegetation layers", "",
-             f"Source: `{p['source']}` — {p['n_points']} points, {p['n_vegetation']} vegetation points "
+             f"Source: {_md_text(p['source'])} — {p['n_points']} points, {p['n_vegetation']} vegetation points "
              f"(not ground / noise), {p['n_valid']} with at least {MIN_NEIGHBORS - 1} neighbours within "
              f"r = {p['radius']:g} m.  ",
              f"Height reference: {p['height_ref']}; slice width {p['width']:g} m; slices with fewer than "
@@ -658,11 +666,6 @@ def profile_figure(result: LayersResult):
         ax.set_visible(False)
     fig.suptitle("Mean metric per horizontal slice (solid: fixed borders, dashed: detected)", fontsize=10)
     return fig
-
-
-# every file write_outputs may put in its folder (the CLI checks them against the inputs before any work)
-OUTPUT_FILES = ("layers.laz", "height_slices.csv", "vertical_slices.csv", "layers.csv", "summary.md",
-                "profile.png", "profile.svg", "layers.config.toml")
 
 
 def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:

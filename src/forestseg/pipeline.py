@@ -214,6 +214,21 @@ def _prepare_input(cloud: PointCloud, outliers, action: str, ground, use_existin
     return cloud, original, {"outliers_flagged": n_flagged, "ground_from": used}
 
 
+MAX_RASTER_CELLS = 200_000_000  # CHM / DTM grids: 1.6 GB of float64 each
+
+
+def _check_raster(clouds, cell) -> None:
+    """Refuse a raster cell that makes the CHM / DTM grids too large, before the stages run."""
+    if not isinstance(cell, (int, float)) or isinstance(cell, bool):
+        return  # "auto": derived later from the point spacing (at least 0.25 m), checked again then
+    lo = np.min([c.xyz[:, :2].min(axis=0) for c in clouds], axis=0)
+    hi = np.max([c.xyz[:, :2].max(axis=0) for c in clouds], axis=0)
+    cells = float(np.prod(np.floor((hi - lo) / float(cell)) + 1))
+    if cells > MAX_RASTER_CELLS:
+        raise InvalidParameterError(f"raster.cell {cell:g} m over {hi[0] - lo[0]:.6g} x {hi[1] - lo[1]:.6g} m makes "
+                                    f"about {cells:.3g} cells (at most {MAX_RASTER_CELLS:.3g}); use a larger cell")
+
+
 def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
         quiet: bool = False, keep=()) -> dict:
     """Run the whole chain on `inputs` and write every product into `out_dir`. Returns a summary.
@@ -238,6 +253,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         bar.bar.total = 3 * len(inputs) + 4  # read, 3 stages per input, layers, trees, write
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
+        _check_raster(clouds, config["raster"]["cell"])
         prepared, originals, per_input = [], [], []
         for cloud in clouds:
             work, original, facts = _prepare_input(cloud, outliers, config["outliers"]["action"], ground_algorithm,
@@ -253,6 +269,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         vegetation = ~np.isin(cls, (NOISE, 18, GROUND))
         derived = derive_defaults(cloud, height, vegetation, config)
         resolved = _apply(config, derived)
+        _check_raster(clouds, resolved["raster"]["cell"])
         counts = {"points": len(cloud), "noise": int(np.count_nonzero(np.isin(cls, (NOISE, 18)))),
                   "ground": int(np.count_nonzero(cls == GROUND))}
 

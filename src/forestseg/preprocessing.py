@@ -53,7 +53,7 @@ class IsolatedOutliers(Configurable):
     """
 
     PARAMS = (
-        Param("k", int, 3, "neighbours that an inlier has nearby", low=1),
+        Param("k", int, 3, "neighbours that an inlier has nearby", low=1, high=1000),  # as StatisticalOutliers
         Param("min_distance", float, 2.0, "a point closer than this to its k-th neighbour is never noise",
               unit="m", low=0),
         Param("spacing_factor", float, 10.0, "... nor one closer than this many median k-th neighbour distances",
@@ -66,7 +66,7 @@ class IsolatedOutliers(Configurable):
             raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={self.k} needed")
         tree = cKDTree(xyz)
         kth = np.empty(len(xyz))
-        for start, stop in _chunks(len(xyz), 500_000):
+        for start, stop in _chunks(len(xyz), max(1, 2**26 // (self.k + 1))):  # about 1 GB of results at a time
             distance, _ = tree.query(xyz[start:stop], k=self.k + 1)  # the first neighbour is the point itself
             kth[start:stop] = distance[:, -1]
         return kth > max(self.min_distance, self.spacing_factor * float(np.median(kth)))
