@@ -34,9 +34,13 @@ want() {  # want NAME ARGS...: true when ARGS is empty or names NAME
 }
 
 # pointtree (TreeX, CoarseToFine). torch first, pinned to the CPU build this machine carries, so that
-# pointtorch's torch requirement does not pull a multi-GB CUDA build.
+# pointtorch's torch requirement does not pull a multi-GB CUDA build. pointtorch imports torch-scatter and
+# torch-cluster, which pointtree's README takes as prebuilt wheels from PyG's own index; only PyPI is
+# reachable here, so they are built from their PyPI sources against the installed torch (several minutes).
 if want pointtree "$@"; then
-    make_env pointtree "torch==2.13.0" "pointtree==1.0.1 pointtorch==1.1.0"
+    export MAX_JOBS="${MAX_JOBS:-2}" FORCE_CUDA=0
+    make_env pointtree "torch==2.13.0" "pointtree==1.0.1 pointtorch==1.1.0" \
+        "--no-build-isolation torch-scatter==2.1.2 torch-cluster==1.6.3"
 fi
 # 3DFin as its users install it (the application package, which brings dendromatics).
 if want 3dfin "$@"; then
