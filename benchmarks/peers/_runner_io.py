@@ -46,7 +46,7 @@ def load_input(path: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | N
 
 
 def relabel(raw: np.ndarray, invalid: int | None = None) -> np.ndarray:
-    """Map any instance ids to 0 (no tree) and 1..k, in order of first id value; invalid and negatives -> 0."""
+    """Map instance ids to 1..k (in increasing order of the raw id); `invalid` and negative ids -> 0 (no tree)."""
     raw = np.asarray(raw).astype(np.int64)
     tree = raw >= 0 if invalid is None else (raw != invalid) & (raw >= 0)
     labels = np.zeros(len(raw), dtype=np.int64)

@@ -39,7 +39,7 @@ want() {  # want NAME ARGS...: true when ARGS is empty or names NAME
 # reachable here, so they are built from their PyPI sources against the installed torch (several minutes).
 if want pointtree "$@"; then
     export MAX_JOBS="${MAX_JOBS:-2}" FORCE_CUDA=0
-    make_env pointtree "torch==2.13.0" "pointtree==1.0.1 pointtorch==1.1.0" \
+    make_env pointtree "torch==2.13.0" "pointtree==1.0.1 pointtorch==1.1.0 setuptools==84.2.1" \
         "--no-build-isolation torch-scatter==2.1.2 torch-cluster==1.6.3"
 fi
 # 3DFin as its users install it (the application package, which brings dendromatics).
