@@ -7,8 +7,16 @@ a trained network; none ships with the package. Here a geometric stand-in gives 
 `info`: ground = input class 2, else less than 0.3 m above the ground (hag given, or pointtree's own CSF
 terrain + DTM, as TreeX uses); trunk = non-ground points 0.3-3 m above ground whose local surface is vertical
 (normal of the 20-nearest-neighbour PCA within 25 degrees of horizontal); crown = every other non-ground point.
+Single-threaded (num_workers=1, one OpenMP thread): with more, one cloud gave different trees run to run.
 """
 from __future__ import annotations
+
+import os
+
+# single-threaded before numpy/torch load: some of pointtree's OpenMP code ignores num_workers, and with
+# several threads the same cloud gave different trees from one process to the next
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -16,6 +24,7 @@ from scipy.spatial import cKDTree
 from _runner_io import fail, load_input, parse_args, relabel, save_output
 
 GROUND, TRUNK, CROWN = 0, 1, 2
+NUM_WORKERS = 1  # as for TreeX: single-threaded, so that runs repeat exactly
 SEMANTIC = dict(ground_height=0.3, trunk_min_height=0.3, trunk_max_height=3.0, k_neighbours=20,
                 max_normal_elevation_deg=25.0)
 
@@ -25,7 +34,7 @@ def height_above_ground(xyz: np.ndarray) -> np.ndarray:
     from pointtree.instance_segmentation import TreeXAlgorithm
     from pointtree.operations import cloth_simulation_filtering, create_digital_terrain_model, distance_to_dtm
 
-    defaults = TreeXAlgorithm()  # only to read its shipped settings
+    defaults = TreeXAlgorithm(num_workers=NUM_WORKERS)  # only to read its shipped settings
     terrain = cloth_simulation_filtering(
         xyz, classification_threshold=defaults._csf_terrain_classification_threshold,
         resolution=defaults._csf_resolution, rigidness=defaults._csf_rigidness,
@@ -67,10 +76,11 @@ def main() -> None:
     band = np.flatnonzero(~ground & (hag >= s["trunk_min_height"]) & (hag <= s["trunk_max_height"]))
     semantic[band[vertical_surface(xyz[band], s["k_neighbours"], s["max_normal_elevation_deg"])]] = TRUNK
 
-    algorithm = CoarseToFineAlgorithm(trunk_class_id=TRUNK, crown_class_id=CROWN)
+    algorithm = CoarseToFineAlgorithm(trunk_class_id=TRUNK, crown_class_id=CROWN, num_workers=NUM_WORKERS)
     instance_ids = algorithm(xyz, semantic)
     labels = relabel(np.asarray(instance_ids), invalid=-1)
-    save_output(args.output, labels, dict(peer="pointtree-coarsetofine", params="CoarseToFineAlgorithm defaults",
+    save_output(args.output, labels, dict(peer="pointtree-coarsetofine",
+                                          params=f"CoarseToFineAlgorithm defaults, num_workers={NUM_WORKERS}",
                                           semantic_stand_in=s, hag_source=hag_source,
                                           n_trunk_points=int((semantic == TRUNK).sum()),
                                           n_crown_points=int((semantic == CROWN).sum())))
