@@ -5,7 +5,7 @@
 # Usage: bash benchmarks/peers/setup.sh [pointtree|3dfin|skimage ...]   (default: all)
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-root="$(cd "$here/.." && pwd)/.peers"
+root="${PEERS_ROOT:-$(cd "$here/.." && pwd)/.peers}"  # PEERS_ROOT: elsewhere (e.g. to try a fresh install)
 py="${PEERS_PYTHON:-python3}"
 mkdir -p "$root"
 
