@@ -4,8 +4,9 @@
     labels, seconds, peak_rss_bytes, info = run_peer("skimage-watershed", xyz, classification=cls, hag=hag)
 
 The venvs are made by `bash benchmarks/peers/setup.sh`. Each run is a child process: seconds is its wall
-time (writing and reading the npz files excluded), peak_rss_bytes the child's own maximum resident set
-size (os.wait4, so earlier children do not leak into it; grandchildren it waited for are included).
+time (writing and reading the npz files excluded), peak_rss_bytes the runner's own maximum resident set
+size (wait4 in peers/_measure.py, a small process between: a child forked straight from this process would
+report this process's size; grandchildren the runner waited for are included).
 """
 from __future__ import annotations
 
@@ -74,7 +75,8 @@ def run_peer(name, xyz, classification=None, hag=None, retuned=False, timeout=90
     with tempfile.TemporaryDirectory(prefix=f"peer-{name}-") as tmp:
         tmp = Path(tmp)
         np.savez(tmp / "in.npz", **arrays)
-        cmd = [str(_python(venv)), str(PEERS_DIR / script), str(tmp / "in.npz"), str(tmp / "out.npz")]
+        python = str(_python(venv))
+        cmd = [python, str(PEERS_DIR / script), str(tmp / "in.npz"), str(tmp / "out.npz")]
         if retuned or always_retuned:
             cmd.append("--retuned")
         env = dict(os.environ, PYTHONHASHSEED="0", MPLBACKEND="Agg", QT_QPA_PLATFORM="offscreen")
@@ -82,7 +84,9 @@ def run_peer(name, xyz, classification=None, hag=None, retuned=False, timeout=90
         log_path = tmp / "log.txt"
         with open(log_path, "wb") as log:
             start = time.perf_counter()
-            proc = subprocess.Popen(cmd, cwd=tmp, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            # through the small _measure.py, so that the peak RSS is the runner's, not this process's
+            measure = [python, str(HERE / "peers" / "_measure.py"), str(tmp / "rss.json")]
+            proc = subprocess.Popen(measure + cmd, cwd=tmp, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     env=env, start_new_session=True)
             timed_out = threading.Event()
 
@@ -96,12 +100,12 @@ def run_peer(name, xyz, classification=None, hag=None, retuned=False, timeout=90
             timer = threading.Timer(timeout, kill)
             timer.start()
             try:
-                _, status, usage = os.wait4(proc.pid, 0)
+                proc.wait()
             finally:
                 timer.cancel()
             seconds = time.perf_counter() - start
-            proc.returncode = os.waitstatus_to_exitcode(status)
-        peak_rss = int(usage.ru_maxrss) * 1024  # Linux reports KiB
+        measured = json.loads((tmp / "rss.json").read_text()) if (tmp / "rss.json").exists() else {}
+        peak_rss = int(measured.get("maxrss_kib", 0)) * 1024  # Linux reports KiB
         tail = log_path.read_text(errors="replace")[-2000:]
         if timed_out.is_set():
             raise PeerError(f"peer {name!r} ran past {timeout} s; last output:\n{tail}")

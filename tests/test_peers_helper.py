@@ -75,9 +75,11 @@ def test_run_peer_keeps_point_order_and_labels(fake_peers):
 def test_peak_memory_is_each_childs_own(fake_peers):
     xyz = np.zeros((10, 3))
     _, _, big, _ = _peers.run_peer("fake-big", xyz)
-    _, _, small, _ = _peers.run_peer("fake-ok", xyz)  # after the big one: its peak must not inherit 300 MB
+    parent = np.ones(400_000_000, dtype=np.uint8)  # this process grows by 400 MB ...
+    _, _, small, _ = _peers.run_peer("fake-ok", xyz)  # ... and neither that nor the earlier child shows here
+    del parent
     assert big > 300e6
-    assert small < big - 250e6
+    assert small < 200e6
 
 
 def test_retuned_name_passes_the_flag(fake_peers):
