@@ -16,7 +16,8 @@ Data (../shared/data, or $FORESTSEG_SHARED_DATA), scorer in the `scorer` column:
   flanders-SA{2,3}      ALS, manual per-point element_id: single trees (element_type 1) are the reference;
                         a segment counts against precision only when most of its points are on them. IoU.
   mixedconifer          lidR/MixedConifer.laz against lidR's own treeID: agreement, not accuracy. IoU.
-  lpine, pine-plot, spanner-{ALS,UAS,MLS,TLS}   no reference: counts only.
+  lpine, pine-plot, spanner-{ALS,UAS,MLS,TLS}, megaplot, topography, pyfor, bcts-1   no reference:
+                        counts, and the share of vegetation points above 2 m in a tree (ALS: >= 0.95).
 Every row: trees found / reference, precision, recall, F1, coverage (mean best IoU per reference tree),
 share of the vegetation points above 2 m that belong to a tree, wall time and peak memory of the run (a
 child process per row; the peers in their own venvs, see benchmarks/peers/).
@@ -101,6 +102,10 @@ DATASETS.update({
     "pine-plot": (_unlabelled("TreeLS", "pine_plot.laz"), "counts"),
     **{f"spanner-{p}": (_unlabelled("spanner_4platforms", f"{p}_Clip.laz"), "counts")
        for p in ("ALS", "UAS", "MLS", "TLS")},
+    "megaplot": (_unlabelled("lidR", "Megaplot.laz"), "counts"),
+    "topography": (_unlabelled("lidR", "Topography.laz"), "counts"),
+    "pyfor": (_unlabelled("pyfor", "test.laz"), "counts"),
+    "bcts-1": (_unlabelled("lasR_bcts", "bcts_1.laz"), "counts"),
 })
 
 
@@ -171,6 +176,28 @@ def _fmt(r):
             f"{f('f1')}{pos} | {f('coverage')} | {f('in_tree')} | {r['time_s']:.1f} | {r['peak_mb']:.0f} |")
 
 
+def matrix(rows) -> str:
+    """One line per data set, one column per method: F1 / coverage (or the tree count), time of the row."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    datasets = list(dict.fromkeys(r["dataset"] for r in rows))
+    cell = {(r["dataset"], r["method"]): r for r in rows}
+    out = ["| data (scorer) | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+    for d in datasets:
+        parts = []
+        for m in methods:
+            r = cell.get((d, m))
+            if r is None:
+                parts.append("-")
+            elif "f1" in r:
+                pos = f", pos {r['pos_f1']:.2f}" if "pos_f1" in r else ""
+                parts.append(f"{r['f1']:.2f} / {r['coverage']:.2f}{pos} ({r['trees']}/{r['ref']}, {r['time_s']:.0f} s)")
+            else:
+                parts.append(f"{r['trees']} trees, {100 * r['in_tree']:.0f} % ({r['time_s']:.0f} s)")
+        scorer = next(r["scorer"] for r in rows if r["dataset"] == d)
+        out.append(f"| {d} ({scorer}) | " + " | ".join(parts) + " |")
+    return "\n".join(out)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=list(DATASETS))
@@ -178,8 +205,13 @@ def main(argv=None):
                         help="default: gae, gae-learned, gae-uniform, chm and every installed peer")
     parser.add_argument("--with-paper", action="store_true", help="also the paper preset (slow)")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
+    parser.add_argument("--matrix", nargs="+", type=Path, metavar="JSON",
+                        help="print the README's table (F1 / coverage per data set and method) from --json files")
     parser.add_argument("--case", nargs=2, help=argparse.SUPPRESS)  # child mode: METHOD DATASET
     args = parser.parse_args(argv)
+    if args.matrix:
+        print(matrix([r for path in args.matrix for r in json.loads(path.read_text())]))
+        return
     if args.case:
         print(json.dumps(run_case(*args.case)))
         return
