@@ -233,8 +233,8 @@ def main(argv=None):
                 continue
             rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
             print(_fmt(rows[-1]), flush=True)
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+            if args.json:  # after every row: a long run stopped halfway keeps what it measured
+                args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
