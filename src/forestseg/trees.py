@@ -415,7 +415,7 @@ _GAE_PRESETS = {
                   max_edge_length=None, node_features="xyz", hidden_channels=32, out_channels=16,
                   lr=0.01, epochs=250, max_train_edges=2_000_000, partition="components", threshold=0.5,
                   edge_cost="gae", horizontal_weight=1.0, cost_floor=0.05, stem_seeds=False, max_stem_offset=3.0,
-                  crown_ratio=0.35, join_distance=0.0, negatives="uniform",
+                  crown_ratio=0.35, join_distance=0.0, negatives="uniform", merge_tops=False,
                   min_tree_height=2.0,
                   min_tree_voxels=5, attach_low_points=False),
     # Measured best on real scans (benchmarks/real_trees.py): the seeded geodesic cut on edge lengths.
@@ -425,7 +425,7 @@ _GAE_PRESETS = {
                     max_edge_length=1.0, node_features="geometric", hidden_channels=32, out_channels=16,
                     lr=0.01, epochs=30, max_train_edges=1_000_000, partition="seeded", threshold=0.5,
                     edge_cost="length", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True,
-                    max_stem_offset=3.0, crown_ratio=0.5, join_distance=3.0, negatives="crowns",
+                    max_stem_offset=3.0, crown_ratio=0.5, join_distance=3.0, negatives="crowns", merge_tops=True,
                     min_tree_height=2.0, min_tree_voxels=5, attach_low_points=True),
 }
 # The default with the autoencoder: edge costs scaled by the decoded probabilities, learned against the
@@ -499,6 +499,10 @@ class GAESegmenter:
         The autoencoder's negative pairs: uniform random node pairs (the paper), or half of them the graph
         edges that join two different trees when the seeds grow without the decoder ("crowns": the pairs
         that matter for telling trees apart; those edges are then no positives).
+    merge_tops : bool, optional
+        Where stems seed the trees, the tops that no stem explains are grouped: two of one graph piece
+        closer than `crown_ratio` x the higher one's height seed one tree (a broad crown whose stem is
+        hidden has several tops; trees whose stems are seen need no such rule).
     join_distance : float, optional
         Graph nodes no seed reaches (pieces cut off by gaps in the scan) at least `min_tree_height` high
         join the tree of the nearest reached node within this distance (m); 0: they stay no tree.
@@ -537,6 +541,7 @@ class GAESegmenter:
     max_stem_offset: float | None = None
     crown_ratio: float | None = None
     negatives: str | None = None
+    merge_tops: bool | None = None
     join_distance: float | None = None
     min_tree_height: float | None = None
     min_tree_voxels: int | None = None
@@ -568,7 +573,7 @@ class GAESegmenter:
         _number(o, "min_tree_height", cfg["min_tree_height"], low=0)
         _number(o, "min_tree_voxels", cfg["min_tree_voxels"], low=1, integer=True)
         _number(o, "n_jobs", self.n_jobs, low=1, integer=True, none_ok=True)
-        for name in ("outliers", "stem_seeds", "attach_low_points"):
+        for name in ("outliers", "stem_seeds", "attach_low_points", "merge_tops"):
             if not isinstance(cfg[name], (bool, np.bool_)):
                 raise InvalidParameterError(f"{o}: {name} must be True or False, got {cfg[name]!r}")
         for name, choices in _CHOICES.items():
@@ -691,8 +696,26 @@ class GAESegmenter:
         np.minimum.at(piece_low, piece, hag)
         grounded = piece_low[piece[top_nodes]] <= STEM_BAND[1] + 1.0
         extra = top_nodes[((owner == 0) & grounded) | ((owner > 0) & (offset > reach))]
-        ctx.info.update(n_tops_without_stem=len(extra))
-        return np.concatenate([stem_nodes, extra]), np.concatenate([stem_label, n_stems + 1 + np.arange(len(extra))])
+        group = _one_crown(xyz[extra], hag[extra], piece[extra], cfg["crown_ratio"]) if cfg["merge_tops"] \
+            else np.arange(len(extra))
+        ctx.info.update(n_tops_without_stem=len(extra), n_trees_without_stem=len(np.unique(group)))
+        return np.concatenate([stem_nodes, extra]), np.concatenate([stem_label, n_stems + 1 + group])
+
+
+def _one_crown(xyz, hag, piece, crown_ratio):
+    """Group tops of one crown: two tops of one graph piece closer than `crown_ratio` x the higher one's
+    height are one tree (transitively). Returns a group 0..g-1 per top."""
+    n = len(xyz)
+    if n < 2:
+        return np.zeros(n, dtype=np.int64)
+    pairs = cKDTree(xyz[:, :2]).query_pairs(crown_ratio * float(hag.max()), output_type="ndarray")
+    d = np.hypot(*(xyz[pairs[:, 0], :2] - xyz[pairs[:, 1], :2]).T)
+    ok = (d <= crown_ratio * np.maximum(hag[pairs[:, 0]], hag[pairs[:, 1]])) & \
+        (piece[pairs[:, 0]] == piece[pairs[:, 1]])
+    pairs = pairs[ok]
+    _, group = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)),
+                                    directed=False)
+    return group.astype(np.int64)
 
 
 def _top_nodes(pts_xyz, pts_hag, node_xyz, min_height):
