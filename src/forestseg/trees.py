@@ -953,6 +953,8 @@ class _Context:
         return ~self.noise & ~self.ground & (self.hag >= min_height)
 
 
+#: Points of a height-normalised cloud without ground class that lie lower than this (m) are its ground.
+GROUND_HEIGHT = 0.1
 #: Share of raised cells (see :func:`lower_envelope`) above which a cloud is taken as trees without ground.
 TREE_ONLY_SHARE = 0.45
 
@@ -963,7 +965,8 @@ def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
     Noise: classes 7 and 18, and the isolated points of :func:`isolated_points` (raw scans arrive with
     their noise unclassified; tree tops must not be found on it). Ground: class 2 when present; else a
     cloud of trees alone (:func:`lower_envelope`) has no ground and its heights are measured from its
-    lowest points; else CSF. The cloud's own ``HeightAboveGround`` is used when present."""
+    lowest points; else CSF. The cloud's own ``HeightAboveGround`` is used when present (without class 2,
+    its points under :data:`GROUND_HEIGHT` are the ground)."""
     classification = _classification(cloud)
     xyz = cloud.xyz
     noise = np.isin(classification, NOISE_CLASSES)
@@ -981,6 +984,9 @@ def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
     if "HeightAboveGround" in cloud.attrs:
         hag = np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
         measured["ground"] = "HeightAboveGround field"
+    if not ground.any() and hag is not None:
+        ground = ~noise & (hag < GROUND_HEIGHT)  # height-normalised: the ground is at 0, no need to find it
+        measured["ground"] = f"HeightAboveGround < {GROUND_HEIGHT:g} m"
     if not ground.any():
         cand = np.flatnonzero(~noise)
         if len(cand) < 3:
