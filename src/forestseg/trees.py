@@ -360,6 +360,9 @@ class CHMSegmenter:
         Largest crown diameter (m): cells farther than half of it from the top are not added.
     fill_passes : int, default=2
         Gap-filling passes on the CHM.
+    join_distance : float, default=3.0
+        CHM cells of `min_height` or more that no crown grew into join the nearest crown within this
+        distance (m), so no crown that the CHM shows is left without a tree; 0: they stay no tree.
     """
 
     resolution: float = 0.5
@@ -371,6 +374,7 @@ class CHMSegmenter:
     th_crown: float = 0.55
     max_crown_diameter: float = 10.0
     fill_passes: int = 2
+    join_distance: float = 3.0
     family = "its"
 
     def __post_init__(self):
@@ -384,6 +388,7 @@ class CHMSegmenter:
         _number(o, "th_crown", self.th_crown, low=0, high=1)
         _number(o, "max_crown_diameter", self.max_crown_diameter, low=0, low_open=True)
         _number(o, "fill_passes", self.fill_passes, low=0, integer=True)
+        _number(o, "join_distance", self.join_distance, low=0)
 
     def params(self) -> dict:
         return asdict(self)
@@ -400,6 +405,13 @@ class CHMSegmenter:
         tops, chm, _, cell = self.tops(xy, hag)
         crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
                               self.max_crown_diameter)
+        if self.join_distance > 0 and crowns.any():
+            # vegetation cells the growing rules left out take the nearest crown's label
+            lost = (crowns == 0) & (np.nan_to_num(chm, nan=-np.inf) >= self.min_height)
+            dist, (rr, cc) = ndimage.distance_transform_edt(crowns == 0, return_indices=True)
+            near = lost & (dist * self.resolution <= self.join_distance)
+            crowns = crowns.copy()
+            crowns[near] = crowns[rr[near], cc[near]]
         labels = np.zeros(len(ctx.xyz), dtype=np.int64)
         labels[veg] = crowns[cell[:, 0], cell[:, 1]]
         ctx.info.update(n_tops=len(tops))
@@ -416,6 +428,7 @@ _GAE_PRESETS = {
                   lr=0.01, epochs=250, max_train_edges=2_000_000, partition="components", threshold=0.5,
                   edge_cost="gae", horizontal_weight=1.0, cost_floor=0.05, stem_seeds=False, max_stem_offset=3.0,
                   crown_ratio=0.35, join_distance=0.0, negatives="uniform", merge_tops=False,
+                  airborne_crowns=False,
                   min_tree_height=2.0,
                   min_tree_voxels=5, attach_low_points=False),
     # Measured best on real scans (benchmarks/real_trees.py): the seeded geodesic cut on edge lengths.
@@ -426,6 +439,7 @@ _GAE_PRESETS = {
                     lr=0.01, epochs=30, max_train_edges=1_000_000, partition="seeded", threshold=0.5,
                     edge_cost="length", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True,
                     max_stem_offset=3.0, crown_ratio=0.5, join_distance=3.0, negatives="crowns", merge_tops=True,
+                    airborne_crowns=True,
                     min_tree_height=2.0, min_tree_voxels=5, attach_low_points=True),
 }
 # The default with the autoencoder: edge costs scaled by the decoded probabilities, learned against the
@@ -503,6 +517,10 @@ class GAESegmenter:
         Where stems seed the trees, the tops that no stem explains are grouped: two of one graph piece
         closer than `crown_ratio` x the higher one's height seed one tree (a broad crown whose stem is
         hidden has several tops; trees whose stems are seen need no such rule).
+    airborne_crowns : bool, optional
+        On airborne data (measured or ``platform="als"``) the trees are the CHM crowns of
+        :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems and
+        branches the graph follows.
     join_distance : float, optional
         Graph nodes no seed reaches (pieces cut off by gaps in the scan) at least `min_tree_height` high
         join the tree of the nearest reached node within this distance (m); 0: they stay no tree.
@@ -542,6 +560,7 @@ class GAESegmenter:
     crown_ratio: float | None = None
     negatives: str | None = None
     merge_tops: bool | None = None
+    airborne_crowns: bool | None = None
     join_distance: float | None = None
     min_tree_height: float | None = None
     min_tree_voxels: int | None = None
@@ -573,7 +592,7 @@ class GAESegmenter:
         _number(o, "min_tree_height", cfg["min_tree_height"], low=0)
         _number(o, "min_tree_voxels", cfg["min_tree_voxels"], low=1, integer=True)
         _number(o, "n_jobs", self.n_jobs, low=1, integer=True, none_ok=True)
-        for name in ("outliers", "stem_seeds", "attach_low_points", "merge_tops"):
+        for name in ("outliers", "stem_seeds", "attach_low_points", "merge_tops", "airborne_crowns"):
             if not isinstance(cfg[name], (bool, np.bool_)):
                 raise InvalidParameterError(f"{o}: {name} must be True or False, got {cfg[name]!r}")
         for name, choices in _CHOICES.items():
@@ -602,6 +621,11 @@ class GAESegmenter:
         if not (ctx.hag[veg] >= cfg["min_tree_height"]).any():
             raise EmptyCloudError(f"segment_trees: no vegetation point above min_tree_height="
                                   f"{cfg['min_tree_height']:g} m")
+        if cfg["partition"] == "seeded" and cfg["airborne_crowns"] and ctx.info.get("platform") == "airborne":
+            # airborne scans see crowns from above, not the stems and branches a graph would follow: the
+            # CHM crowns are the trees (MixedConifer: graph 64 % of the canopy points in a tree, CHM 100 %)
+            ctx.info.update(crowns="CHM (airborne)")
+            return CHMSegmenter(min_height=cfg["min_tree_height"])._segment(ctx)
         stem_of = np.zeros(len(ctx.xyz), dtype=np.int64)
         use_stems = cfg["stem_seeds"] and ctx.info.get("platform") == "dense"
         if use_stems:
