@@ -25,7 +25,7 @@ def small_plot():
 @pytest.fixture(scope="module")
 def default_result(small_plot):
     cloud, _, _ = small_plot
-    return segment_trees(cloud, GAESegmenter(**FAST))
+    return segment_trees(cloud, GAESegmenter(**FAST), platform="mls")  # the graph path (150 pts/m² is sparse)
 
 
 def test_default_preset_finds_the_trees(small_plot, default_result):
@@ -74,7 +74,7 @@ def test_points_of_one_voxel_share_a_label(small_plot, default_result):
 def test_same_seed_same_labels(small_plot, default_result):
     cloud, _, _ = small_plot
     out, _ = default_result
-    again, _ = segment_trees(cloud, GAESegmenter(**FAST))
+    again, _ = segment_trees(cloud, GAESegmenter(**FAST), platform="mls")
     assert np.array_equal(out["treeID"], again["treeID"])
 
 

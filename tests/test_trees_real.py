@@ -99,7 +99,7 @@ def test_platform_is_measured_and_can_be_overridden():
     assert measure_cloud(dense.xyz)["platform"] == "dense"
     assert measure_cloud(sparse.xyz)["platform"] == "airborne"
     _, _, info = segment_trees(_without_ids(dense), GAESegmenter(), return_info=True, platform="als")
-    assert info["platform"] == "airborne" and info["n_stems"] == 0
+    assert info["platform"] == "airborne" and info["crowns"] == "CHM (airborne)"
     with pytest.raises(InvalidParameterError, match="platform must be one of als, uls, mls, tls"):
         segment_trees(dense, GAESegmenter(), platform="satellite")
 
