@@ -14,7 +14,7 @@ CLASSES = [CSF, StatisticalOutliers, RadiusOutliers, IsolatedOutliers]
 
 
 @pytest.mark.parametrize("cls, kwargs, words", [
-    (CSF, {"cloth_resolution": True}, ["CSF", "cloth_resolution", "> 0", "True"]),
+    (CSF, {"cloth_resolution": True}, ["CSF", "cloth_resolution", ">= 0.01", "True"]),
     (CSF, {"iterations": 2.5}, ["CSF", "iterations", "integer", "2.5"]),
     (CSF, {"rigidness": 4}, ["rigidness", "1, 2, 3", "4"]),
     (StatisticalOutliers, {"k": True}, ["StatisticalOutliers", "k", "integer >= 1", "True"]),

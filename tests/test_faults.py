@@ -488,27 +488,31 @@ def test_zero_scale_is_refused(las_and_laz, tmp_path, capsys):
     assert "scale" in _one_error_line(capsys)
 
 
-def test_damaged_laz_chunk_table_is_one_line_not_an_abort(las_and_laz, tmp_path):
-    """Flipped bytes in the chunk table once made lazrs panic or allocate without bound (exit 134)."""
+def test_damaged_laz_chunk_table_is_one_line_not_an_abort(tmp_path):
+    """Flipped bytes in the chunk table once made lazrs panic (a BaseException, a traceback) or allocate
+    without bound (exit 134): every byte of the table, and its offset, flipped in turn."""
     import struct
 
     import laspy
 
-    source = las_and_laz[1]
+    from forestseg.errors import InputError
+
+    cloud, _ = make_plot(seed=4, size=30.0, density=140)  # more than one 50 000-point chunk
+    source = io.write(cloud, tmp_path / "multi.laz")
     data = source.read_bytes()
     start = laspy.open(source).header.offset_to_point_data
     table = struct.unpack_from("<q", data, start)[0]
-    env = {**os.environ, "PYTHONPATH": SRC}
-    for position in (start + 3, table + 4, table + 9, table + 12):
+    bad = tmp_path / "flip.laz"
+    refused = 0
+    for position in [*range(start, start + 8), *range(table, len(data))]:
         damaged = bytearray(data)
         damaged[position] ^= 0xFF
-        bad = tmp_path / "flip.laz"
         bad.write_bytes(bytes(damaged))
-        result = subprocess.run([sys.executable, "-m", "forestseg.cli", "info", str(bad)], env=env,
-                                capture_output=True, text=True, timeout=120)
-        assert result.returncode in (0, 2), (position, result.returncode, result.stderr[-300:])
-        if result.returncode == 2:
-            assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+        try:
+            io.read(bad)
+        except InputError:
+            refused += 1
+    assert refused >= len(data) - table  # nearly every flip is caught before lazrs decodes a chunk
 
 
 @pytest.mark.parametrize("case", ["fewer_rows", "more_rows", "bad_count", "short_property", "huge_binary"])
@@ -641,3 +645,24 @@ def json_dump(value) -> str:
     import json
 
     return json.dumps(value, ensure_ascii=False).replace("\\n", "\n")
+
+
+def test_a_fifo_as_config_is_refused_not_a_hang(user_file, tmp_path, capsys):
+    fifo = tmp_path / "c.toml"
+    os.mkfifo(fifo)
+    assert main(["run", str(user_file), "-o", str(tmp_path / "out"), "--config", str(fifo), "-q"]) == 2
+    assert "not a regular file" in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize("case", ["symlink_loop", "deep_toml", "long_toml_int"])
+def test_parser_failures_are_one_line(case, user_file, tmp_path, capsys):
+    if case == "symlink_loop":
+        os.symlink(tmp_path / "loop.laz", tmp_path / "loop.laz")
+        argv = ["features", str(tmp_path / "loop.laz"), str(user_file), "-o", str(tmp_path / "o"), "--radius", "1"]
+    else:
+        config = tmp_path / "c.toml"
+        config.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n" if case == "deep_toml"
+                          else "[raster]\ncell = " + "9" * 5000 + "\n")
+        argv = ["run", str(user_file), "-o", str(tmp_path / "out"), "--config", str(config)]
+    assert main([*argv, "-q"]) == 2
+    _one_error_line(capsys)

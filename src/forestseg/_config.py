@@ -182,6 +182,8 @@ def load_config(path=None, sets=()) -> tuple[dict, set]:
     data, where = {}, _Where(path)
     if path is not None:
         path = Path(path)
+        if path.exists() and not path.is_dir() and not path.is_file():  # a FIFO or device would block for ever
+            raise InvalidParameterError(f"{path}: not a regular file, not a config file")
         try:
             text = path.read_text()
             data = tomllib.loads(text)
