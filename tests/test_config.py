@@ -38,6 +38,9 @@ def test_params_round_trip_repr_and_immutability(cls):
                                  else 2 if first.choices is None else first.choices[-1]})
     assert changed != default and cls(**changed.params()) == changed and hash(cls(**changed.params())) == hash(changed)
     assert repr(changed).count("=") == 1 and first.name in repr(changed)
+    import pickle
+
+    assert pickle.loads(pickle.dumps(changed)) == changed  # Dask sends algorithms to its workers
     with pytest.raises(AttributeError):
         setattr(default, first.name, first.default)
 

@@ -38,6 +38,17 @@ NOISE, GROUND, UNCLASSIFIED = 7, 2, 1
 SPARSE_DENSITY = 100.0  # points per m2: below it, a cloud is sparse airborne data (feature radius 1 m)
 RASTER_CELLS = (0.25, 0.5, 1.0, 2.0)
 SPARSE_RADII = (1.5, 2.0, 3.0, 5.0)  # feature radii for clouds sparser than the paper's ALS
+# CSF's time grows faster than its number of cloth nodes (on the 1.85 km2 Flanders SA1 area: 38 k nodes 6 s,
+# 116 k nodes 58 s, 205 k nodes 218 s); a cloud spread over a large area gets a coarser cloth
+CLOTH_NODES = 40_000
+
+
+def cloth_resolution(clouds, resolution: float) -> float:
+    """`resolution`, or the coarser multiple of 0.5 m that keeps the cloth of the largest input's bounding box
+    within :data:`CLOTH_NODES` nodes."""
+    area = max(float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds)
+    needed = math.ceil(2.0 * math.sqrt(area / CLOTH_NODES)) / 2.0
+    return max(resolution, needed)
 STAGES = ("read", "outliers", "ground", "height", "features and layers", "trees", "write")
 
 
@@ -254,6 +265,12 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
         _check_raster(clouds, config["raster"]["cell"])
+        coarse = {}
+        if ("ground", "cloth_resolution") not in given:
+            resolution = cloth_resolution(clouds, ground_algorithm.cloth_resolution)
+            if resolution != ground_algorithm.cloth_resolution:
+                ground_algorithm = ground_algorithm.replace(cloth_resolution=resolution)
+                coarse["ground.cloth_resolution"] = resolution
         prepared, originals, per_input = [], [], []
         for cloud in clouds:
             work, original, facts = _prepare_input(cloud, outliers, config["outliers"]["action"], ground_algorithm,
@@ -267,7 +284,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         cls = cloud["classification"]
         height = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
         vegetation = ~np.isin(cls, (NOISE, 18, GROUND))
-        derived = derive_defaults(cloud, height, vegetation, config)
+        derived = {**derive_defaults(cloud, height, vegetation, config), **coarse}
         resolved = _apply(config, derived)
         _check_raster(clouds, resolved["raster"]["cell"])
         counts = {"points": len(cloud), "noise": int(np.count_nonzero(np.isin(cls, (NOISE, 18)))),
