@@ -33,7 +33,9 @@ Popescu, S. C., Wynne, R. H. (2004). Seeing the trees in the forest (variable wi
 """
 from __future__ import annotations
 
+import logging
 import time
+import warnings
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -47,6 +49,8 @@ from .errors import EmptyCloudError, InvalidParameterError
 from .preprocessing import (CSF, GROUND, NOISE_CLASSES, RadiusOutliers, _check_family, _classification,
                             ground_model, voxel_downsample)
 from .raster import canopy_height_model, hull_areas  # noqa: F401 -- canopy_height_model re-exported here
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model",
            "locate_tops", "locate_tops_points", "TABLE_FIELDS"]
@@ -533,7 +537,7 @@ class GAESegmenter:
     n_jobs : int or None, default=None
         Torch threads (None: torch's default).
     verbose : bool, default=False
-        Print the training loss every 25 epochs.
+        Log the training loss every 25 epochs (logger ``forestseg.trees``, level INFO).
     """
 
     preset: str = "default"
@@ -824,7 +828,11 @@ def _train_and_decode(x, src, dst, n, cfg, seed, n_jobs, verbose, cross=None):
 
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     try:
-        return _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross)
+        with warnings.catch_warnings():  # torch's and PyG's notices to developers are no news to users
+            for notice in (r".*[Ss]parse CSR tensor support is in beta", r"Sparse invariant checks are implicitly",
+                           r"`torch\.jit\.script` is deprecated"):
+                warnings.filterwarnings("ignore", message=notice)
+            return _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
@@ -838,7 +846,6 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross):
     except ImportError as exc:  # pragma: no cover
         raise ImportError("GAESegmenter needs PyTorch and PyTorch Geometric: "
                           "pip install torch==2.13.0 torch_geometric") from exc
-    import warnings
 
     if n_jobs is not None:
         torch.set_num_threads(int(n_jobs))
@@ -854,11 +861,9 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross):
     dinv = 1.0 / np.sqrt(deg)
     adj = csr_matrix((dinv[rows] * dinv[cols], (rows, cols)), shape=(n, n))
     adj.sort_indices()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        adj_t = torch.sparse_csr_tensor(torch.from_numpy(adj.indptr.astype(np.int64)),
-                                        torch.from_numpy(adj.indices.astype(np.int64)),
-                                        torch.from_numpy(adj.data.astype(np.float32)), size=(n, n))
+    adj_t = torch.sparse_csr_tensor(torch.from_numpy(adj.indptr.astype(np.int64)),
+                                    torch.from_numpy(adj.indices.astype(np.int64)),
+                                    torch.from_numpy(adj.data.astype(np.float32)), size=(n, n))
 
     class SymmetricSpMM(torch.autograd.Function):
         """A @ h for a constant symmetric sparse A: the backward pass reuses A (A^T = A) instead of
@@ -903,9 +908,7 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross):
     for epoch in range(cfg["epochs"]):
         model.train()
         opt.zero_grad()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            z = model.encode(feat, adj_t)
+        z = model.encode(feat, adj_t)
         pos = pos_train if m == e_pos else pos_train[:, torch.randint(0, e_pos, (m,), generator=gen)]
         neg = torch.randint(0, n, (2, m), generator=gen)  # uniform pairs: ~k/n of them are true edges
         if neg_pool.shape[1]:  # half of the negatives from the pairs that matter
@@ -918,12 +921,11 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross):
         opt.step()
         losses.append(float(loss.detach()))
         if verbose and (epoch % 25 == 0 or epoch == cfg["epochs"] - 1):
-            print(f"GAE epoch {epoch:4d} loss {losses[-1]:.4f}")
+            logger.info("GAE epoch %4d loss %.4f", epoch, losses[-1])
     train_s = time.perf_counter() - t0
     model.eval()
     prob = np.empty(e, dtype=np.float64)
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with torch.no_grad():
         z = model.encode(feat, adj_t)
         for start in range(0, e, 1_000_000):  # decode the candidate edges only, in chunks
             stop = min(e, start + 1_000_000)
