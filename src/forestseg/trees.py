@@ -432,7 +432,7 @@ _GAE_PRESETS = {
                   lr=0.01, epochs=250, max_train_edges=2_000_000, partition="components", threshold=0.5,
                   edge_cost="gae", horizontal_weight=1.0, cost_floor=0.05, stem_seeds=False, max_stem_offset=3.0,
                   crown_ratio=0.35, join_distance=0.0, negatives="uniform", merge_tops=False,
-                  airborne_crowns=False,
+                  airborne_crowns=False, min_relative_height=0.0,
                   min_tree_height=2.0,
                   min_tree_voxels=5, attach_low_points=False),
     # Measured best on real scans (benchmarks/real_trees.py): the seeded geodesic cut on edge lengths.
@@ -443,7 +443,7 @@ _GAE_PRESETS = {
                     lr=0.01, epochs=30, max_train_edges=1_000_000, partition="seeded", threshold=0.5,
                     edge_cost="length", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True,
                     max_stem_offset=3.0, crown_ratio=0.5, join_distance=3.0, negatives="crowns", merge_tops=True,
-                    airborne_crowns=True,
+                    airborne_crowns=True, min_relative_height=0.25,
                     min_tree_height=2.0, min_tree_voxels=5, attach_low_points=True),
 }
 # The default with the autoencoder: edge costs scaled by the decoded probabilities, learned against the
@@ -532,6 +532,9 @@ class GAESegmenter:
         Segments lower than this (m) are not trees; also the lowest tree top.
     min_tree_voxels : int, optional
         Segments with fewer voxels are not trees.
+    min_relative_height : float, optional
+        Segments lower than this share of the median segment height are understorey (shrubs, saplings),
+        not trees: the noisy synthetic plot's 2-4 m shrubs under its 20-27 m canopy.
     attach_low_points : bool, optional
         Points under `understory_height` right below a tree's lowest voxels (stems) join that tree.
     n_jobs : int or None, default=None
@@ -565,6 +568,7 @@ class GAESegmenter:
     negatives: str | None = None
     merge_tops: bool | None = None
     airborne_crowns: bool | None = None
+    min_relative_height: float | None = None
     join_distance: float | None = None
     min_tree_height: float | None = None
     min_tree_voxels: int | None = None
@@ -595,6 +599,7 @@ class GAESegmenter:
         _number(o, "join_distance", cfg["join_distance"], low=0)
         _number(o, "min_tree_height", cfg["min_tree_height"], low=0)
         _number(o, "min_tree_voxels", cfg["min_tree_voxels"], low=1, integer=True)
+        _number(o, "min_relative_height", cfg["min_relative_height"], low=0, high=1)
         _number(o, "n_jobs", self.n_jobs, low=1, integer=True, none_ok=True)
         for name in ("outliers", "stem_seeds", "attach_low_points", "merge_tops", "airborne_crowns"):
             if not isinstance(cfg[name], (bool, np.bool_)):
@@ -678,7 +683,8 @@ class GAESegmenter:
             if len(seeds):
                 node_label = _multi_source(graph, seeds, seed_label, n)
                 node_label = _join_nearest(xyz, hag, node_label, cfg["min_tree_height"], cfg["join_distance"])
-        node_label = _filter_segments(node_label, hag, cfg["min_tree_height"], cfg["min_tree_voxels"])
+        node_label = _filter_segments(node_label, hag, cfg["min_tree_height"], cfg["min_tree_voxels"],
+                                      cfg["min_relative_height"])
 
         voxel_label = np.zeros(len(centroids), dtype=np.int64)
         voxel_label[nodes] = node_label
@@ -936,8 +942,10 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross):
     return prob, stats
 
 
-def _filter_segments(label, hag, min_height, min_voxels):
-    """Zero the segments that are too low or too small; renumber the others 1..n."""
+def _filter_segments(label, hag, min_height, min_voxels, relative_height=0.0):
+    """Zero the segments that are too low or too small -- lower than `min_height`, or than
+    `relative_height` x the median height of the others (shrubs and understorey under a canopy) -- and
+    renumber the others 1..n."""
     if not label.any():
         return label
     top = np.zeros(label.max() + 1)
@@ -945,6 +953,8 @@ def _filter_segments(label, hag, min_height, min_voxels):
     size = np.bincount(label, minlength=label.max() + 1)
     good = (top >= min_height) & (size >= min_voxels)
     good[0] = False
+    if relative_height > 0 and good.any():
+        good &= top >= relative_height * float(np.median(top[good]))
     new = np.zeros(len(good), dtype=np.int64)
     new[good] = np.arange(1, int(good.sum()) + 1)
     return new[label]
