@@ -41,6 +41,19 @@ def _chunks(n: int, size: int):
 
 
 # ----------------------------------------------------------------------------------------------- outliers
+def _neighbour_distances(xyz: np.ndarray, k: int, reduce) -> np.ndarray:
+    """``reduce`` of each point's distances to its `k` nearest neighbours (itself excluded), (m, k) -> (m,),
+    queried in chunks of about 1 GB of results."""
+    if len(xyz) <= k:
+        raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={k} needed")
+    tree = cKDTree(xyz)
+    out = np.empty(len(xyz))
+    for start, stop in _chunks(len(xyz), max(1, 2**26 // (k + 1))):
+        distance, _ = tree.query(xyz[start:stop], k=k + 1)  # the first neighbour is the point itself
+        out[start:stop] = reduce(distance[:, 1:])
+    return out
+
+
 class IsolatedOutliers(Configurable):
     """Isolated points only: a point is noise when its `k`-th nearest neighbour is farther than both
     `min_distance` and `spacing_factor` times the median `k`-th neighbour distance of the cloud.
@@ -62,13 +75,7 @@ class IsolatedOutliers(Configurable):
     family = "outliers"
 
     def mask(self, xyz: np.ndarray) -> np.ndarray:
-        if len(xyz) <= self.k:
-            raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={self.k} needed")
-        tree = cKDTree(xyz)
-        kth = np.empty(len(xyz))
-        for start, stop in _chunks(len(xyz), max(1, 2**26 // (self.k + 1))):  # about 1 GB of results at a time
-            distance, _ = tree.query(xyz[start:stop], k=self.k + 1)  # the first neighbour is the point itself
-            kth[start:stop] = distance[:, -1]
+        kth = _neighbour_distances(xyz, self.k, lambda d: d[:, -1])
         return kth > max(self.min_distance, self.spacing_factor * float(np.median(kth)))
 
 
@@ -88,13 +95,7 @@ class StatisticalOutliers(Configurable):
     family = "outliers"
 
     def mask(self, xyz: np.ndarray) -> np.ndarray:
-        if len(xyz) <= self.k:
-            raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={self.k} needed")
-        tree = cKDTree(xyz)
-        mean_distance = np.empty(len(xyz))
-        for start, stop in _chunks(len(xyz), max(1, 2**26 // (self.k + 1))):  # about 1 GB of results at a time
-            distance, _ = tree.query(xyz[start:stop], k=self.k + 1)  # the first neighbour is the point itself
-            mean_distance[start:stop] = distance[:, 1:].mean(axis=1)
+        mean_distance = _neighbour_distances(xyz, self.k, lambda d: d.mean(axis=1))
         threshold = mean_distance.mean() + self.multiplier * mean_distance.std(ddof=1)  # PDAL: sample std
         return mean_distance > threshold
 
