@@ -51,13 +51,12 @@ def test_a_failing_chunk_leaves_no_partial_file(synthetic_plot, tmp_path):
     assert target.read_bytes() == b"old" and list(tmp_path.iterdir()) == [target]
 
 
-@pytest.mark.xfail(strict=True, reason="io.write_las_chunks writes later chunks to the first chunk's fields: "
-                                       "a field only a later chunk has is dropped, a missing one becomes 0")
 @pytest.mark.parametrize("fields", [("first",), ("later",)])
 def test_chunks_with_other_fields_are_refused(tmp_path, fields):
     xyz = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
     ids = {"treeID": np.arange(1, 11, dtype=np.int32)}
     first = PointCloud(xyz, ids if "first" in fields else {})
     later = PointCloud(xyz + [20.0, 0, 0], ids if "later" in fields else {})
-    with pytest.raises(InputError, match="treeID"):
+    with pytest.raises(InputError, match="chunk 2 .*treeID"):
         io.write_las_chunks([first, later], tmp_path / "mixed.laz")
+    assert list(tmp_path.iterdir()) == []  # nothing written

@@ -500,19 +500,27 @@ def _write_las(cloud: PointCloud, tmp: Path) -> None:
 
 
 def write_las_chunks(chunks: Iterable[PointCloud], path) -> Path:
-    """Stream clouds with the same fields into one LAS/LAZ file (the first chunk sets the header)."""
+    """Stream clouds with the same fields into one LAS/LAZ file (the first chunk sets the header).
+
+    A chunk whose fields differ from the first chunk's is refused (InputError naming the fields, no file
+    written): the header cannot gain a field later, and a field a chunk lacks would be written as 0."""
     import laspy
 
     path = Path(path)
     if _suffix(path) not in LAS_SUFFIXES:
         raise InputError(f"{path}: chunked writing needs a .las or .laz file")
     with atomic_path(path) as tmp:
-        writer, header = None, None
+        writer, header, names = None, None, None
         try:
-            for chunk in chunks:
+            for number, chunk in enumerate(chunks, 1):
                 if writer is None:
-                    header = _las_header_for(chunk)
+                    header, names = _las_header_for(chunk), set(chunk.attrs)
                     writer = laspy.open(str(tmp), mode="w", header=header, do_compress=path.suffix.lower() == ".laz")
+                elif set(chunk.attrs) != names:
+                    extra, missing = sorted(set(chunk.attrs) - names), sorted(names - set(chunk.attrs))
+                    what = "; ".join(([f"fields {extra} not in the first chunk"] if extra else [])
+                                     + ([f"lacks fields {missing}"] if missing else []))
+                    raise InputError(f"{path}: chunk {number} {what}")
                 writer.write_points(_las_record(chunk, header, path))
         finally:
             if writer is not None:
