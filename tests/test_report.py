@@ -89,6 +89,78 @@ def test_crs_wkt_none():
     assert report.crs_wkt(laspy.LasHeader(point_format=6, version="1.4")) is None
 
 
+def _headers(*crss):
+    """LAS headers declaring each CRS: "wkt:<epsg>" (LAS 1.4 record), "keys:<epsg>" (GeoTIFF keys),
+    "liblas:<epsg>" (liblas's WKT record) or None (no CRS)."""
+    import laspy
+
+    out = []
+    for spec in crss:
+        if spec is None:
+            out.append(laspy.LasHeader(point_format=3, version="1.2"))
+            continue
+        kind, code = spec.split(":")
+        crs = pyproj.CRS.from_epsg(int(code))
+        if kind == "wkt":
+            header = laspy.LasHeader(point_format=6, version="1.4")
+            header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(crs.to_wkt()))
+        elif kind == "keys":
+            header = laspy.LasHeader(point_format=3, version="1.2")
+            header.add_crs(crs)
+        else:
+            header = laspy.LasHeader(point_format=3, version="1.2")
+            header.vlrs.append(laspy.vlrs.VLR("liblas", 2112, "", crs.to_wkt(version="WKT1_GDAL").encode()))
+        out.append(header)
+    return out
+
+
+def test_same_crs_reads_the_records():
+    from forestseg.gis import same_crs
+
+    wkt, keys, liblas, other_keys, other_liblas = _headers("wkt:32611", "keys:32611", "liblas:32611",
+                                                           "keys:32612", "liblas:32612")
+    assert same_crs(wkt, keys) and same_crs(keys, liblas)  # one CRS written three ways
+    assert not same_crs(keys, other_keys)
+    assert not same_crs(liblas, other_liblas)  # liblas's records were not compared at all
+
+
+def test_crs_mismatch_no_crs_joins_any_but_not_two():
+    from forestseg.gis import crs_mismatch
+
+    none, a, b = _headers(None, "keys:32611", "keys:32612")
+    assert crs_mismatch([none, a, None, a]) is None  # no CRS (LAS without records, PLY) takes the other's
+    assert crs_mismatch([none, a, b]) == (1, 2)
+    assert crs_mismatch([]) is None
+
+
+def test_one_crs_rule_for_run_tiles_and_evaluate(tmp_path, capsys):
+    from forestseg import io
+    from forestseg.cli import main
+    from forestseg.cloud import PointCloud
+    from forestseg.errors import InputError
+    from forestseg.evaluation import evaluate_cloud
+    from forestseg.tiling import scan_inputs
+
+    xyz = np.column_stack([np.arange(20.0), np.zeros(20), np.arange(20.0) % 5])
+    ids = {"treeID": np.repeat([1, 2], 10).astype(np.int32), "HeightAboveGround": xyz[:, 2].astype(np.float32)}
+    files = {}
+    for name, header in zip(("keys", "wkt", "other", "none"), _headers("keys:32611", "wkt:32611", "liblas:32612", None)):
+        files[name] = io.write(PointCloud(xyz + [100.0 * len(files), 0, 0], ids, header), tmp_path / f"{name}.las")
+    ply = io.write(PointCloud(xyz, ids), tmp_path / "plain.ply")
+    scan_inputs([files["keys"], files["wkt"], files["none"]])  # one CRS as GeoTIFF keys and as WKT
+    with pytest.raises(InputError, match="other.las: its CRS differs from that of .*keys.las"):
+        scan_inputs([files["none"], files["keys"], files["other"]])
+    assert main(["run", str(files["keys"]), str(files["other"]), "-o", str(tmp_path / "out"), "-q"]) == 2
+    assert "other.las: its CRS differs" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    # a reference without CRS (PLY) is compared with a prediction that has one
+    prediction = io.read(io.write(PointCloud(xyz, ids, _headers("keys:32611")[0]), tmp_path / "pred.las"))
+    assert evaluate_cloud(prediction, ply)["table"]["f1"] == 1.0
+    with pytest.raises(InputError, match="another CRS"):
+        evaluate_cloud(prediction, io.write(PointCloud(xyz, ids, _headers("liblas:32612")[0]),
+                                            tmp_path / "ref.las"))
+
+
 # ------------------------------------------------------------------------------------------------ grids
 def test_chm_grid_known_answer():
     xyz = np.array([[0.1, 0.1, 1.0], [0.2, 0.3, 5.0], [1.6, 0.2, 2.0], [1.6, 1.9, 7.0], [0.4, 1.8, 3.0]])

@@ -112,12 +112,15 @@ def test_failed_tile_is_reported_by_key_and_the_rerun_resumes(four_files, tmp_pa
 def test_bad_inputs(four_files, tmp_path):
     with pytest.raises(InputError, match="duplicates"):
         scan_inputs([four_files[0], Path(io.write(io.read(four_files[0]), tmp_path / "copy.laz"))])
-    other = io.read(four_files[1])
-    other.header = laspy.LasHeader(point_format=6, version="1.4")
-    other.header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr('PROJCS["other"]'))
-    mixed = io.write(other, tmp_path / "other_crs.laz")
-    with pytest.raises(InputError, match="CRS differs"):
-        scan_inputs([four_files[0], mixed])
+    declared = []
+    for name, part in (("one", four_files[1]), ("other", four_files[2])):
+        cloud = io.read(part)
+        cloud.header = laspy.LasHeader(point_format=6, version="1.4")
+        cloud.header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(f'PROJCS["{name}"]'))
+        declared.append(io.write(cloud, tmp_path / f"{name}_crs.laz"))
+    scan_inputs([four_files[0], declared[0]])  # a file without CRS is taken to be in the other's
+    with pytest.raises(InputError, match="other_crs.laz: its CRS differs"):
+        scan_inputs([four_files[0], *declared])
     with pytest.raises(InputError, match="matches no file"):
         expand_inputs([str(tmp_path / "*.nothing")])
 

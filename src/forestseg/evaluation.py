@@ -322,13 +322,13 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
     and the positions of the matched and missed reference trees and of the false predicted ones.
     """
     from . import io
+    from .gis.crs import same_crs
     from .trees import tree_table
 
     predicted = tree_ids(cloud[field])
     if not positions:  # the cheap checks of the reference before any height is computed
         ref_cloud = io.read(reference)
-        if ref_cloud.header is not None and cloud.header is not None and \
-                io.crs_key(ref_cloud.header) != io.crs_key(cloud.header):
+        if not same_crs(ref_cloud.header, cloud.header):
             raise InputError(f"{reference}: the reference is in another CRS than the prediction")
         same = pair_points(cloud, ref_cloud, str(reference))
         ref_ids = tree_ids(ref_cloud[reference_field])

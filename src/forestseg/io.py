@@ -360,13 +360,6 @@ def _parse_ply(path: Path) -> PointCloud:
     return PointCloud(xyz, attrs, None, str(path))
 
 
-def crs_key(header) -> str:
-    """The CRS records of a LAS header (WKT or GeoTIFF keys) as one string, to compare two files' CRSs."""
-    records = [v for v in header.vlrs if type(v).__name__ in
-               ("WktCoordinateSystemVlr", "GeoKeyDirectoryVlr", "GeoAsciiParamsVlr", "GeoDoubleParamsVlr")]
-    return "".join(bytes(v.record_data_bytes()).hex() for v in records)
-
-
 # ----------------------------------------------------------------------------------------------- writing
 def write(cloud: PointCloud, path) -> Path:
     """Write a cloud; the format follows the file extension. Returns the path written.

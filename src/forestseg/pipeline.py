@@ -29,6 +29,7 @@ from . import _outputs, io
 from ._config import AUTO, build, plain, to_toml
 from .cloud import PointCloud
 from .errors import ForestsegError, InputError, InvalidParameterError
+from .gis.crs import crs_mismatch
 
 log = logging.getLogger(__name__)
 
@@ -56,10 +57,9 @@ def _merge(clouds: list[PointCloud]) -> PointCloud:
     if len(clouds) == 1:
         return clouds[0]
     first = clouds[0]
-    for other in clouds[1:]:
-        if (first.header is None) != (other.header is None) or (
-                first.header is not None and io.crs_key(first.header) != io.crs_key(other.header)):
-            raise InputError(f"{other.source}: its CRS differs from that of {first.source}")
+    mismatch = crs_mismatch(c.header for c in clouds)
+    if mismatch:
+        raise InputError(f"{clouds[mismatch[1]].source}: its CRS differs from that of {clouds[mismatch[0]].source}")
     common = set.intersection(*(set(c.attrs) for c in clouds))
     attrs = {n: np.concatenate([c.attrs[n] for c in clouds]) for n in first.attrs if n in common}
     return PointCloud(np.vstack([c.xyz for c in clouds]), attrs, first.header, first.source)

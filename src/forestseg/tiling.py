@@ -34,6 +34,7 @@ import numpy as np
 from . import io
 from .cloud import PointCloud
 from .errors import ForestsegError, InputError, InvalidParameterError
+from .gis.crs import crs_key, crs_mismatch
 
 DEFAULT_POINTS_PER_TILE = 4_000_000
 CHUNK_POINTS = 1_000_000
@@ -56,7 +57,7 @@ class InputFile:
     path: str
     n_points: int
     bounds: tuple  # xmin, ymin, xmax, ymax
-    crs: str  # the CRS records' bytes, hex, for comparison
+    crs: str  # the CRS records (gis.crs.crs_key): a changed CRS changes the manifest
     content: str = ""  # size, mtime and hash (see fingerprint): a changed file means recompute
 
 
@@ -102,7 +103,7 @@ def scan_inputs(paths) -> list[InputFile]:
     """Read the headers; refuse mixed CRSs and duplicate files."""
     import laspy
 
-    inputs = []
+    inputs, headers = [], []
     for path in paths:
         path = Path(path)
         if path.suffix.lower() not in io.LAS_SUFFIXES:
@@ -115,16 +116,17 @@ def scan_inputs(paths) -> list[InputFile]:
                 io.check_las_header(path, header)
                 bounds = (float(header.mins[0]), float(header.mins[1]), float(header.maxs[0]), float(header.maxs[1]))
                 inputs.append(InputFile(os.path.abspath(path), int(header.point_count), bounds,
-                                        io.crs_key(header), fingerprint(path)))
+                                        crs_key(header), fingerprint(path)))
+                headers.append(header)
         except InputError:
             raise
         except Exception as error:
             raise InputError(f"{path}: not a readable LAS/LAZ file ({str(error).splitlines()[0]})") from None
         if inputs[-1].n_points == 0:
             raise InputError(f"{path}: the file has no points")
-    for other in inputs[1:]:
-        if other.crs != inputs[0].crs:
-            raise InputError(f"{other.path}: its CRS differs from that of {inputs[0].path}")
+    mismatch = crs_mismatch(headers)
+    if mismatch:
+        raise InputError(f"{inputs[mismatch[1]].path}: its CRS differs from that of {inputs[mismatch[0]].path}")
     seen = {}
     for item in inputs:
         signature = (item.n_points, item.bounds)
