@@ -14,7 +14,8 @@ from pathlib import Path
 
 from forestseg import io
 from forestseg.synth import make_plot
-from forestseg.tiling import FeaturesStage, TreesStage, run_tiled
+from forestseg.stages import FeaturesStage, TreesStage
+from forestseg.tiling import run_tiled
 
 
 def build_forest(root: Path, points: int, density: float, file_size: float = 50.0):

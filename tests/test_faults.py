@@ -18,8 +18,8 @@ import pytest
 import forestseg
 from forestseg import io
 from forestseg.cli import main
+from forestseg.stages import FeaturesStage
 from forestseg.synth import make_plot
-from forestseg.tiling import FeaturesStage
 
 SRC = str(Path(forestseg.__file__).resolve().parents[1])  # the forestseg under test, for subprocesses
 
@@ -266,7 +266,7 @@ def test_csf_from_several_threads_gives_identical_classes():
 def test_sparse_tile_features_use_no_fake_points(monkeypatch):
     """A region where no point has 3 neighbours gets NaN features from the points it has, nothing added."""
     import forestseg.features as features
-    from forestseg.tiling import _features_or_none
+    from forestseg.stages import _features_or_none
 
     sizes = []
     real = features.compute_features
@@ -325,7 +325,8 @@ def test_tiled_rerun_after_the_input_changed_recomputes(user_file, tmp_path, cle
 
 
 def test_a_second_run_on_the_same_outputs_stops_at_once(small_plot, tmp_path, capsys):
-    from forestseg.tiling import FeaturesStage, _locked, default_work_dir
+    from forestseg.stages import FeaturesStage
+    from forestseg.tiling import _locked, default_work_dir
 
     out = tmp_path / "a.laz"
     with _locked(default_work_dir(FeaturesStage(0.5), [out])):  # a run in progress on these outputs
@@ -337,7 +338,8 @@ def test_a_second_run_on_the_same_outputs_stops_at_once(small_plot, tmp_path, ca
 
 
 def test_work_folder_is_absolute_and_in_the_output_folder(tmp_path, monkeypatch):
-    from forestseg.tiling import FeaturesStage, default_work_dir
+    from forestseg.stages import FeaturesStage
+    from forestseg.tiling import default_work_dir
 
     monkeypatch.chdir(tmp_path)
     work = default_work_dir(FeaturesStage(0.5), ["rel/a.laz"])

@@ -14,7 +14,8 @@ from forestseg import compute_features, io
 from forestseg.cli import main
 from forestseg.errors import InputError
 from forestseg.synth import make_plot
-from forestseg.tiling import FeaturesStage, TileError, expand_inputs, run_tiled, scan_inputs, tile_keys
+from forestseg.stages import FeaturesStage
+from forestseg.tiling import TileError, expand_inputs, run_tiled, scan_inputs, tile_keys
 
 RADIUS = 0.6
 
@@ -307,7 +308,7 @@ def test_tiled_layers_heights_from_ground_class_agree_closely(four_files, tmp_pa
 def test_tiled_trees_are_whole_unique_and_match_the_untiled_run(tmp_path):
     from forestseg import PointCloud
     from forestseg.evaluation import match_instances
-    from forestseg.tiling import TreesStage
+    from forestseg.stages import TreesStage
     from forestseg.trees import CHMSegmenter, segment_trees
 
     cloud, _ = make_plot(seed=2, size=60.0, density=30, kind="natural", platform="airborne")

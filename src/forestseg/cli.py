@@ -172,7 +172,8 @@ def cmd_features(args):
     given = given_arguments(args, FEATURES_PARAMS, "features")
     names, args.radius = given.get("features", list(PAPER_FEATURES)), given["radius"]
     if _tiling_requested(args):
-        from .tiling import FeaturesStage, run_tiled
+        from .stages import FeaturesStage
+        from .tiling import run_tiled
 
         inputs, outputs = _tiled_outputs(args)
         settings = [_params_path(o) for o in outputs]
@@ -251,7 +252,8 @@ def _report_layers(args, result):
 def cmd_trees(args):
     algorithm = _method_algorithm(args, "trees")
     if _tiling_requested(args):
-        from .tiling import TreesStage, run_tiled
+        from .stages import TreesStage
+        from .tiling import run_tiled
 
         inputs, outputs = _tiled_outputs(args)
         if args.trees_csv:

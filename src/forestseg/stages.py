@@ -1,0 +1,210 @@
+"""The stage protocol: one piece of per-point work that runs on a whole cloud or on a tile with its buffer.
+
+A stage is an object with
+
+* ``name``: a short word (tile task keys, work folders, messages);
+* ``fields``: the point fields it reads besides xyz (those the inputs have are read);
+* ``buffer``: the margin (m) around a tile whose points it needs so that the points the tile owns get the
+  values an untiled run gives them;
+* ``id_fields``: the output fields whose values are ids (> 0) to make unique across tiles;
+* ``run(cloud, owned, core) -> TileOutput``: ``cloud`` is a region (the tile and its buffer, or everything),
+  ``owned`` marks the points the region owns, ``core`` is the owned rectangle ``(x0, y0, x1, y1)``
+  (half-open; infinite for a single region); the result names the points it reports (by index into the
+  region, at least the owned ones), their values and a priority per reported point (lower wins when several
+  tiles report the same point; ties go to the first tile in key order);
+* ``params()``: the settings that make its results (recorded in the tiles' manifest).
+
+:func:`forestseg.tiling.run_tiled` runs a stage over tiles on Dask.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .cloud import PointCloud
+
+@dataclass
+class TileOutput:
+    index: np.ndarray
+    values: dict
+    priority: np.ndarray | None = None
+    n_ids: int = 0
+
+
+@dataclass(frozen=True)
+class FeaturesStage:
+    """Geometric features (forestseg.compute_features) as a tiled stage: needs a buffer of one radius."""
+
+    radius: float
+    features: tuple = ()
+    n_jobs: int = 1
+    name = "features"
+    fields = ()
+    id_fields = ()
+
+    @property
+    def buffer(self) -> float:
+        return float(self.radius)
+
+    def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
+        from .features import PAPER_FEATURES, compute_features
+
+        names = list(self.features) or list(PAPER_FEATURES)
+        values = compute_features(cloud.xyz, self.radius, names, n_jobs=self.n_jobs)
+        index = np.flatnonzero(owned)
+        return TileOutput(index, {n: (v.astype(np.int32) if n == "number_of_neighbors" else v)[index]
+                                  for n, v in values.items()})
+
+    def params(self) -> dict:
+        return {"stage": self.name, **asdict(self)}
+
+
+@dataclass(frozen=True)
+class TreesStage:
+    """Tree segmentation (forestseg.segment_trees) as a tiled stage.
+
+    A tree belongs to the tile whose core holds its apex; the tile reports all the points of its trees,
+    buffer included, so a tree that crosses a tile border stays whole. Where two tiles claim a point, a claim
+    by a tree wins over "no tree", and the tile that owns the point wins among trees.
+    """
+
+    algorithm: object
+    name = "trees"
+    fields = ("classification", "HeightAboveGround")
+    id_fields = ("treeID",)
+
+    @property
+    def buffer(self) -> float:
+        diameter = getattr(self.algorithm, "max_crown_diameter", 10.0) or 10.0
+        return 1.5 * float(diameter)  # the crown that leaves the core, and the neighbours that shape it
+
+    def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
+        from .errors import EmptyCloudError
+        from .trees import segment_trees
+
+        try:
+            labelled, table = segment_trees(cloud, self.algorithm)
+        except EmptyCloudError:  # a tile with no vegetation
+            index = np.flatnonzero(owned)
+            return TileOutput(index, {"treeID": np.zeros(len(index), np.int32)}, np.full(len(index), 2, np.uint8))
+        label = labelled["treeID"]
+        x0, y0, x1, y1 = core
+        ax, ay = table["apex_x"], table["apex_y"]
+        anchored = (ax >= x0) & (ax < x1) & (ay >= y0) & (ay < y1)
+        local = np.zeros(len(table["treeID"]) + 1, np.int32)
+        local[table["treeID"][anchored]] = np.arange(1, int(anchored.sum()) + 1)
+        tree = local[label]
+        index = np.flatnonzero((tree > 0) | owned)
+        tree = tree[index]
+        priority = np.where(tree > 0, np.where(owned[index], 0, 1), 2).astype(np.uint8)
+        return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()))
+
+    def params(self) -> dict:
+        return {"stage": self.name, "algorithm": type(self.algorithm).__name__, **self.algorithm.params()}
+
+
+@dataclass(frozen=True)
+class LayersStage:
+    """The per-point part of :func:`forestseg.layers.vegetation_layers` as a tiled stage.
+
+    Per tile (and its buffer) it computes the height, the features on the vegetation points (neither ground,
+    class 2, nor noise, 7 / 18), ``number_of_neighbors`` and the per-point ``layer``, and reports them for the
+    points the tile owns (with the classification, which only CSF changes). The tables are summed from the
+    assembled outputs by :func:`tiled_layers`.
+
+    Height: ``height_ref="lowest"``: ``z - lowest`` (``lowest``: the lowest non-noise z of all inputs, found
+    before the run). ``"ground"``: the files' ``HeightAboveGround`` when they have it (exact); else a TIN over
+    the ground points (class 2) of the tile and its buffer (``dtm_margin`` metres around the tile: equal to
+    the TIN over all ground points except where the triangulation near the region's edge differs, i.e. very
+    nearly, not bit-for-bit); a region with no ground point at all is first ground-filtered with CSF, which
+    is *not* tile-invariant (CSF's cloth depends on the region), so such heights and classes depend on the
+    tiling.
+
+    Features of an owned point are exact (equal to the untiled run) when the buffer is at least ``radius``,
+    since its sphere then lies inside the region; the buffer is ``max(radius, dtm_margin)`` with
+    ``height_ref="ground"`` (``dtm_margin=0`` when the files carry ``HeightAboveGround``), else ``radius``.
+    Unlike the untiled ``layers.laz`` (float32), the feature fields are written as float64, so that the
+    tables summed from the outputs equal the untiled ones to rounding.
+    """
+
+    radius: float
+    features: tuple = ()
+    heights: tuple = (0.5, 2.0)
+    height_ref: str = "ground"
+    lowest: float = 0.0
+    dtm_margin: float = 5.0
+    n_jobs: int = 1
+    name = "layers"
+    fields = ("classification", "HeightAboveGround")
+    id_fields = ()
+
+    @property
+    def buffer(self) -> float:
+        if self.height_ref == "ground":
+            return max(float(self.radius), float(self.dtm_margin))
+        return float(self.radius)
+
+    def _height(self, cloud: PointCloud):
+        """(height as float64, the array to report, its field name, classification)"""
+        from .errors import EmptyCloudError
+        from .layers import _classification
+        from .preprocessing import GROUND, classify_ground, normalize_height
+
+        if self.height_ref == "lowest":
+            h = cloud.xyz[:, 2] - float(self.lowest)
+            return h, h.astype(np.float32), "HeightAboveLowest", _classification(cloud)
+        if "HeightAboveGround" not in cloud.attrs:
+            if not (_classification(cloud) == GROUND).any():
+                try:
+                    cloud = classify_ground(cloud)  # not tile-invariant: see the class docstring
+                except EmptyCloudError:  # fewer than 3 points that are not noise: no height
+                    nan = np.full(len(cloud), np.nan, np.float32)
+                    return nan.astype(np.float64), nan, "HeightAboveGround", _classification(cloud)
+            cloud = normalize_height(cloud)
+        hag = np.asarray(cloud.attrs["HeightAboveGround"])
+        return hag.astype(np.float64), hag, "HeightAboveGround", _classification(cloud)
+
+    def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
+        from .features import _check_features
+        from .layers import MIN_NEIGHBORS, layer_codes
+        from .preprocessing import GROUND, NOISE_CLASSES
+
+        names = _check_features(list(self.features) or None)
+        height, reported, height_field, cls = self._height(cloud)
+        veg = ~np.isin(cls, NOISE_CLASSES) & (cls != GROUND) & np.isfinite(height)
+        veg_idx = np.flatnonzero(veg)
+        wanted = tuple(names) if "number_of_neighbors" in names else (*names, "number_of_neighbors")
+        feats = _features_or_none(cloud.xyz[veg_idx], self.radius, wanted, self.n_jobs)
+        n = len(cloud)
+        layer = np.zeros(n, dtype=np.uint8)
+        nnb = np.zeros(n, dtype=np.int32)
+        nnb[veg_idx] = feats["number_of_neighbors"]
+        valid = veg & (nnb >= MIN_NEIGHBORS)
+        layer[valid] = layer_codes(height[valid], self.heights)
+        index = np.flatnonzero(owned)
+        values = {"layer": layer[index], height_field: reported[index],
+                  "classification": np.asarray(cls)[index].astype(np.uint8)}
+        for f in names:
+            if f == "number_of_neighbors":
+                values[f] = nnb[index]
+            else:
+                full = np.full(n, np.nan)
+                full[veg_idx] = feats[f]
+                values[f] = full[index]
+        return TileOutput(index, values)
+
+    def params(self) -> dict:
+        return {"stage": self.name, **asdict(self)}
+
+
+def _features_or_none(xyz, radius, names, n_jobs):
+    """compute_features, also where no point of a (small) region has 3 neighbours (not strict: a sparse
+    region is no mistake) or there is no point at all."""
+    from .features import compute_features
+
+    if len(xyz) == 0:
+        return {f: np.zeros(0, np.int64 if f == "number_of_neighbors" else np.float64) for f in names}
+    return compute_features(xyz, radius, names, n_jobs=n_jobs, strict=False)
+
+
