@@ -147,6 +147,20 @@ def test_asprs_classes():
     assert out.dtype == np.uint8
 
 
+def test_a_cloud_without_classification_reads_as_never_classified():
+    from forestseg.preprocessing import RadiusOutliers, classify_outliers
+
+    cloud = height_cloud()
+    plain = PointCloud(cloud.xyz, {"HeightAboveGround": cloud["HeightAboveGround"]})  # a PLY: no Classification
+    layers = vegetation_layers(plain, 1.0, min_points=100, asprs_classes=True).cloud
+    flagged = classify_outliers(plain, RadiusOutliers(radius=0.3, multiplier=0.5))["classification"]
+    unlayered = layers["layer"] == 0
+    assert unlayered.any() and (flagged != 7).any()
+    # one rule (ASPRS class 0) for the points no step classified, whichever verb added the field
+    np.testing.assert_array_equal(layers["classification"][unlayered], 0)
+    np.testing.assert_array_equal(flagged[flagged != 7], 0)
+
+
 def vertical_cloud():
     """One Y-slice; X-slices: meadow (ground + grass), medium-dense (half trees), dense, too few points."""
     rng = np.random.default_rng(3)

@@ -52,7 +52,7 @@ from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from ._params import Param, check_values
 from .features import FEATURES_PARAMS, _check_features, compute_features
-from .preprocessing import GROUND, NOISE_CLASSES, ensure_height
+from .preprocessing import GROUND, NOISE_CLASSES, ensure_height, point_classes
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
 DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``density_class``
@@ -113,17 +113,11 @@ def _log(quiet: bool, message: str) -> None:
         log.info("layers: %s", message)
 
 
-def _classification(cloud: PointCloud) -> np.ndarray:
-    if "classification" in cloud.attrs:
-        return np.asarray(cloud.attrs["classification"])
-    return np.ones(len(cloud), dtype=np.uint8)
-
-
 def _heights(cloud: PointCloud, height_ref: str, quiet: bool):
     """(cloud, height, name of the height field); the cloud may have gained ground classes / HAG."""
     if height_ref == "lowest":
         z = cloud.xyz[:, 2]
-        noise = np.isin(_classification(cloud), NOISE_CLASSES)
+        noise = np.isin(point_classes(cloud), NOISE_CLASSES)
         lowest = z[~noise].min() if (~noise).any() else z.min()  # a low noise point must not shift zero
         return cloud, z - lowest, "HeightAboveLowest"
     cloud, source = ensure_height(cloud)
@@ -483,7 +477,7 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     n = len(cloud)
 
     cloud, height, height_field = _heights(cloud, height_ref, quiet)
-    cls = _classification(cloud)
+    cls = point_classes(cloud)
     noise = np.isin(cls, NOISE_CLASSES)
     finite_h = np.isfinite(height)
     veg = ~noise & (cls != GROUND) & finite_h

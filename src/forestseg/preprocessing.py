@@ -147,7 +147,7 @@ def classify_outliers(cloud: PointCloud, algorithm=None, action: str = "flag") -
     outlier = algorithm.mask(cloud.xyz)
     if action == "drop":
         return cloud.subset(~outlier)
-    classification = _classification(cloud).copy()
+    classification = point_classes(cloud).copy()
     classification[outlier] = NOISE
     return cloud.with_fields(classification=classification)
 
@@ -160,7 +160,9 @@ def _check_family(algorithm, family: str, verb: str) -> None:
         )
 
 
-def _classification(cloud: PointCloud) -> np.ndarray:
+def point_classes(cloud: PointCloud) -> np.ndarray:
+    """The cloud's ASPRS Classification; 0 (created, never classified) for every point of a cloud without
+    one (PLY, text), as LAS tools fill a new Classification."""
     if "classification" in cloud.attrs:
         return np.asarray(cloud.attrs["classification"])
     return np.zeros(len(cloud), dtype=np.uint8)
@@ -295,7 +297,7 @@ def classify_ground(cloud: PointCloud, algorithm=None) -> PointCloud:
     algorithm = CSF() if algorithm is None else algorithm
     _check_family(algorithm, "ground", "classify_ground")
     cloud.check()
-    classification = _classification(cloud)
+    classification = point_classes(cloud)
     noise = np.isin(classification, NOISE_CLASSES)
     candidates = np.flatnonzero(~noise)
     if len(candidates) < 3:
@@ -343,7 +345,7 @@ def ground_model(ground_xyz: np.ndarray, cell: float = 0.5):
 def height_above_ground(cloud: PointCloud, cell: float = 0.5) -> np.ndarray:
     """Height of every point above the ground points (class 2), float32."""
     cell = HEIGHT_PARAMS[0].check(cell, "height_above_ground")
-    ground = _classification(cloud) == GROUND
+    ground = point_classes(cloud) == GROUND
     if not ground.any():
         raise NoGroundError(f"{cloud.source}: no ground points (class 2); run `forestseg ground` first")
     elevation = ground_model(cloud.xyz[ground], cell)
@@ -372,7 +374,7 @@ def ensure_height(cloud: PointCloud, cell: float = 0.5, ground=None) -> tuple[Po
     if "HeightAboveGround" in cloud.attrs:
         return cloud, "HeightAboveGround field"
     source = "class 2"
-    if not (_classification(cloud) == GROUND).any():
+    if not (point_classes(cloud) == GROUND).any():
         cloud, source = classify_ground(cloud, ground), "CSF"
     return normalize_height(cloud, cell), source
 

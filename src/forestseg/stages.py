@@ -148,22 +148,21 @@ class LayersStage:
     def _height(self, cloud: PointCloud):
         """(height as float64, the array to report, its field name, classification)"""
         from .errors import EmptyCloudError
-        from .layers import _classification
-        from .preprocessing import GROUND, classify_ground, normalize_height
+        from .preprocessing import GROUND, classify_ground, normalize_height, point_classes
 
         if self.height_ref == "lowest":
             h = cloud.xyz[:, 2] - float(self.lowest)
-            return h, h.astype(np.float32), "HeightAboveLowest", _classification(cloud)
+            return h, h.astype(np.float32), "HeightAboveLowest", point_classes(cloud)
         if "HeightAboveGround" not in cloud.attrs:
-            if not (_classification(cloud) == GROUND).any():
+            if not (point_classes(cloud) == GROUND).any():
                 try:
                     cloud = classify_ground(cloud)  # not tile-invariant: see the class docstring
                 except EmptyCloudError:  # fewer than 3 points that are not noise: no height
                     nan = np.full(len(cloud), np.nan, np.float32)
-                    return nan.astype(np.float64), nan, "HeightAboveGround", _classification(cloud)
+                    return nan.astype(np.float64), nan, "HeightAboveGround", point_classes(cloud)
             cloud = normalize_height(cloud)
         hag = np.asarray(cloud.attrs["HeightAboveGround"])
-        return hag.astype(np.float64), hag, "HeightAboveGround", _classification(cloud)
+        return hag.astype(np.float64), hag, "HeightAboveGround", point_classes(cloud)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         from .features import _check_features

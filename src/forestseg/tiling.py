@@ -557,9 +557,9 @@ def _scan_extent(files, chunk_size: int = CHUNK_POINTS) -> dict:
 
 def _layer_chunk(chunk: PointCloud, names, height_ref: str, lowest: float):
     """(classification, height as float64, valid point indices, feature values on them) of an output chunk."""
-    from .layers import _classification
+    from .preprocessing import point_classes
 
-    cls = _classification(chunk)
+    cls = point_classes(chunk)
     if height_ref == "lowest":
         height = chunk.xyz[:, 2] - lowest
     else:

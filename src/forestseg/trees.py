@@ -46,8 +46,8 @@ from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
-from .preprocessing import (CSF, GROUND, NOISE_CLASSES, RadiusOutliers, _check_family, _classification,
-                            ground_model, voxel_downsample)
+from .preprocessing import (CSF, GROUND, NOISE_CLASSES, RadiusOutliers, _check_family,
+                            ground_model, point_classes, voxel_downsample)
 from .raster import canopy_height_model, hull_areas  # noqa: F401 -- canopy_height_model re-exported here
 
 logger = logging.getLogger(__name__)
@@ -1003,7 +1003,7 @@ def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
     cloud of trees alone (:func:`lower_envelope`) has no ground and its heights are measured from its
     lowest points; else CSF. The cloud's own ``HeightAboveGround`` is used when present (without class 2,
     its points under :data:`GROUND_HEIGHT` are the ground)."""
-    classification = _classification(cloud)
+    classification = point_classes(cloud)
     xyz = cloud.xyz
     noise = np.isin(classification, NOISE_CLASSES)
     measured = measure_cloud(xyz[~noise]) if (~noise).any() else measure_cloud(xyz)
