@@ -1,17 +1,21 @@
 """Whole forests: a grid of tiles with buffers, processed on Dask (a local cluster or any scheduler).
 
 Tiles are aligned to multiples of the tile size (stable keys ``"{ix}_{iy}"`` between runs) and own their
-points half-open (``x0 <= x < x1``, ``y0 <= y < y1``). Each task reads its tile plus a buffer from the input
-files itself (chunked LAS/LAZ reading), so point arrays never travel through the scheduler; it writes the
-values of the points it owns to ``tiles/{key}.npz`` atomically. A manifest records the finished tiles, so a
+points half-open (``x0 <= x < x1``, ``y0 <= y < y1``). A retiling task per input file (:mod:`forestseg.retile`)
+decompresses it once, in chunks, into per-tile pieces of the work folder; each tile task reads its tile plus
+a buffer from those pieces (COPC files directly, by bounds), so every point is decompressed once per run and
+point arrays never travel through the scheduler; it writes the values of the points it owns to
+``tiles/{key}.npz`` atomically. The summary counts the points decompressed (``read_amplification``: that
+count over the points of the inputs; writing the outputs streams each input once more). A manifest records the finished tiles, so a
 run that is interrupted resumes without redoing them. Assembly then streams every input file once and writes
 one output per input, with exactly that file's points and the new fields.
 
 Resuming is safe: the work folder (``.forestseg-<stage>-<digest of the outputs>`` in the output folder, one per
 output set) is locked for the whole run, so a second run on the same outputs stops with an error instead of
 mixing its tiles in; the manifest records the settings and each input by content (size, modification time and
-a hash), and every tile file carries the digest of those, so a changed input or setting recomputes, and a
-corrupt manifest or a truncated tile is detected and recomputed.
+a hash), and every tile file carries the digest of those, so a changed input recomputes, a work folder of the same
+inputs with other settings is refused (resume it with its settings or delete it), and a corrupt manifest or a
+truncated tile is detected and recomputed.
 """
 from __future__ import annotations
 
@@ -31,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io
+from . import io, retile
 from .cloud import PointCloud
 from .errors import ForestsegError, InputError, InvalidParameterError
 from .gis.crs import crs_key, crs_mismatch
@@ -174,14 +178,21 @@ def read_region(inputs, region, fields=(), chunk_size: int = CHUNK_POINTS):
             inside = np.flatnonzero((x >= region[0]) & (x <= region[2]) & (y >= region[1]) & (y <= region[3]))
             if len(inside):
                 attrs = {n: chunk.attrs[n][inside] for n in fields if n in chunk.attrs}
-                parts.append((chunk.xyz[inside], attrs, np.full(len(inside), file_index, np.int32), start + inside))
+                parts.append((chunk.xyz[inside], attrs, file_index, start + inside))
             start += len(chunk)
+    return gather(parts, fields, f"region {region}")
+
+
+def gather(parts, fields, name: str):
+    """One region from its parts (xyz, attrs, file index, point indices), in order: the PointCloud with the
+    requested `fields` that every part has, the file index and the point index of each point."""
     if not parts:
         return PointCloud(np.zeros((0, 3))), np.zeros(0, np.int32), np.zeros(0, np.int64)
     common = set.intersection(*(set(p[1]) for p in parts))
     attrs = {n: np.concatenate([p[1][n] for p in parts]) for n in fields if n in common}
-    cloud = PointCloud(np.concatenate([p[0] for p in parts]), attrs, None, f"region {region}")
-    return cloud, np.concatenate([p[2] for p in parts]), np.concatenate([p[3] for p in parts])
+    cloud = PointCloud(np.concatenate([p[0] for p in parts]), attrs, None, name)
+    file_index = np.concatenate([np.full(len(p[3]), p[2], np.int32) for p in parts])
+    return cloud, file_index, np.concatenate([p[3] for p in parts])
 
 
 # ----------------------------------------------------------------------------------------------- tasks
@@ -190,15 +201,30 @@ def _tile_region(key, tile_size):
     return (ix * tile_size, iy * tile_size, (ix + 1) * tile_size, (iy + 1) * tile_size)
 
 
-def run_tile(job: dict) -> dict:
-    """One task: read the tile and its buffer, run the stage, save what it reports."""
-    key, tile_size, buffer = tuple(job["key"]), job["tile_size"], job["buffer"]
-    inputs, stage = job["inputs"], job["stage"]
+def read_tile(job: dict):
+    """The region of a tile (core and buffer) from the retiled pieces of its files (COPC files by bounds):
+    (cloud, file index, point index, points decompressed)."""
+    key, stage = tuple(job["key"]), job["stage"]
+    region = retile.region_of(key, job["tile_size"], job["buffer"])
+    parts, decompressed = [], 0
+    for file_index in job["sources"]:
+        records = retile.read_piece(job["pieces_dir"], file_index, key)
+        if records is not None:
+            xyz = np.column_stack([records["x"], records["y"], records["z"]])
+            attrs = {n: records[n] for n in stage.fields if n in records.dtype.names}
+            parts.append((xyz, attrs, file_index, records["point_index"]))
+    return (*gather(parts, stage.fields, f"region {region}"), decompressed)
+
+
+def run_tile(job: dict, *_indexed) -> dict:
+    """One task: read the tile and its buffer, run the stage, save what it reports (`_indexed`: the results
+    of the retiling tasks of its files, which Dask runs first)."""
+    key, tile_size = tuple(job["key"]), job["tile_size"]
+    stage = job["stage"]
     out = Path(job["work_dir"]) / "tiles" / f"{key[0]}_{key[1]}.npz"
     core = _tile_region(key, tile_size)
     x0, y0, x1, y1 = core
-    cloud, file_index, point_index = read_region(inputs, (x0 - buffer, y0 - buffer, x1 + buffer, y1 + buffer),
-                                                 stage.fields)
+    cloud, file_index, point_index, decompressed = read_tile(job)
     x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
     owned = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
     arrays, n_ids = {"file_index": np.zeros(0, np.int32), "point_index": np.zeros(0, np.int64)}, 0
@@ -214,11 +240,8 @@ def run_tile(job: dict) -> dict:
         with open(tmp, "wb") as handle:
             np.savez(handle, **arrays)
         size = os.path.getsize(tmp)
-    import resource
-
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the worker process, so far
     return {"key": f"{key[0]}_{key[1]}", "points": int(owned.sum()), "read": len(cloud), "n_ids": n_ids,
-            "worker_peak_mb": round(peak_mb, 1), "bytes": size}
+            "decompressed": decompressed, "worker_peak_mb": retile.peak_mb(), "bytes": size}
 
 
 # ----------------------------------------------------------------------------------------------- engine
@@ -239,14 +262,16 @@ def _tile_ok(path: Path, digest: str, size) -> bool:
 
 
 class _Manifest:
-    """``manifest.json`` in the work directory: the run's configuration and its finished tiles."""
+    """``manifest.json`` in the work directory: the run's configuration, the input files already retiled
+    (by index) and the finished tiles."""
 
     def __init__(self, work_dir: Path, config: dict):
         self.path = work_dir / "manifest.json"
         self.config = json.loads(json.dumps(config))  # as it reads back: tuples become lists
         self.digest = config_digest(self.config)
         self.done: dict[str, dict] = {}
-        tiles = work_dir / "tiles"
+        self.indexed: dict[str, dict] = {}
+        tiles, pieces = work_dir / "tiles", work_dir / "pieces"
         old = {}
         if self.path.exists():
             try:
@@ -256,18 +281,33 @@ class _Manifest:
             except (OSError, ValueError) as error:
                 log.warning("%s: unreadable manifest (%s); recomputing every tile", self.path, error)
                 old = {}
-        if old.get("config") == self.config:
+        old_config = old.get("config") if isinstance(old.get("config"), dict) else {}
+        if old_config.get("inputs") == self.config["inputs"]:
+            changed = sorted(k for k in set(old_config) | set(self.config) if old_config.get(k) != self.config.get(k))
+            if changed:  # resuming would mix two settings; starting again would throw the other run's work away
+                raise InvalidParameterError(
+                    f"{work_dir}: work folder of a run on these inputs with other settings ({', '.join(changed)}); "
+                    "rerun with those settings to resume it, or delete the folder")
+        if old_config == self.config:
+            for key, info in old.get("indexed", {}).items():
+                if isinstance(info, dict) and retile.index_ok(pieces, key, self.digest):
+                    self.indexed[key] = info
             for key, info in old.get("done", {}).items():
                 if isinstance(info, dict) and _tile_ok(tiles / f"{key}.npz", self.digest, info.get("bytes")):
                     self.done[key] = info
         else:  # another job's state (or none): start again
             shutil.rmtree(tiles, ignore_errors=True)
+            shutil.rmtree(pieces, ignore_errors=True)
+        for partial in pieces.glob("*.partial-*"):  # retiling tasks of a killed run
+            shutil.rmtree(partial, ignore_errors=True)
         tiles.mkdir(parents=True, exist_ok=True)
+        pieces.mkdir(exist_ok=True)
         self.save()
 
     def save(self):
         with io.atomic_path(self.path) as tmp:
-            Path(tmp).write_text(json.dumps({"config": self.config, "done": self.done}, indent=1))
+            Path(tmp).write_text(json.dumps({"config": self.config, "indexed": self.indexed, "done": self.done},
+                                            indent=1))
 
 
 def _client(workers, scheduler, quiet):
@@ -404,35 +444,66 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     manifest = _Manifest(work_dir, config)
     clean_stale(work_dir / "tiles")  # temporaries of workers that were killed
     keys = tile_keys(files, tile_size)
+    pieces_dir = work_dir / "pieces"
+    to_index = [i for i in range(len(files)) if str(i) not in manifest.indexed]
+    index_jobs = {i: {"input": files[i], "file_index": i, "tile_size": tile_size, "buffer": buffer,
+                      "fields": stage.fields, "keys": keys, "pieces_dir": str(pieces_dir), "digest": manifest.digest,
+                      "chunk_size": CHUNK_POINTS} for i in to_index}
     todo = [k for k in keys if f"{k[0]}_{k[1]}" not in manifest.done]
-    jobs = [{"key": k, "tile_size": tile_size, "buffer": buffer, "inputs": files, "stage": stage,
-             "work_dir": str(work_dir), "digest": manifest.digest} for k in todo]
-    errors = {}
-    if jobs:
+    jobs = []
+    for k in todo:
+        region = (k[0] * tile_size - buffer, k[1] * tile_size - buffer, (k[0] + 1) * tile_size + buffer,
+                  (k[1] + 1) * tile_size + buffer)
+        sources = [i for i, f in enumerate(files) if _overlaps(f.bounds, region)]
+        jobs.append({"key": k, "tile_size": tile_size, "buffer": buffer, "inputs": files, "stage": stage,
+                     "sources": sources, "pieces_dir": str(pieces_dir), "work_dir": str(work_dir),
+                     "digest": manifest.digest})
+    errors, failed_files, decompressed, region_points = {}, {}, 0, 0
+    if jobs or index_jobs:
         client, cluster = _client(workers, scheduler, quiet)
         try:
             if not quiet and client.dashboard_link:
                 print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
             from distributed import as_completed
 
-            futures = client.map(run_tile, jobs, retries=retries, pure=False,
-                                 key=[f"{stage.name}-tile-{k[0]}_{k[1]}" for k in todo])
-            tile_of = {f.key: f"{k[0]}_{k[1]}" for f, k in zip(futures, todo)}
+            indexing = {i: client.submit(retile.index_file, job, retries=retries, pure=False,
+                                         key=f"{stage.name}-retile-{i}") for i, job in index_jobs.items()}
+            file_of = {f.key: i for i, f in indexing.items()}
+            futures = [client.submit(run_tile, job, *(indexing[i] for i in job["sources"] if i in indexing),
+                                     retries=retries, pure=False, key=f"{stage.name}-tile-{k[0]}_{k[1]}")
+                       for job, k in zip(jobs, todo)]
+            tile_of = {f.key: (f"{k[0]}_{k[1]}", job["sources"]) for f, k, job in zip(futures, todo, jobs)}
             bar = tqdm(total=len(keys), initial=len(keys) - len(todo), disable=quiet, desc=f"{stage.name} tiles",
                        file=sys.stderr, unit="tile")
-            for future in as_completed(futures):
-                tile = tile_of[future.key]
+            for future in as_completed([*indexing.values(), *futures]):
+                if future.key in file_of:  # a retiling task
+                    i = file_of[future.key]
+                    try:
+                        manifest.indexed[str(i)] = future.result()
+                        decompressed += manifest.indexed[str(i)]["decompressed"]
+                        manifest.save()
+                    except Exception as error:
+                        failed_files[i] = _one_line(error)
+                    continue
+                tile, sources = tile_of[future.key]
                 try:
                     manifest.done[tile] = future.result()
+                    decompressed += manifest.done[tile].get("decompressed", 0)
+                    region_points += manifest.done[tile].get("read", 0)
                     manifest.save()
                 except Exception as error:  # reported by tile key; finished tiles stay in the manifest
-                    errors[tile] = f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+                    if not any(i in failed_files or i in indexing and indexing[i].status == "error"
+                               for i in sources):  # else its file's failure says why
+                        errors[tile] = f"{type(error).__name__}: {_one_line(error)}"
                 bar.update(1)
             bar.close()
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
+    if failed_files:  # an input that cannot be read: the message names it
+        raise InputError("; ".join(m if files[i].path in m else f"{files[i].path}: {m}"
+                                   for i, m in sorted(failed_files.items())))
     if errors:
         listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
         raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")
@@ -442,9 +513,15 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         manifest.done.pop(error.args[0], None)
         manifest.save()
         raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
-    peaks = [t.get("worker_peak_mb", 0.0) for t in manifest.done.values()]
+    peaks = [t.get("worker_peak_mb", 0.0) for t in (*manifest.done.values(), *manifest.indexed.values())]
+    points = sum(f.n_points for f in files)
     return {"tiles": len(keys), "tile_size": tile_size, "buffer": buffer, "work_dir": str(work_dir),
-            "points": sum(f.n_points for f in files), "worker_peak_mb": max(peaks, default=0.0)}
+            "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
+            "read_amplification": round(decompressed / points, 4), "region_points": region_points}
+
+
+def _one_line(error: Exception) -> str:
+    return str(error).splitlines()[0] if str(error) else type(error).__name__
 
 
 class _BadTile(Exception):

@@ -1,0 +1,146 @@
+"""The retiling pass of a tiled run: every input read once, its points sorted into the tiles' regions.
+
+One task per input file streams it in chunks (memory bounded by the chunk) and appends each point to the
+piece of every tile whose region (the tile and its buffer) holds it: ``pieces/{file}/{ix}_{iy}.bin``, raw
+records of x, y, z (float64), the point's index in its file (int64) and the fields the stage reads. A tile
+task then reads only its own pieces instead of decompressing every chunk that its region touches, so each
+point is decompressed once per run, whatever the tile size. A piece holds its points in file order, so a
+tile's region is the same cloud, in the same order, as a scan of the files would give
+(:func:`forestseg.tiling.read_region`).
+
+A file's folder is written under a temporary name and renamed when complete, with ``index.json`` (record
+type, points per tile, the run's digest): a killed pass leaves no half-written folder that looks finished.
+COPC inputs need no pass (:mod:`forestseg.copc` reads their regions by bounds).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from . import io
+from .cloud import PointCloud
+from .errors import InputError
+
+INDEX = "index.json"
+
+
+def region_of(key, tile_size: float, buffer: float):
+    """The region (xmin, ymin, xmax, ymax, inclusive) that the tile `key` reads: its core and the buffer."""
+    ix, iy = key
+    return (ix * tile_size - buffer, iy * tile_size - buffer, (ix + 1) * tile_size + buffer,
+            (iy + 1) * tile_size + buffer)
+
+
+def tiles_holding(x: np.ndarray, y: np.ndarray, tile_size: float, buffer: float):
+    """(point index, ix, iy) of every pair where the tile's region holds the point.
+
+    The region test uses the same arithmetic as :func:`region_of`, so a point is in a piece exactly when a
+    scan with that region would find it (borders included)."""
+    if len(x) == 0:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty
+    reach = math.ceil(buffer / tile_size) + 1  # the tiles, either side of the point's own, that may hold it
+    fx, fy = np.floor(x / tile_size).astype(np.int64), np.floor(y / tile_size).astype(np.int64)
+    steps = range(-reach, reach + 1)
+    in_x = [(fx + d, (x >= (fx + d) * tile_size - buffer) & (x <= (fx + d + 1) * tile_size + buffer)) for d in steps]
+    in_y = [(fy + d, (y >= (fy + d) * tile_size - buffer) & (y <= (fy + d + 1) * tile_size + buffer)) for d in steps]
+    points, txs, tys = [], [], []
+    for tx, mx in in_x:
+        for ty, my in in_y:
+            hit = np.flatnonzero(mx & my)
+            points.append(hit)
+            txs.append(tx[hit])
+            tys.append(ty[hit])
+    return np.concatenate(points), np.concatenate(txs), np.concatenate(tys)
+
+
+def _record_type(chunk: PointCloud, fields, no_data) -> np.dtype:
+    columns = [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("point_index", "<i8")]
+    for name in fields:
+        if name in chunk.attrs:  # fields with a "no data" value read as float64 (NaN) in some chunks
+            dtype = np.float64 if name in no_data else np.asarray(chunk.attrs[name]).dtype
+            columns.append((name, np.dtype(dtype).newbyteorder("<").str))
+    return np.dtype(columns)
+
+
+def index_file(job: dict) -> dict:
+    """One task: stream one input and write its pieces (see the module docstring). Returns what it did."""
+    import laspy
+
+    item, file_index = job["input"], job["file_index"]
+    tile_size, buffer, fields = job["tile_size"], job["buffer"], tuple(job["fields"])
+    wanted = {tuple(k) for k in job["keys"]}
+    final = Path(job["pieces_dir"]) / str(file_index)
+    partial = final.with_name(f"{file_index}.partial-{os.getpid()}")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    counts: dict[str, int] = {}
+    dtype, start = None, 0
+    with laspy.open(item.path) as reader:
+        no_data = io.extra_no_data(reader.header)
+    for chunk in io.iter_chunks(item.path, job["chunk_size"]):
+        if dtype is None:
+            dtype = _record_type(chunk, fields, no_data)
+        point, tx, ty = tiles_holding(chunk.xyz[:, 0], chunk.xyz[:, 1], tile_size, buffer)
+        records = np.empty(len(point), dtype)
+        records["x"], records["y"], records["z"] = (chunk.xyz[point, i] for i in range(3))
+        records["point_index"] = start + point
+        for name in dtype.names[4:]:
+            records[name] = np.asarray(chunk.attrs[name])[point]
+        # group by tile, keeping file order within each tile (a stable sort)
+        order = np.lexsort((point, ty, tx))
+        records, tx, ty = records[order], tx[order], ty[order]
+        cuts = np.flatnonzero((np.diff(tx) != 0) | (np.diff(ty) != 0)) + 1
+        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(records)]):
+            if lo == hi or (int(tx[lo]), int(ty[lo])) not in wanted:
+                continue
+            name = f"{int(tx[lo])}_{int(ty[lo])}"
+            with open(partial / f"{name}.bin", "ab") as handle:
+                records[lo:hi].tofile(handle)
+            counts[name] = counts.get(name, 0) + int(hi - lo)
+        start += len(chunk)
+    if start != item.n_points:
+        raise InputError(f"{item.path}: truncated file ({start} of {item.n_points} points)")
+    if dtype is None:
+        dtype = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("point_index", "<i8")])
+    (partial / INDEX).write_text(json.dumps({"dtype": dtype.descr, "counts": counts, "digest": job["digest"]}))
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(partial, final)
+    return {"file": file_index, "decompressed": start, "pieces": len(counts), "written": sum(counts.values()),
+            "worker_peak_mb": peak_mb()}
+
+
+def peak_mb() -> float:
+    """Peak resident memory of this (worker) process so far, MB."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+
+def index_ok(pieces_dir: Path, file_index: int, digest: str) -> bool:
+    """A finished file folder from this run's settings and inputs (else it is redone)."""
+    try:
+        info = json.loads((Path(pieces_dir) / str(file_index) / INDEX).read_text())
+        return info.get("digest") == digest
+    except (OSError, ValueError):
+        return False
+
+
+def read_piece(pieces_dir, file_index: int, key):
+    """The points of one file in the region of tile `key`: a record array (x, y, z, point_index and the
+    fields), in file order, or None when the file has none there."""
+    folder = Path(pieces_dir) / str(file_index)
+    info = json.loads((folder / INDEX).read_text())
+    name = f"{key[0]}_{key[1]}"
+    count = info["counts"].get(name, 0)
+    if not count:
+        return None
+    records = np.fromfile(folder / f"{name}.bin", np.dtype([tuple(c) for c in info["dtype"]]))
+    if len(records) != count:  # damaged after it was written
+        raise InputError(f"{folder / name}.bin: {len(records)} of {count} records (damaged work folder)")
+    return records
