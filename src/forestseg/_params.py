@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import InvalidParameterError
 
-__all__ = ["Param", "Configurable", "REQUIRED", "AUTO", "check_values", "defaults", "params_of",
+__all__ = ["Param", "Configurable", "REQUIRED", "AUTO", "check_values", "check_family", "defaults", "params_of",
            "add_arguments", "given_arguments", "parse_text", "markdown_table"]
 
 AUTO = "auto"
@@ -245,6 +245,13 @@ class Configurable:
         changed = [f"{p.name}={getattr(self, p.name)!r}" for p in self.PARAMS
                    if p.default is REQUIRED or getattr(self, p.name) != p.default]
         return f"{type(self).__name__}({', '.join(changed)})"
+
+
+def check_family(algorithm, family: str, verb: str) -> None:
+    """Refuse an algorithm of another family than the verb's (a ground filter given to ``segment_trees``)."""
+    if getattr(algorithm, "family", None) != family:
+        raise InvalidParameterError(f"{verb}: expected a {family} algorithm, got {type(algorithm).__name__} "
+                                    f"({getattr(algorithm, 'family', 'no family')})")
 
 
 def _hashable(value):

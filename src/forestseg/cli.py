@@ -51,7 +51,7 @@ class Progress:
 
 def _check_output(path) -> Path:
     path = Path(path)
-    io._suffix(path)  # unknown extension: fail before any work
+    io.file_type(path)  # unknown extension: fail before any work
     return path
 
 

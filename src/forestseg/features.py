@@ -336,7 +336,9 @@ def _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_sta
 # ----------------------------------------------------------------------------------------------------------
 # public API
 # ----------------------------------------------------------------------------------------------------------
-def _check_features(features) -> tuple[str, ...]:
+def feature_names(features) -> tuple[str, ...]:
+    """The feature names asked for (a name or a list of names; None: :data:`PAPER_FEATURES`), each once,
+    checked against :data:`FEATURE_NAMES`."""
     if features is None:
         return PAPER_FEATURES
     if isinstance(features, str):
@@ -512,7 +514,7 @@ def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = 
     InputError, EmptyCloudError
         Coordinates of the wrong shape, non-finite, or no point at all.
     """
-    names = _check_features(features)
+    names = feature_names(features)
     r = _check_radius(radius)
     threads = _check_n_jobs(n_jobs)
     xyz = _check_xyz(xyz)

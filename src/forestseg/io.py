@@ -26,7 +26,10 @@ _FORMAT_FOR_EXTRA_FIELDS = {0: 6, 1: 6, 2: 7, 3: 7, 4: 9, 5: 10}
 _XYZ_RAW = ("X", "Y", "Z")
 
 
-def _suffix(path: Path) -> str:
+def file_type(path) -> str:
+    """The extension of `path`, lower case, when forestseg reads and writes that type; else a one-line
+    InputError naming the known ones (so a bad output name fails before any work)."""
+    path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
         raise InputError(f"{path}: unknown file type {path.suffix!r} (known: {', '.join(SUFFIXES)})")
@@ -44,7 +47,7 @@ def read(path, *, check: bool = True) -> PointCloud:
         Reject clouds with no points or with NaN / infinite coordinates (one-line `InputError`).
     """
     path = Path(path)
-    suffix = _suffix(path)
+    suffix = file_type(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     if path.stat().st_size == 0:
@@ -215,7 +218,7 @@ def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
     import laspy
 
     path = Path(path)
-    if _suffix(path) not in LAS_SUFFIXES:
+    if file_type(path) not in LAS_SUFFIXES:
         raise InputError(f"{path}: chunked reading needs a LAS/LAZ file")
     try:
         with laspy.open(path) as reader:
@@ -369,7 +372,7 @@ def write(cloud: PointCloud, path) -> Path:
     format 6 or above when needed.
     """
     path = Path(path)
-    suffix = _suffix(path)
+    suffix = file_type(path)
     writer = {".ply": _write_ply, ".npy": _write_npy, ".las": _write_las, ".laz": _write_las}.get(suffix)
     with atomic_path(path) as tmp:
         (writer or _write_text)(cloud, tmp)
@@ -500,7 +503,7 @@ def write_las_chunks(chunks: Iterable[PointCloud], path) -> Path:
     import laspy
 
     path = Path(path)
-    if _suffix(path) not in LAS_SUFFIXES:
+    if file_type(path) not in LAS_SUFFIXES:
         raise InputError(f"{path}: chunked writing needs a .las or .laz file")
     with atomic_path(path) as tmp:
         writer, header, names = None, None, None

@@ -51,7 +51,7 @@ import numpy as np
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from ._params import Param, check_values
-from .features import FEATURES_PARAMS, _check_features, compute_features
+from .features import FEATURES_PARAMS, compute_features, feature_names
 from .preprocessing import GROUND, NOISE_CLASSES, ensure_height, point_classes
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
@@ -96,7 +96,8 @@ class LayersResult:
 
 
 # ----------------------------------------------------------------------------------------------- checks
-def _check_params(radius, width, min_points, heights, height_ref):
+def check_params(radius, width, min_points, heights, height_ref):
+    """(radius, width, min_points, heights as a tuple) checked against FEATURES_PARAMS and LAYERS_PARAMS."""
     radius = FEATURES_PARAMS[0].check(radius, "layers")
     v = check_values("layers", LAYERS_PARAMS, dict(width=width, min_points=min_points,
                                                    heights=list(heights) if isinstance(heights, tuple) else heights,
@@ -471,8 +472,8 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     NoGroundError
         (Not raised in practice: ground is classified when missing.)
     """
-    radius, width, min_points, heights = _check_params(radius, width, min_points, heights, height_ref)
-    names = _check_features(features)
+    radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
+    names = feature_names(features)
     cloud.check()
     n = len(cloud)
 
@@ -507,7 +508,7 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     layer[valid_idx] = layer_codes(height[valid_idx], heights)
 
     # --- detected borders
-    borders_detected = detect_borders(_profile_matrix(height_slices, names), height_slices["z_min"], 2)
+    borders_detected = profile_borders(height_slices, names)
 
     # --- the output cloud
     new = {"layer": layer, "density_class": density_class, height_field: height.astype(np.float32)}
@@ -537,10 +538,11 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     return result
 
 
-def _profile_matrix(height_slices, names) -> np.ndarray:
-    if not names:
-        return np.zeros((len(height_slices["z_min"]), 0))
-    return np.column_stack([height_slices[f] for f in names])
+def profile_borders(height_slices, names, n_borders: int = 2) -> tuple[float, ...]:
+    """:func:`detect_borders` on the mean features `names` of the height slices table."""
+    rows = len(height_slices["z_min"])
+    profile = np.column_stack([height_slices[f] for f in names]) if names else np.zeros((rows, 0))
+    return detect_borders(profile, height_slices["z_min"], n_borders)
 
 
 def asprs_classification(cls: np.ndarray, layer: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ._params import REQUIRED, Configurable, Param
+from ._params import REQUIRED, Configurable, Param, check_family
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError, NoGroundError
 
@@ -140,7 +140,7 @@ class RadiusOutliers(Configurable):
 def classify_outliers(cloud: PointCloud, algorithm=None, action: str = "flag") -> PointCloud:
     """Find outliers; ``action="flag"`` sets their Classification to 7 (noise), ``"drop"`` removes them."""
     algorithm = IsolatedOutliers() if algorithm is None else algorithm
-    _check_family(algorithm, "outliers", "classify_outliers")
+    check_family(algorithm, "outliers", "classify_outliers")
     if action not in ("flag", "drop"):
         raise InvalidParameterError(f"classify_outliers: action must be 'flag' or 'drop', got {action!r}")
     cloud.check()
@@ -150,14 +150,6 @@ def classify_outliers(cloud: PointCloud, algorithm=None, action: str = "flag") -
     classification = point_classes(cloud).copy()
     classification[outlier] = NOISE
     return cloud.with_fields(classification=classification)
-
-
-def _check_family(algorithm, family: str, verb: str) -> None:
-    if getattr(algorithm, "family", None) != family:
-        raise InvalidParameterError(
-            f"{verb}: expected a {family} algorithm, got {type(algorithm).__name__} "
-            f"({getattr(algorithm, 'family', 'no family')})"
-        )
 
 
 def point_classes(cloud: PointCloud) -> np.ndarray:
@@ -295,7 +287,7 @@ def _one_openmp_thread():
 def classify_ground(cloud: PointCloud, algorithm=None) -> PointCloud:
     """Rewrite Classification: 2 ground, 1 other; points already flagged as noise (7, 18) stay noise."""
     algorithm = CSF() if algorithm is None else algorithm
-    _check_family(algorithm, "ground", "classify_ground")
+    check_family(algorithm, "ground", "classify_ground")
     cloud.check()
     classification = point_classes(cloud)
     noise = np.isin(classification, NOISE_CLASSES)

@@ -165,11 +165,11 @@ class LayersStage:
         return hag.astype(np.float64), hag, "HeightAboveGround", point_classes(cloud)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        from .features import _check_features
+        from .features import feature_names
         from .layers import MIN_NEIGHBORS, layer_codes
         from .preprocessing import GROUND, NOISE_CLASSES
 
-        names = _check_features(list(self.features) or None)
+        names = feature_names(list(self.features) or None)
         height, reported, height_field, cls = self._height(cloud)
         veg = ~np.isin(cls, NOISE_CLASSES) & (cls != GROUND) & np.isfinite(height)
         veg_idx = np.flatnonzero(veg)

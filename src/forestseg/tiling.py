@@ -688,12 +688,12 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
         With ``cloud=None``; ``params["tiling"]`` holds run_tiled's summary and ``files`` the written tables.
     """
     from .errors import EmptyCloudError
-    from .features import _check_features
-    from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, _check_params,
-                         _profile_matrix, asprs_classification, detect_borders, write_outputs)
+    from .features import feature_names
+    from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
+                         check_params, profile_borders, write_outputs)
 
-    radius, width, min_points, heights = _check_params(radius, width, min_points, heights, height_ref)
-    names = tuple(_check_features(features))
+    radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
+    names = tuple(feature_names(features))
     check_tiling(tile_size, buffer, workers, scheduler)  # before the first pass over the data
     paths = [Path(p) for p in inputs]
     outputs = [Path(p) for p in outputs]
@@ -731,7 +731,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
 
         io.write_las_chunks(chunks(), out)
     density = stats.density_table()
-    borders_detected = detect_borders(_profile_matrix(height_slices, names), height_slices["z_min"], 2)
+    borders_detected = profile_borders(height_slices, names)
     params = {"radius": radius, "width": width, "min_points": min_points, "heights": list(heights),
               "height_ref": height_ref, "features": list(names), "asprs_classes": bool(asprs_classes),
               "min_neighbors": MIN_NEIGHBORS, "density_thresholds": list(DENSITY_THRESHOLDS),

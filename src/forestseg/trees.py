@@ -44,10 +44,10 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
+from ._params import check_family
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
-from .preprocessing import (CSF, GROUND, NOISE_CLASSES, RadiusOutliers, _check_family,
-                            ground_model, point_classes, voxel_downsample)
+from .preprocessing import CSF, GROUND, NOISE_CLASSES, RadiusOutliers, ground_model, point_classes, voxel_downsample
 from .raster import canopy_height_model, hull_areas  # noqa: F401 -- canopy_height_model re-exported here
 
 logger = logging.getLogger(__name__)
@@ -1203,7 +1203,7 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
         No point, no vegetation above the minimum tree height, fewer voxels than the graph's K.
     """
     algorithm = GAESegmenter() if algorithm is None else algorithm
-    _check_family(algorithm, "its", "segment_trees")
+    check_family(algorithm, "its", "segment_trees")
     if not isinstance(attribute, str) or not attribute:
         raise InvalidParameterError(f"segment_trees: attribute must be a non-empty string, got {attribute!r}")
     if platform is not None and platform not in PLATFORMS:
