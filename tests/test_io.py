@@ -164,3 +164,25 @@ def test_extra_bytes_no_data_reads_as_missing_and_writes_back(tmp_path):
     original = laspy.read(source)
     assert np.array_equal(np.asarray(laspy.read(out)["treeID"]), np.asarray(original["treeID"]))  # bit-exact
     assert io.extra_no_data(laspy.read(out).header) == io.extra_no_data(original.header)
+
+
+# ------------------------------------------------------------------------------------------------ tables
+def test_one_csv_format_for_every_table(tmp_path):
+    import csv
+
+    from forestseg.synth import write_stems_csv
+
+    table = {"treeID": np.array([1, 2], np.int32), "height": np.array([0.1 + 0.2, np.nan], np.float64),
+             "area": np.array([np.inf, 2.5], np.float32)}
+    text = io.table_csv(table)
+    assert text == "treeID,height,area\n1,0.30000000000000004,inf\n2,nan,2.5\n"  # "\n" ends, repr floats
+    path = io.write_table_csv(table, tmp_path / "t.csv")
+    assert path.read_bytes() == text.encode()
+    rows = list(csv.DictReader(path.open()))
+    assert float(rows[0]["height"]) == 0.1 + 0.2 and rows[1]["height"] == "nan"
+    stems = {"treeID": np.array([7]), **{k: np.array([1.23456789]) for k in
+                                         ("x", "y", "z_ground", "height", "dbh", "crown_radius", "crown_base")}}
+    assert write_stems_csv(stems, tmp_path / "s.csv").read_bytes() == (
+        b"treeID,x,y,z_ground,height,dbh,crown_radius,crown_base\n7" + b",1.2346" * 7 + b"\n")
+    with pytest.raises(ValueError, match="differ in length"):
+        io.table_csv({"a": [1, 2], "b": [1]})

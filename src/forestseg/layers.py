@@ -39,7 +39,6 @@ the per-input outputs of a tiled run chunk by chunk, and both give the same tabl
 """
 from __future__ import annotations
 
-import csv
 import io as _io
 import logging
 import math
@@ -556,27 +555,6 @@ def asprs_classification(cls: np.ndarray, layer: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------- outputs
-def _cell(value) -> str:
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
-    if isinstance(value, (np.integer,)):
-        return str(int(value))
-    return str(value)
-
-
-def table_csv(table: dict[str, np.ndarray]) -> str:
-    """CSV text (header + one line per row); floats written with full (round-trip) precision."""
-    buffer = _io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(list(table))
-    columns = list(table.values())
-    rows = len(columns[0]) if columns else 0
-    for i in range(rows):
-        writer.writerow([_cell(c[i]) for c in columns])
-    return buffer.getvalue()
-
-
 def _fmt(value, digits=3) -> str:
     if isinstance(value, (float, np.floating)):
         return "–" if not math.isfinite(float(value)) else f"{float(value):.{digits}f}"
@@ -671,7 +649,7 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
     in one output per input file instead).
     """
     from ._config import write_config
-    from .io import atomic_path, write
+    from .io import atomic_path, table_csv, write
 
     out_dir = Path(out_dir)
     # render everything before the first file is written

@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
 from .errors import InvalidParameterError
+from .io import write_table_csv
 
 __all__ = ["make_plot", "make_terrain", "write_stems_csv", "Terrain", "STEM_FIELDS", "COMPONENTS"]
 
@@ -762,13 +763,6 @@ def write_stems_csv(stems: dict[str, np.ndarray], path) -> Path:
     cols = [np.asarray(stems[k]).ravel() for k in STEM_FIELDS]
     if len({len(c) for c in cols}) > 1:
         raise InvalidParameterError("stems table columns differ in length")
-    lines = [",".join(STEM_FIELDS)]
-    for row in zip(*cols):
-        lines.append(",".join([str(int(row[0]))] + [f"{float(v):.4f}" for v in row[1:]]))
-    path = Path(path)
-    from ._outputs import atomic_path
-
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", newline="") as fh:
-            fh.write("\n".join(lines) + "\n")
-    return path
+    table = {k: (c.astype(np.int64) if k == "treeID" else np.round(c.astype(np.float64), 4))  # 0.1 mm
+             for k, c in zip(STEM_FIELDS, cols)}
+    return write_table_csv(table, Path(path))
