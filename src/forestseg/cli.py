@@ -343,7 +343,9 @@ def cmd_run(args):
             sets.append(f"run.{name}={str(value).lower()}")
     config, given = load_config(args.config, sets)  # every option checked before any data is read
     inputs = expand_inputs(args.input)
-    run(inputs, args.output, config, given, reference=args.reference, overwrite=args.overwrite, quiet=args.quiet)
+    run(inputs, args.output, config, given, reference=args.reference, overwrite=args.overwrite, quiet=args.quiet,
+        tile_size=args.tile_size, buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
+        keep_work=args.keep_work)
     print(Path(args.output) / "report.html")
 
 
@@ -617,8 +619,8 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _tiling_options(p) -> None:
-    group = p.add_argument_group("tiles (used with several inputs or any of these options)")
+def _tiling_options(p, title: str = "tiles (used with several inputs or any of these options)") -> None:
+    group = p.add_argument_group(title)
     group.add_argument("--tile-size", type=_positive_float, help="tile side, m [from a 4 M points per tile budget]")
     group.add_argument("--buffer", type=float, help="margin read around each tile, m [what the stage needs]")
     group.add_argument("--workers", type=int, help="local worker processes [one per core]")
@@ -787,7 +789,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 "(feature radius, slice minimum, raster cell) are derived from it and reported.",
                 "forestseg run plot.laz -o results",
                 "forestseg run tiles/ -o results --set trees.method=chm --set layers.min_points=100",
-                "forestseg run plot.laz -o again --config results/config.toml --overwrite")
+                "forestseg run plot.laz -o again --config results/config.toml --overwrite",
+                "forestseg run forest/*.laz -o results --tile-size 100 --workers 2")
     p.add_argument("input", nargs="+", help=_INPUTS_HELP + "; several inputs are merged into one plot")
     output(p, "output folder (cloud.laz, trees.csv, trees.gpkg, chm.tif, dtm.tif, report.html, config.toml, "
               "layer tables)")
@@ -802,6 +805,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "original_classification)")
     p.add_argument("--reference", help="reference trees: a cloud with treeID (same points) or a stem CSV")
     p.add_argument("--overwrite", action="store_true", help="replace another run's results in the directory")
+    _tiling_options(p, "tiles (any of these runs the stages tile by tile instead of on the merged inputs; "
+                       "a cloud per input in clouds/)")
 
     p = command("config", cmd_config, "Print the configuration of `forestseg run`.",
                 "forestseg config --default > my.toml", "forestseg config --markdown")

@@ -7,6 +7,9 @@ data (feature radius, slice minimum, raster cell) are derived from it (:func:`de
 into the run's ``config.toml`` with the measurements behind them. A stage that cannot make its product is
 skipped with a warning; the run goes on and the report and summary say what was skipped and why.
 
+The same stages (:mod:`forestseg.stages`) run in memory on the merged inputs (:func:`run`) or tile by tile on
+Dask (:func:`run_tiles`, with a tiling option).
+
 Everything is built in a temporary directory beside the output directory and moved into place at the end,
 so a failed run leaves nothing half-written. The folder lists what it wrote in ``.forestseg-run.json``; a
 later run replaces only such a folder (with ``overwrite``) and refuses one holding any other file.
@@ -50,7 +53,7 @@ def cloth_resolution(clouds, resolution: float) -> float:
     area = max(float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds)
     needed = math.ceil(2.0 * math.sqrt(area / CLOTH_NODES)) / 2.0
     return max(resolution, needed)
-STAGES = ("read", "outliers", "ground", "height", "features and layers", "trees", "write")
+STAGES = ("read", "outliers, ground, height", "features and layers", "trees", "write")
 
 
 def _merge(clouds: list[PointCloud]) -> PointCloud:
@@ -111,13 +114,25 @@ def point_density(xyz: np.ndarray) -> tuple[float, float]:
     The occupied area is the area of the grid cells holding a point (gaps and an irregular outline do not
     count); the cells are 1 m, or larger where the points are sparser than about one per 4 m2, so that a
     cell is not mistaken for empty between two points."""
-    xy = xyz[:, :2] - xyz[:, :2].min(axis=0)
-    span = xy.max(axis=0)
-    cell = max(1.0, 2.0 * math.sqrt(max(float(span[0] * span[1]), 1e-12) / len(xy)))
-    cells = np.floor(xy / cell).astype(np.int64)
-    keys = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
-    area = len(np.unique(keys)) * cell * cell
-    density = len(xy) / area
+    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+    cell = density_cell(hi - lo, len(xyz))
+    return _density(len(xyz), len(occupied_cells(xyz[:, :2], lo, hi, cell)) * cell * cell)
+
+
+def density_cell(span, n: int) -> float:
+    """The cell of :func:`point_density` for `n` points spread over a bounding box of sides `span`."""
+    return max(1.0, 2.0 * math.sqrt(max(float(span[0] * span[1]), 1e-12) / n))
+
+
+def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
+    """The keys (unique, sorted) of the `cell`-sized cells from `lo` that hold a point of `xy`; the keys of
+    any part of a cloud whose bounds are `lo`, `hi` can be united."""
+    cells = np.floor((xy - lo) / cell).astype(np.int64)
+    return np.unique(cells[:, 0] * (int(np.floor((hi[1] - lo[1]) / cell)) + 1) + cells[:, 1])
+
+
+def _density(n: int, area: float) -> tuple[float, float]:
+    density = n / area
     return float(density), float(1.0 / math.sqrt(density))
 
 
@@ -133,25 +148,36 @@ def derive_defaults(cloud: PointCloud, height: np.ndarray, vegetation: np.ndarra
     * raster.cell: the smallest of 0.25, 0.5, 1, 2 m that is at least twice the point spacing (fewer
       empty cells: a pit-free CHM).
     """
-    density, spacing = point_density(cloud.xyz)
+    derived = derive_from_density(*point_density(cloud.xyz), len(cloud), config)
+    h = height[vegetation & np.isfinite(height)]
+    derived.update(derive_min_points(len(h), float(h.min()) if len(h) else 0.0, float(h.max()) if len(h) else 0.0,
+                                     config))
+    return derived
+
+
+def derive_from_density(density: float, spacing: float, n_points: int, config: dict) -> dict:
+    """The "auto" keys that the point density decides (all but layers.min_points), see :func:`derive_defaults`."""
     platform = config["run"]["platform"]
     if platform == AUTO:
         platform = "als" if density < SPARSE_DENSITY else "dense"
-    derived = {"points": len(cloud), "density_per_m2": round(density, 2), "spacing_m": round(spacing, 3),
+    derived = {"points": n_points, "density_per_m2": round(density, 2), "spacing_m": round(spacing, 3),
                "platform": platform}
     if config["features"]["radius"] == AUTO:
         radius = 1.0 if platform == "als" else 0.5
         if radius < 2.0 * spacing:
             radius = next((r for r in SPARSE_RADII if r >= 2.0 * spacing), SPARSE_RADII[-1])
         derived["features.radius"] = radius
-    if config["layers"]["min_points"] == AUTO:
-        h = height[vegetation & np.isfinite(height)]
-        width = config["layers"]["width"]
-        slices = max(1.0, (float(h.max()) - float(h.min())) / width) if len(h) else 1.0
-        derived["layers.min_points"] = int(np.clip(round(0.1 * len(h) / slices), 10, 1000))
     if config["raster"]["cell"] == AUTO:
         derived["raster.cell"] = next((c for c in RASTER_CELLS if c >= 2.0 * spacing), RASTER_CELLS[-1])
     return derived
+
+
+def derive_min_points(n_vegetation: int, h_min: float, h_max: float, config: dict) -> dict:
+    """layers.min_points when "auto", from the count and height range of the vegetation points."""
+    if config["layers"]["min_points"] != AUTO:
+        return {}
+    slices = max(1.0, (h_max - h_min) / config["layers"]["width"]) if n_vegetation else 1.0
+    return {"layers.min_points": int(np.clip(round(0.1 * n_vegetation / slices), 10, 1000))}
 
 
 def _apply(config: dict, derived: dict) -> dict:
@@ -190,39 +216,24 @@ class _Bar:
 
 
 # ----------------------------------------------------------------------------------------------- run
-def _prepare_input(cloud: PointCloud, outliers, action: str, ground, use_existing: bool, dtm_cell: float,
-                   bar: _Bar):
-    """One input: forestseg's classes (vendor noise and ground kept, isolated points 7, ground from the file or
-    CSF) and its height above ground. Ground is decided per input: one classified file does not make the
-    others classified."""
-    from .preprocessing import NOISE_CLASSES, classify_ground, classify_outliers, normalize_height
+def _prepare_input(cloud: PointCloud, stage, action: str, bar: _Bar):
+    """One input: forestseg's classes and its height above ground (:class:`forestseg.stages.PrepareStage` on
+    the input as one region). Ground is decided per input: one classified file does not make the others
+    classified."""
+    from .preprocessing import NOISE_CLASSES
+    from .stages import run_whole
 
     original = np.asarray(cloud.attrs["classification"]) if "classification" in cloud.attrs else None
-    work = (original.astype(np.uint8) if original is not None else np.full(len(cloud), UNCLASSIFIED, np.uint8))
-    cloud = cloud.with_fields(classification=work)
-    bar.stage("outliers")
-    n_flagged = 0
-    if outliers is not None and len(cloud) > getattr(outliers, "k", 0) + 1:
-        flagged = classify_outliers(cloud, outliers)["classification"] == NOISE
-        flagged &= ~np.isin(work, NOISE_CLASSES)
-        n_flagged = int(flagged.sum())
-        if action == "drop":
-            cloud, original = cloud.subset(~flagged), (original[~flagged] if original is not None else None)
-        else:
-            cloud = cloud.with_fields(classification=np.where(flagged, NOISE, cloud["classification"]).astype(np.uint8))
-    bar.stage("ground")
-    has_ground = bool(np.any(cloud["classification"] == GROUND))
-    used = "file" if (use_existing and has_ground) else "csf"
-    if used == "csf":
-        classified = classify_ground(cloud, ground)
-        # the vendor's other classes stay in forestseg_class; only ground / not ground comes from CSF
-        cls = cloud["classification"].copy()
-        cls[cls == GROUND] = UNCLASSIFIED
-        cls[classified["classification"] == GROUND] = GROUND
-        cloud = cloud.with_fields(classification=cls)
-    bar.stage("height")
-    cloud = normalize_height(cloud, dtm_cell)
-    return cloud, original, {"outliers_flagged": n_flagged, "ground_from": used}
+    bar.stage("outliers, ground, height")
+    values = run_whole(stage, cloud)
+    before = original if original is not None else np.full(len(cloud), UNCLASSIFIED, np.uint8)
+    flagged = (values["classification"] == NOISE) & ~np.isin(before, NOISE_CLASSES)
+    had_ground = bool(np.any(np.where(flagged, 0, before) == GROUND))
+    cloud = cloud.with_fields(**values)
+    if action == "drop":  # ground and heights ignore noise, so dropping after them is dropping before
+        cloud, original = cloud.subset(~flagged), (original[~flagged] if original is not None else None)
+    used = "file" if (stage.use_existing and had_ground) else "csf"
+    return cloud, original, {"outliers_flagged": int(flagged.sum()), "ground_from": used}
 
 
 MAX_RASTER_CELLS = 200_000_000  # CHM / DTM grids: 1.6 GB of float64 each
@@ -230,24 +241,42 @@ MAX_RASTER_CELLS = 200_000_000  # CHM / DTM grids: 1.6 GB of float64 each
 
 def _check_raster(clouds, cell) -> None:
     """Refuse a raster cell that makes the CHM / DTM grids too large, before the stages run."""
+    _check_raster_bounds(np.min([c.xyz[:, :2].min(axis=0) for c in clouds], axis=0),
+                         np.max([c.xyz[:, :2].max(axis=0) for c in clouds], axis=0), cell)
+
+
+def _check_raster_bounds(lo, hi, cell) -> None:
     if not isinstance(cell, (int, float)) or isinstance(cell, bool):
         return  # "auto": derived later from the point spacing (at least 0.25 m), checked again then
-    lo = np.min([c.xyz[:, :2].min(axis=0) for c in clouds], axis=0)
-    hi = np.max([c.xyz[:, :2].max(axis=0) for c in clouds], axis=0)
     cells = float(np.prod(np.floor((hi - lo) / float(cell)) + 1))
     if cells > MAX_RASTER_CELLS:
         raise InvalidParameterError(f"raster.cell {cell:g} m over {hi[0] - lo[0]:.6g} x {hi[1] - lo[1]:.6g} m makes "
                                     f"about {cells:.3g} cells (at most {MAX_RASTER_CELLS:.3g}); use a larger cell")
 
 
+def prepare_stage(config: dict, outliers, ground):
+    """The first stage of the run (:class:`forestseg.stages.PrepareStage`) from the configuration."""
+    from .stages import PrepareStage
+
+    return PrepareStage(outliers, ground, config["ground"]["use_existing"], config["ground"]["dtm_cell"])
+
+
 def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
-        quiet: bool = False, keep=()) -> dict:
+        quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
+        keep_work: bool = False) -> dict:
     """Run the whole chain on `inputs` and write every product into `out_dir`. Returns a summary.
 
     `config` is a resolved configuration (:func:`forestseg._config.load_config`); its "auto" values are
     derived from the data. `keep`: names of entries of `out_dir` that are part of the result set but written
     by the caller (the demo's ``input`` folder); they stay in the folder.
+
+    With any of `tile_size`, `buffer`, `workers`, `scheduler` (as :func:`forestseg.tiling.run_tiled`) the
+    same stages run over tiles instead of on the merged inputs in memory: see :func:`run_tiles`.
     """
+    if any(v is not None for v in (tile_size, buffer, workers, scheduler)):
+        return run_tiles(inputs, out_dir, config, given, reference=reference, overwrite=overwrite, quiet=quiet,
+                         keep=keep, tile_size=tile_size, buffer=buffer, workers=workers, scheduler=scheduler,
+                         keep_work=keep_work)
     from .layers import vegetation_layers
     from .trees import segment_trees
 
@@ -261,7 +290,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     skipped: dict[str, str] = {}
     bar = _Bar(quiet)
     try:
-        bar.bar.total = 3 * len(inputs) + 4  # read, 3 stages per input, layers, trees, write
+        bar.bar.total = len(inputs) + 4  # read, one preparation per input, layers, trees, write
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
         _check_raster(clouds, config["raster"]["cell"])
@@ -271,11 +300,10 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
             if resolution != ground_algorithm.cloth_resolution:
                 ground_algorithm = ground_algorithm.replace(cloth_resolution=resolution)
                 coarse["ground.cloth_resolution"] = resolution
+        prepare = prepare_stage(config, outliers, ground_algorithm)
         prepared, originals, per_input = [], [], []
         for cloud in clouds:
-            work, original, facts = _prepare_input(cloud, outliers, config["outliers"]["action"], ground_algorithm,
-                                                   config["ground"]["use_existing"], config["ground"]["dtm_cell"],
-                                                   bar)
+            work, original, facts = _prepare_input(cloud, prepare, config["outliers"]["action"], bar)
             prepared.append(work)
             originals.append(original)
             per_input.append({"input": str(cloud.source), **facts})
@@ -339,12 +367,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         try:
             _write_products(out_cloud, cloud, table, info, layers, evaluation, work, resolved, settings,
                             bar.timings, counts, inputs)
-            files = _files_in(work) + [f for k in keep for f in
-                                       ([k] if (out_dir / k).is_file() else
-                                        [str(Path(k) / g) for g in _files_in(out_dir / k)]
-                                        if (out_dir / k).is_dir() else [])]
-            (work / RUN_MARKER).write_text(json.dumps({"files": sorted(files)}, indent=1))
-            _outputs.replace_dir(work, out_dir, keep)
+            _finish(work, out_dir, keep)
         finally:
             shutil.rmtree(work, ignore_errors=True)
     finally:
@@ -362,6 +385,16 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     log.info("results in %s (report: %s)", out_dir, out_dir / "report.html")
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed}
+
+
+def _finish(work: Path, out_dir: Path, keep) -> None:
+    """List the run's files (with the caller's `keep` entries) in its marker and move `work` into place."""
+    files = _files_in(work) + [f for k in keep for f in
+                               ([k] if (out_dir / k).is_file() else
+                                [str(Path(k) / g) for g in _files_in(out_dir / k)]
+                                if (out_dir / k).is_dir() else [])]
+    (work / RUN_MARKER).write_text(json.dumps({"files": sorted(files)}, indent=1))
+    _outputs.replace_dir(work, out_dir, keep)
 
 
 def _output_cloud(cloud: PointCloud, original, layers, write_classes: bool) -> PointCloud:
@@ -426,3 +459,294 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
                         params=plain(settings), timings=timings, counts=counts, chm=(*chm, cell), trees=table,
                         crowns=crowns, layers_result=layers, loss_curve=info.get("loss_history"),
                         evaluation=evaluation, cloud_view=(out_cloud.xyz, view_fields))
+
+
+# ----------------------------------------------------------------------------------------------- over tiles
+TILED_CLOUDS = "clouds"  # a tiled run writes the cloud of each input as clouds/NAME
+
+
+def _scan(files, chunk_points: int) -> dict:
+    """One streaming pass over the inputs: the exact bounds and the occupied cells of :func:`point_density`."""
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for item in files:
+        for chunk in io.iter_chunks(item.path, chunk_points):
+            lo, hi = np.minimum(lo, chunk.xyz[:, :2].min(axis=0)), np.maximum(hi, chunk.xyz[:, :2].max(axis=0))
+    n = sum(item.n_points for item in files)
+    cell = density_cell(hi - lo, n)
+    keys = np.zeros(0, np.int64)
+    for item in files:
+        for chunk in io.iter_chunks(item.path, chunk_points):
+            keys = np.union1d(keys, occupied_cells(chunk.xyz[:, :2], lo, hi, cell))
+    density, spacing = _density(n, len(keys) * cell * cell)
+    return {"lo": lo, "hi": hi, "points": n, "density": density, "spacing": spacing}
+
+
+def _cells_of(a0: float, a1: float, origin: float, cell: float, n: int, down: bool = False) -> tuple[int, int]:
+    """The cells (first, past the last) of a grid axis whose centres lie in [a0, a1); `down`: the axis counts
+    from `origin` towards smaller coordinates (the rows of a north-up grid)."""
+    if down:
+        first, stop = math.floor((origin - a1) / cell - 0.5) + 1, math.floor((origin - a0) / cell - 0.5) + 1
+    else:
+        first, stop = math.ceil((a0 - origin) / cell - 0.5), math.ceil((a1 - origin) / cell - 0.5)
+    return min(max(first, 0), n), min(max(stop, 0), n)
+
+
+def _mosaics(files, extent, cell: float, tile_size: float, margin: float, quiet: bool):
+    """CHM and DTM on the grid `extent`, each tile's cells (those whose centre its core holds) computed from
+    the points of the tile and `margin` metres around it, as :func:`_write_products` computes them on the
+    whole cloud: the CHM equals the whole cloud's (a cell and its hole filling need the points of a few cells
+    only), the DTM's TIN is the region's (equal away from the region's edge; cells farther than `margin` from
+    any ground point stay empty)."""
+    from tqdm import tqdm
+
+    from . import raster
+    from .tiling import read_region
+
+    xmin, ymax, rows, cols = extent
+    chm = np.full((rows, cols), np.nan, np.float32)
+    dtm = np.full((rows, cols), np.nan, np.float32)
+    x_keys = range(math.floor(xmin / tile_size), math.floor((xmin + cols * cell) / tile_size) + 1)
+    y_keys = range(math.floor((ymax - rows * cell) / tile_size), math.floor(ymax / tile_size) + 1)
+    pad = 4  # CHM cells around a tile's cells: its hole filling looks two cells out (two passes)
+    for ix, iy in tqdm([(i, j) for i in x_keys for j in y_keys], desc="raster tiles", disable=quiet,
+                       file=sys.stderr, unit="tile"):
+        x0, y0, x1, y1 = ix * tile_size, iy * tile_size, (ix + 1) * tile_size, (iy + 1) * tile_size
+        c0, c1 = _cells_of(x0, x1, xmin, cell, cols)
+        r0, r1 = _cells_of(y0, y1, ymax, cell, rows, down=True)
+        if c0 >= c1 or r0 >= r1:
+            continue
+        m = max(margin, pad * cell)
+        region, _, _ = read_region(files, (x0 - m, y0 - m, x1 + m, y1 + m), ("forestseg_class", "HeightAboveGround"))
+        if not len(region):
+            continue
+        cls = np.asarray(region["forestseg_class"])
+        signal = ~np.isin(cls, (NOISE, 18))
+        pc0, pc1, pr0, pr1 = max(c0 - pad, 0), min(c1 + pad, cols), max(r0 - pad, 0), min(r1 + pad, rows)
+        if signal.any():
+            part, _, _ = raster.chm_grid(region.xyz[signal], region["HeightAboveGround"][signal], cell,
+                                         extent=(xmin + pc0 * cell, ymax - pr0 * cell, pr1 - pr0, pc1 - pc0))
+            chm[r0:r1, c0:c1] = part[r0 - pr0:r1 - pr0, c0 - pc0:c1 - pc0]
+        ground = cls == GROUND
+        if ground.any():
+            part, _, _ = raster.dtm_grid(region.xyz[ground], cell,
+                                         extent=(xmin + c0 * cell, ymax - r0 * cell, r1 - r0, c1 - c0))
+            dtm[r0:r1, c0:c1] = part
+    chm = np.where(np.isnan(chm), np.nan, np.maximum(chm, 0.0)).astype(np.float32)
+    return chm, dtm
+
+
+def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
+              quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
+              keep_work: bool = False, chunk_points: int = 1_000_000) -> dict:
+    """:func:`run` over tiles (:func:`forestseg.tiling.run_tiled`), in memory bounded by the tile for the
+    per-point work. Returns a summary like :func:`run`'s.
+
+    Two tiled passes: :class:`~forestseg.stages.PrepareStage` chained with
+    :class:`~forestseg.stages.LayersStage` (classes, heights, features, layers), then
+    :class:`~forestseg.stages.TreesStage` (trees anchored by their apex, ids unique over tiles and inputs).
+    Then streaming passes over their outputs give the layer tables (the additive accumulators of
+    :class:`forestseg.layers.LayerStats`), the trees table and crowns (from the points of trees), the
+    CHM / DTM mosaics (:func:`_mosaics`), the report and the cloud of each input (``clouds/NAME``: every
+    input point and field, vendor classes kept unless ``run.write_classes``).
+
+    Equal to the in-memory run where the maths allows: the derived defaults (the density is counted over all
+    points), features and layer tables given the same heights, trees whose crowns the buffer holds, the
+    CHM. Not equal: outlier thresholds, CSF ground and the height TIN are the tile's and its buffer's
+    (see :class:`~forestseg.stages.PrepareStage`), so classes and heights, and what depends on them, can differ
+    near tile borders; the DTM's TIN is the tile's; feature fields are float64 (float32 in memory); the tree
+    ids are numbered by tile, not by height. Needs LAS/LAZ inputs with ``outliers.action = "flag"`` and
+    ``layers.height_ref = "ground"``; ``reference`` (evaluation) is not available over tiles.
+    """
+    from tqdm import tqdm
+
+    from . import report
+    from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
+                         detected_borders, write_outputs)
+    from .stages import Chain, LayersStage, TreesStage
+    from .tiling import check_tiling, run_tiled, scan_inputs
+    from .trees import tree_table
+
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    check_tiling(tile_size, buffer, workers, scheduler)
+    for key, value, why in (("outliers.action", config["outliers"]["action"], "flag"),
+                            ("layers.height_ref", config["layers"]["height_ref"], "ground")):
+        if value != why:
+            raise InvalidParameterError(f"run over tiles: {key} must be {why!r} (a tiled run keeps every point and "
+                                        f"measures heights from the ground), got {value!r}")
+    if reference:
+        raise InvalidParameterError("run over tiles: --reference is not available; evaluate the clouds with "
+                                    "`forestseg evaluate` instead")
+    check_out_dir(out_dir, overwrite, inputs, keep)
+    outliers, ground_algorithm, tree_algorithm = (build(config, "outliers"), build(config, "ground"),
+                                                  build(config, "trees"))
+    inputs = [Path(p).resolve() for p in inputs]
+    names = [p.name for p in inputs]
+    if len(set(names)) != len(names):
+        raise InvalidParameterError("run over tiles: inputs with the same file name would write the same "
+                                    f"{TILED_CLOUDS}/NAME")
+    bar = _Bar(quiet)
+    skipped: dict[str, str] = {}
+    work_root = Path(os.path.abspath(out_dir.parent / f".{out_dir.name}.forestseg-work"))
+    try:
+        bar.bar.total = 6
+        bar.stage("scan")
+        files = scan_inputs(inputs)
+        scan = _scan(files, chunk_points)
+        _check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
+        derived = derive_from_density(scan["density"], scan["spacing"], scan["points"], config)
+        resolved = _apply(config, derived)
+        _check_raster_bounds(scan["lo"], scan["hi"], resolved["raster"]["cell"])
+        lc, fc = resolved["layers"], resolved["features"]
+        features = tuple(fc["features"])
+        tiling = {"tile_size": tile_size, "buffer": buffer, "workers": workers, "scheduler": scheduler,
+                  "quiet": quiet}
+
+        bar.stage("classes, heights, layers")
+        prepared = [work_root / "prepared" / n for n in names]
+        points = Chain((prepare_stage(config, outliers, ground_algorithm),
+                        LayersStage(float(fc["radius"]), features, tuple(lc["heights"]), "ground", 0.0, 0.0)),
+                       rename=(("classification", "forestseg_class"),))
+        first = run_tiled(points, inputs, prepared, **tiling)
+        bar.stage("trees")
+        labelled = [work_root / "labelled" / n for n in names]
+        second = run_tiled(TreesStage(tree_algorithm, "forestseg_class"), prepared, labelled,
+                           **{**tiling, "tile_size": first["tile_size"]})
+
+        bar.stage("tables")
+        stats = LayerStats(features, lc["width"], lc["heights"], tuple(scan["lo"]))
+        veg_n, veg_lo, veg_hi = 0, np.inf, -np.inf
+        counts = {"points": 0, "noise": 0, "ground": 0}
+        trees_parts, flagged = [], []
+
+        def layer_values(chunk):
+            cls = np.asarray(chunk["forestseg_class"])
+            height = np.asarray(chunk["HeightAboveGround"], dtype=np.float64)
+            valid_idx = np.flatnonzero(np.asarray(chunk["layer"]) > 0)
+            return cls, height, valid_idx, {f: np.asarray(chunk[f])[valid_idx] for f in features}
+
+        for path in tqdm(labelled, desc="tables", disable=quiet, file=sys.stderr, unit="file"):
+            flagged.append(0)
+            for chunk in io.iter_chunks(path, chunk_points):
+                cls, height, valid_idx, values = layer_values(chunk)
+                stats.add(chunk.xyz, cls, height, valid_idx, values)
+                veg = ~np.isin(cls, (NOISE, 18, GROUND)) & np.isfinite(height)
+                if veg.any():
+                    veg_n += int(veg.sum())
+                    veg_lo, veg_hi = min(veg_lo, float(height[veg].min())), max(veg_hi, float(height[veg].max()))
+                counts["points"] += len(chunk)
+                counts["noise"] += int(np.count_nonzero(np.isin(cls, (NOISE, 18))))
+                counts["ground"] += int(np.count_nonzero(cls == GROUND))
+                original = np.asarray(chunk["classification"])
+                flagged[-1] += int(np.count_nonzero((cls == NOISE) & ~np.isin(original, (NOISE, 18))))
+                tree = np.asarray(chunk["treeID"])
+                mine = tree > 0
+                trees_parts.append((chunk.xyz[mine], height[mine], tree[mine]))
+        derived.update(derive_min_points(veg_n, veg_lo, veg_hi, config))
+        resolved = _apply(config, derived)
+        lc = resolved["layers"]
+        layers = None
+        try:
+            height_slices, layers_table, vertical_slices = stats.tables(lc["min_points"], f"{len(inputs)} files")
+        except ForestsegError as error:
+            skipped["layers"] = str(error)
+            log.warning("layers skipped: %s", error)
+        # the points of trees only: the table and the crown polygons need each tree's points together
+        xyz_t, tree_t = np.concatenate([t[0] for t in trees_parts]), np.concatenate([t[2] for t in trees_parts])
+        table = tree_table(xyz_t, np.concatenate([t[1] for t in trees_parts]), tree_t)
+        crowns = report.crown_polygons(xyz_t[:, :2], tree_t)
+        counts["trees"] = len(table["treeID"])
+        del trees_parts, xyz_t, tree_t
+
+        bar.stage("rasters")
+        cell = resolved["raster"]["cell"]
+        extent = report.grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)
+        labelled_files = scan_inputs(labelled)
+        chm, dtm = _mosaics(labelled_files, extent, cell, first["tile_size"], points.stages[0].margin, quiet)
+
+        bar.stage("write")
+        work = _outputs.temp_dir(out_dir)
+        try:
+            (work / TILED_CLOUDS).mkdir()
+            write_classes = resolved["run"]["write_classes"]
+            view = []
+            step = max(1, scan["points"] // 150_000)  # the report's viewer shows at most 150 000 points
+            shown = ("treeID", "layer", "HeightAboveGround", "forestseg_class", "classification", *features)
+            for path, name in zip(labelled, names):
+                def chunks(path=path):
+                    for chunk in io.iter_chunks(path, chunk_points):
+                        cls, height, valid_idx, values = layer_values(chunk)
+                        ours = asprs_classification(cls, np.asarray(chunk["layer"])).astype(np.uint8)
+                        new = {"forestseg_class": ours}
+                        if "layers" not in skipped:
+                            new["density_class"] = stats.point_density(chunk.xyz, cls, height)
+                            stats.add_density(new["density_class"], cls, height, valid_idx, values)
+                        if write_classes:
+                            new.update(classification=ours, original_classification=np.asarray(chunk["classification"]))
+                        chunk = chunk.with_fields(**new)
+                        view.append((chunk.xyz[::step], {f: np.asarray(chunk[f])[::step] for f in shown}))
+                        yield chunk
+
+                io.write_las_chunks(chunks(), work / TILED_CLOUDS / name)
+            if "layers" not in skipped:
+                layers = LayersResult(
+                    height_slices, vertical_slices, layers_table, stats.density_table(), tuple(lc["heights"]),
+                    detected_borders(height_slices, features), None, features,
+                    {"radius": fc["radius"], "width": lc["width"], "min_points": lc["min_points"],
+                     "heights": list(lc["heights"]), "height_ref": "ground", "features": list(features),
+                     "asprs_classes": False, "min_neighbors": MIN_NEIGHBORS,
+                     "density_thresholds": list(DENSITY_THRESHOLDS), "source": f"{len(inputs)} files",
+                     "n_points": stats.n_points, "n_vegetation": stats.n_vegetation, "n_valid": stats.n_valid})
+                write_outputs(layers, work)
+                (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
+            settings = {"inputs": [str(p) for p in inputs], **resolved,
+                        "derived": {**derived, "inputs": [{"input": str(p), "outliers_flagged": f}
+                                                          for p, f in zip(inputs, flagged)]},
+                        "tiling": {"tile_size": first["tile_size"], "buffers": [first["buffer"], second["buffer"]],
+                                   "tiles": first["tiles"], "workers": workers, "scheduler": scheduler,
+                                   "worker_peak_mb": max(first["worker_peak_mb"], second["worker_peak_mb"])},
+                        **({"skipped": skipped} if skipped else {})}
+            settings["tiling"] = {k: v for k, v in settings["tiling"].items() if v is not None}
+            _write_tiled_products(work, table, crowns, chm, dtm, extent, cell, layers, settings, bar.timings,
+                                  counts, inputs, view, crs_of=files[0].path)
+            _finish(work, out_dir, keep)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    finally:
+        bar.close()
+    if keep_work:
+        log.info("tiles' work folder kept: %s", work_root)
+    else:
+        shutil.rmtree(work_root, ignore_errors=True)
+    elapsed = round(time.perf_counter() - start, 1)
+    log.info("%d points in %d tiles of %g m, %d trees; %.1f s", counts["points"], first["tiles"],
+             first["tile_size"], counts["trees"], elapsed)
+    for stage, why in skipped.items():
+        log.warning("skipped %s: %s", stage, why)
+    log.info("results in %s (report: %s)", out_dir, out_dir / "report.html")
+    return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
+            "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed,
+            "tiling": settings["tiling"]}
+
+
+def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, layers, settings, timings, counts,
+                          inputs, view_parts, crs_of):
+    import laspy
+
+    from . import __version__, report
+
+    with laspy.open(crs_of) as reader:
+        crs = report.crs_wkt(reader.header)
+    table = _rounded(table)
+    io.write_table_csv(table, work / "trees.csv")
+    report.write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
+    xmin, ymax = extent[0], extent[1]
+    report.write_geotiff(work / "chm.tif", chm, xmin, ymax, cell, crs)
+    if np.isfinite(dtm).any():
+        report.write_geotiff(work / "dtm.tif", dtm, xmin, ymax, cell, crs)
+    (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
+    xyz = np.concatenate([p[0] for p in view_parts])
+    view_fields = {n: np.concatenate([p[1][n] for p in view_parts]) for n in view_parts[0][1]}
+    report.write_report(work / "report.html", title="forestseg run (tiles)", inputs=[str(p) for p in inputs],
+                        params=plain(settings), timings=timings, counts=counts, chm=(chm, xmin, ymax, cell),
+                        trees=table, crowns=crowns, layers_result=layers, cloud_view=(xyz, view_fields))

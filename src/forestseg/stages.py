@@ -14,7 +14,11 @@ A stage is an object with
   tiles report the same point; ties go to the first tile in key order);
 * ``params()``: the settings that make its results (recorded in the tiles' manifest).
 
-:func:`forestseg.tiling.run_tiled` runs a stage over tiles on Dask.
+:func:`forestseg.tiling.run_tiled` runs a stage over tiles on Dask; :func:`run_whole` runs it on one cloud as a
+single region covering everything, so the in-memory run and the tiles share the code of each stage.
+:class:`Chain` runs several stages on one region (each sees the values of the ones before it, on every point of
+the region); its buffer is the sum of theirs. ``forestseg run`` is :class:`PrepareStage`, then
+:class:`LayersStage` (chained), then :class:`TreesStage` (a second pass: its trees need whole crowns).
 """
 from __future__ import annotations
 
@@ -24,12 +28,121 @@ import numpy as np
 
 from .cloud import PointCloud
 
+WHOLE = (-np.inf, -np.inf, np.inf, np.inf)  # the core of a single region that covers everything
+
 @dataclass
 class TileOutput:
     index: np.ndarray
     values: dict
     priority: np.ndarray | None = None
     n_ids: int = 0
+
+
+def run_whole(stage, cloud: PointCloud) -> dict:
+    """`stage` on `cloud` as one region that owns every point: its values, one per point of `cloud`."""
+    owned = np.ones(len(cloud), dtype=bool)
+    result = stage.run(cloud, owned, WHOLE)
+    if not np.array_equal(result.index, np.arange(len(cloud))):
+        raise AssertionError(f"{stage.name}: a single region must report each of its points once")
+    return result.values
+
+
+@dataclass(frozen=True)
+class Chain:
+    """Stages run one after the other on the same region; the fields each one reports (on every point of the
+    region) are given to the next, the last one reports for the points the region owns.
+
+    ``rename`` maps the last stage's field names to the names written (e.g. forestseg's working classes
+    kept apart from the file's ``classification``)."""
+
+    stages: tuple
+    rename: tuple = ()  # (name, written name) pairs
+    name = "chain"
+    id_fields = ()
+
+    @property
+    def fields(self) -> tuple:
+        return tuple(dict.fromkeys(f for s in self.stages for f in s.fields))
+
+    @property
+    def buffer(self) -> float:
+        # a stage's values are exact on the points one buffer inside the region it saw; the next needs its own
+        return float(sum(s.buffer for s in self.stages))
+
+    def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
+        for stage in self.stages[:-1]:
+            cloud = cloud.with_fields(**run_whole(stage, cloud))
+        result = self.stages[-1].run(cloud, owned, core)
+        names = dict(self.rename)
+        result.values = {names.get(n, n): v for n, v in result.values.items()}
+        return result
+
+    def params(self) -> dict:
+        return {"stage": self.name, "stages": [s.params() for s in self.stages], "rename": [list(r) for r in self.rename]}
+
+
+@dataclass(frozen=True)
+class PrepareStage:
+    """forestseg's classes and the height above ground of a region (the first stage of ``forestseg run``).
+
+    The file's classes are the start (1 where there are none); outliers found by `outliers` become 7 (noise
+    already in the file stays); ground is the file's class 2 when `use_existing` and the region has some,
+    else CSF's ground (the other vendor classes are kept); then ``HeightAboveGround`` from a TIN over the
+    ground points (cell `dtm_cell`). Reports ``classification`` (the working classes) and
+    ``HeightAboveGround``.
+
+    On one input as a whole (:func:`run_whole`) this is the in-memory run's preparation of that input. Over
+    tiles it runs on each tile and its `margin`: outliers are judged against the region's own median spacing,
+    CSF's cloth and the TIN are the region's, so classes and heights near a tile border can differ from the
+    in-memory run (CSF is not tile-invariant; a TIN over the region's ground differs from the TIN over the
+    input's ground only near the region's edge, which the margin keeps away from the points the tile owns).
+    Ground is decided per region over tiles, per input in memory.
+    """
+
+    outliers: object = None
+    ground: object = None
+    use_existing: bool = True
+    dtm_cell: float = 0.5
+    margin: float = 10.0
+    name = "prepare"
+    fields = ("classification",)
+    id_fields = ()
+
+    @property
+    def buffer(self) -> float:
+        return float(self.margin)
+
+    def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
+        from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers
+        from .preprocessing import normalize_height
+
+        index = np.flatnonzero(owned)
+        if "classification" in cloud.attrs:
+            work = np.asarray(cloud.attrs["classification"]).astype(np.uint8)
+        else:
+            work = np.full(len(cloud), UNCLASSIFIED, np.uint8)
+        cloud = cloud.with_fields(classification=work)
+        if self.outliers is not None and len(cloud) > getattr(self.outliers, "k", 0) + 1:
+            flagged = classify_outliers(cloud, self.outliers)["classification"] == NOISE
+            flagged &= ~np.isin(work, NOISE_CLASSES)
+            cloud = cloud.with_fields(classification=np.where(flagged, NOISE, work).astype(np.uint8))
+        if not (self.use_existing and np.any(cloud["classification"] == GROUND)):
+            classified = classify_ground(cloud, self.ground)
+            # the vendor's other classes stay; only ground / not ground comes from CSF
+            cls = cloud["classification"].copy()
+            cls[cls == GROUND] = UNCLASSIFIED
+            cls[classified["classification"] == GROUND] = GROUND
+            cloud = cloud.with_fields(classification=cls)
+        cloud = normalize_height(cloud, self.dtm_cell)
+        return TileOutput(index, {"classification": np.asarray(cloud["classification"])[index],
+                                  "HeightAboveGround": np.asarray(cloud["HeightAboveGround"])[index]})
+
+    def params(self) -> dict:
+        def algorithm(a):
+            return None if a is None else {"algorithm": type(a).__name__, **a.params()}
+
+        return {"stage": self.name, "outliers": algorithm(self.outliers), "ground": algorithm(self.ground),
+                "use_existing": self.use_existing, "dtm_cell": self.dtm_cell, "margin": self.margin}
 
 
 @dataclass(frozen=True)
@@ -70,9 +183,13 @@ class TreesStage:
     """
 
     algorithm: object
+    class_field: str = "classification"  # the classes to read (ground 2, noise 7 / 18)
     name = "trees"
-    fields = ("classification", "HeightAboveGround")
     id_fields = ("treeID",)
+
+    @property
+    def fields(self) -> tuple:
+        return (self.class_field, "HeightAboveGround")
 
     @property
     def buffer(self) -> float:
@@ -83,6 +200,8 @@ class TreesStage:
         from .errors import EmptyCloudError
         from .trees import segment_trees
 
+        if self.class_field != "classification" and self.class_field in cloud.attrs:
+            cloud = cloud.with_fields(classification=cloud.attrs[self.class_field])
         try:
             labelled, table = segment_trees(cloud, self.algorithm)
         except EmptyCloudError:  # a tile with no vegetation
@@ -101,7 +220,8 @@ class TreesStage:
         return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()))
 
     def params(self) -> dict:
-        return {"stage": self.name, "algorithm": type(self.algorithm).__name__, **self.algorithm.params()}
+        return {"stage": self.name, "algorithm": type(self.algorithm).__name__, "class_field": self.class_field,
+                **self.algorithm.params()}
 
 
 @dataclass(frozen=True)

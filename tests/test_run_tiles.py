@@ -1,0 +1,120 @@
+"""`forestseg run` over tiles against the in-memory run on the same two files (two tiles)."""
+import tomllib
+
+import laspy
+import numpy as np
+import pytest
+import rasterio
+
+from forestseg import PointCloud, io, raster
+from forestseg._config import load_config
+from forestseg.cli import main
+from forestseg.evaluation import match_instances
+from forestseg.pipeline import run
+from forestseg.preprocessing import normalize_height
+from forestseg.synth import make_plot
+
+TILE = 40.0  # the plot spans x 23..57, y 3..37: tiles (0, 0) and (1, 0)
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("run_tiles")
+    cloud, _ = make_plot(seed=2, size=30.0, density=30, kind="natural", platform="airborne",
+                         origin=(25.0, 5.0, 100.0))
+    cloud = PointCloud(cloud.xyz, {k: v for k, v in cloud.attrs.items() if k != "treeID"})
+    west = cloud.xyz[:, 0] < 40.0
+    paths = [io.write(cloud.subset(west), root / "west.laz"), io.write(cloud.subset(~west), root / "east.laz")]
+    config, given = load_config(None, ["trees.method=chm"])
+    memory = run(paths, root / "memory", config, given, quiet=True)
+    tiles = run(paths, root / "tiles", config, given, quiet=True, tile_size=TILE, workers=1)
+    return root, paths, memory, tiles
+
+
+def _cat(clouds, name):
+    return np.concatenate([np.asarray(c[name]) for c in clouds])
+
+
+def _grid(path):
+    with rasterio.open(path) as src:
+        band = src.read(1)
+        return np.where(band == src.nodata, np.nan, band), src.transform
+
+
+def test_tiled_run_keeps_every_input_point_and_field(two_runs):
+    root, paths, _, tiles = two_runs
+    assert tiles["tiling"]["tiles"] == 2
+    for path in paths:
+        source, out = laspy.read(path), laspy.read(root / "tiles" / "clouds" / path.name)
+        for name in source.point_format.dimension_names:  # vendor classes included, bit for bit
+            assert np.array_equal(source[name], out[name]), name
+        for name in ("HeightAboveGround", "forestseg_class", "layer", "density_class", "treeID", "planarity"):
+            assert name in out.point_format.dimension_names, name
+
+
+def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
+    root, paths, memory, tiles = two_runs
+    assert tiles["derived"] == memory["derived"]  # the density is counted over all points, as in memory
+    assert tiles["counts"]["points"] == memory["counts"]["points"]
+    assert tiles["counts"]["ground"] == memory["counts"]["ground"]  # the files' ground class
+    assert abs(tiles["counts"]["noise"] - memory["counts"]["noise"]) <= 2  # outlier thresholds are per region
+    mem = laspy.read(root / "memory" / "cloud.laz")
+    outs = [laspy.read(root / "tiles" / "clouds" / p.name) for p in paths]
+    xyz = np.vstack([o.xyz for o in outs])
+    assert np.allclose(xyz, mem.xyz, rtol=0, atol=1e-9)  # the same points (offsets differ: float rounding)
+    cls, hag = _cat(outs, "forestseg_class"), _cat(outs, "HeightAboveGround")
+    assert np.mean(cls != np.asarray(mem.forestseg_class)) < 1e-3
+    # heights: the TIN over the ground of both files (in memory each input has its own TIN, which
+    # extrapolates near the seam between the files)
+    merged = normalize_height(PointCloud(xyz, {"classification": cls}), 0.5)["HeightAboveGround"]
+    assert np.abs(hag - merged).max() < 1e-4
+    for name in ("roughness", "planarity", "linearity", "pca1"):  # float64 over tiles, float32 in memory
+        assert np.allclose(_cat(outs, name), np.asarray(mem[name]), rtol=1e-5, atol=1e-6, equal_nan=True), name
+    # trees: anchored by apex, whole, ids dense over both files, the same trees as in memory
+    tree = _cat(outs, "treeID")
+    ids = np.unique(tree[tree > 0])
+    assert ids[0] == 1 and ids[-1] == len(ids) == tiles["counts"]["trees"]
+    scores = match_instances(tree, np.asarray(mem.treeID))
+    assert scores["precision"] >= 0.95 and scores["recall"] >= 0.95, scores
+    assert len((root / "tiles" / "trees.csv").read_text().splitlines()) == 1 + len(ids)
+    # rasters: one grid; the DTM from the same ground; the stitched CHM is the CHM of the whole tiled cloud
+    chm, transform = _grid(root / "tiles" / "chm.tif")
+    chm_memory, transform_memory = _grid(root / "memory" / "chm.tif")
+    assert transform == transform_memory and chm.shape == chm_memory.shape
+    signal = ~np.isin(cls, (7, 18))
+    whole = raster.chm_grid(xyz[signal], hag[signal], 0.5, extent=raster.grid_extent(xyz[:, :2], 0.5))[0]
+    assert np.array_equal(np.maximum(whole, 0), chm, equal_nan=True)
+    dtm, _ = _grid(root / "tiles" / "dtm.tif")
+    dtm_memory, _ = _grid(root / "memory" / "dtm.tif")
+    assert np.allclose(dtm, dtm_memory, atol=1e-3, equal_nan=True)
+    # layer tables from the additive accumulators
+    for name in ("layers.csv", "height_slices.csv"):
+        got, expected = [np.genfromtxt(root / d / name, delimiter=",", names=True, dtype=None, encoding="utf-8")
+                         for d in ("tiles", "memory")]
+        assert len(got) == len(expected), name
+        assert np.abs(got["n_points"] - expected["n_points"]).max() <= 0.02 * expected["n_points"].max(), name
+
+
+def test_tiled_run_writes_its_settings_report_and_gis_outputs(two_runs):
+    root, _, _, _ = two_runs
+    out = root / "tiles"
+    for name in ("trees.gpkg", "report.html", "chm.tif", "dtm.tif", "layers.csv", "summary.md", "config.toml"):
+        assert (out / name).is_file(), name
+    settings = tomllib.loads((out / "config.toml").read_text())
+    assert settings["tiling"]["tile_size"] == TILE and settings["tiling"]["tiles"] == 2
+    assert settings["trees"]["method"] == "chm"
+    assert not list(root.glob(".tiles.forestseg-work"))  # the work folder is gone after success
+    config, _ = load_config(out / "config.toml")  # a tiled run's settings reproduce it
+    assert config["layers"]["min_points"] == settings["layers"]["min_points"]
+
+
+def test_tiled_run_refuses_what_it_cannot_do_before_reading(two_runs, tmp_path, capsys):
+    _, paths, _, _ = two_runs
+    for extra in (["--set", "outliers.action=drop"], ["--set", "layers.height_ref=lowest"],
+                  ["--reference", str(paths[0])]):
+        assert main(["run", *map(str, paths), "-o", str(tmp_path / "out"), "--tile-size", "40", *extra, "-q"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("forestseg run: error: run over tiles:") and err.count("\n") == 1, err
+    assert main(["run", *map(str, paths), "-o", str(tmp_path / "out"), "--workers", "0", "-q"]) == 2
+    assert "workers must be" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
