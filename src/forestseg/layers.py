@@ -687,8 +687,3 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
                           "borders_detected": list(result.borders_detected)}}
     files["layers.config.toml"] = write_config(out_dir / "layers.config.toml", "layers", config)
     return files
-
-
-def detected_borders(height_slices: dict, names) -> tuple[float, ...]:
-    """The two layer borders :func:`detect_borders` finds in the height-slice table's feature profiles."""
-    return detect_borders(_profile_matrix(height_slices, names), height_slices["z_min"], 2)

@@ -561,7 +561,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
     from . import report
     from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
-                         detected_borders, write_outputs)
+                         profile_borders, write_outputs)
     from .stages import Chain, LayersStage, TreesStage
     from .tiling import check_tiling, run_tiled, scan_inputs
     from .trees import tree_table
@@ -691,7 +691,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             if "layers" not in skipped:
                 layers = LayersResult(
                     height_slices, vertical_slices, layers_table, stats.density_table(), tuple(lc["heights"]),
-                    detected_borders(height_slices, features), None, features,
+                    profile_borders(height_slices, features), None, features,
                     {"radius": fc["radius"], "width": lc["width"], "min_points": lc["min_points"],
                      "heights": list(lc["heights"]), "height_ref": "ground", "features": list(features),
                      "asprs_classes": False, "min_neighbors": MIN_NEIGHBORS,
