@@ -7,8 +7,8 @@ from forestseg import PointCloud, make_plot
 from forestseg.composite import compose_plot, normalise_tree
 from forestseg.errors import EmptyCloudError, InvalidParameterError
 from forestseg.evaluation import match_instances
-from forestseg.trees import (TREE_ONLY_SHARE, GAESegmenter, find_stems, isolated_points, lower_envelope, measure_cloud,
-                             segment_trees)
+from forestseg.trees import (TREE_ONLY_SHARE, CHMSegmenter, GAESegmenter, find_stems, isolated_points,
+                             lower_envelope, measure_cloud, segment_trees)
 
 REAL = ("TreeLS/pine.laz", "ITSMe/tree_2_pc.txt", "rTLS/pc_tree_derived.laz")
 
@@ -103,6 +103,23 @@ def test_platform_is_measured_and_can_be_overridden():
     with pytest.raises(InvalidParameterError, match="platform must be one of als, uls, mls, tls"):
         segment_trees(dense, GAESegmenter(), platform="satellite")
 
+
+def test_dense_scan_with_hidden_stems_takes_the_crowns_from_above():
+    cloud, stems = make_plot(seed=7, kind="plantation", size=20.0, density=800.0)
+    from forestseg.preprocessing import height_above_ground
+
+    hag = height_above_ground(cloud)
+    seen, ref = _without_ids(cloud), cloud["treeID"]
+    _, _, info = segment_trees(seen, GAESegmenter(), return_info=True)
+    assert info["stem_share"] >= 0.5 and "crowns" not in info  # stems seen: the graph cut
+    # a drone over a closed canopy: nothing between 0.3 m and 6 m above ground reaches the scanner
+    keep = (hag < 0.3) | (hag > 6.0)
+    drone = PointCloud(seen.xyz[keep], {k: v[keep] for k, v in seen.attrs.items()})
+    out, table, info = segment_trees(drone, GAESegmenter(), return_info=True)
+    assert info["platform"] == "dense" and info["stem_share"] == 0.0 and info["crowns"] == "CHM (stems hidden)"
+    chm, _ = segment_trees(drone, CHMSegmenter())
+    np.testing.assert_array_equal(out["treeID"], chm["treeID"])
+    assert match_instances(out["treeID"], ref[keep])["f1"] >= 0.9
 
 def test_same_seed_same_trees_other_seed_runs_too():
     cloud, _ = make_plot(seed=3, size=15.0, density=400.0)

@@ -432,7 +432,7 @@ _GAE_PRESETS = {
                   lr=0.01, epochs=250, max_train_edges=2_000_000, partition="components", threshold=0.5,
                   edge_cost="gae", horizontal_weight=1.0, cost_floor=0.05, stem_seeds=False, max_stem_offset=3.0,
                   crown_ratio=0.35, join_distance=0.0, negatives="uniform", merge_tops=False,
-                  airborne_crowns=False, min_relative_height=0.0,
+                  airborne_crowns=False, min_stem_share=0.0, min_relative_height=0.0,
                   min_tree_height=2.0,
                   min_tree_voxels=5, attach_low_points=False),
     # Measured best on real scans (benchmarks/real_trees.py): the seeded geodesic cut on edge lengths.
@@ -443,7 +443,7 @@ _GAE_PRESETS = {
                     lr=0.01, epochs=30, max_train_edges=1_000_000, partition="seeded", threshold=0.5,
                     edge_cost="length", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True,
                     max_stem_offset=3.0, crown_ratio=0.5, join_distance=3.0, negatives="crowns", merge_tops=True,
-                    airborne_crowns=True, min_relative_height=0.25,
+                    airborne_crowns=True, min_stem_share=0.15, min_relative_height=0.25,
                     min_tree_height=2.0, min_tree_voxels=5, attach_low_points=True),
 }
 # The default with the autoencoder: edge costs scaled by the decoded probabilities, learned against the
@@ -525,6 +525,11 @@ class GAESegmenter:
         On airborne data (measured or ``platform="als"``) the trees are the CHM crowns of
         :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems and
         branches the graph follows.
+    min_stem_share : float, optional
+        With `airborne_crowns`, dense data whose stems are hidden are treated the same way: when
+        :func:`find_stems` finds fewer stems than this share of the CHM tops (a drone over a closed canopy:
+        spanner's UAS clip, 1 stem for 20 tops, where the ground-based scans of the same plot show 10 for
+        22), the trees are the CHM crowns. The share measured is ``stem_share`` in the info.
     join_distance : float, optional
         Graph nodes no seed reaches (pieces cut off by gaps in the scan) at least `min_tree_height` high
         join the tree of the nearest reached node within this distance (m); 0: they stay no tree.
@@ -568,6 +573,7 @@ class GAESegmenter:
     negatives: str | None = None
     merge_tops: bool | None = None
     airborne_crowns: bool | None = None
+    min_stem_share: float | None = None
     min_relative_height: float | None = None
     join_distance: float | None = None
     min_tree_height: float | None = None
@@ -600,6 +606,7 @@ class GAESegmenter:
         _number(o, "min_tree_height", cfg["min_tree_height"], low=0)
         _number(o, "min_tree_voxels", cfg["min_tree_voxels"], low=1, integer=True)
         _number(o, "min_relative_height", cfg["min_relative_height"], low=0, high=1)
+        _number(o, "min_stem_share", cfg["min_stem_share"], low=0)
         _number(o, "n_jobs", self.n_jobs, low=1, integer=True, none_ok=True)
         for name in ("outliers", "stem_seeds", "attach_low_points", "merge_tops", "airborne_crowns"):
             if not isinstance(cfg[name], (bool, np.bool_)):
@@ -641,6 +648,16 @@ class GAESegmenter:
             # stems are searched low, where even small trees with low crowns show them; their points join
             # the graph below the understorey cut, so each stem reaches up into its crown
             stem_of, _ = find_stems(ctx.xyz, np.where(ctx.vegetation(-np.inf), ctx.hag, -1.0))
+            if cfg["airborne_crowns"] and cfg["min_stem_share"] > 0:
+                tall = ctx.vegetation(cfg["min_tree_height"])
+                n_tops = len(CHMSegmenter(min_height=cfg["min_tree_height"]).tops(ctx.xyz[tall, :2],
+                                                                                  ctx.hag[tall])[0])
+                share = len(np.unique(stem_of[stem_of > 0])) / max(n_tops, 1)
+                ctx.info.update(stem_share=round(share, 3))
+                if share < cfg["min_stem_share"]:
+                    # the scan sees the crowns but (almost) none of their stems: crowns from above, as airborne
+                    ctx.info.update(crowns="CHM (stems hidden)")
+                    return CHMSegmenter(min_height=cfg["min_tree_height"])._segment(ctx)
             veg = veg | (stem_of > 0)
         idx = np.flatnonzero(veg)
         centroids, vox, counts = voxel_downsample(ctx.xyz[idx], cfg["voxel_size"])
