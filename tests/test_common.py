@@ -25,12 +25,6 @@ def _registered():
 
 
 CLASSES = _registered()
-# Known gaps, each a strict xfail: the check starts failing (XPASS) the day the gap is closed.
-KNOWN = {
-    ("short_repr", "GAESegmenter"): "plain dataclass, not Configurable yet: repr lists every None (issue 10)",
-    ("short_repr", "CHMSegmenter"): "plain dataclass, not Configurable yet: repr lists every field (issue 10)",
-    ("bad_value", "GAESegmenter.verbose"): "GAESegmenter does not check verbose",
-}
 
 
 def _verb(algorithm):
@@ -89,20 +83,11 @@ def _bad_values(p):
     return out
 
 
-def _cases(check):
-    for cls in CLASSES:
-        reason = KNOWN.get((check, cls.__name__))
-        marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
-        yield pytest.param(cls, id=cls.__name__, marks=marks)
-
-
 def _bad_cases():
     for cls in CLASSES:
         for p in params_of(cls):
             for value in _bad_values(p):
-                reason = KNOWN.get(("bad_value", f"{cls.__name__}.{p.name}"))
-                marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
-                yield pytest.param(cls, p.name, value, id=f"{cls.__name__}.{p.name}={value!r}", marks=marks)
+                yield pytest.param(cls, p.name, value, id=f"{cls.__name__}.{p.name}={value!r}")
 
 
 def test_the_registries_are_covered():
@@ -135,7 +120,7 @@ def test_repr_evaluates_to_the_same_parameters(cls):
         assert type(again) is cls and again.params() == algorithm.params()
 
 
-@pytest.mark.parametrize("cls", list(_cases("short_repr")))
+@pytest.mark.parametrize("cls", [pytest.param(c, id=c.__name__) for c in CLASSES])
 def test_repr_shows_only_what_differs_from_the_default(cls):
     assert repr(cls()) == f"{cls.__name__}()"
     changed, name = _changed(cls)

@@ -149,7 +149,7 @@ def test_ground_by_csf_when_no_class_2():
 
 def test_bad_inputs(small_plot):
     cloud, _, _ = small_plot
-    with pytest.raises(InvalidParameterError, match="unknown preset"):
+    with pytest.raises(InvalidParameterError, match="preset must be one of"):
         GAESegmenter(preset="fancy")
     with pytest.raises(InvalidParameterError):
         GAESegmenter(k=0)

@@ -259,41 +259,8 @@ def _hashable(value):
 
 
 def params_of(cls) -> tuple:
-    """The declared Params of an algorithm class.
-
-    Classes that do not subclass Configurable yet (plain dataclasses) get Params derived from their fields
-    and their numpydoc docstring, of type ``object`` (their own constructor checks the values). This adapter
-    is the only place that knows about such classes; delete it once every class declares PARAMS.
-    """
-    declared = getattr(cls, "PARAMS", None)
-    if declared:
-        return tuple(declared)
-    import dataclasses
-
-    if not dataclasses.is_dataclass(cls):
-        return ()
-    docs = _numpydoc_params(cls.__doc__ or "")
-    out = []
-    for f in dataclasses.fields(cls):
-        default = f.default if f.default is not dataclasses.MISSING else REQUIRED
-        out.append(Param(f.name, object, default, help=docs.get(f.name, ""), none_ok=True))
-    return tuple(out)
-
-
-def _numpydoc_params(doc: str) -> dict:
-    """name -> first line of its description in a numpydoc 'Parameters' section."""
-    lines = doc.expandtabs().splitlines()
-    out = {}
-    for i, line in enumerate(lines[:-1]):
-        stripped = line.strip()
-        if " : " in stripped and not stripped.startswith(("-", "*")):
-            names = [n.strip() for n in stripped.split(" : ")[0].split(",")]
-            indent = len(line) - len(line.lstrip())
-            nested = lines[i + 1].startswith(" " * (indent + 1))  # the description is indented below
-            if all(n.isidentifier() for n in names):
-                for n in names:
-                    out[n] = lines[i + 1].strip() if nested else ""
-    return out
+    """The declared Params of an algorithm class (its ``PARAMS``; none for a class without them)."""
+    return tuple(getattr(cls, "PARAMS", ()))
 
 
 # ------------------------------------------------------------------------------------------ command line

@@ -34,9 +34,11 @@ Popescu, S. C., Wynne, R. H. (2004). Seeing the trees in the forest (variable wi
 from __future__ import annotations
 
 import logging
+import math
+import numbers
 import time
 import warnings
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -44,7 +46,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from ._params import check_family
+from ._params import Configurable, Param, check_family, check_values
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from .preprocessing import CSF, GROUND, NOISE_CLASSES, RadiusOutliers, ground_model, point_classes, voxel_downsample
@@ -60,21 +62,16 @@ TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh
                 "crown_area", "crown_diameter", "n_points")
 
 
-def _number(owner, name, value, low=None, high=None, low_open=False, integer=False, none_ok=False):
-    if value is None and none_ok:
+def _length_or_off(name: str, value) -> None:
+    """A GAESegmenter length that may be switched off: a number (> 0 for max_edge_length), False or None."""
+    if value is None or value is False:
         return
-    ok = isinstance(value, (int, np.integer)) if integer else isinstance(value, (int, float, np.number))
-    ok = ok and not isinstance(value, bool) and np.isfinite(value)
-    if ok and low is not None:
-        ok = value > low if low_open else value >= low
-    if ok and high is not None:
-        ok = value <= high
+    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
+    if ok and name == "max_edge_length":
+        ok = value > 0
     if not ok:
-        kind = "an integer" if integer else "a number"
-        rng = "" if low is None else (f" > {low}" if low_open else f" >= {low}")
-        rng += "" if high is None else f" and <= {high}"
-        raise InvalidParameterError(f"{owner}: {name} must be {kind}{rng}, got {value!r}")
-
+        low = " > 0" if name == "max_edge_length" else ""
+        raise InvalidParameterError(f"GAESegmenter: {name} must be a number{low} or false or none, got {value!r}")
 
 
 # ====================================================================================== what the data holds
@@ -342,60 +339,33 @@ def _grow_crowns(chm: np.ndarray, tops: np.ndarray, resolution: float, min_heigh
     return labels
 
 
-@dataclass(frozen=True)
-class CHMSegmenter:
+class CHMSegmenter(Configurable):
     """Raster tree segmentation: CHM, variable-window local maxima, dalponte2016-like region growing.
 
-    Parameters
-    ----------
-    resolution : float, default=0.5
-        CHM cell size (m); the CHM is the highest HeightAboveGround per cell, small gaps filled.
-    min_height : float, default=2.0
-        Lowest tree top and lowest crown cell (m); points below it are not trees (lidR ``hmin``, ``th_tree``).
-    window : float or None, default=None
-        Fixed local-maximum window diameter (m); None: variable window ``ws_slope * h + ws_intercept``.
-    ws_slope, ws_intercept : float, default=0.07, 3.0
-        The variable window (lidR's example ``f(h) = 0.07 h + 3``).
-    th_seed : float, default=0.45
-        A crown cell must be higher than ``th_seed`` x its tree-top height.
-    th_crown : float, default=0.55
-        ... and higher than ``th_crown`` x the mean height of the crown grown so far.
-    max_crown_diameter : float, default=10.0
-        Largest crown diameter (m): cells farther than half of it from the top are not added.
-    fill_passes : int, default=2
-        Gap-filling passes on the CHM.
-    join_distance : float, default=3.0
-        CHM cells of `min_height` or more that no crown grew into join the nearest crown within this
-        distance (m), so no crown that the CHM shows is left without a tree; 0: they stay no tree.
+    Parameters: :attr:`PARAMS`. The variable window is lidR's example ``f(h) = 0.07 h + 3``; a crown cell
+    must be higher than ``th_seed`` x its tree-top height and ``th_crown`` x the mean height of the crown
+    grown so far (dalponte2016).
     """
 
-    resolution: float = 0.5
-    min_height: float = 2.0
-    window: float | None = None
-    ws_slope: float = 0.07
-    ws_intercept: float = 3.0
-    th_seed: float = 0.45
-    th_crown: float = 0.55
-    max_crown_diameter: float = 10.0
-    fill_passes: int = 2
-    join_distance: float = 3.0
+    PARAMS = (
+        Param("resolution", float, 0.5, "CHM cell size; the CHM is the highest HeightAboveGround per cell, small "
+              "gaps filled", unit="m", low=0, low_open=True),
+        Param("min_height", float, 2.0, "lowest tree top and lowest crown cell; points below it are not trees "
+              "(lidR hmin, th_tree)", unit="m", low=0),
+        Param("window", float, None, "fixed local-maximum window diameter; none: variable window "
+              "ws_slope * h + ws_intercept", unit="m", low=0, low_open=True, none_ok=True),
+        Param("ws_slope", float, 0.07, "slope of the variable window's diameter over the height", low=0),
+        Param("ws_intercept", float, 3.0, "the variable window's diameter at height 0", unit="m", low=0),
+        Param("th_seed", float, 0.45, "a crown cell is higher than th_seed x its tree-top height", low=0, high=1),
+        Param("th_crown", float, 0.55, "... and higher than th_crown x the mean height of the crown so far",
+              low=0, high=1),
+        Param("max_crown_diameter", float, 10.0, "largest crown diameter: cells farther than half of it from the "
+              "top are not added", unit="m", low=0, low_open=True),
+        Param("fill_passes", int, 2, "gap-filling passes on the CHM", low=0),
+        Param("join_distance", float, 3.0, "CHM cells of min_height or more that no crown grew into join the "
+              "nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
+    )
     family = "its"
-
-    def __post_init__(self):
-        o = "CHMSegmenter"
-        _number(o, "resolution", self.resolution, low=0, low_open=True)
-        _number(o, "min_height", self.min_height, low=0)
-        _number(o, "window", self.window, low=0, low_open=True, none_ok=True)
-        _number(o, "ws_slope", self.ws_slope, low=0)
-        _number(o, "ws_intercept", self.ws_intercept, low=0)
-        _number(o, "th_seed", self.th_seed, low=0, high=1)
-        _number(o, "th_crown", self.th_crown, low=0, high=1)
-        _number(o, "max_crown_diameter", self.max_crown_diameter, low=0, low_open=True)
-        _number(o, "fill_passes", self.fill_passes, low=0, integer=True)
-        _number(o, "join_distance", self.join_distance, low=0)
-
-    def params(self) -> dict:
-        return asdict(self)
 
     def tops(self, xy, height):
         """(row, col) tops, the CHM, its origin and each point's cell, for points (xy, height)."""
@@ -449,185 +419,127 @@ _GAE_PRESETS = {
 # The default with the autoencoder: edge costs scaled by the decoded probabilities, learned against the
 # edges that join two different trees of the seeds' first cut.
 _GAE_PRESETS["learned"] = dict(_GAE_PRESETS["default"], edge_cost="gae")
-_CHOICES = {"graph": ("2d", "3d"), "node_features": ("xyz", "geometric"),
-            "partition": ("components", "seeded"), "edge_cost": ("gae", "length"),
-            "negatives": ("uniform", "crowns")}
+
+_OFF_LENGTHS = ("understory_height", "max_edge_length")  # False switches these off
 
 
-@dataclass(frozen=True)
-class GAESegmenter:
+def _preset(help_text: str, kind, **bounds) -> dict:
+    """The keyword arguments of a Param whose default None means "the preset's value"."""
+    return dict(type=kind, default=None, help=help_text + "; none: the preset's", none_ok=True, **bounds)
+
+
+class GAESegmenter(Configurable):
     """Graph-autoencoder tree segmentation (Fekry et al. 2023), on PyTorch Geometric.
 
-    Every parameter left at None takes the preset's value; :meth:`config` gives the resolved set.
+    Parameters: :attr:`PARAMS`. Every parameter left at None takes the preset's value; :meth:`config`
+    gives the resolved set, which :meth:`params` reports. ``preset="paper"``: the published method;
+    ``"default"``: the configuration measured best on real scans (seeded geodesic cut on edge lengths, no
+    training); ``"learned"``: the default with edge costs scaled by the autoencoder's decoded
+    probabilities.
 
-    Parameters
-    ----------
-    preset : {"default", "learned", "paper"}, default="default"
-        ``"paper"``: the published method. ``"default"``: the configuration measured best on real scans
-        (seeded geodesic cut on edge lengths, no training). ``"learned"``: the default with edge costs
-        scaled by the autoencoder's decoded probabilities (``edge_cost="gae"``, ``negatives="crowns"``).
-    seed : int, default=0
-        Seeds torch and numpy; the same seed gives the same treeID.
-    voxel_size : float, optional
-        Voxel edge (m); the graph nodes are voxel centroids, labels are carried back to every point.
-    outliers : bool, optional
-        Radius outlier filter (the paper's, Section 2.1.1) on the voxel centroids before the graph.
-    understory_height : float or False, optional
-        Drop points lower than this above ground before the graph (False: keep every non-ground point).
-    graph : {"2d", "3d"}, optional
-        K nearest neighbours in xy (the paper) or in xyz.
-    k : int, optional
-        Neighbours per node (paper: 250).
-    max_edge_length : float or False, optional
-        Drop graph edges longer than this (3D length, m); False: no limit.
-    node_features : {"xyz", "geometric"}, optional
-        ``"xyz"``: standardised coordinates (the paper). ``"geometric"``: coordinates plus height above
-        ground, verticality and linearity (``features.compute_features``).
-    hidden_channels, out_channels : int, optional
-        Widths of the two GCN layers (the embedding has `out_channels`).
-    lr : float, optional
-        Adam learning rate (paper: 0.01).
-    epochs : int, optional
-        Training epochs (paper: 250).
-    max_train_edges : int, optional
-        Positive edges drawn per epoch (as many negatives); bounds memory at O(max_train_edges).
-    partition : {"components", "seeded"}, optional
-        ``"components"``: keep edges with p > `threshold`, trees = connected components (the paper).
-        ``"seeded"``: tree tops from the CHM local maxima seed a shortest-path cut of the graph.
-    threshold : float, optional
-        Edge probability kept by ``partition="components"``.
-    edge_cost : {"gae", "length"}, optional
-        Cost of an edge in the seeded cut: ``L * (1 - p + cost_floor)`` with ``L = horizontal_weight *
-        |dxy| + |dz|``, p the decoded edge probability; ``"length"``: L alone (the ablation without the
-        autoencoder).
-    horizontal_weight : float, optional
-        Weight of the horizontal part of an edge's length in the seeded cut (trees are vertical: moving
-        along a stem is cheap, across to a neighbour crown dear).
-    cost_floor : float, optional
-        Added to ``1 - p`` so that edges the decoder is sure of still cost their length.
-    stem_seeds : bool, optional
-        On dense data (ground-based or dense drone scans, measured or given as ``platform``), seed the cut
-        with the stems of :func:`find_stems` (columns filled 0.5-2 m above ground): every tree whose stem
-        is seen gets exactly one seed, however many tops its crown has. A CHM top reached from a stem and
-        within ``max(max_stem_offset, crown_ratio x top height)`` of it belongs to that stem's tree; the
-        other tops (trees whose stem was not seen) seed trees of their own. Airborne data keep the tops.
-    max_stem_offset, crown_ratio : float, optional
-        See `stem_seeds`.
-    negatives : {"uniform", "crowns"}, optional
-        The autoencoder's negative pairs: uniform random node pairs (the paper), or half of them the graph
-        edges that join two different trees when the seeds grow without the decoder ("crowns": the pairs
-        that matter for telling trees apart; those edges are then no positives).
-    merge_tops : bool, optional
-        Where stems seed the trees, the tops that no stem explains are grouped: two of one graph piece
-        closer than `crown_ratio` x the higher one's height seed one tree (a broad crown whose stem is
-        hidden has several tops; trees whose stems are seen need no such rule).
-    airborne_crowns : bool, optional
-        On airborne data (measured or ``platform="als"``) the trees are the CHM crowns of
-        :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems and
-        branches the graph follows.
-    min_stem_share : float, optional
-        With `airborne_crowns`, dense data whose stems are hidden are treated the same way: when
-        :func:`find_stems` finds fewer stems than this share of the CHM tops (a drone over a closed canopy:
-        spanner's UAS clip, 1 stem for 20 tops, where the ground-based scans of the same plot show 10 for
-        22), the trees are the CHM crowns. The share measured is ``stem_share`` in the info.
-    join_distance : float, optional
-        Graph nodes no seed reaches (pieces cut off by gaps in the scan) at least `min_tree_height` high
-        join the tree of the nearest reached node within this distance (m); 0: they stay no tree.
-    min_tree_height : float, optional
-        Segments lower than this (m) are not trees; also the lowest tree top.
-    min_tree_voxels : int, optional
-        Segments with fewer voxels are not trees.
-    min_relative_height : float, optional
-        Segments lower than this share of the median segment height are understorey (shrubs, saplings),
-        not trees: the noisy synthetic plot's 2-4 m shrubs under its 20-27 m canopy.
-    attach_low_points : bool, optional
-        Points under `understory_height` right below a tree's lowest voxels (stems) join that tree.
-    n_jobs : int or None, default=None
-        Torch threads (None: torch's default).
-    verbose : bool, default=False
-        Log the training loss every 25 epochs (logger ``forestseg.trees``, level INFO).
+    Notes
+    -----
+    ``partition="components"`` keeps edges with p > `threshold`, trees = connected components (the paper);
+    ``"seeded"``: tree tops from the CHM local maxima seed a shortest-path cut of the graph, an edge costing
+    ``L * (1 - p + cost_floor)`` with ``L = horizontal_weight * |dxy| + |dz|`` and p its decoded probability
+    (``edge_cost="length"``: L alone, the ablation without the autoencoder).
+
+    ``stem_seeds``: on dense data (ground-based or dense drone scans, measured or given as ``platform``) the
+    stems of :func:`find_stems` (columns filled 0.5-2 m above ground) seed the cut: every tree whose stem is
+    seen gets exactly one seed, however many tops its crown has. A CHM top reached from a stem and within
+    ``max(max_stem_offset, crown_ratio x top height)`` of it belongs to that stem's tree; the other tops
+    (trees whose stem was not seen) seed trees of their own, and with ``merge_tops`` two of one graph piece
+    closer than `crown_ratio` x the higher one's height seed one tree (a broad crown whose stem is hidden
+    has several tops). Airborne data keep the tops, and with ``airborne_crowns`` their trees are the CHM
+    crowns of :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems
+    and branches the graph follows. Dense data whose stems are hidden are treated the same way: when
+    :func:`find_stems` finds fewer stems than `min_stem_share` of the CHM tops (a drone over a closed canopy:
+    spanner's UAS clip, 1 stem for 20 tops, where the ground-based scans of the same plot show 10 for 22),
+    the trees are the CHM crowns; the share measured is ``stem_share`` in the info.
+
+    ``negatives="crowns"``: half of the autoencoder's negative pairs are the graph edges that join two
+    different trees when the seeds grow without the decoder (those edges are then no positives); "uniform":
+    uniform random node pairs (the paper).
     """
 
-    preset: str = "default"
-    seed: int = 0
-    voxel_size: float | None = None
-    outliers: bool | None = None
-    understory_height: float | bool | None = None
-    graph: str | None = None
-    k: int | None = None
-    max_edge_length: float | bool | None = None
-    node_features: str | None = None
-    hidden_channels: int | None = None
-    out_channels: int | None = None
-    lr: float | None = None
-    epochs: int | None = None
-    max_train_edges: int | None = None
-    partition: str | None = None
-    threshold: float | None = None
-    edge_cost: str | None = None
-    horizontal_weight: float | None = None
-    cost_floor: float | None = None
-    stem_seeds: bool | None = None
-    max_stem_offset: float | None = None
-    crown_ratio: float | None = None
-    negatives: str | None = None
-    merge_tops: bool | None = None
-    airborne_crowns: bool | None = None
-    min_stem_share: float | None = None
-    min_relative_height: float | None = None
-    join_distance: float | None = None
-    min_tree_height: float | None = None
-    min_tree_voxels: int | None = None
-    attach_low_points: bool | None = None
-    n_jobs: int | None = None
-    verbose: bool = False
+    PARAMS = (
+        Param("preset", str, "default", "parameter set: paper (published), default (measured best on real scans), "
+              "learned (default + autoencoder edge costs)", choices=tuple(_GAE_PRESETS)),
+        Param("seed", int, 0, "seeds torch and numpy; the same seed gives the same treeID", low=0),
+        Param("voxel_size", **_preset("voxel edge; the graph nodes are voxel centroids", float, unit="m", low=0,
+                                      low_open=True)),
+        Param("outliers", **_preset("radius outlier filter (the paper's) on the voxel centroids", bool)),
+        Param("understory_height", **_preset("drop points lower than this above ground before the graph; false: "
+                                             "keep every non-ground point", object, unit="m")),
+        Param("graph", **_preset("K nearest neighbours in xy (the paper) or in xyz", str, choices=("2d", "3d"))),
+        Param("k", **_preset("neighbours per node (paper: 250)", int, low=1)),
+        Param("max_edge_length", **_preset("drop graph edges longer than this (3D); false: no limit", object,
+                                           unit="m")),
+        Param("node_features", **_preset("xyz: standardised coordinates (the paper); geometric: also height, "
+                                         "verticality, linearity", str, choices=("xyz", "geometric"))),
+        Param("hidden_channels", **_preset("width of the first GCN layer", int, low=1)),
+        Param("out_channels", **_preset("width of the second GCN layer (the embedding)", int, low=1)),
+        Param("lr", **_preset("Adam learning rate (paper: 0.01)", float, low=0, low_open=True)),
+        Param("epochs", **_preset("training epochs (paper: 250)", int, low=1)),
+        Param("max_train_edges", **_preset("positive edges drawn per epoch (as many negatives): bounds memory",
+                                           int, low=1)),
+        Param("partition", **_preset("components: edges with p > threshold, trees = connected components; "
+                                     "seeded: a shortest-path cut from the tree tops", str,
+                                     choices=("components", "seeded"))),
+        Param("threshold", **_preset("edge probability kept by partition=components", float, low=0, high=1)),
+        Param("edge_cost", **_preset("cost of an edge in the seeded cut: gae (length x decoded probability) or "
+                                     "length", str, choices=("gae", "length"))),
+        Param("horizontal_weight", **_preset("weight of an edge's horizontal part in the seeded cut", float,
+                                             low=0)),
+        Param("cost_floor", **_preset("added to 1 - p so that sure edges still cost their length", float, low=0)),
+        Param("stem_seeds", **_preset("on dense data, stems seed the cut (one seed per seen stem)", bool)),
+        Param("max_stem_offset", **_preset("a top within this of a stem belongs to its tree", float, unit="m",
+                                           low=0)),
+        Param("crown_ratio", **_preset("... or within crown_ratio x the top's height", float, low=0)),
+        Param("negatives", **_preset("the autoencoder's negative pairs: uniform or crowns", str,
+                                     choices=("uniform", "crowns"))),
+        Param("merge_tops", **_preset("tops no stem explains, close in one graph piece, seed one tree", bool)),
+        Param("airborne_crowns", **_preset("on airborne data the trees are the CHM crowns", bool)),
+        Param("min_stem_share", **_preset("with airborne_crowns, dense data with fewer stems than this share of "
+                                          "the CHM tops take the CHM crowns too", float, low=0)),
+        Param("min_relative_height", **_preset("segments lower than this share of the median segment height are "
+                                               "understorey, not trees", float, low=0, high=1)),
+        Param("join_distance", **_preset("graph nodes no seed reaches, min_tree_height or higher, join the tree "
+                                         "of the nearest reached node within this; 0: no tree", float, unit="m",
+                                         low=0)),
+        Param("min_tree_height", **_preset("segments lower than this are not trees; also the lowest tree top",
+                                           float, unit="m", low=0)),
+        Param("min_tree_voxels", **_preset("segments with fewer voxels are not trees", int, low=1)),
+        Param("attach_low_points", **_preset("points under understory_height right below a tree's lowest voxels "
+                                             "(stems) join that tree", bool)),
+        Param("n_jobs", int, None, "torch threads; none: torch's default", low=1, none_ok=True),
+        Param("verbose", bool, False, "log the training loss every 25 epochs (logger forestseg.trees, INFO)"),
+    )
     family = "its"
 
-    def __post_init__(self):
-        o = "GAESegmenter"
-        if self.preset not in _GAE_PRESETS:
-            raise InvalidParameterError(
-                f"{o}: unknown preset {self.preset!r} (choose from {', '.join(_GAE_PRESETS)})")
-        _number(o, "seed", self.seed, low=0, integer=True)
-        cfg = self.config()
-        _number(o, "voxel_size", cfg["voxel_size"], low=0, low_open=True)
-        _number(o, "understory_height", cfg["understory_height"], none_ok=True)
-        _number(o, "k", cfg["k"], low=1, integer=True)
-        _number(o, "max_edge_length", cfg["max_edge_length"], low=0, low_open=True, none_ok=True)
-        for name in ("hidden_channels", "out_channels", "epochs", "max_train_edges"):
-            _number(o, name, cfg[name], low=1, integer=True)
-        _number(o, "lr", cfg["lr"], low=0, low_open=True)
-        _number(o, "threshold", cfg["threshold"], low=0, high=1)
-        _number(o, "horizontal_weight", cfg["horizontal_weight"], low=0)
-        _number(o, "cost_floor", cfg["cost_floor"], low=0)
-        _number(o, "max_stem_offset", cfg["max_stem_offset"], low=0)
-        _number(o, "crown_ratio", cfg["crown_ratio"], low=0)
-        _number(o, "join_distance", cfg["join_distance"], low=0)
-        _number(o, "min_tree_height", cfg["min_tree_height"], low=0)
-        _number(o, "min_tree_voxels", cfg["min_tree_voxels"], low=1, integer=True)
-        _number(o, "min_relative_height", cfg["min_relative_height"], low=0, high=1)
-        _number(o, "min_stem_share", cfg["min_stem_share"], low=0)
-        _number(o, "n_jobs", self.n_jobs, low=1, integer=True, none_ok=True)
-        for name in ("outliers", "stem_seeds", "attach_low_points", "merge_tops", "airborne_crowns"):
-            if not isinstance(cfg[name], (bool, np.bool_)):
-                raise InvalidParameterError(f"{o}: {name} must be True or False, got {cfg[name]!r}")
-        for name, choices in _CHOICES.items():
-            if cfg[name] not in choices:
-                raise InvalidParameterError(f"{o}: {name} must be one of {', '.join(choices)}, got {cfg[name]!r}")
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        for name in _OFF_LENGTHS:  # a length, or False for "off" (None: the preset's)
+            _length_or_off(name, getattr(self, name))
 
     def config(self) -> dict:
         """The preset's values with this object's overrides (None = preset value)."""
         cfg = dict(_GAE_PRESETS[self.preset])
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in cfg and value is not None:
-                # False switches off the optional lengths (understory_height, max_edge_length)
-                cfg[f.name] = None if (value is False and f.name in ("understory_height", "max_edge_length")) \
-                    else value
+        for name in cfg:
+            value = getattr(self, name)
+            if value is not None:
+                cfg[name] = None if (value is False and name in _OFF_LENGTHS) else value
         return cfg
 
     def params(self) -> dict:
-        return {"preset": self.preset, "seed": self.seed, **self.config()}
+        """Every parameter, the preset's values resolved (:meth:`config`; a length switched off is False):
+        what the run used, and what gives the same segmenter again."""
+        resolved = {k: (False if v is None and k in _OFF_LENGTHS else v) for k, v in self.config().items()}
+        return {p.name: getattr(self, p.name) for p in self.PARAMS} | resolved
+
+    def replace(self, **changes):
+        raw = {p.name: getattr(self, p.name) for p in self.PARAMS}  # unresolved: a new preset still applies
+        return type(self)(**{**raw, **changes})
 
     # ------------------------------------------------------------------------------------------ work
     def _segment(self, ctx: "_Context") -> np.ndarray:
@@ -751,6 +663,12 @@ class GAESegmenter:
             else np.arange(len(extra))
         ctx.info.update(n_tops_without_stem=len(extra), n_trees_without_stem=len(np.unique(group)))
         return np.concatenate([stem_nodes, extra]), np.concatenate([stem_label, n_stems + 1 + group])
+
+
+for _name, _values in _GAE_PRESETS.items():  # a preset is checked where it is defined, like PRESETS
+    check_values(f"GAESegmenter preset {_name!r}", GAESegmenter.PARAMS, _values, fill=False)
+    for _length in _OFF_LENGTHS:
+        _length_or_off(_length, _values[_length])
 
 
 def _one_crown(xyz, hag, piece, crown_ratio):
