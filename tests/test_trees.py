@@ -128,7 +128,7 @@ def test_tree_table_stem_position_and_hull():
     t = tree_table(xyz, xyz[:, 2].copy(), np.array([1, 1, 1, 1, 1, 1, 1, 2, 2]))
     assert t["treeID"].tolist() == [1, 2]
     assert (t["x"][0], t["y"][0]) == (0.5, 0.5)
-    assert (t["x"][1], t["y"][1]) == (10.0, 10.0)  # the apex
+    assert (t["x"][1], t["y"][1]) == (10.5, 10.0)  # no stem seen: the centroid of its points
     assert (t["apex_x"][0], t["apex_y"][0], t["apex_z"][0], t["height"][0]) == (0, 2, 12, 12)
     assert t["crown_area"][0] == pytest.approx(4.0) and t["crown_area"][1] == 0.0
     assert t["crown_diameter"][0] == round(2 * np.sqrt(4 / np.pi), 2)  # lengths to the centimetre

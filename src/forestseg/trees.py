@@ -1054,7 +1054,7 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     within 20 % of the radius of the circle on average, diameter under 3 m); NaN where the stem is not
     seen (airborne data). ``x, y`` is the stem position: that circle's centre, else the mean xy of the
     tree's points between ``stem_band`` metres above ground when it has at least `min_stem_points`
-    there, else the apex. ``apex_*`` is the highest point (``apex_z`` absolute), ``height`` its height
+    there, else the centroid of its points (the crown seen from above). ``apex_*`` is the highest point (``apex_z`` absolute), ``height`` its height
     above ground, ``crown_base_height`` the height of the tree's lowest point more than `crown_offset`
     (m) plus the stem radius from the stem axis, ``crown_area`` the area of the convex hull of the tree's
     xy (m²), ``crown_diameter`` the diameter of the disc of that area.
@@ -1071,8 +1071,12 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     sx = np.bincount(group[stem], weights=pts[stem, 0], minlength=n)
     sy = np.bincount(group[stem], weights=pts[stem, 1], minlength=n)
     has_stem = n_stem >= min_stem_points
-    x = np.where(has_stem, sx / np.maximum(n_stem, 1), pts[apex, 0] if n else 0.0)
-    y = np.where(has_stem, sy / np.maximum(n_stem, 1), pts[apex, 1] if n else 0.0)
+    # no stem seen (airborne): the crown's centroid, nearer the stem than the apex of a broad or leaning
+    # crown (ALS views of the composed real trees, reference crowns: stems within 3 m F1 0.78 against 0.65)
+    count = np.maximum(np.bincount(group, minlength=n), 1)
+    cx, cy = (np.bincount(group, weights=pts[:, a], minlength=n) / count for a in (0, 1))
+    x = np.where(has_stem, sx / np.maximum(n_stem, 1), cx)
+    y = np.where(has_stem, sy / np.maximum(n_stem, 1), cy)
     breast = (h >= dbh_band[0]) & (h <= dbh_band[1])
     centre, radius, rms = _circle_fits(pts[breast, :2], group[breast], n)
     n_breast = np.bincount(group[breast], minlength=n)
