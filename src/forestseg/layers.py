@@ -51,7 +51,7 @@ from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from ._params import Param, check_values
 from .features import FEATURES_PARAMS, compute_features, feature_names
-from .preprocessing import GROUND, NOISE_CLASSES, ensure_height, point_classes
+from .preprocessing import NOISE_CLASSES, ensure_height, point_classes, vegetation_mask
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
 DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``density_class``
@@ -123,6 +123,11 @@ def _heights(cloud: PointCloud, height_ref: str, quiet: bool):
     cloud, source = ensure_height(cloud)
     _log(quiet, f"height above ground from: {source}")
     return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround"
+
+
+def _counted(cls, height) -> np.ndarray:
+    """The points the density of a vertical slice counts: every point but noise, with a finite height."""
+    return ~np.isin(cls, NOISE_CLASSES) & np.isfinite(np.asarray(height, dtype=np.float64))
 
 
 def detect_borders(values: np.ndarray, edges: np.ndarray, n_borders: int = 2) -> tuple[float, ...]:
@@ -318,9 +323,7 @@ class LayerStats:
         """Add points: coordinates, classification, height (float64, NaN allowed), the indices of the valid
         vegetation points and each feature's values on them."""
         height = np.asarray(height, dtype=np.float64)
-        noise = np.isin(cls, NOISE_CLASSES)
-        finite_h = np.isfinite(height)
-        veg = ~noise & (cls != GROUND) & finite_h
+        veg = vegetation_mask(cls, height)
         self.n_points += len(xyz)
         self.n_vegetation += int(veg.sum())
         self.n_valid += len(valid_idx)
@@ -333,7 +336,7 @@ class LayerStats:
         self.lay.add_features(li, values)
         self.lay.add_min_max("h", li, h_valid)
         # vertical slices
-        usable = ~noise & finite_h
+        usable = _counted(cls, height)
         above = veg & (height > self.heights[0])
         for axis_no, acc in enumerate(self.v):
             k = np.floor((xyz[:, axis_no] - self.origin[axis_no]) / self.width).astype(np.int64)
@@ -395,7 +398,7 @@ class LayerStats:
     def point_density(self, xyz, cls, height) -> np.ndarray:
         """Density class of each point (after :meth:`tables`): the lower of its X- and Y-slice's classes, a
         dropped slice not voting; 0 on noise and where neither slice is kept."""
-        usable = ~np.isin(cls, NOISE_CLASSES) & np.isfinite(np.asarray(height, dtype=np.float64))
+        usable = _counted(cls, height)
         point_class = []
         for axis_no, (k0, dclass) in enumerate(self.classes):
             k = np.floor((xyz[:, axis_no] - self.origin[axis_no]) / self.width).astype(np.int64) - k0
@@ -408,7 +411,7 @@ class LayerStats:
 
     def add_density(self, density_class, cls, height, valid_idx, values) -> None:
         """Add points to the per-density-class table (the paper's Tab. 3)."""
-        usable = ~np.isin(cls, NOISE_CLASSES) & np.isfinite(np.asarray(height, dtype=np.float64))
+        usable = _counted(cls, height)
         self.dens.count("n_all", density_class[usable].astype(np.int64))
         self.dens.add_features(density_class[valid_idx].astype(np.int64), values)
 
@@ -478,9 +481,7 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
 
     cloud, height, height_field = _heights(cloud, height_ref, quiet)
     cls = point_classes(cloud)
-    noise = np.isin(cls, NOISE_CLASSES)
-    finite_h = np.isfinite(height)
-    veg = ~noise & (cls != GROUND) & finite_h
+    veg = vegetation_mask(cls, height)
     n_veg = int(veg.sum())
     if n_veg == 0:
         raise EmptyCloudError(f"{cloud.source}: no vegetation points (every point is ground or noise)")

@@ -160,6 +160,18 @@ def point_classes(cloud: PointCloud) -> np.ndarray:
     return np.zeros(len(cloud), dtype=np.uint8)
 
 
+def vegetation_mask(classes: np.ndarray, height: np.ndarray, min_height: float = -np.inf) -> np.ndarray:
+    """The points that may be vegetation: neither noise (7, 18) nor ground (2), with a finite height of at
+    least `min_height`.
+
+    >>> vegetation_mask(np.array([1, 2, 7, 18, 5, 1]), np.array([3.0, 0.0, 9.0, 9.0, np.nan, 0.5]), 0.2).tolist()
+    [True, False, False, False, False, True]
+    """
+    height = np.asarray(height, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return ~np.isin(classes, NOISE_CLASSES) & (classes != GROUND) & np.isfinite(height) & (height >= min_height)
+
+
 # ----------------------------------------------------------------------------------------------- ground
 class CSF(Configurable):
     """Cloth simulation ground filter (Zhang et al. 2016) through the ``cloth-simulation-filter`` package.

@@ -287,11 +287,11 @@ class LayersStage:
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         from .features import feature_names
         from .layers import MIN_NEIGHBORS, layer_codes
-        from .preprocessing import GROUND, NOISE_CLASSES
+        from .preprocessing import vegetation_mask
 
         names = feature_names(list(self.features) or None)
         height, reported, height_field, cls = self._height(cloud)
-        veg = ~np.isin(cls, NOISE_CLASSES) & (cls != GROUND) & np.isfinite(height)
+        veg = vegetation_mask(cls, height)
         veg_idx = np.flatnonzero(veg)
         wanted = tuple(names) if "number_of_neighbors" in names else (*names, "number_of_neighbors")
         feats = _features_or_none(cloud.xyz[veg_idx], self.radius, wanted, self.n_jobs)

@@ -738,7 +738,7 @@ def make_plot(seed=0, kind: str = "plantation", platform: str = "backpack", size
 
 
 def write_stems_csv(stems: dict[str, np.ndarray], path) -> Path:
-    """Write a stems table as CSV, atomically (temporary file in the same folder, then ``os.replace``).
+    """Write a stems table as CSV (:func:`forestseg.io.write_table_csv`, all or nothing), to 0.1 mm.
 
     Parameters
     ----------

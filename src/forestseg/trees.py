@@ -38,7 +38,6 @@ import math
 import numbers
 import time
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
