@@ -11,7 +11,6 @@ from forestseg._config import load_config
 from forestseg.cli import main
 from forestseg.evaluation import match_instances
 from forestseg.pipeline import run
-from forestseg.preprocessing import normalize_height
 from forestseg.synth import make_plot
 
 TILE = 40.0  # the plot spans x 23..57, y 3..37: tiles (0, 0) and (1, 0)
@@ -64,10 +63,8 @@ def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
     assert np.allclose(xyz, mem.xyz, rtol=0, atol=1e-9)  # the same points (offsets differ: float rounding)
     cls, hag = _cat(outs, "forestseg_class"), _cat(outs, "HeightAboveGround")
     assert np.mean(cls != np.asarray(mem.forestseg_class)) < 1e-3
-    # heights: the TIN over the ground of both files (in memory each input has its own TIN, which
-    # extrapolates near the seam between the files)
-    merged = normalize_height(PointCloud(xyz, {"classification": cls}), 0.5)["HeightAboveGround"]
-    assert np.abs(hag - merged).max() < 1e-4
+    # heights: a TIN over the ground of the tile and its buffer, the TIN over all ground in memory
+    assert np.abs(hag - np.asarray(mem.HeightAboveGround)).max() < 1e-4
     for name in ("roughness", "planarity", "linearity", "pca1"):  # float64 over tiles, float32 in memory
         assert np.allclose(_cat(outs, name), np.asarray(mem[name]), rtol=1e-5, atol=1e-6, equal_nan=True), name
     # trees: anchored by apex, whole, ids dense over both files, the same trees as in memory
@@ -86,7 +83,8 @@ def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
     assert np.array_equal(np.maximum(whole, 0), chm, equal_nan=True)
     dtm, _ = _grid(root / "tiles" / "dtm.tif")
     dtm_memory, _ = _grid(root / "memory" / "dtm.tif")
-    assert np.allclose(dtm, dtm_memory, atol=1e-3, equal_nan=True)
+    assert np.array_equal(np.isnan(dtm), np.isnan(dtm_memory))
+    assert np.mean(np.abs(dtm - dtm_memory) > 1e-3) < 1e-3  # the TIN of a tile and 10 m around it (measured: 0)
     # layer tables from the additive accumulators
     for name in ("layers.csv", "height_slices.csv"):
         got, expected = [np.genfromtxt(root / d / name, delimiter=",", names=True, dtype=None, encoding="utf-8")

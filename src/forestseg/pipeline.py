@@ -32,6 +32,7 @@ from . import _outputs, io
 from ._config import AUTO, build, plain, to_toml
 from .cloud import PointCloud
 from .errors import ForestsegError, InputError, InvalidParameterError
+from .stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
 from .gis.crs import crs_mismatch
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,7 @@ def cloth_resolution(clouds, resolution: float) -> float:
     area = max(float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds)
     needed = math.ceil(2.0 * math.sqrt(area / CLOTH_NODES)) / 2.0
     return max(resolution, needed)
-STAGES = ("read", "outliers, ground, height", "features and layers", "trees", "write")
+STAGES = ("read", "outliers, ground", "height", "features and layers", "trees", "write")
 
 
 def _merge(clouds: list[PointCloud]) -> PointCloud:
@@ -217,20 +218,18 @@ class _Bar:
 
 # ----------------------------------------------------------------------------------------------- run
 def _prepare_input(cloud: PointCloud, stage, action: str, bar: _Bar):
-    """One input: forestseg's classes and its height above ground (:class:`forestseg.stages.PrepareStage` on
-    the input as one region). Ground is decided per input: one classified file does not make the others
-    classified."""
+    """One input: forestseg's classes (:class:`forestseg.stages.ClassifyStage` on the input as one region).
+    Ground is decided per input: one classified file does not make the others classified."""
     from .preprocessing import NOISE_CLASSES
-    from .stages import run_whole
 
     original = np.asarray(cloud.attrs["classification"]) if "classification" in cloud.attrs else None
-    bar.stage("outliers, ground, height")
+    bar.stage("outliers, ground")
     values = run_whole(stage, cloud)
     before = original if original is not None else np.full(len(cloud), UNCLASSIFIED, np.uint8)
     flagged = (values["classification"] == NOISE) & ~np.isin(before, NOISE_CLASSES)
     had_ground = bool(np.any(np.where(flagged, 0, before) == GROUND))
     cloud = cloud.with_fields(**values)
-    if action == "drop":  # ground and heights ignore noise, so dropping after them is dropping before
+    if action == "drop":  # ground ignores noise, so dropping after it is dropping before
         cloud, original = cloud.subset(~flagged), (original[~flagged] if original is not None else None)
     used = "file" if (stage.use_existing and had_ground) else "csf"
     return cloud, original, {"outliers_flagged": int(flagged.sum()), "ground_from": used}
@@ -254,11 +253,16 @@ def _check_raster_bounds(lo, hi, cell) -> None:
                                     f"about {cells:.3g} cells (at most {MAX_RASTER_CELLS:.3g}); use a larger cell")
 
 
-def prepare_stage(config: dict, outliers, ground):
-    """The first stage of the run (:class:`forestseg.stages.PrepareStage`) from the configuration."""
-    from .stages import PrepareStage
+def classify_stage(config: dict, outliers, ground):
+    """The run's first stage (:class:`forestseg.stages.ClassifyStage`) from the configuration."""
 
-    return PrepareStage(outliers, ground, config["ground"]["use_existing"], config["ground"]["dtm_cell"])
+    return ClassifyStage(outliers, ground, config["ground"]["use_existing"])
+
+
+def height_stage(config: dict):
+    """The run's second stage (:class:`forestseg.stages.HeightStage`) from the configuration."""
+
+    return HeightStage(config["ground"]["dtm_cell"])
 
 
 def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
@@ -290,7 +294,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     skipped: dict[str, str] = {}
     bar = _Bar(quiet)
     try:
-        bar.bar.total = len(inputs) + 4  # read, one preparation per input, layers, trees, write
+        bar.bar.total = len(inputs) + 5  # read, classes per input, height, layers, trees, write
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
         _check_raster(clouds, config["raster"]["cell"])
@@ -300,14 +304,17 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
             if resolution != ground_algorithm.cloth_resolution:
                 ground_algorithm = ground_algorithm.replace(cloth_resolution=resolution)
                 coarse["ground.cloth_resolution"] = resolution
-        prepare = prepare_stage(config, outliers, ground_algorithm)
+        classify = classify_stage(config, outliers, ground_algorithm)
         prepared, originals, per_input = [], [], []
         for cloud in clouds:
-            work, original, facts = _prepare_input(cloud, prepare, config["outliers"]["action"], bar)
+            work, original, facts = _prepare_input(cloud, classify, config["outliers"]["action"], bar)
             prepared.append(work)
             originals.append(original)
             per_input.append({"input": str(cloud.source), **facts})
+        bar.stage("height")
         cloud = _merge(prepared)
+        # one TIN over the ground of every input: an input's own TIN would extrapolate at its seams
+        cloud = cloud.with_fields(**run_whole(height_stage(config), cloud))
         original = (np.concatenate(originals) if all(o is not None for o in originals) else None)
         cls = cloud["classification"]
         height = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
@@ -463,6 +470,9 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
 
 # ----------------------------------------------------------------------------------------------- over tiles
 TILED_CLOUDS = "clouds"  # a tiled run writes the cloud of each input as clouds/NAME
+# ground points read around a tile for its DTM cells: the TIN's edge (and the nearest-point fill outside the
+# ground's hull) stays that far from them (with 5 m, 2 of 5772 cells of the test's DTM differed, by 9 cm)
+DTM_MARGIN = 10.0
 
 
 def _scan(files, chunk_points: int) -> dict:
@@ -541,8 +551,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     """:func:`run` over tiles (:func:`forestseg.tiling.run_tiled`), in memory bounded by the tile for the
     per-point work. Returns a summary like :func:`run`'s.
 
-    Two tiled passes: :class:`~forestseg.stages.PrepareStage` chained with
-    :class:`~forestseg.stages.LayersStage` (classes, heights, features, layers), then
+    Two tiled passes: :class:`~forestseg.stages.ClassifyStage`, :class:`~forestseg.stages.HeightStage` and
+    :class:`~forestseg.stages.LayersStage` chained (classes, heights, features, layers), then
     :class:`~forestseg.stages.TreesStage` (trees anchored by their apex, ids unique over tiles and inputs).
     Then streaming passes over their outputs give the layer tables (the additive accumulators of
     :class:`forestseg.layers.LayerStats`), the trees table and crowns (from the points of trees), the
@@ -551,9 +561,10 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
     Equal to the in-memory run where the maths allows: the derived defaults (the density is counted over all
     points), features and layer tables given the same heights, trees whose crowns the buffer holds, the
-    CHM. Not equal: outlier thresholds, CSF ground and the height TIN are the tile's and its buffer's
-    (see :class:`~forestseg.stages.PrepareStage`), so classes and heights, and what depends on them, can differ
-    near tile borders; the DTM's TIN is the tile's; feature fields are float64 (float32 in memory); the tree
+    CHM, the heights and the DTM away from sparse ground (a TIN over the ground of the tile and its buffer,
+    see :class:`~forestseg.stages.HeightStage`). Not equal: outlier thresholds and CSF ground are the tile's
+    (see :class:`~forestseg.stages.ClassifyStage`), so classes, and what depends on them, can differ near
+    tile borders where the files have no ground class; feature fields are float64 (float32 in memory); the tree
     ids are numbered by tile, not by height. Needs LAS/LAZ inputs with ``outliers.action = "flag"`` and
     ``layers.height_ref = "ground"``; ``reference`` (evaluation) is not available over tiles.
     """
@@ -562,7 +573,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     from . import report
     from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
                          profile_borders, write_outputs)
-    from .stages import Chain, LayersStage, TreesStage
     from .tiling import check_tiling, run_tiled, scan_inputs
     from .trees import tree_table
 
@@ -604,7 +614,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
         bar.stage("classes, heights, layers")
         prepared = [work_root / "prepared" / n for n in names]
-        points = Chain((prepare_stage(config, outliers, ground_algorithm),
+        heights = height_stage(config)
+        points = Chain((classify_stage(config, outliers, ground_algorithm), heights,
                         LayersStage(float(fc["radius"]), features, tuple(lc["heights"]), "ground", 0.0, 0.0)),
                        rename=(("classification", "forestseg_class"),))
         first = run_tiled(points, inputs, prepared, **tiling)
@@ -662,7 +673,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         cell = resolved["raster"]["cell"]
         extent = report.grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)
         labelled_files = scan_inputs(labelled)
-        chm, dtm = _mosaics(labelled_files, extent, cell, first["tile_size"], points.stages[0].margin, quiet)
+        chm, dtm = _mosaics(labelled_files, extent, cell, first["tile_size"], DTM_MARGIN, quiet)
 
         bar.stage("write")
         work = _outputs.temp_dir(out_dir)

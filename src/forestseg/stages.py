@@ -17,8 +17,8 @@ A stage is an object with
 :func:`forestseg.tiling.run_tiled` runs a stage over tiles on Dask; :func:`run_whole` runs it on one cloud as a
 single region covering everything, so the in-memory run and the tiles share the code of each stage.
 :class:`Chain` runs several stages on one region (each sees the values of the ones before it, on every point of
-the region); its buffer is the sum of theirs. ``forestseg run`` is :class:`PrepareStage`, then
-:class:`LayersStage` (chained), then :class:`TreesStage` (a second pass: its trees need whole crowns).
+the region); its buffer is the sum of theirs. ``forestseg run`` is :class:`ClassifyStage`, :class:`HeightStage`
+and :class:`LayersStage` (chained), then :class:`TreesStage` (a second pass: its trees need whole crowns).
 """
 from __future__ import annotations
 
@@ -81,30 +81,29 @@ class Chain:
         return {"stage": self.name, "stages": [s.params() for s in self.stages], "rename": [list(r) for r in self.rename]}
 
 
+def _algorithm_params(algorithm):
+    return None if algorithm is None else {"algorithm": type(algorithm).__name__, **algorithm.params()}
+
+
 @dataclass(frozen=True)
-class PrepareStage:
-    """forestseg's classes and the height above ground of a region (the first stage of ``forestseg run``).
+class ClassifyStage:
+    """forestseg's working classes of a region (the first stage of ``forestseg run``).
 
     The file's classes are the start (1 where there are none); outliers found by `outliers` become 7 (noise
     already in the file stays); ground is the file's class 2 when `use_existing` and the region has some,
-    else CSF's ground (the other vendor classes are kept); then ``HeightAboveGround`` from a TIN over the
-    ground points (cell `dtm_cell`). Reports ``classification`` (the working classes) and
-    ``HeightAboveGround``.
+    else CSF's ground (the other vendor classes are kept). Reports ``classification`` (the working classes).
 
-    On one input as a whole (:func:`run_whole`) this is the in-memory run's preparation of that input. Over
-    tiles it runs on each tile and its `margin`: outliers are judged against the region's own median spacing,
-    CSF's cloth and the TIN are the region's, so classes and heights near a tile border can differ from the
-    in-memory run (CSF is not tile-invariant; a TIN over the region's ground differs from the TIN over the
-    input's ground only near the region's edge, which the margin keeps away from the points the tile owns).
-    Ground is decided per region over tiles, per input in memory.
+    The in-memory run applies it to each input as a whole (:func:`run_whole`): ground is decided per input.
+    Over tiles it runs on each tile and its `margin`, so outliers are judged against the region's own median
+    spacing and ground is decided per region, and CSF's cloth is the region's: CSF is not tile-invariant, so
+    classes near a tile border can differ from the in-memory run.
     """
 
     outliers: object = None
     ground: object = None
     use_existing: bool = True
-    dtm_cell: float = 0.5
     margin: float = 10.0
-    name = "prepare"
+    name = "classify"
     fields = ("classification",)
     id_fields = ()
 
@@ -114,9 +113,7 @@ class PrepareStage:
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers
-        from .preprocessing import normalize_height
 
-        index = np.flatnonzero(owned)
         if "classification" in cloud.attrs:
             work = np.asarray(cloud.attrs["classification"]).astype(np.uint8)
         else:
@@ -125,24 +122,51 @@ class PrepareStage:
         if self.outliers is not None and len(cloud) > getattr(self.outliers, "k", 0) + 1:
             flagged = classify_outliers(cloud, self.outliers)["classification"] == NOISE
             flagged &= ~np.isin(work, NOISE_CLASSES)
-            cloud = cloud.with_fields(classification=np.where(flagged, NOISE, work).astype(np.uint8))
-        if not (self.use_existing and np.any(cloud["classification"] == GROUND)):
+            work = np.where(flagged, NOISE, work).astype(np.uint8)
+            cloud = cloud.with_fields(classification=work)
+        if not (self.use_existing and np.any(work == GROUND)):
             classified = classify_ground(cloud, self.ground)
             # the vendor's other classes stay; only ground / not ground comes from CSF
-            cls = cloud["classification"].copy()
-            cls[cls == GROUND] = UNCLASSIFIED
-            cls[classified["classification"] == GROUND] = GROUND
-            cloud = cloud.with_fields(classification=cls)
-        cloud = normalize_height(cloud, self.dtm_cell)
-        return TileOutput(index, {"classification": np.asarray(cloud["classification"])[index],
-                                  "HeightAboveGround": np.asarray(cloud["HeightAboveGround"])[index]})
+            work = work.copy()
+            work[work == GROUND] = UNCLASSIFIED
+            work[classified["classification"] == GROUND] = GROUND
+        index = np.flatnonzero(owned)
+        return TileOutput(index, {"classification": work[index]})
 
     def params(self) -> dict:
-        def algorithm(a):
-            return None if a is None else {"algorithm": type(a).__name__, **a.params()}
+        return {"stage": self.name, "outliers": _algorithm_params(self.outliers),
+                "ground": _algorithm_params(self.ground), "use_existing": self.use_existing, "margin": self.margin}
 
-        return {"stage": self.name, "outliers": algorithm(self.outliers), "ground": algorithm(self.ground),
-                "use_existing": self.use_existing, "dtm_cell": self.dtm_cell, "margin": self.margin}
+
+@dataclass(frozen=True)
+class HeightStage:
+    """``HeightAboveGround`` of a region: a TIN over its ground points (class 2) thinned to `dtm_cell` cells
+    (:func:`forestseg.preprocessing.normalize_height`).
+
+    On the merged inputs (the in-memory run) the TIN spans the ground of every input. Over tiles it is the TIN
+    over the ground of the tile and its `margin`, which differs from the whole TIN only near the region's
+    edge (the triangles there, and the nearest-point extrapolation outside the hull): the points the tile
+    owns are `margin` metres inside, so their heights are equal except where the ground is sparser than that.
+    """
+
+    dtm_cell: float = 0.5
+    margin: float = 5.0
+    name = "height"
+    fields = ("classification",)
+    id_fields = ()
+
+    @property
+    def buffer(self) -> float:
+        return float(self.margin)
+
+    def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
+        from .preprocessing import height_above_ground
+
+        index = np.flatnonzero(owned)
+        return TileOutput(index, {"HeightAboveGround": height_above_ground(cloud, self.dtm_cell)[index]})
+
+    def params(self) -> dict:
+        return {"stage": self.name, "dtm_cell": self.dtm_cell, "margin": self.margin}
 
 
 @dataclass(frozen=True)
