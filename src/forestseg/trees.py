@@ -372,7 +372,12 @@ class CHMSegmenter(Configurable):
         tops = locate_tops(chm, self.resolution, self.min_height, self.window, self.ws_slope, self.ws_intercept)
         return tops, chm, origin, cell
 
-    def _segment(self, ctx: "_Context") -> np.ndarray:
+    def lowest_tree_height(self) -> float:
+        """Points lower than this (m) are no tree: :func:`segment_trees` refuses a cloud with none higher."""
+        return float(self.min_height)
+
+    def segment(self, ctx: "SegmentContext") -> np.ndarray:
+        """Tree label per point of the cloud :func:`segment_trees` prepared (0: no tree; any numbering)."""
         veg = ctx.vegetation(self.min_height)
         xy, hag = ctx.xyz[veg, :2], ctx.hag[veg]
         tops, chm, _, cell = self.tops(xy, hag)
@@ -541,7 +546,12 @@ class GAESegmenter(Configurable):
         return type(self)(**{**raw, **changes})
 
     # ------------------------------------------------------------------------------------------ work
-    def _segment(self, ctx: "_Context") -> np.ndarray:
+    def lowest_tree_height(self) -> float:
+        """Points lower than this (m) are no tree: :func:`segment_trees` refuses a cloud with none higher."""
+        return float(self.config()["min_tree_height"])
+
+    def segment(self, ctx: "SegmentContext") -> np.ndarray:
+        """Tree label per point of the cloud :func:`segment_trees` prepared (0: no tree; any numbering)."""
         cfg = self.config()
         low = cfg["understory_height"]
         veg = ctx.vegetation(low if low is not None else -np.inf)
@@ -552,7 +562,7 @@ class GAESegmenter(Configurable):
             # airborne scans see crowns from above, not the stems and branches a graph would follow: the
             # CHM crowns are the trees (MixedConifer: graph 64 % of the canopy points in a tree, CHM 100 %)
             ctx.info.update(crowns="CHM (airborne)")
-            return CHMSegmenter(min_height=cfg["min_tree_height"])._segment(ctx)
+            return CHMSegmenter(min_height=cfg["min_tree_height"]).segment(ctx)
         stem_of = np.zeros(len(ctx.xyz), dtype=np.int64)
         use_stems = cfg["stem_seeds"] and ctx.info.get("platform") == "dense"
         if use_stems:
@@ -568,7 +578,7 @@ class GAESegmenter(Configurable):
                 if share < cfg["min_stem_share"]:
                     # the scan sees the crowns but (almost) none of their stems: crowns from above, as airborne
                     ctx.info.update(crowns="CHM (stems hidden)")
-                    return CHMSegmenter(min_height=cfg["min_tree_height"])._segment(ctx)
+                    return CHMSegmenter(min_height=cfg["min_tree_height"]).segment(ctx)
             veg = veg | (stem_of > 0)
         idx = np.flatnonzero(veg)
         centroids, vox, counts = voxel_downsample(ctx.xyz[idx], cfg["voxel_size"])
@@ -911,7 +921,7 @@ def _attach_low_points(ctx, labels, low, voxel_size):
 
 
 # ================================================================================================ verb
-class _Context:
+class SegmentContext:
     """What the verb prepared for an algorithm: coordinates, noise/ground masks, height above ground, and
     what was measured of the data (``info``: density, platform, ground source, isolated points)."""
 
@@ -929,7 +939,7 @@ GROUND_HEIGHT = 0.1
 TREE_ONLY_SHARE = 0.45
 
 
-def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
+def _prepare(cloud: PointCloud, platform: str | None = None) -> SegmentContext:
     """Noise, ground and heights for the segmenters, from what the cloud holds.
 
     Noise: classes 7 and 18, and the isolated points of :func:`isolated_points` (raw scans arrive with
@@ -978,7 +988,7 @@ def _prepare(cloud: PointCloud, platform: str | None = None) -> _Context:
         if not ground.any():
             raise EmptyCloudError(f"segment_trees: {cloud.source}: no ground point found")
         hag = xyz[:, 2] - ground_model(xyz[ground])(xyz[:, :2])
-    return _Context(xyz, noise, ground, hag, measured)
+    return SegmentContext(xyz, noise, ground, hag, measured)
 
 
 def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
@@ -1150,12 +1160,10 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     cloud.check()
     t0 = time.perf_counter()
     ctx = _prepare(cloud, None if platform is None else PLATFORMS[platform])
-    min_h = getattr(algorithm, "min_height", None)
-    if min_h is None:
-        min_h = algorithm.config()["min_tree_height"]
+    min_h = algorithm.lowest_tree_height()
     if not ctx.vegetation(min_h).any():
         raise EmptyCloudError(f"segment_trees: {cloud.source}: no vegetation point above {min_h:g} m")
-    labels = algorithm._segment(ctx)
+    labels = algorithm.segment(ctx)
     tree_id = _renumber(labels, ctx.xyz, ctx.hag)
     out = cloud.with_fields(**{attribute: tree_id, "HeightAboveGround": ctx.hag.astype(np.float32)})
     table = tree_table(ctx.xyz, ctx.hag, tree_id)

@@ -1,0 +1,51 @@
+"""The stage protocol on one region (run_whole, Chain) and the tree-algorithm protocol the stages call."""
+import numpy as np
+
+from forestseg import PointCloud
+from forestseg.preprocessing import height_above_ground
+from forestseg.stages import Chain, ClassifyStage, HeightStage, TreesStage, run_whole
+from forestseg.synth import make_plot
+from forestseg.trees import segment_trees
+
+
+class OneTree:
+    """A third-party segmenter: every vegetation point of 2 m or more is one tree."""
+
+    family = "its"
+
+    def lowest_tree_height(self) -> float:
+        return 2.0
+
+    def segment(self, ctx) -> np.ndarray:
+        return ctx.vegetation(2.0).astype(np.int64)
+
+    def params(self) -> dict:
+        return {}
+
+
+def _plot():
+    cloud, _ = make_plot(seed=3, size=20.0, density=20, platform="airborne")
+    return PointCloud(cloud.xyz, {"classification": cloud["classification"]})
+
+
+def test_an_algorithm_with_the_public_protocol_segments_through_the_verb_and_the_stage():
+    cloud = _plot()
+    labelled, table = segment_trees(cloud, OneTree())
+    tree, hag = np.asarray(labelled["treeID"]), np.asarray(labelled["HeightAboveGround"])
+    assert len(table["treeID"]) == 1 and tree.max() == 1
+    assert (hag[tree > 0] >= 2.0).all() and not (np.asarray(cloud["classification"])[tree > 0] == 2).any()
+    assert np.mean(tree[hag >= 3.0] > 0) > 0.9  # the canopy is the tree
+    values = run_whole(TreesStage(OneTree()), cloud.with_fields(HeightAboveGround=labelled["HeightAboveGround"]))
+    assert np.array_equal(values["treeID"], tree)
+
+
+def test_a_chain_gives_each_stage_the_fields_of_the_ones_before_and_adds_their_buffers():
+    cloud = _plot()
+    chain = Chain((ClassifyStage(use_existing=True, margin=10.0), HeightStage(0.5, 5.0)),
+                  rename=(("HeightAboveGround", "hag"),))
+    assert chain.buffer == 15.0 and chain.fields == ("classification",)
+    values = run_whole(chain, cloud)
+    # the file's ground is kept (use_existing), so the heights are the TIN over it
+    assert np.array_equal(values["hag"], height_above_ground(cloud, 0.5))
+    ground = run_whole(ClassifyStage(use_existing=True), cloud)["classification"] == 2
+    assert np.array_equal(ground, np.asarray(cloud["classification"]) == 2)
