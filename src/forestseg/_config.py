@@ -16,8 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ._params import AUTO, REQUIRED, Param, params_of
+from ._outputs import atomic_path
+from ._params import AUTO, REQUIRED, Param, markdown_table, params_of, parse_text
 from .errors import InvalidParameterError
+from .features import FEATURES_PARAMS
+from .layers import LAYERS_PARAMS
+from .preprocessing import CSF, HEIGHT_PARAMS
 
 #: run-wide options
 RUN_PARAMS = (
@@ -60,10 +64,6 @@ def _with(param: Param, **changes) -> Param:
 
 def section_params(section: str, method: str | None = None) -> tuple:
     """The declared Params of a section (for ``[outliers]`` / ``[trees]``: those of `method`)."""
-    from .features import FEATURES_PARAMS
-    from .layers import LAYERS_PARAMS
-    from .preprocessing import CSF, HEIGHT_PARAMS
-
     if section == "run":
         return RUN_PARAMS
     if section == "outliers":
@@ -177,8 +177,6 @@ def load_config(path=None, sets=()) -> tuple[dict, set]:
     Unknown sections or keys, wrong types and values out of range raise one InvalidParameterError naming
     the file and line (or the --set) and the key. Informational keys of written settings are ignored.
     """
-    from ._params import parse_text
-
     data, where = {}, _Where(path)
     if path is not None:
         path = Path(path)
@@ -234,8 +232,6 @@ def load_config(path=None, sets=()) -> tuple[dict, set]:
 
 
 def _checked(param: Param, values: dict, section: str, key: str, texts: dict, where) -> object:
-    from ._params import parse_text
-
     try:
         if (section, key) in texts:
             return parse_text(param, texts[(section, key)])
@@ -251,8 +247,6 @@ def _checked(param: Param, values: dict, section: str, key: str, texts: dict, wh
 
 def _resolve_ground_preset(config: dict, given: set) -> None:
     """CSF keys not given take the chosen preset's value, so the resolved config shows what runs."""
-    from .preprocessing import CSF
-
     preset = CSF.PRESETS[config["ground"]["preset"]]
     for p in CSF.PARAMS:
         if ("ground", p.name) not in given:
@@ -279,8 +273,6 @@ def _check_classes(config: dict, given: set, where) -> None:
 
 def build(config: dict, section: str):
     """The algorithm object of `section` ("outliers", "ground" or "trees") from a resolved config."""
-    from .preprocessing import CSF
-
     values = dict(config[section])
     if section == "ground":
         return CSF(**{p.name: values[p.name] for p in CSF.PARAMS})
@@ -322,8 +314,7 @@ def to_toml(config: dict) -> str:
 
 def write_config(path, command: str, config: dict) -> Path:
     """Write `config` with the forestseg version, the command and the time, atomically."""
-    from . import __version__
-    from .io import atomic_path
+    from . import __version__  # the package's, defined after its modules are imported
 
     head = {"forestseg_version": __version__, "command": command,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
@@ -334,8 +325,6 @@ def write_config(path, command: str, config: dict) -> Path:
 
 def markdown() -> str:
     """The docs table of every ``forestseg run`` section (for every method of [outliers] and [trees])."""
-    from ._params import markdown_table
-
     parts = ["## `forestseg run` configuration\n",
              "Set in a TOML file (`--config`) or with `--set section.key=value`; print the defaults with "
              "`forestseg config --default`.\n"]

@@ -24,7 +24,11 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
+from . import io
 from .errors import InputError, InvalidParameterError
+from .gis.crs import same_crs
+from .preprocessing import ensure_height
+from .trees import tree_table
 
 __all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "pair_points",
            "read_positions", "tree_ids"]
@@ -303,8 +307,6 @@ def pair_points(cloud, reference, name="reference") -> np.ndarray:
 
 def _tree_heights(cloud) -> np.ndarray:
     """Heights above ground: the cloud's own field, else from its ground class or CSF, never absolute z."""
-    from .preprocessing import ensure_height
-
     cloud, source = ensure_height(cloud)
     log.info("evaluate: %s: heights from %s", cloud.source, source)
     return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
@@ -321,10 +323,6 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
     from its ground points (class 2), else after CSF. Returns ``table`` (the scalar scores and the method)
     and the positions of the matched and missed reference trees and of the false predicted ones.
     """
-    from . import io
-    from .gis.crs import same_crs
-    from .trees import tree_table
-
     predicted = tree_ids(cloud[field])
     if not positions:  # the cheap checks of the reference before any height is computed
         ref_cloud = io.read(reference)

@@ -51,6 +51,7 @@ from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from ._params import Param, check_values
 from .features import FEATURES_PARAMS, compute_features, feature_names
+from .io import atomic_path, table_csv, write
 from .preprocessing import NOISE_CLASSES, ensure_height, point_classes, vegetation_mask
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
@@ -649,8 +650,7 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
     ``layers.laz`` only when ``result.cloud`` is set (the tiled run leaves it None: its per-point fields are
     in one output per input file instead).
     """
-    from ._config import write_config
-    from .io import atomic_path, table_csv, write
+    from ._config import write_config  # _config imports this module's declarations
 
     out_dir = Path(out_dir)
     # render everything before the first file is written

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from ._params import REQUIRED, Configurable, Param, check_family
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError, NoGroundError
+from .features import check_neighbor_work
 
 NOISE = 7
 GROUND = 2
@@ -116,8 +117,6 @@ class RadiusOutliers(Configurable):
     family = "outliers"
 
     def mask(self, xyz: np.ndarray) -> np.ndarray:
-        from .features import check_neighbor_work
-
         mean = check_neighbor_work(xyz, self.radius, "RadiusOutliers")
         tree = cKDTree(xyz)
         total = np.zeros(len(xyz))

@@ -17,6 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from .errors import EmptyCloudError, InputError, InvalidParameterError
+from .preprocessing import ground_model
 
 __all__ = ["cell_size", "grid_extent", "canopy_height_model", "chm_grid", "dtm_grid", "hull_rings",
            "ring_area", "hull_areas", "crown_polygons"]
@@ -149,8 +150,6 @@ def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None 
     """Digital terrain model: the ground TIN (:func:`forestseg.preprocessing.ground_model`, nearest ground
     point outside its hull) sampled at every cell centre. Returns ``(grid float32, xmin, ymax)`` like
     :func:`chm_grid`; `extent` defaults to the ground points' extent."""
-    from .preprocessing import ground_model
-
     cell = cell_size(cell)
     ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
     if ground_xyz.ndim != 2 or ground_xyz.shape[1] < 3:

@@ -26,6 +26,7 @@ import numpy as np
 from .._outputs import atomic_path
 from ..errors import InputError, InvalidParameterError, MissingDimensionError
 from ..gis.geotiff import NODATA
+from ..layers import profile_figure
 
 __all__ = ["viewer_html", "write_viewer", "write_report", "viewer_payload", "category_rgb", "RAMP", "CSP"]
 
@@ -496,7 +497,7 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
     Sections without data say "not computed". The page loads nothing from the network (CSP
     ``default-src 'none'``).
     """
-    from .. import __version__
+    from .. import __version__  # the package's, defined after its modules are imported
 
     created = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     parts = [f"<header><h1>{_esc(title)}</h1><p>forestseg {_esc(__version__)} · {created}</p></header><main>"]
@@ -533,8 +534,7 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
         parts.append(_section("trees", "Trees", None))
 
     if layers_result is not None:
-        from ..layers import profile_figure
-
+    
         content = _img(profile_figure(layers_result), "Height profiles of the metrics; solid: fixed borders, "
                        "dashed: detected borders.", dpi=90)
         fixed = ", ".join(f"{b:g} m" for b in layers_result.borders_fixed)
