@@ -34,12 +34,24 @@ def load_tree(name: str) -> np.ndarray:
     return np.loadtxt(path, usecols=(0, 1, 2))
 
 
+def _forest(seed: int) -> list:
+    """Every distinct tree of the sets three times, rescaled around 0.8, 1.0 and 1.2, in a seeded order:
+    36 trees of 4-32 m, a stand rather than a group."""
+    from forestseg.composite import normalise_tree
+
+    rng = np.random.default_rng(100 + seed)
+    names = sorted({n for trees in SETS.values() for n, _ in trees})
+    trees = [normalise_tree(load_tree(n)) * rng.uniform(s - 0.1, s + 0.1) for s in (0.8, 1.0, 1.2) for n in names]
+    return [trees[i] for i in rng.permutation(len(trees))]
+
+
 def composed(kind: str, overlap: float, seed: int = 0, **kw):
-    """(cloud without treeID, reference treeID, stems) of one composed plot."""
+    """(cloud without treeID, reference treeID, stems) of one composed plot (`kind` a key of SETS, or
+    "forest": :func:`_forest`)."""
     from forestseg import PointCloud
     from forestseg.composite import compose_plot, normalise_tree
 
-    trees = [normalise_tree(load_tree(n)) * s for n, s in SETS[kind]]
+    trees = _forest(seed) if kind == "forest" else [normalise_tree(load_tree(n)) * s for n, s in SETS[kind]]
     cloud, stems = compose_plot(trees, overlap=overlap, seed=seed, source=f"{kind}-{overlap:g}", **kw)
     ref = cloud["treeID"]
     attrs = {k: v for k, v in cloud.attrs.items() if k != "treeID"}

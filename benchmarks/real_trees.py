@@ -11,6 +11,7 @@ Data (../shared/data, or $FORESTSEG_SHARED_DATA), scorer in the `scorer` column:
                         IoU: FOR-instance point matching, IoU >= 0.5, exact ids.
   {mixed,broadleaf}-0.25-als  the same plots seen by a simulated discrete-return ALS (10 pulses/m²,
                         ~14 pts/m²). IoU, and pos: stems >= 10 m matched within 3 m (Hungarian).
+  forest-{0.1,0.3}-als  a stand of 36 trees (every distinct single tree three times, rescaled), ALS view.
   tree-only             three big broadleaf TLS trees (ITSMe), no ground, no understorey. IoU.
   synthetic-noisy       forestseg synth --kind natural --density 5500 --seed 11, classes set to 1. IoU.
   flanders-SA{2,3}      ALS, manual per-point element_id: single trees (element_type 1) are the reference;
@@ -93,6 +94,7 @@ DATASETS = {f"{kind}-{ov:g}": (lambda kind=kind, ov=ov: R.composed(kind, ov), "I
 DATASETS.update({
     "mixed-0.25-als": (lambda: R.composed_airborne("mixed", 0.25), "IoU+pos"),
     "broadleaf-0.25-als": (lambda: R.composed_airborne("broadleaf", 0.25), "IoU+pos"),
+    **{f"forest-{ov:g}-als": (lambda ov=ov: R.composed_airborne("forest", ov), "IoU+pos") for ov in (0.1, 0.3)},
     "tree-only": (R.tree_only, "IoU"),
     "synthetic-noisy": (R.noisy_synthetic, "IoU"),
     "flanders-SA2": (lambda: _flanders(2), "IoU, single trees"),

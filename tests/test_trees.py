@@ -98,6 +98,15 @@ def test_chm_finds_tops_of_separated_trees():
     assert match_instances(out["treeID"], cloud["treeID"])["f1"] == 1.0
 
 
+def test_chm_smoothing_makes_one_top_of_a_crown_with_two_bumps():
+    g = np.arange(-8.0, 8.0, 0.2)
+    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
+    bump = lambda c: 0.5 * np.exp(-((xy - c) ** 2).sum(axis=1) / 0.1)  # noqa: E731
+    height = 15.0 - 0.15 * (xy ** 2).sum(axis=1) + bump([-1.5, 0.0]) + bump([1.5, 0.0])  # 3 m apart
+    assert len(CHMSegmenter().tops(xy, height)[0]) == 2  # both beyond the other's 2 m window radius
+    assert len(CHMSegmenter(smoothing=0.5).tops(xy, height)[0]) == 1
+
+
 def test_locate_tops_fixed_and_variable_window():
     chm = np.zeros((40, 40))
     yy, xx = np.mgrid[0:40, 0:40]

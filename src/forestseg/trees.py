@@ -361,6 +361,9 @@ class CHMSegmenter(Configurable):
         Param("max_crown_diameter", float, 10.0, "largest crown diameter: cells farther than half of it from the "
               "top are not added", unit="m", low=0, low_open=True),
         Param("fill_passes", int, 2, "gap-filling passes on the CHM", low=0),
+        Param("smoothing", float, 0.0, "sigma of the gaussian that smooths the CHM before tops and crowns; 0: "
+              "none (0.5 m: fewer tops on broad crowns, fewer trees found in dense stands, README)", unit="m",
+              low=0),
         Param("join_distance", float, 3.0, "CHM cells of min_height or more that no crown grew into join the "
               "nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
     )
@@ -369,6 +372,10 @@ class CHMSegmenter(Configurable):
     def tops(self, xy, height):
         """(row, col) tops, the CHM, its origin and each point's cell, for points (xy, height)."""
         chm, origin, cell = canopy_height_model(xy, height, self.resolution, self.fill_passes)
+        if self.smoothing > 0:
+            empty = np.isnan(chm)
+            chm = np.where(empty, np.nan, ndimage.gaussian_filter(np.where(empty, 0.0, chm),
+                                                                  self.smoothing / self.resolution))
         tops = locate_tops(chm, self.resolution, self.min_height, self.window, self.ws_slope, self.ws_intercept)
         return tops, chm, origin, cell
 
