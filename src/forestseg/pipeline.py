@@ -34,12 +34,12 @@ from .cloud import PointCloud
 from .errors import ForestsegError, InputError, InvalidParameterError
 from .stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
 from .gis.crs import crs_mismatch
+from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, vegetation_mask
 
 log = logging.getLogger(__name__)
 
 OUTPUT_FILES = ("cloud.laz", "trees.csv", "trees.gpkg", "chm.tif", "dtm.tif", "report.html", "config.toml")
 RUN_MARKER = ".forestseg-run.json"  # the files an earlier run wrote in its folder
-NOISE, GROUND, UNCLASSIFIED = 7, 2, 1
 SPARSE_DENSITY = 100.0  # points per m2: below it, a cloud is sparse airborne data (feature radius 1 m)
 RASTER_CELLS = (0.25, 0.5, 1.0, 2.0)
 SPARSE_RADII = (1.5, 2.0, 3.0, 5.0)  # feature radii for clouds sparser than the paper's ALS
@@ -220,7 +220,6 @@ class _Bar:
 def _prepare_input(cloud: PointCloud, stage, action: str, bar: _Bar):
     """One input: forestseg's classes (:class:`forestseg.stages.ClassifyStage` on the input as one region).
     Ground is decided per input: one classified file does not make the others classified."""
-    from .preprocessing import NOISE_CLASSES
 
     original = np.asarray(cloud.attrs["classification"]) if "classification" in cloud.attrs else None
     bar.stage("outliers, ground")
@@ -318,11 +317,11 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         original = (np.concatenate(originals) if all(o is not None for o in originals) else None)
         cls = cloud["classification"]
         height = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
-        vegetation = ~np.isin(cls, (NOISE, 18, GROUND))
+        vegetation = ~np.isin(cls, (*NOISE_CLASSES, GROUND))
         derived = {**derive_defaults(cloud, height, vegetation, config), **coarse}
         resolved = _apply(config, derived)
         _check_raster(clouds, resolved["raster"]["cell"])
-        counts = {"points": len(cloud), "noise": int(np.count_nonzero(np.isin(cls, (NOISE, 18)))),
+        counts = {"points": len(cloud), "noise": int(np.count_nonzero(np.isin(cls, NOISE_CLASSES))),
                   "ground": int(np.count_nonzero(cls == GROUND))}
 
         bar.stage("features and layers")
@@ -445,7 +444,7 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     report.write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
     cell = config["raster"]["cell"]
     extent = report.grid_extent(cloud.xyz[:, :2], cell)  # CHM and DTM on one grid
-    signal = ~np.isin(cloud["classification"], (NOISE, 18))
+    signal = ~np.isin(cloud["classification"], NOISE_CLASSES)
     chm = report.chm_grid(cloud.xyz[signal], cloud["HeightAboveGround"][signal], cell, extent=extent)
     chm = (np.where(np.isnan(chm[0]), np.nan, np.maximum(chm[0], 0.0)).astype(np.float32), chm[1], chm[2])
     report.write_geotiff(work / "chm.tif", chm[0], chm[1], chm[2], cell, crs)
@@ -530,7 +529,7 @@ def _mosaics(files, extent, cell: float, tile_size: float, margin: float, quiet:
         if not len(region):
             continue
         cls = np.asarray(region["forestseg_class"])
-        signal = ~np.isin(cls, (NOISE, 18))
+        signal = ~np.isin(cls, NOISE_CLASSES)
         pc0, pc1, pr0, pr1 = max(c0 - pad, 0), min(c1 + pad, cols), max(r0 - pad, 0), min(r1 + pad, rows)
         if signal.any():
             part, _, _ = raster.chm_grid(region.xyz[signal], region["HeightAboveGround"][signal], cell,
@@ -641,15 +640,15 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             for chunk in io.iter_chunks(path, chunk_points):
                 cls, height, valid_idx, values = layer_values(chunk)
                 stats.add(chunk.xyz, cls, height, valid_idx, values)
-                veg = ~np.isin(cls, (NOISE, 18, GROUND)) & np.isfinite(height)
+                veg = vegetation_mask(cls, height)
                 if veg.any():
                     veg_n += int(veg.sum())
                     veg_lo, veg_hi = min(veg_lo, float(height[veg].min())), max(veg_hi, float(height[veg].max()))
                 counts["points"] += len(chunk)
-                counts["noise"] += int(np.count_nonzero(np.isin(cls, (NOISE, 18))))
+                counts["noise"] += int(np.count_nonzero(np.isin(cls, NOISE_CLASSES)))
                 counts["ground"] += int(np.count_nonzero(cls == GROUND))
                 original = np.asarray(chunk["classification"])
-                flagged[-1] += int(np.count_nonzero((cls == NOISE) & ~np.isin(original, (NOISE, 18))))
+                flagged[-1] += int(np.count_nonzero((cls == NOISE) & ~np.isin(original, NOISE_CLASSES)))
                 tree = np.asarray(chunk["treeID"])
                 mine = tree > 0
                 trees_parts.append((chunk.xyz[mine], height[mine], tree[mine]))
