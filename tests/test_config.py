@@ -145,3 +145,24 @@ def test_tree_classes_params_come_from_the_registry():
     names = [p.name for p in params_of(CHMSegmenter)]
     assert names[:2] == ["resolution", "min_height"]
     assert [p.name for p in section_params("trees", "chm")][1:] == names
+
+
+def test_a_step_switched_off_is_false_in_the_api_the_toml_and_the_cli(tmp_path):
+    from forestseg.trees import GAESegmenter
+
+    p = Param("max_edge_length", float, None, low=0, low_open=True, none_ok=True, off_ok=True)
+    assert p.check(False) is False and p.check(None) is None and p.check(2) == 2.0
+    with pytest.raises(InvalidParameterError, match="a number > 0 or false or none, got True"):
+        p.check(True)  # True is no length
+    off = GAESegmenter(max_edge_length=False, understory_height=False)
+    assert off.config()["max_edge_length"] is None and off.config()["understory_height"] is None
+    assert GAESegmenter(**off.params()).config() == off.config()  # round trip: False, not None (the preset's)
+    path = tmp_path / "c.toml"
+    path.write_text("[trees]\nunderstory_height = false\nmax_edge_length = 0.8\n")
+    config, _ = load_config(path, ["trees.max_edge_length=off"])
+    assert config["trees"]["understory_height"] is False and config["trees"]["max_edge_length"] is False
+    path.write_text("[trees]\nmax_edge_length = true\n")
+    with pytest.raises(InvalidParameterError, match=":2:.*max_edge_length"):
+        load_config(path)
+    args = build_parser().parse_args(["trees", "in.laz", "-o", "out.laz", "--understory-height", "false"])
+    assert args.understory_height is False

@@ -6,7 +6,8 @@ tuple of Params and calls :func:`check_values` on its keyword arguments. A ``Par
 (``float``, ``int``, ``bool``, ``str``, ``list``, or ``object`` for "the owner checks it"), the default
 (:data:`REQUIRED` when there is none), the range (``low``/``high``, open or closed) or the ``choices``, a
 one-line ``help`` and an optional ``unit``; ``auto=True`` also accepts the string ``"auto"`` (a value derived
-from the data at run time) and ``none_ok=True`` accepts None (no limit / the preset's value). From that one
+from the data at run time), ``none_ok=True`` accepts None (no limit / the preset's value) and ``off_ok=True``
+accepts False (a step switched off). From that one
 declaration come the constructor's validation (one :class:`~forestseg.errors.InvalidParameterError` naming
 the owner, the parameter, what is allowed and what was given; bools are never numbers), the argparse flags
 (:func:`add_arguments`), the TOML schema of ``forestseg run`` (``_config``), ``params()``, a ``repr`` that
@@ -59,6 +60,7 @@ class Param:
     increasing: bool = False  # list items strictly increasing
     auto: bool = False  # also "auto": derived from the data
     none_ok: bool = False  # also None
+    off_ok: bool = False  # also False
 
     # -------------------------------------------------------------------------------------- description
     def allowed(self) -> str:
@@ -89,6 +91,8 @@ class Param:
             text = "a value"
         if self.auto:
             text += ' or "auto"'
+        if self.off_ok:
+            text += " or false"
         if self.none_ok:
             text += " or none"
         return text
@@ -103,6 +107,8 @@ class Param:
         InvalidParameterError naming `owner`, the parameter, what is allowed and `value`."""
         if value is None and self.none_ok:
             return None
+        if value is False and self.off_ok:
+            return False
         if self.auto and isinstance(value, str) and value == AUTO:
             return AUTO
         if self.type is object:
@@ -278,6 +284,8 @@ def _literal(p: Param, text: str):
         return AUTO
     if p.none_ok and text.lower() in ("none", "null"):
         return None
+    if p.off_ok and text.lower() in ("false", "off", "no"):
+        return False
     if p.type is list:
         body = text[1:-1] if text.startswith("[") and text.endswith("]") else text
         try:

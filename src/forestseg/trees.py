@@ -34,8 +34,6 @@ Popescu, S. C., Wynne, R. H. (2004). Seeing the trees in the forest (variable wi
 from __future__ import annotations
 
 import logging
-import math
-import numbers
 import time
 import warnings
 
@@ -59,18 +57,6 @@ __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canop
 #: Columns of the per-tree table returned by :func:`segment_trees` (and :func:`tree_table`).
 TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh", "crown_base_height",
                 "crown_area", "crown_diameter", "n_points")
-
-
-def _length_or_off(name: str, value) -> None:
-    """A GAESegmenter length that may be switched off: a number (> 0 for max_edge_length), False or None."""
-    if value is None or value is False:
-        return
-    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
-    if ok and name == "max_edge_length":
-        ok = value > 0
-    if not ok:
-        low = " > 0" if name == "max_edge_length" else ""
-        raise InvalidParameterError(f"GAESegmenter: {name} must be a number{low} or false or none, got {value!r}")
 
 
 # ====================================================================================== what the data holds
@@ -431,7 +417,7 @@ _GAE_PRESETS = {
 # edges that join two different trees of the seeds' first cut.
 _GAE_PRESETS["learned"] = dict(_GAE_PRESETS["default"], edge_cost="gae")
 
-_OFF_LENGTHS = ("understory_height", "max_edge_length")  # False switches these off
+_OFF_LENGTHS = ("understory_height", "max_edge_length")  # False (off_ok) switches these off
 
 
 def _preset(help_text: str, kind, **bounds) -> dict:
@@ -481,11 +467,11 @@ class GAESegmenter(Configurable):
                                       low_open=True)),
         Param("outliers", **_preset("radius outlier filter (the paper's) on the voxel centroids", bool)),
         Param("understory_height", **_preset("drop points lower than this above ground before the graph; false: "
-                                             "keep every non-ground point", object, unit="m")),
+                                             "keep every non-ground point", float, unit="m", off_ok=True)),
         Param("graph", **_preset("K nearest neighbours in xy (the paper) or in xyz", str, choices=("2d", "3d"))),
         Param("k", **_preset("neighbours per node (paper: 250)", int, low=1)),
-        Param("max_edge_length", **_preset("drop graph edges longer than this (3D); false: no limit", object,
-                                           unit="m")),
+        Param("max_edge_length", **_preset("drop graph edges longer than this (3D); false: no limit", float,
+                                           unit="m", low=0, low_open=True, off_ok=True)),
         Param("node_features", **_preset("xyz: standardised coordinates (the paper); geometric: also height, "
                                          "verticality, linearity", str, choices=("xyz", "geometric"))),
         Param("hidden_channels", **_preset("width of the first GCN layer", int, low=1)),
@@ -527,11 +513,6 @@ class GAESegmenter(Configurable):
         Param("verbose", bool, False, "log the training loss every 25 epochs (logger forestseg.trees, INFO)"),
     )
     family = "its"
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        for name in _OFF_LENGTHS:  # a length, or False for "off" (None: the preset's)
-            _length_or_off(name, getattr(self, name))
 
     def config(self) -> dict:
         """The preset's values with this object's overrides (None = preset value)."""
@@ -683,8 +664,6 @@ class GAESegmenter(Configurable):
 
 for _name, _values in _GAE_PRESETS.items():  # a preset is checked where it is defined, like PRESETS
     check_values(f"GAESegmenter preset {_name!r}", GAESegmenter.PARAMS, _values, fill=False)
-    for _length in _OFF_LENGTHS:
-        _length_or_off(_length, _values[_length])
 
 
 def _one_crown(xyz, hag, piece, crown_ratio):
