@@ -445,7 +445,8 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     cell = config["raster"]["cell"]
     extent = report.grid_extent(cloud.xyz[:, :2], cell)  # CHM and DTM on one grid
     signal = ~np.isin(cloud["classification"], NOISE_CLASSES)
-    chm = report.chm_grid(cloud.xyz[signal], cloud["HeightAboveGround"][signal], cell, extent=extent)
+    chm = report.chm_grid(cloud.xyz[signal], cloud["HeightAboveGround"][signal], cell, extent=extent,
+                          fill_passes=CHM_FILL_PASSES)
     chm = (np.where(np.isnan(chm[0]), np.nan, np.maximum(chm[0], 0.0)).astype(np.float32), chm[1], chm[2])
     report.write_geotiff(work / "chm.tif", chm[0], chm[1], chm[2], cell, crs)
     ground = cloud["classification"] == GROUND
@@ -469,9 +470,10 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
 
 # ----------------------------------------------------------------------------------------------- over tiles
 TILED_CLOUDS = "clouds"  # a tiled run writes the cloud of each input as clouds/NAME
-# ground points read around a tile for its DTM cells: the TIN's edge (and the nearest-point fill outside the
-# ground's hull) stays that far from them (with 5 m, 2 of 5772 cells of the test's DTM differed, by 9 cm)
+# TIN nodes taken around a tile for its DTM cells: the TIN's edge (and the nearest-node fill outside the
+# nodes' hull) stays that far from them (with 5 m, 2 of 5772 cells of the test's DTM differed, by 9 cm)
 DTM_MARGIN = 10.0
+CHM_FILL_PASSES = 2  # chm.tif's gap filling (forestseg.raster.chm_grid), in memory and over tiles
 
 
 def _scan(files, chunk_points: int) -> dict:
@@ -500,48 +502,62 @@ def _cells_of(a0: float, a1: float, origin: float, cell: float, n: int, down: bo
     return min(max(first, 0), n), min(max(stop, 0), n)
 
 
-def _mosaics(files, extent, cell: float, tile_size: float, margin: float, quiet: bool):
-    """CHM and DTM on the grid `extent`, each tile's cells (those whose centre its core holds) computed from
-    the points of the tile and `margin` metres around it, as :func:`_write_products` computes them on the
-    whole cloud: the CHM equals the whole cloud's (a cell and its hole filling need the points of a few cells
-    only), the DTM's TIN is the region's (equal away from the region's edge; cells farther than `margin` from
-    any ground point stay empty)."""
-    from tqdm import tqdm
+class _Rasters:
+    """The CHM and DTM of a tiled run, fed chunk by chunk on the grid `extent`.
 
-    from . import raster
-    from .tiling import read_region
+    CHM: the highest height of each cell, then the gap filling on the whole grid: the CHM of the whole cloud,
+    as :func:`_write_products` makes it. DTM: the TIN nodes (the lowest ground point of each cell, as
+    :func:`forestseg.preprocessing.ground_model` thins), a TIN per tile over the nodes of the tile and
+    :data:`DTM_MARGIN` around it, sampled at the cells whose centre the tile's core holds: the whole TIN's
+    values away from the nodes' edge; cells farther than the margin from any node stay empty."""
 
-    xmin, ymax, rows, cols = extent
-    chm = np.full((rows, cols), np.nan, np.float32)
-    dtm = np.full((rows, cols), np.nan, np.float32)
-    x_keys = range(math.floor(xmin / tile_size), math.floor((xmin + cols * cell) / tile_size) + 1)
-    y_keys = range(math.floor((ymax - rows * cell) / tile_size), math.floor(ymax / tile_size) + 1)
-    pad = 4  # CHM cells around a tile's cells: its hole filling looks two cells out (two passes)
-    for ix, iy in tqdm([(i, j) for i in x_keys for j in y_keys], desc="raster tiles", disable=quiet,
-                       file=sys.stderr, unit="tile"):
-        x0, y0, x1, y1 = ix * tile_size, iy * tile_size, (ix + 1) * tile_size, (iy + 1) * tile_size
-        c0, c1 = _cells_of(x0, x1, xmin, cell, cols)
-        r0, r1 = _cells_of(y0, y1, ymax, cell, rows, down=True)
-        if c0 >= c1 or r0 >= r1:
-            continue
-        m = max(margin, pad * cell)
-        region, _, _ = read_region(files, (x0 - m, y0 - m, x1 + m, y1 + m), ("forestseg_class", "HeightAboveGround"))
-        if not len(region):
-            continue
-        cls = np.asarray(region["forestseg_class"])
-        signal = ~np.isin(cls, NOISE_CLASSES)
-        pc0, pc1, pr0, pr1 = max(c0 - pad, 0), min(c1 + pad, cols), max(r0 - pad, 0), min(r1 + pad, rows)
-        if signal.any():
-            part, _, _ = raster.chm_grid(region.xyz[signal], region["HeightAboveGround"][signal], cell,
-                                         extent=(xmin + pc0 * cell, ymax - pr0 * cell, pr1 - pr0, pc1 - pc0))
-            chm[r0:r1, c0:c1] = part[r0 - pr0:r1 - pr0, c0 - pc0:c1 - pc0]
+    def __init__(self, extent, cell: float):
+        self.xmin, self.ymax, self.rows, self.cols = extent
+        self.cell = float(cell)
+        self.top = np.full(self.rows * self.cols, -np.inf)
+        self.nodes = []
+
+    def add(self, xyz, cls, height) -> None:
+        from .preprocessing import NOISE_CLASSES, lowest_per_cell
+
+        signal = ~np.isin(cls, NOISE_CLASSES) & np.isfinite(height)
+        c = np.floor((xyz[signal, 0] - self.xmin) / self.cell).astype(np.int64)
+        r = np.floor((xyz[signal, 1] - (self.ymax - self.rows * self.cell)) / self.cell).astype(np.int64)
+        keep = (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
+        np.maximum.at(self.top, r[keep] * self.cols + c[keep], height[signal][keep])
         ground = cls == GROUND
         if ground.any():
-            part, _, _ = raster.dtm_grid(region.xyz[ground], cell,
-                                         extent=(xmin + c0 * cell, ymax - r0 * cell, r1 - r0, c1 - c0))
-            dtm[r0:r1, c0:c1] = part
-    chm = np.where(np.isnan(chm), np.nan, np.maximum(chm, 0.0)).astype(np.float32)
-    return chm, dtm
+            self.nodes.append(lowest_per_cell(xyz[ground], self.cell))
+
+    def chm(self) -> np.ndarray:
+        from .raster import fill_gaps
+
+        chm = self.top.reshape(self.rows, self.cols).copy()
+        chm[~np.isfinite(chm)] = np.nan
+        chm = fill_gaps(chm, CHM_FILL_PASSES)[::-1]  # row 0 north, as GeoTIFF stores it
+        return np.where(np.isnan(chm), np.nan, np.maximum(chm, 0.0)).astype(np.float32)
+
+    def dtm(self, tile_size: float) -> np.ndarray:
+        from .preprocessing import lowest_per_cell
+        from .raster import dtm_grid
+
+        dtm = np.full((self.rows, self.cols), np.nan, np.float32)
+        if not self.nodes:
+            return dtm
+        nodes = lowest_per_cell(np.vstack(self.nodes), self.cell)
+        cell, xmin, ymax, m = self.cell, self.xmin, self.ymax, DTM_MARGIN
+        for ix in range(math.floor(xmin / tile_size), math.floor((xmin + self.cols * cell) / tile_size) + 1):
+            x0, x1 = ix * tile_size, (ix + 1) * tile_size
+            c0, c1 = _cells_of(x0, x1, xmin, cell, self.cols)
+            near_x = (nodes[:, 0] >= x0 - m) & (nodes[:, 0] <= x1 + m)
+            for iy in range(math.floor((ymax - self.rows * cell) / tile_size), math.floor(ymax / tile_size) + 1):
+                y0, y1 = iy * tile_size, (iy + 1) * tile_size
+                r0, r1 = _cells_of(y0, y1, ymax, cell, self.rows, down=True)
+                near = near_x & (nodes[:, 1] >= y0 - m) & (nodes[:, 1] <= y1 + m)
+                if c0 < c1 and r0 < r1 and near.any():
+                    dtm[r0:r1, c0:c1] = dtm_grid(nodes[near], cell,
+                                                 extent=(xmin + c0 * cell, ymax - r0 * cell, r1 - r0, c1 - c0))[0]
+        return dtm
 
 
 def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
@@ -555,7 +571,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     :class:`~forestseg.stages.TreesStage` (trees anchored by their apex, ids unique over tiles and inputs).
     Then streaming passes over their outputs give the layer tables (the additive accumulators of
     :class:`forestseg.layers.LayerStats`), the trees table and crowns (from the points of trees), the
-    CHM / DTM mosaics (:func:`_mosaics`), the report and the cloud of each input (``clouds/NAME``: every
+    CHM and DTM (:class:`_Rasters`), the report and the cloud of each input (``clouds/NAME``: every
     input point and field, vendor classes kept unless ``run.write_classes``).
 
     Equal to the in-memory run where the maths allows: the derived defaults (the density is counted over all
@@ -628,6 +644,9 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         veg_n, veg_lo, veg_hi = 0, np.inf, -np.inf
         counts = {"points": 0, "noise": 0, "ground": 0}
         trees_parts, flagged = [], []
+        cell = resolved["raster"]["cell"]
+        extent = report.grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)  # CHM and DTM on one grid
+        rasters = _Rasters(extent, cell)
 
         def layer_values(chunk):
             cls = np.asarray(chunk["forestseg_class"])
@@ -640,6 +659,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             for chunk in io.iter_chunks(path, chunk_points):
                 cls, height, valid_idx, values = layer_values(chunk)
                 stats.add(chunk.xyz, cls, height, valid_idx, values)
+                rasters.add(chunk.xyz, cls, height)
                 veg = vegetation_mask(cls, height)
                 if veg.any():
                     veg_n += int(veg.sum())
@@ -669,10 +689,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         del trees_parts, xyz_t, tree_t
 
         bar.stage("rasters")
-        cell = resolved["raster"]["cell"]
-        extent = report.grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)
-        labelled_files = scan_inputs(labelled)
-        chm, dtm = _mosaics(labelled_files, extent, cell, first["tile_size"], DTM_MARGIN, quiet)
+        chm, dtm = rasters.chm(), rasters.dtm(first["tile_size"])
 
         bar.stage("write")
         work = _outputs.temp_dir(out_dir)

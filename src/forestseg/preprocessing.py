@@ -312,6 +312,17 @@ def classify_ground(cloud: PointCloud, algorithm=None) -> PointCloud:
 
 
 # ----------------------------------------------------------------------------------------------- height
+def lowest_per_cell(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """The lowest point of each `cell`-sized cell (cells on multiples of `cell`), in cell order: the nodes of
+    :func:`ground_model`. The nodes of the parts of a cloud, thinned again, are the nodes of the cloud."""
+    keys = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    order = np.lexsort((xyz[:, 2], keys[:, 1], keys[:, 0]))
+    sorted_keys = keys[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
+    return xyz[order[first]]
+
+
 def ground_model(ground_xyz: np.ndarray, cell: float = 0.5):
     """A function (x, y) -> ground elevation: a TIN over the ground points thinned to one per grid cell.
 
@@ -321,12 +332,7 @@ def ground_model(ground_xyz: np.ndarray, cell: float = 0.5):
     from scipy.interpolate import LinearNDInterpolator
     from scipy.spatial import QhullError
 
-    keys = np.floor(ground_xyz[:, :2] / cell).astype(np.int64)
-    order = np.lexsort((ground_xyz[:, 2], keys[:, 1], keys[:, 0]))
-    sorted_keys = keys[order]
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
-    nodes = ground_xyz[order[first]]
+    nodes = lowest_per_cell(ground_xyz, cell)
     nearest = cKDTree(nodes[:, :2])
     tin = None
     if len(nodes) >= 3:

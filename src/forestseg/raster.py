@@ -19,7 +19,7 @@ from scipy import ndimage
 from .errors import EmptyCloudError, InputError, InvalidParameterError
 from .preprocessing import ground_model
 
-__all__ = ["cell_size", "grid_extent", "canopy_height_model", "chm_grid", "dtm_grid", "hull_rings",
+__all__ = ["cell_size", "grid_extent", "canopy_height_model", "fill_gaps", "chm_grid", "dtm_grid", "hull_rings",
            "ring_area", "hull_areas", "crown_polygons"]
 
 
@@ -79,9 +79,15 @@ def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 
     np.maximum.at(chm, rows * shape[1] + cols, np.asarray(height, dtype=np.float64))
     chm = chm.reshape(shape)
     chm[~np.isfinite(chm)] = np.nan
+    return fill_gaps(chm, fill_passes), origin, np.column_stack([rows, cols])
+
+
+def fill_gaps(chm: np.ndarray, passes: int = 2) -> np.ndarray:
+    """Fill, in place, the empty (NaN) cells of `chm` that have >= 3 filled 8-neighbours with their mean,
+    `passes` times (small gaps only); returns `chm`."""
     kernel = np.ones((3, 3))
     kernel[1, 1] = 0
-    for _ in range(fill_passes):
+    for _ in range(passes):
         empty = np.isnan(chm)
         if not empty.any():
             break
@@ -90,7 +96,7 @@ def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 
         count = ndimage.convolve(valid, kernel, mode="constant")
         fill = empty & (count >= 3)
         chm[fill] = total[fill] / count[fill]
-    return chm, origin, np.column_stack([rows, cols])
+    return chm
 
 
 def chm_grid(xyz: np.ndarray, height: np.ndarray | None = None, cell: float = 0.5, *, fill_holes: bool = True,
