@@ -28,13 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _outputs, io
+from . import __version__, _outputs, io, report
 from ._config import AUTO, build, plain, to_toml
 from .cloud import PointCloud
 from .errors import ForestsegError, InputError, InvalidParameterError
-from .stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
 from .gis.crs import crs_mismatch
-from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, vegetation_mask
+from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
+                     profile_borders, vegetation_layers, write_outputs)
+from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, lowest_per_cell, vegetation_mask
+from .raster import dtm_grid, fill_gaps
+from .stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
+from .tiling import check_tiling, run_tiled, scan_inputs
+from .trees import TABLE_FIELDS, segment_trees, tree_table
 
 log = logging.getLogger(__name__)
 
@@ -220,7 +225,6 @@ class _Bar:
 def _prepare_input(cloud: PointCloud, stage, action: str, bar: _Bar):
     """One input: forestseg's classes (:class:`forestseg.stages.ClassifyStage` on the input as one region).
     Ground is decided per input: one classified file does not make the others classified."""
-
     original = np.asarray(cloud.attrs["classification"]) if "classification" in cloud.attrs else None
     bar.stage("outliers, ground")
     values = run_whole(stage, cloud)
@@ -254,13 +258,11 @@ def _check_raster_bounds(lo, hi, cell) -> None:
 
 def classify_stage(config: dict, outliers, ground):
     """The run's first stage (:class:`forestseg.stages.ClassifyStage`) from the configuration."""
-
     return ClassifyStage(outliers, ground, config["ground"]["use_existing"])
 
 
 def height_stage(config: dict):
     """The run's second stage (:class:`forestseg.stages.HeightStage`) from the configuration."""
-
     return HeightStage(config["ground"]["dtm_cell"])
 
 
@@ -280,8 +282,6 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         return run_tiles(inputs, out_dir, config, given, reference=reference, overwrite=overwrite, quiet=quiet,
                          keep=keep, tile_size=tile_size, buffer=buffer, workers=workers, scheduler=scheduler,
                          keep_work=keep_work)
-    from .layers import vegetation_layers
-    from .trees import segment_trees
 
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -405,8 +405,6 @@ def _finish(work: Path, out_dir: Path, keep) -> None:
 
 def _output_cloud(cloud: PointCloud, original, layers, write_classes: bool) -> PointCloud:
     """The cloud as written: the input's fields and classes, forestseg's results in fields of their own."""
-    from .layers import asprs_classification
-
     layer = np.asarray(cloud.attrs.get("layer", np.zeros(len(cloud), np.uint8)))
     ours = asprs_classification(np.asarray(cloud["classification"]), layer).astype(np.uint8)
     fields = {"forestseg_class": ours, "layer": layer.astype(np.uint8),
@@ -430,10 +428,6 @@ def _rounded(table: dict) -> dict:
 
 def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Path, config, settings, timings,
                     counts, inputs):
-    from . import report
-    from .layers import write_outputs
-    from .trees import TABLE_FIELDS
-
     crs = report.crs_wkt(cloud.header) if cloud.header is not None else None
     io.write(out_cloud, work / "cloud.laz")
     if table is None:
@@ -456,7 +450,6 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     if layers is not None:
         write_outputs(dataclasses.replace(layers, cloud=None), work)  # the points are in cloud.laz
         (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
-    from . import __version__
 
     (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
     view_fields = {n: out_cloud[n] for n in ("treeID", "layer", "HeightAboveGround", "forestseg_class",
@@ -518,7 +511,6 @@ class _Rasters:
         self.nodes = []
 
     def add(self, xyz, cls, height) -> None:
-        from .preprocessing import NOISE_CLASSES, lowest_per_cell
 
         signal = ~np.isin(cls, NOISE_CLASSES) & np.isfinite(height)
         c = np.floor((xyz[signal, 0] - self.xmin) / self.cell).astype(np.int64)
@@ -530,7 +522,6 @@ class _Rasters:
             self.nodes.append(lowest_per_cell(xyz[ground], self.cell))
 
     def chm(self) -> np.ndarray:
-        from .raster import fill_gaps
 
         chm = self.top.reshape(self.rows, self.cols).copy()
         chm[~np.isfinite(chm)] = np.nan
@@ -538,8 +529,6 @@ class _Rasters:
         return np.where(np.isnan(chm), np.nan, np.maximum(chm, 0.0)).astype(np.float32)
 
     def dtm(self, tile_size: float) -> np.ndarray:
-        from .preprocessing import lowest_per_cell
-        from .raster import dtm_grid
 
         dtm = np.full((self.rows, self.cols), np.nan, np.float32)
         if not self.nodes:
@@ -584,12 +573,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     ``layers.height_ref = "ground"``; ``reference`` (evaluation) is not available over tiles.
     """
     from tqdm import tqdm
-
-    from . import report
-    from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
-                         profile_borders, write_outputs)
-    from .tiling import check_tiling, run_tiled, scan_inputs
-    from .trees import tree_table
 
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -760,7 +743,6 @@ def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, lay
                           inputs, view_parts, crs_of):
     import laspy
 
-    from . import __version__, report
 
     with laspy.open(crs_of) as reader:
         crs = report.crs_wkt(reader.header)
