@@ -358,19 +358,6 @@ def feature_names(features) -> tuple[str, ...]:
     return tuple(names)
 
 
-def _positive_number(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (numbers.Real, np.floating, np.integer)):
-        raise InvalidParameterError(f"{name} must be a positive number, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v) or v <= 0.0:
-        raise InvalidParameterError(f"{name} must be a positive finite number, got {value!r}")
-    return v
-
-
-def _check_radius(radius) -> float:
-    return _positive_number("radius", radius)
-
-
 def _check_n_jobs(n_jobs) -> int:
     max_threads = numba.config.NUMBA_NUM_THREADS
     if n_jobs is None or n_jobs == -1:
@@ -515,7 +502,7 @@ def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = 
         Coordinates of the wrong shape, non-finite, or no point at all.
     """
     names = feature_names(features)
-    r = _check_radius(radius)
+    r = FEATURES_PARAMS[0].check(radius, "compute_features")
     threads = _check_n_jobs(n_jobs)
     xyz = _check_xyz(xyz)
     n = len(xyz)
