@@ -153,7 +153,7 @@ def _done_tiles(args, summary: dict) -> None:
 def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
     from .tiling import check_tiling, expand_inputs
 
-    check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler)
+    check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler, args.worker_timeout)
     inputs = expand_inputs(args.input)
     if len(inputs) == 1 and not Path(args.output).is_dir() and Path(args.output).suffix:
         return inputs, [_check_output(args.output)]
@@ -179,7 +179,8 @@ def cmd_features(args):
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
             summary = run_tiled(FeaturesStage(args.radius, tuple(names)), inputs, outputs, tile_size=args.tile_size,
-                                buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+                                buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
+                                worker_timeout=args.worker_timeout)
             _write_tiled_params(args, inputs, outputs, {"features": {"radius": args.radius, "features": names}},
                                 summary)
         _done_tiles(args, summary)
@@ -229,7 +230,8 @@ def cmd_layers(args):
             result = tiled_layers(inputs, outputs, Path(args.output), args.radius, width=args.width,
                                   min_points=args.min_points, heights=heights, height_ref=args.height_ref,
                                   features=names, asprs_classes=args.asprs_classes, tile_size=args.tile_size,
-                                  buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+                                  buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
+                                  worker_timeout=args.worker_timeout)
         _done_tiles(args, result.params["tiling"])
     else:
         args.input = args.input[0]
@@ -261,7 +263,8 @@ def cmd_trees(args):
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
             summary = run_tiled(TreesStage(algorithm), inputs, outputs, tile_size=args.tile_size, buffer=args.buffer,
-                                workers=args.workers, scheduler=args.scheduler, quiet=args.quiet)
+                                workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
+                                worker_timeout=args.worker_timeout)
             _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},
                                 summary)
         _done_tiles(args, summary)
@@ -620,11 +623,14 @@ def _positive_float(text: str) -> float:
 
 
 def _tiling_options(p, title: str = "tiles (used with several inputs or any of these options)") -> None:
+    from .tiling import TILING_PARAMS
+
     group = p.add_argument_group(title)
     group.add_argument("--tile-size", type=_positive_float, help="tile side, m [from a 4 M points per tile budget]")
     group.add_argument("--buffer", type=float, help="margin read around each tile, m [what the stage needs]")
     group.add_argument("--workers", type=int, help="local worker processes [one per core]")
     group.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    add_arguments(group, TILING_PARAMS)
     group.add_argument("--keep-work", action="store_true",
                        help="keep the tiles' work folder (.forestseg-STAGE) after success, to resume or inspect")
 

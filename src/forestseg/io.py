@@ -181,7 +181,8 @@ def _check_chunk_table(path, header, handle, start, size, count) -> None:
             raise InputError(f"{path}: the header says {count} points, the file's chunks hold {held}")
 
 
-def _las_to_cloud(points, header, path: Path) -> PointCloud:
+def las_to_cloud(points, header, path: Path) -> PointCloud:
+    """A PointCloud from laspy point records (missing "no data" values as NaN), with `header` attached."""
     attrs = {}
     no_data = extra_no_data(header)
     for name in points.point_format.dimension_names:
@@ -210,7 +211,7 @@ def _read_las(path: Path) -> PointCloud:
         raise _las_error(path, error) from None
     if len(las.points) != las.header.point_count:
         raise InputError(f"{path}: truncated file ({len(las.points)} of {las.header.point_count} points)")
-    return _las_to_cloud(las.points, las.header, path)
+    return las_to_cloud(las.points, las.header, path)
 
 
 def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
@@ -224,7 +225,7 @@ def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
         with laspy.open(path) as reader:
             check_las_header(path, reader.header)
             for points in reader.chunk_iterator(chunk_size):
-                yield _las_to_cloud(points, reader.header, path)
+                yield las_to_cloud(points, reader.header, path)
     except InputError:
         raise
     except Exception as error:
@@ -409,12 +410,14 @@ def _las_header(cloud: PointCloud, new_fields: list[str]):
         for name in ("file_source_id", "system_identifier", "generating_software", "creation_date", "uuid"):
             with contextlib.suppress(Exception):
                 setattr(header, name, getattr(source, name))
-        # laspy rewrites the extra-bytes and laszip records itself
+        # laspy rewrites the extra-bytes and laszip records itself; COPC's describe the input's octree layout,
+        # which a rewritten file does not have (it is plain LAZ)
+        skip = ("ExtraBytesVlr", "LasZipVlr", "CopcInfoVlr", "CopcHierarchyVlr")
         for vlr in source.vlrs:
-            if type(vlr).__name__ not in ("ExtraBytesVlr", "LasZipVlr"):
+            if type(vlr).__name__ not in skip:
                 header.vlrs.append(vlr)
         if source.evlrs:
-            header.evlrs = list(source.evlrs)
+            header.evlrs = [v for v in source.evlrs if type(v).__name__ not in skip]
         if header.version.minor >= 4 and any(type(v).__name__ == "WktCoordinateSystemVlr" for v in header.vlrs):
             header.global_encoding.wkt = True
         no_data = extra_no_data(source)

@@ -35,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io, retile
+from . import copc, io, retile
 from .cloud import PointCloud
+from ._params import Param, check_values
 from .errors import ForestsegError, InputError, InvalidParameterError
 from .gis.crs import crs_key, crs_mismatch
 from .stages import FeaturesStage, LayersStage, TileOutput, TreesStage  # noqa: F401 (the stages' old home)
@@ -49,6 +50,13 @@ MAX_TILES = 100_000
 MAX_WORKERS_PER_CORE = 4
 FULL_HASH_BYTES = 256 * 2**20  # inputs up to this size are hashed whole (about 0.5 s); larger: head and tail
 HASH_SAMPLE_BYTES = 4 * 2**20
+WORKER_POLL_S = 2.0  # how often a run checks that its cluster still has workers
+
+#: Tiling options declared once (the flags and the checks come from here).
+TILING_PARAMS = (
+    Param("worker_timeout", float, 120.0, low=0, low_open=True, unit="s",
+          help="stop (exit 2) when the Dask cluster has had no worker this long, instead of waiting forever"),
+)
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +127,8 @@ def scan_inputs(paths) -> list[InputFile]:
             with laspy.open(path) as reader:
                 header = reader.header
                 io.check_las_header(path, header)
+                if copc.is_copc(path):
+                    copc.nodes(path)  # its octree checked against the header and the file size
                 bounds = (float(header.mins[0]), float(header.mins[1]), float(header.maxs[0]), float(header.maxs[1]))
                 inputs.append(InputFile(os.path.abspath(path), int(header.point_count), bounds,
                                         crs_key(header), fingerprint(path)))
@@ -208,6 +218,13 @@ def read_tile(job: dict):
     region = retile.region_of(key, job["tile_size"], job["buffer"])
     parts, decompressed = [], 0
     for file_index in job["sources"]:
+        path = job["inputs"][file_index].path
+        if copc.is_copc(path):  # read by bounds, no retiling
+            xyz, attrs, point_index, count = copc.read_region(path, region, stage.fields)
+            decompressed += count
+            if len(xyz):
+                parts.append((xyz, attrs, file_index, point_index))
+            continue
         records = retile.read_piece(job["pieces_dir"], file_index, key)
         if records is not None:
             xyz = np.column_stack([records["x"], records["y"], records["z"]])
@@ -216,9 +233,8 @@ def read_tile(job: dict):
     return (*gather(parts, stage.fields, f"region {region}"), decompressed)
 
 
-def run_tile(job: dict, *_indexed) -> dict:
-    """One task: read the tile and its buffer, run the stage, save what it reports (`_indexed`: the results
-    of the retiling tasks of its files, which Dask runs first)."""
+def run_tile(job: dict) -> dict:
+    """One task: read the tile and its buffer (its files retiled first), run the stage, save what it reports."""
     key, tile_size = tuple(job["key"]), job["tile_size"]
     stage = job["stage"]
     out = Path(job["work_dir"]) / "tiles" / f"{key[0]}_{key[1]}.npz"
@@ -332,8 +348,10 @@ def _client(workers, scheduler, quiet):
 _SCHEDULER = re.compile(r"^(tcp|tls|ucx|ws|wss)://[^\s/]+:\d+/?$")
 
 
-def check_tiling(tile_size=None, buffer=None, workers=None, scheduler=None) -> None:
+def check_tiling(tile_size=None, buffer=None, workers=None, scheduler=None, worker_timeout=None) -> None:
     """Refuse tiling options no run can use, before any file is read."""
+    if worker_timeout is not None:
+        check_values("tiling", TILING_PARAMS, {"worker_timeout": worker_timeout}, fill=False)
     if tile_size is not None and not (isinstance(tile_size, (int, float)) and math.isfinite(tile_size)
                                       and tile_size > 0):
         raise InvalidParameterError(f"tiling: tile size must be a positive number, got {tile_size!r}")
@@ -390,7 +408,7 @@ def _locked(work_dir: Path):
 
 
 def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=None, scheduler=None,
-              work_dir=None, retries: int = 2, quiet: bool = False) -> dict:
+              work_dir=None, retries: int = 2, quiet: bool = False, worker_timeout=None) -> dict:
     """Run `stage` over the inputs tile by tile on Dask and write one output per input.
 
     Parameters
@@ -409,12 +427,18 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
     work_dir : path, default=None
         Where tile results and the manifest live (default: :func:`default_work_dir`, in the output folder and
         one per set of outputs). It is locked during the run: a second run on it raises at once.
+    retries : int, default=2
+        Attempts of a failed task (a killed worker's tasks are rerun elsewhere).
+    worker_timeout : float, default=None
+        Seconds without any worker after which the run stops (TileError); None: ``TILING_PARAMS``' default.
     """
     paths = [Path(p) for p in inputs]
     outputs = [Path(os.path.abspath(p)) for p in outputs]
     if len(paths) != len(outputs):
         raise InvalidParameterError("run_tiled: one output per input is needed")
-    check_tiling(tile_size, buffer, workers, scheduler)
+    check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)
+    if worker_timeout is None:
+        worker_timeout = TILING_PARAMS[0].default
     files = scan_inputs(paths)
     if tile_size is None:
         tile_size = default_tile_size(files)
@@ -424,10 +448,12 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
                                     f"inputs (at most {MAX_TILES}); use larger tiles")
     work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
     with _locked(work_dir):
-        return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet)
+        return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
+                          float(worker_timeout))
 
 
-def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet) -> dict:
+def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
+               worker_timeout) -> dict:
     from tqdm import tqdm
 
     from ._outputs import clean_stale
@@ -445,7 +471,8 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     clean_stale(work_dir / "tiles")  # temporaries of workers that were killed
     keys = tile_keys(files, tile_size)
     pieces_dir = work_dir / "pieces"
-    to_index = [i for i in range(len(files)) if str(i) not in manifest.indexed]
+    ready = {str(i) for i, f in enumerate(files) if copc.is_copc(f.path)} | set(manifest.indexed)
+    to_index = [i for i in range(len(files)) if str(i) not in ready]
     index_jobs = {i: {"input": files[i], "file_index": i, "tile_size": tile_size, "buffer": buffer,
                       "fields": stage.fields, "keys": keys, "pieces_dir": str(pieces_dir), "digest": manifest.digest,
                       "chunk_size": CHUNK_POINTS} for i in to_index}
@@ -464,37 +491,45 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         try:
             if not quiet and client.dashboard_link:
                 print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
-            from distributed import as_completed
+            # a tile is submitted once its files are retiled (no Dask dependency: a killed worker then costs
+            # only its own tasks, never the retiling results it happened to hold)
+            pending = {client.submit(retile.index_file, job, retries=retries, pure=False,
+                                     key=f"{stage.name}-retile-{i}") for i, job in index_jobs.items()}
+            file_of = {f"{stage.name}-retile-{i}": i for i in index_jobs}
+            waiting, tile_of = list(jobs), {}
 
-            indexing = {i: client.submit(retile.index_file, job, retries=retries, pure=False,
-                                         key=f"{stage.name}-retile-{i}") for i, job in index_jobs.items()}
-            file_of = {f.key: i for i, f in indexing.items()}
-            futures = [client.submit(run_tile, job, *(indexing[i] for i in job["sources"] if i in indexing),
-                                     retries=retries, pure=False, key=f"{stage.name}-tile-{k[0]}_{k[1]}")
-                       for job, k in zip(jobs, todo)]
-            tile_of = {f.key: (f"{k[0]}_{k[1]}", job["sources"]) for f, k, job in zip(futures, todo, jobs)}
+            def submit_ready():
+                for job in [j for j in waiting if all(str(i) in ready for i in j["sources"])]:
+                    waiting.remove(job)
+                    k = job["key"]
+                    future = client.submit(run_tile, job, retries=retries, pure=False,
+                                           key=f"{stage.name}-tile-{k[0]}_{k[1]}")
+                    tile_of[future.key] = f"{k[0]}_{k[1]}"
+                    pending.add(future)
+
+            submit_ready()
             bar = tqdm(total=len(keys), initial=len(keys) - len(todo), disable=quiet, desc=f"{stage.name} tiles",
                        file=sys.stderr, unit="tile")
-            for future in as_completed([*indexing.values(), *futures]):
+            for future in _completed(client, pending, scheduler, worker_timeout):
                 if future.key in file_of:  # a retiling task
                     i = file_of[future.key]
                     try:
                         manifest.indexed[str(i)] = future.result()
                         decompressed += manifest.indexed[str(i)]["decompressed"]
                         manifest.save()
-                    except Exception as error:
+                        ready.add(str(i))
+                        submit_ready()
+                    except Exception as error:  # its tiles are never submitted
                         failed_files[i] = _one_line(error)
                     continue
-                tile, sources = tile_of[future.key]
+                tile = tile_of[future.key]
                 try:
                     manifest.done[tile] = future.result()
                     decompressed += manifest.done[tile].get("decompressed", 0)
                     region_points += manifest.done[tile].get("read", 0)
                     manifest.save()
                 except Exception as error:  # reported by tile key; finished tiles stay in the manifest
-                    if not any(i in failed_files or i in indexing and indexing[i].status == "error"
-                               for i in sources):  # else its file's failure says why
-                        errors[tile] = f"{type(error).__name__}: {_one_line(error)}"
+                    errors[tile] = f"{type(error).__name__}: {_one_line(error)}"
                 bar.update(1)
             bar.close()
         finally:
@@ -518,6 +553,37 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     return {"tiles": len(keys), "tile_size": tile_size, "buffer": buffer, "work_dir": str(work_dir),
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
             "read_amplification": round(decompressed / points, 4), "region_points": region_points}
+
+
+def _completed(client, pending: set, scheduler, worker_timeout: float):
+    """The futures of `pending` as they finish (the caller may add to it meanwhile). Stops (TileError) when
+    the cluster has had no worker for `worker_timeout` seconds, or (ForestsegError) when the scheduler stops
+    answering, instead of waiting forever for tasks that nothing can run."""
+    import time
+
+    from distributed import wait
+
+    lonely_since = None
+    while pending:
+        try:
+            finished = wait(list(pending), timeout=min(WORKER_POLL_S, worker_timeout),
+                            return_when="FIRST_COMPLETED").done
+        except TimeoutError:
+            finished = set()
+        pending -= finished
+        yield from finished
+        try:
+            n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        except Exception as error:  # the scheduler is gone: comm and OS errors
+            raise ForestsegError(f"scheduler {scheduler or 'of the local cluster'} stopped answering "
+                                 f"({type(error).__name__}); rerun to resume") from None
+        if n_workers:
+            lonely_since = None
+        elif lonely_since is None:
+            lonely_since = time.monotonic()
+        elif time.monotonic() - lonely_since >= worker_timeout and pending:
+            raise TileError(f"scheduler {scheduler or 'of the local cluster'}: no worker for {worker_timeout:g} s "
+                            f"with {len(pending)} tasks left; start workers and rerun to resume")
 
 
 def _one_line(error: Exception) -> str:
@@ -649,7 +715,7 @@ def _layer_chunk(chunk: PointCloud, names, height_ref: str, lowest: float):
 def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, heights=(0.5, 2.0),
                  height_ref="ground", features=None, asprs_classes=False, *, tile_size=None, buffer=None,
                  workers=None, scheduler=None, work_dir=None, dtm_margin=5.0, n_jobs=1, retries=2,
-                 quiet=True):
+                 quiet=True, worker_timeout=None):
     """:func:`forestseg.layers.vegetation_layers` over many files, tile by tile, in bounded memory.
 
     The tables equal those of an untiled run over the merged cloud (counts exactly, means to rounding) when
@@ -673,7 +739,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
         Where the tables, figures, summary and config go (None: nothing but the per-input outputs).
     radius, width, min_points, heights, height_ref, features, asprs_classes
         As :func:`forestseg.layers.vegetation_layers`.
-    tile_size, buffer, workers, scheduler, work_dir, retries, quiet
+    tile_size, buffer, workers, scheduler, work_dir, retries, quiet, worker_timeout
         As :func:`run_tiled`; the buffer is at least the stage's (``max(radius, dtm_margin)`` when heights
         come from ground points, else ``radius``).
     dtm_margin : float, default=5.0
@@ -694,7 +760,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
 
     radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
     names = tuple(feature_names(features))
-    check_tiling(tile_size, buffer, workers, scheduler)  # before the first pass over the data
+    check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)  # before the first pass over the data
     paths = [Path(p) for p in inputs]
     outputs = [Path(p) for p in outputs]
     if len(paths) != len(outputs):
@@ -704,7 +770,8 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
     margin = 0.0 if extent["all_hag"] else float(dtm_margin)
     stage = LayersStage(float(radius), names, tuple(heights), height_ref, float(extent["lowest"]), margin, n_jobs)
     summary = run_tiled(stage, paths, outputs, tile_size=tile_size, buffer=buffer, workers=workers,
-                        scheduler=scheduler, work_dir=work_dir, retries=retries, quiet=quiet)
+                        scheduler=scheduler, work_dir=work_dir, retries=retries, quiet=quiet,
+                        worker_timeout=worker_timeout)
 
     stats = LayerStats(names, width, heights, extent["origin"])
     from ._outputs import staged
