@@ -1,69 +1,162 @@
-"""Throughput and peak memory per worker of tiled features and trees on a large synthetic forest.
+"""Tiled runs at forest size: throughput per stage, read amplification, peak memory per worker, cost per tile size.
 
-Builds a synthetic forest of `--points` points (default 20 M) as a grid of LAZ files, then runs the
-features stage and the trees stage with 1 and 2 local workers. Prints points/s and the peak resident memory
-of a worker process.
-    python benchmarks/scale.py [--points 20000000] [--tile-size 50] [--trees-method chm]
+Two synthetic forests (forestseg.synth, cached in benchmarks/.cache): airborne (ALS, `--als-density`
+pts/m², `--als-files` files of `--als-file-size` m, each a grid of 100 m plots) and backpack (`--mls-density`,
+`--mls-files` files of `--mls-file-size` m). Defaults: 4 ALS files of 400 m at 30 pts/m² (19.2 M points) and
+2 backpack files of 40 m at 1500 pts/m² (4.8 M points): 24 M points.
+
+Rows (every run writes one output per input, then the outputs are removed):
+- features in process (read all, compute_features on one thread, write), the reference of tiled features;
+- tiled features, 1 worker, tiles of 50, 100 and 250 m (the stage's buffer, one radius): cost per tile size;
+- tiled features, 100 m tiles and a 20 m buffer: read amplification (points decompressed / input points);
+- tiled features and trees (CHM), 1 and 2 workers;
+- backpack: tiled features with the default tile size (4 M points per tile): peak memory per worker.
+
+    python benchmarks/scale.py                      # full size (tens of minutes on 2 cores)
+    python benchmarks/scale.py --scale 0.25         # a quarter of every file's side: 1/16 of the points
 """
 import argparse
 import math
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from forestseg import io
-from forestseg.synth import make_plot
 from forestseg.stages import FeaturesStage, TreesStage
+from forestseg.synth import make_plot
 from forestseg.tiling import run_tiled
 
+CACHE = Path(__file__).parent / ".cache"
+PLOT = 100.0  # side of one synthetic plot (m); a file is a grid of them
 
-def build_forest(root: Path, points: int, density: float, file_size: float = 50.0):
-    """Square forest of `points` points at `density` pts/m², cut into files of `file_size` m."""
-    side = math.sqrt(points / density)
-    n = max(1, math.ceil(side / file_size))
-    paths = []
-    for i in range(n):
-        for j in range(n):
-            cloud, _ = make_plot(seed=1000 + i * n + j, size=file_size, density=density, kind="natural",
-                                 origin=(500000.0 + i * file_size, 4000000.0 + j * file_size, 100.0))
-            paths.append(io.write(cloud, root / f"tile_{i}_{j}.laz"))
+
+def build(name, n_files, file_size, density, platform, seed):
+    """`n_files` files side by side along x, each `file_size` m square; cached by their parameters."""
+    folder = CACHE / f"{name}-{n_files}x{file_size:g}m-{density:g}"
+    paths = [folder / f"{name}_{i}.laz" for i in range(n_files)]
+    if all(p.exists() for p in paths):
+        return paths
+    folder.mkdir(parents=True, exist_ok=True)
+    plot = min(PLOT, file_size)
+    per_side = max(1, round(file_size / plot))
+    for i, path in enumerate(paths):
+        parts = []
+        for a in range(per_side):
+            for b in range(per_side):
+                cloud, _ = make_plot(seed=seed + 1000 * i + per_side * a + b, size=plot, density=density,
+                                     kind="natural", platform=platform,
+                                     origin=(500000.0 + i * file_size + a * plot, 4000000.0 + b * plot, 100.0))
+                parts.append(cloud)
+        merged = _concat(parts)
+        io.write(merged, path)
+        print(f"  built {path.name}: {len(merged)} points", file=sys.stderr, flush=True)
     return paths
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--points", type=int, default=20_000_000)
-    parser.add_argument("--density", type=float, default=400.0)
-    parser.add_argument("--tile-size", type=float, default=50.0)
-    parser.add_argument("--radius", type=float, default=0.3)
-    parser.add_argument("--trees-method", choices=["chm", "gae"], default="chm")
-    parser.add_argument("--workers", default="1,2")
-    args = parser.parse_args()
-    root = Path(tempfile.mkdtemp(prefix="forestseg-scale-"))
-    try:
-        start = time.perf_counter()
-        paths = build_forest(root / "in", args.points, args.density)
-        total = sum(len(io.read(p)) for p in paths)
-        print(f"forest: {len(paths)} files, {total} points, built in {time.perf_counter() - start:.0f} s")
-        from forestseg.trees import CHMSegmenter, GAESegmenter
+def _concat(parts):
+    from forestseg.cloud import PointCloud
 
-        algorithm = CHMSegmenter() if args.trees_method == "chm" else GAESegmenter()
-        stages = [("features", FeaturesStage(args.radius)), (f"trees ({args.trees_method})", TreesStage(algorithm))]
-        print(f"{'stage':<14} {'workers':>7} {'tiles':>6} {'seconds':>8} {'points/s':>10} {'worker peak MB':>15}")
-        for label, stage in stages:
-            for workers in map(int, args.workers.split(",")):
-                out = root / f"out_{stage.name}_{workers}"
-                outputs = [out / p.name for p in paths]
-                start = time.perf_counter()
-                summary = run_tiled(stage, paths, outputs, tile_size=args.tile_size, workers=workers, quiet=True,
-                                    work_dir=out / ".work")
-                seconds = time.perf_counter() - start
-                print(f"{label:<14} {workers:>7} {summary['tiles']:>6} {seconds:8.1f} {total / seconds:10.0f} "
-                      f"{summary['worker_peak_mb']:15.0f}", flush=True)
-                shutil.rmtree(out)
+    names = set.intersection(*(set(p.attrs) for p in parts))
+    return PointCloud(np.vstack([p.xyz for p in parts]), {n: np.concatenate([p.attrs[n] for p in parts]) for n in names},
+                      parts[0].header, "synthetic forest")
+
+
+def in_process_features(paths, radius, out):
+    from forestseg.features import compute_features
+
+    clouds = [io.read(p) for p in paths]
+    values = compute_features(np.vstack([c.xyz for c in clouds]), radius, n_jobs=1)
+    start = 0
+    for path, cloud in zip(paths, clouds):
+        stop = start + len(cloud)
+        io.write(cloud.with_fields(**{n: v[start:stop] for n, v in values.items()}), out / path.name)
+        start = stop
+
+
+def row(label, points, seconds, summary=None):
+    s = summary or {}
+    tiles = s.get("tiles", "")
+    per_tile = f"{points / tiles / 1e6:.2f}" if tiles else ""
+    amp = f"{s['read_amplification']:.2f}" if "read_amplification" in s else ""
+    peak = f"{s['worker_peak_mb']:.0f}" if s.get("worker_peak_mb") else ""
+    print(f"| {label} | {points / 1e6:.1f} | {tiles} | {per_tile} | {seconds:.1f} | {points / seconds / 1e3:.0f} | "
+          f"{amp} | {peak} |", flush=True)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--als-files", type=int, default=4)
+    parser.add_argument("--als-file-size", type=float, default=400.0)
+    parser.add_argument("--als-density", type=float, default=30.0)
+    parser.add_argument("--mls-files", type=int, default=2)
+    parser.add_argument("--mls-file-size", type=float, default=40.0)
+    parser.add_argument("--mls-density", type=float, default=1500.0)
+    parser.add_argument("--scale", type=float, default=1.0, help="multiply every file's side by this")
+    parser.add_argument("--radius", type=float, default=1.0, help="feature radius on ALS (m); backpack: a third")
+    parser.add_argument("--tile-sizes", default="50,100,250")
+    parser.add_argument("--skip", default="", help="comma-separated row groups to skip: inprocess,sizes,buffer,"
+                                                    "workers,trees,mls")
+    args = parser.parse_args()
+    skip = set(filter(None, args.skip.split(",")))
+    start = time.perf_counter()
+    als = build("als", args.als_files, args.als_file_size * args.scale, args.als_density, "airborne", 1)
+    mls = build("mls", args.mls_files, args.mls_file_size * args.scale, args.mls_density, "backpack", 2)
+    from forestseg.tiling import scan_inputs
+
+    n_als = sum(f.n_points for f in scan_inputs(als))
+    n_mls = sum(f.n_points for f in scan_inputs(mls))
+    print(f"ALS: {len(als)} files, {n_als} points; backpack: {len(mls)} files, {n_mls} points "
+          f"(ready in {time.perf_counter() - start:.0f} s)", flush=True)
+    print("| run | M points | tiles | M pts/tile | s | k pts/s | read ampl. | worker peak MB |")
+    print("|---|---|---|---|---|---|---|---|")
+    root = Path(tempfile.mkdtemp(prefix="forestseg-scale-"))
+
+    def tiled(label, stage, paths, points, **options):
+        out = root / "out"
+        outputs = [out / p.name for p in paths]
+        t0 = time.perf_counter()
+        summary = run_tiled(stage, paths, outputs, quiet=True, work_dir=root / "work", **options)
+        row(label, points, time.perf_counter() - t0, summary)
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(root / "work", ignore_errors=True)
+
+    try:
+        r = args.radius
+        if "inprocess" not in skip:
+            out = root / "out"
+            out.mkdir()
+            t0 = time.perf_counter()
+            in_process_features(als, r, out)
+            row(f"ALS features r={r:g}, in process, 1 thread", n_als, time.perf_counter() - t0)
+            shutil.rmtree(out)
+        if "sizes" not in skip:
+            for size in map(float, args.tile_sizes.split(",")):
+                tiled(f"ALS features r={r:g}, 1 worker, {size:g} m tiles", FeaturesStage(r), als, n_als,
+                      tile_size=size, workers=1)
+        if "buffer" not in skip:
+            tiled(f"ALS features r={r:g}, 1 worker, 100 m tiles, buffer 20 m", FeaturesStage(r), als, n_als,
+                  tile_size=100.0, buffer=20.0, workers=1)
+        if "workers" not in skip:
+            for workers in (1, 2):
+                tiled(f"ALS features r={r:g}, {workers} worker(s), 100 m tiles", FeaturesStage(r), als, n_als,
+                      tile_size=100.0, workers=workers)
+        if "trees" not in skip:
+            from forestseg.trees import CHMSegmenter
+
+            for workers in (1, 2):
+                tiled(f"ALS trees (CHM), {workers} worker(s), 100 m tiles", TreesStage(CHMSegmenter()), als, n_als,
+                      tile_size=100.0, workers=workers)
+        if "mls" not in skip:
+            for workers in (1, 2):
+                tiled(f"backpack features r={r / 3:g}, {workers} worker(s), default tiles (4 M pts)",
+                      FeaturesStage(r / 3), mls, n_mls, workers=workers)
     finally:
         shutil.rmtree(root, ignore_errors=True)
+    print(f"total {time.perf_counter() - start:.0f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ def test_tile_regions_from_the_pieces_equal_a_scan_of_the_files(two_files, tmp_p
     for key in keys:
         region = region_of(key, tile_size, buffer)
         job = {"key": key, "tile_size": tile_size, "buffer": buffer, "stage": SimpleNamespace(fields=fields),
-               "sources": [0, 1], "pieces_dir": str(tmp_path)}
+               "sources": [0, 1], "pieces_dir": str(tmp_path), "inputs": files}
         cloud, file_index, point_index, _ = read_tile(job)
         ref, ref_file, ref_point = read_region(files, region, fields)
         assert np.array_equal(cloud.xyz, ref.xyz) and cloud.xyz.shape == ref.xyz.shape, key

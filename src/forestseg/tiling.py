@@ -510,26 +510,26 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             submit_ready()
             bar = tqdm(total=len(keys), initial=len(keys) - len(todo), disable=quiet, desc=f"{stage.name} tiles",
                        file=sys.stderr, unit="tile")
-            for future in _completed(client, pending, scheduler, worker_timeout):
+            for future, result, error in _completed(client, pending, scheduler, worker_timeout):
                 if future.key in file_of:  # a retiling task
                     i = file_of[future.key]
-                    try:
-                        manifest.indexed[str(i)] = future.result()
-                        decompressed += manifest.indexed[str(i)]["decompressed"]
-                        manifest.save()
-                        ready.add(str(i))
-                        submit_ready()
-                    except Exception as error:  # its tiles are never submitted
+                    if error is not None:  # its tiles are never submitted
                         failed_files[i] = _one_line(error)
+                        continue
+                    manifest.indexed[str(i)] = result
+                    decompressed += result["decompressed"]
+                    manifest.save()
+                    ready.add(str(i))
+                    submit_ready()
                     continue
                 tile = tile_of[future.key]
-                try:
-                    manifest.done[tile] = future.result()
-                    decompressed += manifest.done[tile].get("decompressed", 0)
-                    region_points += manifest.done[tile].get("read", 0)
-                    manifest.save()
-                except Exception as error:  # reported by tile key; finished tiles stay in the manifest
+                if error is not None:  # reported by tile key; finished tiles stay in the manifest
                     errors[tile] = f"{type(error).__name__}: {_one_line(error)}"
+                else:
+                    manifest.done[tile] = result
+                    decompressed += result.get("decompressed", 0)
+                    region_points += result.get("read", 0)
+                    manifest.save()
                 bar.update(1)
             bar.close()
         finally:
@@ -556,9 +556,10 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
 
 
 def _completed(client, pending: set, scheduler, worker_timeout: float):
-    """The futures of `pending` as they finish (the caller may add to it meanwhile). Stops (TileError) when
-    the cluster has had no worker for `worker_timeout` seconds, or (ForestsegError) when the scheduler stops
-    answering, instead of waiting forever for tasks that nothing can run."""
+    """(future, result, error) for the futures of `pending` as they finish (the caller may add to it
+    meanwhile). Stops (TileError) when the cluster has had no worker for `worker_timeout` seconds, or
+    (ForestsegError) when the scheduler stops answering, instead of waiting forever for tasks that nothing
+    can run."""
     import time
 
     from distributed import wait
@@ -571,7 +572,16 @@ def _completed(client, pending: set, scheduler, worker_timeout: float):
         except TimeoutError:
             finished = set()
         pending -= finished
-        yield from finished
+        for future in finished:
+            if future.status == "error":
+                yield future, None, future.exception()
+                continue
+            try:
+                yield future, future.result(timeout=WORKER_POLL_S), None
+            except TimeoutError:  # its result was on a worker that died: Dask computes it again
+                pending.add(future)
+            except Exception as error:
+                yield future, None, error
         try:
             n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         except Exception as error:  # the scheduler is gone: comm and OS errors
