@@ -348,7 +348,7 @@ def cmd_run(args):
     inputs = expand_inputs(args.input)
     run(inputs, args.output, config, given, reference=args.reference, overwrite=args.overwrite, quiet=args.quiet,
         tile_size=args.tile_size, buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
-        keep_work=args.keep_work)
+        keep_work=args.keep_work, worker_timeout=args.worker_timeout)
     print(Path(args.output) / "report.html")
 
 

@@ -268,7 +268,7 @@ def height_stage(config: dict):
 
 def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
         quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
-        keep_work: bool = False) -> dict:
+        keep_work: bool = False, worker_timeout=None) -> dict:
     """Run the whole chain on `inputs` and write every product into `out_dir`. Returns a summary.
 
     `config` is a resolved configuration (:func:`forestseg._config.load_config`); its "auto" values are
@@ -281,7 +281,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     if any(v is not None for v in (tile_size, buffer, workers, scheduler)):
         return run_tiles(inputs, out_dir, config, given, reference=reference, overwrite=overwrite, quiet=quiet,
                          keep=keep, tile_size=tile_size, buffer=buffer, workers=workers, scheduler=scheduler,
-                         keep_work=keep_work)
+                         keep_work=keep_work, worker_timeout=worker_timeout)
 
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -551,7 +551,7 @@ class _Rasters:
 
 def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
               quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
-              keep_work: bool = False, chunk_points: int = 1_000_000) -> dict:
+              keep_work: bool = False, chunk_points: int = 1_000_000, worker_timeout=None) -> dict:
     """:func:`run` over tiles (:func:`forestseg.tiling.run_tiled`), in memory bounded by the tile for the
     per-point work. Returns a summary like :func:`run`'s.
 
@@ -576,7 +576,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
     start = time.perf_counter()
     out_dir = Path(out_dir)
-    check_tiling(tile_size, buffer, workers, scheduler)
+    check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)
     for key, value, why in (("outliers.action", config["outliers"]["action"], "flag"),
                             ("layers.height_ref", config["layers"]["height_ref"], "ground")):
         if value != why:
@@ -608,7 +608,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         lc, fc = resolved["layers"], resolved["features"]
         features = tuple(fc["features"])
         tiling = {"tile_size": tile_size, "buffer": buffer, "workers": workers, "scheduler": scheduler,
-                  "quiet": quiet}
+                  "quiet": quiet, "worker_timeout": worker_timeout}
 
         bar.stage("classes, heights, layers")
         prepared = [work_root / "prepared" / n for n in names]
