@@ -632,7 +632,8 @@ def _tiling_options(p, title: str = "tiles (used with several inputs or any of t
     group.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
     add_arguments(group, TILING_PARAMS)
     group.add_argument("--keep-work", action="store_true",
-                       help="keep the tiles' work folder (.forestseg-STAGE) after success, to resume or inspect")
+                       help="keep the tiles' work folder (.forestseg-STAGE; run: .DIR.forestseg-work) after success, "
+                            "to resume or inspect")
 
 
 def _global_options(parser, suppress: bool) -> None:
