@@ -140,11 +140,11 @@ def _score(pred, ref, stems, scorer, xyz, hag, veg):
 
 
 def run_case(method: str, dataset: str) -> dict:
-    from forestseg.trees import CHMSegmenter, GAESegmenter, _prepare, segment_trees
+    from forestseg.trees import CHMSegmenter, GAESegmenter, prepare, segment_trees
 
     load, scorer = DATASETS[dataset]
     cloud, ref, stems = load()
-    ctx = _prepare(cloud)  # heights and vegetation for the in-tree share, the same for every method
+    ctx = prepare(cloud)  # heights and vegetation for the in-tree share, the same for every method
     veg = ~ctx.noise & ~ctx.ground
     t0 = time.perf_counter()
     if method in FORESTSEG:

@@ -1,0 +1,187 @@
+"""The raster method: CHM tree tops (lidR ``lmf``) and seeded crown growing (lidR ``dalponte2016``)."""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from .._params import Configurable, Param
+from ..raster import canopy_height_model
+
+if TYPE_CHECKING:
+    from .segment import SegmentContext
+
+
+def _disk(radius_cells: float) -> np.ndarray:
+    r = int(np.floor(radius_cells))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return (xx * xx + yy * yy) <= radius_cells * radius_cells + 1e-9
+
+
+def locate_tops(chm: np.ndarray, resolution: float, min_height: float = 2.0, window=None,
+                ws_slope: float = 0.07, ws_intercept: float = 3.0) -> np.ndarray:
+    """Local maxima of a CHM (lidR ``lmf`` on a raster): a cell at least `min_height` high that is the
+    highest within a disc of diameter ``window`` metres (fixed) or ``ws_slope * h + ws_intercept``
+    (variable, ``window=None``). Plateaus of equal maxima give one top (their first cell in raster order).
+    Returns (n, 2) int (row, col) of the tops."""
+    h = np.where(np.isnan(chm), -np.inf, chm)
+    is_max = np.zeros(chm.shape, dtype=bool)
+    if window is not None:
+        radii = np.full(chm.shape, 0.5 * float(window) / resolution)
+    else:
+        radii = 0.5 * (ws_slope * np.maximum(h, 0.0) + ws_intercept) / resolution
+    candidates = h >= min_height
+    if not candidates.any():
+        return np.zeros((0, 2), dtype=np.int64)
+    # one maximum filter per distinct disc (radii rounded to a tenth of a cell)
+    key = np.round(radii * 10.0).astype(np.int64)
+    for k in np.unique(key[candidates]):
+        sel = candidates & (key == k)
+        filtered = ndimage.maximum_filter(h, footprint=_disk(k / 10.0), mode="constant", cval=-np.inf)
+        is_max |= sel & (h >= filtered)
+    labels, n = ndimage.label(is_max, structure=np.ones((3, 3)))
+    if n == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    flat = np.flatnonzero(labels.ravel())
+    lab = labels.ravel()[flat]
+    _, first = np.unique(lab, return_index=True)
+    cells = flat[first]
+    return np.column_stack(np.unravel_index(cells, chm.shape)).astype(np.int64)
+
+
+def locate_tops_points(xy: np.ndarray, height: np.ndarray, min_height: float = 2.0, window=None,
+                       ws_slope: float = 0.07, ws_intercept: float = 3.0) -> np.ndarray:
+    """Local maxima of the points themselves (lidR ``locate_trees(las, lmf(...))``): a point at least
+    `min_height` high that is the highest of the points within a disc of diameter ``window`` (fixed, m) or
+    ``ws_slope * h + ws_intercept`` around it. Of equal maxima within one window the first point is kept.
+    Returns the indices of the tops. Memory grows with the points per window: meant for airborne
+    densities (a few to tens of points per m²)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    h = np.asarray(height, dtype=np.float64)
+    cand = np.flatnonzero(h >= min_height)
+    if not len(cand):
+        return np.zeros(0, dtype=np.int64)
+    radius = 0.5 * (np.full(len(cand), float(window)) if window is not None else ws_slope * h[cand] + ws_intercept)
+    tree = cKDTree(xy)
+    tops = []
+    for i, nbrs in zip(cand.tolist(), tree.query_ball_point(xy[cand], radius).tolist()):
+        nbrs = np.asarray(nbrs, dtype=np.int64)
+        hn = h[nbrs]
+        if h[i] >= hn.max() and not np.any((hn == h[i]) & (nbrs < i)):
+            tops.append(i)
+    return np.asarray(tops, dtype=np.int64)
+
+
+def _grow_crowns(chm: np.ndarray, tops: np.ndarray, resolution: float, min_height: float, th_seed: float,
+                 th_crown: float, max_crown_diameter: float) -> np.ndarray:
+    """dalponte2016-like seeded region growing on the CHM. Returns a label grid (0 = no crown)."""
+    h = np.where(np.isnan(chm), -np.inf, chm)
+    labels = np.zeros(chm.shape, dtype=np.int64)
+    n = len(tops)
+    if n == 0:
+        return labels
+    labels[tops[:, 0], tops[:, 1]] = np.arange(1, n + 1)
+    seed_h = np.concatenate([[np.inf], h[tops[:, 0], tops[:, 1]]])
+    seed_r = np.concatenate([[0], tops[:, 0]])
+    seed_c = np.concatenate([[0], tops[:, 1]])
+    total = np.concatenate([[0.0], seed_h[1:]])
+    count = np.concatenate([[1.0], np.ones(n)])
+    rr, cc = np.indices(chm.shape)
+    max_r2 = (0.5 * max_crown_diameter / resolution) ** 2
+    shifts = ((1, 0), (-1, 0), (0, 1), (0, -1))
+    while True:
+        best_label = np.zeros(chm.shape, dtype=np.int64)
+        best_h = np.full(chm.shape, -np.inf)
+        free = (labels == 0) & (h > min_height)
+        for dr, dc in shifts:
+            nl = np.zeros_like(labels)
+            nh = np.full(chm.shape, -np.inf)
+            src_r = slice(max(0, -dr), chm.shape[0] - max(0, dr))
+            dst_r = slice(max(0, dr), chm.shape[0] - max(0, -dr))
+            src_c = slice(max(0, -dc), chm.shape[1] - max(0, dc))
+            dst_c = slice(max(0, dc), chm.shape[1] - max(0, -dc))
+            nl[dst_r, dst_c] = labels[src_r, src_c]
+            nh[dst_r, dst_c] = h[src_r, src_c]
+            ok = free & (nl > 0)
+            lab = np.where(ok, nl, 0)
+            sh = seed_h[lab]
+            mean = total[lab] / count[lab]
+            d2 = (rr - seed_r[lab]) ** 2 + (cc - seed_c[lab]) ** 2
+            ok &= (h > th_seed * sh) & (h > th_crown * mean) & (h <= 1.05 * sh) & (d2 <= max_r2)
+            better = ok & (nh > best_h)  # the region reaching from the highest neighbour wins
+            best_label[better] = nl[better]
+            best_h[better] = nh[better]
+        grown = best_label > 0
+        if not grown.any():
+            break
+        labels[grown] = best_label[grown]
+        total += np.bincount(best_label[grown], weights=h[grown], minlength=n + 1)
+        count += np.bincount(best_label[grown], minlength=n + 1)
+    return labels
+
+
+class CHMSegmenter(Configurable):
+    """Raster tree segmentation: CHM, variable-window local maxima, dalponte2016-like region growing.
+
+    Parameters: :attr:`PARAMS`. The variable window is lidR's example ``f(h) = 0.07 h + 3``; a crown cell
+    must be higher than ``th_seed`` x its tree-top height and ``th_crown`` x the mean height of the crown
+    grown so far (dalponte2016).
+    """
+
+    PARAMS = (
+        Param("resolution", float, 0.5, "CHM cell size; the CHM is the highest HeightAboveGround per cell, small "
+              "gaps filled", unit="m", low=0, low_open=True),
+        Param("min_height", float, 2.0, "lowest tree top and lowest crown cell; points below it are not trees "
+              "(lidR hmin, th_tree)", unit="m", low=0),
+        Param("window", float, None, "fixed local-maximum window diameter; none: variable window "
+              "ws_slope * h + ws_intercept", unit="m", low=0, low_open=True, none_ok=True),
+        Param("ws_slope", float, 0.07, "slope of the variable window's diameter over the height", low=0),
+        Param("ws_intercept", float, 3.0, "the variable window's diameter at height 0", unit="m", low=0),
+        Param("th_seed", float, 0.45, "a crown cell is higher than th_seed x its tree-top height", low=0, high=1),
+        Param("th_crown", float, 0.55, "... and higher than th_crown x the mean height of the crown so far",
+              low=0, high=1),
+        Param("max_crown_diameter", float, 10.0, "largest crown diameter: cells farther than half of it from the "
+              "top are not added", unit="m", low=0, low_open=True),
+        Param("fill_passes", int, 2, "gap-filling passes on the CHM", low=0),
+        Param("smoothing", float, 0.0, "sigma of the gaussian that smooths the CHM before tops and crowns; 0: "
+              "none (0.5 m: fewer tops on broad crowns, fewer trees found in dense stands, README)", unit="m",
+              low=0),
+        Param("join_distance", float, 3.0, "CHM cells of min_height or more that no crown grew into join the "
+              "nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
+    )
+    family = "its"
+
+    def tops(self, xy, height):
+        """(row, col) tops, the CHM, its origin and each point's cell, for points (xy, height)."""
+        chm, origin, cell = canopy_height_model(xy, height, self.resolution, self.fill_passes)
+        if self.smoothing > 0:
+            empty = np.isnan(chm)
+            chm = np.where(empty, np.nan, ndimage.gaussian_filter(np.where(empty, 0.0, chm),
+                                                                  self.smoothing / self.resolution))
+        tops = locate_tops(chm, self.resolution, self.min_height, self.window, self.ws_slope, self.ws_intercept)
+        return tops, chm, origin, cell
+
+    def lowest_tree_height(self) -> float:
+        """Points lower than this (m) are no tree: :func:`segment_trees` refuses a cloud with none higher."""
+        return float(self.min_height)
+
+    def segment(self, ctx: "SegmentContext") -> np.ndarray:
+        """Tree label per point of the cloud :func:`segment_trees` prepared (0: no tree; any numbering)."""
+        veg = ctx.vegetation(self.min_height)
+        xy, hag = ctx.xyz[veg, :2], ctx.hag[veg]
+        tops, chm, _, cell = self.tops(xy, hag)
+        crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
+                              self.max_crown_diameter)
+        if self.join_distance > 0 and crowns.any():
+            # vegetation cells the growing rules left out take the nearest crown's label
+            lost = (crowns == 0) & (np.nan_to_num(chm, nan=-np.inf) >= self.min_height)
+            dist, (rr, cc) = ndimage.distance_transform_edt(crowns == 0, return_indices=True)
+            near = lost & (dist * self.resolution <= self.join_distance)
+            crowns = crowns.copy()
+            crowns[near] = crowns[rr[near], cc[near]]
+        labels = np.zeros(len(ctx.xyz), dtype=np.int64)
+        labels[veg] = crowns[cell[:, 0], cell[:, 1]]
+        ctx.info.update(n_tops=len(tops))
+        return labels

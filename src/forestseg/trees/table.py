@@ -1,0 +1,109 @@
+"""Per-tree measurements: stem position, DBH, height, crown base height, crown area and diameter."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..raster import hull_areas
+
+#: Columns of the per-tree table returned by :func:`segment_trees` (and :func:`tree_table`).
+TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh", "crown_base_height",
+                "crown_area", "crown_diameter", "n_points")
+
+
+def apex_index(group: np.ndarray, hag: np.ndarray, n_groups: int) -> np.ndarray:
+    """Index of the highest point of every group (-1 for an empty group)."""
+    order = np.lexsort((-hag, group))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = group[order[1:]] != group[order[:-1]]
+    apex = np.full(n_groups, -1, dtype=np.int64)
+    apex[group[order[first]]] = order[first]
+    return apex
+
+
+def _circle_fits(xy: np.ndarray, group: np.ndarray, n: int):
+    """Least-squares circle (Kasa fit: x² + y² + D x + E y + F = 0) through the points of each group,
+    all groups at once from per-group sums. Returns centres (n, 2), radii (n,) and the RMS distance of the
+    points to their circle (n,); NaN where a group has fewer than 3 points or a degenerate fit."""
+    count = np.bincount(group, minlength=n).astype(np.float64)
+    safe = np.maximum(count, 1.0)
+    mean = np.column_stack([np.bincount(group, weights=xy[:, a], minlength=n) / safe for a in range(2)])
+    u, v = (xy - mean[group]).T  # centred per group: well conditioned
+    w = u * u + v * v
+
+    def s(values):
+        return np.bincount(group, weights=values, minlength=n)
+
+    suu, svv, suv, su, sv = s(u * u), s(v * v), s(u * v), s(u), s(v)
+    a = np.stack([np.stack([suu, suv, su], -1), np.stack([suv, svv, sv], -1), np.stack([su, sv, count], -1)], 1)
+    rhs = -np.stack([s(u * w), s(v * w), s(w)], -1)
+    centre = np.full((n, 2), np.nan)
+    radius = np.full(n, np.nan)
+    ok = count >= 3
+    ok[ok] = np.abs(np.linalg.det(a[ok])) > 1e-12
+    if ok.any():
+        d, e, f = np.linalg.solve(a[ok], rhs[ok][..., None])[..., 0].T
+        cu, cv = -d / 2.0, -e / 2.0
+        r2 = cu * cu + cv * cv - f
+        centre[ok] = mean[ok] + np.column_stack([cu, cv])
+        radius[ok] = np.sqrt(np.where(r2 > 0, r2, np.nan))
+    dist = np.hypot(*(xy - centre[group]).T) - radius[group]
+    rms = np.sqrt(np.bincount(group, weights=np.nan_to_num(dist * dist, nan=0.0), minlength=n) / safe)
+    rms[~np.isfinite(radius)] = np.nan
+    return centre, radius, rms
+
+
+def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=(0.3, 2.0),
+               min_stem_points: int = 3, dbh_band=(1.2, 1.4), crown_offset: float = 1.0) -> dict[str, np.ndarray]:
+    """Per-tree attributes, as a dict of columns (:data:`TABLE_FIELDS`), one row per tree id > 0, lengths
+    in metres rounded to the centimetre.
+
+    ``dbh`` is the diameter of the circle fitted to the tree's points between `dbh_band` metres above
+    ground (breast height, 1.3 m), where at least 5 points are there and the fit is plausible (points
+    within 20 % of the radius of the circle on average, diameter under 3 m); NaN where the stem is not
+    seen (airborne data). ``x, y`` is the stem position: that circle's centre, else the mean xy of the
+    tree's points between ``stem_band`` metres above ground when it has at least `min_stem_points`
+    there, else the centroid of its points (the crown seen from above). ``apex_*`` is the highest point
+    (``apex_z`` absolute), ``height`` its height above ground, ``crown_base_height`` the height of the tree's lowest point more than `crown_offset`
+    (m) plus the stem radius from the stem axis, ``crown_area`` the area of the convex hull of the tree's
+    xy (m²), ``crown_diameter`` the diameter of the disc of that area.
+    """
+    tree_id = np.asarray(tree_id)
+    mask = tree_id > 0
+    ids, group = np.unique(tree_id[mask], return_inverse=True)
+    group = group.ravel()
+    n = len(ids)
+    pts, h = xyz[mask], hag[mask]
+    apex = apex_index(group, h, n) if n else np.zeros(0, dtype=np.int64)
+    stem = (h >= stem_band[0]) & (h <= stem_band[1])
+    n_stem = np.bincount(group[stem], minlength=n)
+    sx = np.bincount(group[stem], weights=pts[stem, 0], minlength=n)
+    sy = np.bincount(group[stem], weights=pts[stem, 1], minlength=n)
+    has_stem = n_stem >= min_stem_points
+    # no stem seen (airborne): the crown's centroid, nearer the stem than the apex of a broad or leaning
+    # crown (ALS views of the composed real trees, reference crowns: stems within 3 m F1 0.78 against 0.65)
+    count = np.maximum(np.bincount(group, minlength=n), 1)
+    cx, cy = (np.bincount(group, weights=pts[:, a], minlength=n) / count for a in (0, 1))
+    x = np.where(has_stem, sx / np.maximum(n_stem, 1), cx)
+    y = np.where(has_stem, sy / np.maximum(n_stem, 1), cy)
+    breast = (h >= dbh_band[0]) & (h <= dbh_band[1])
+    centre, radius, rms = _circle_fits(pts[breast, :2], group[breast], n)
+    n_breast = np.bincount(group[breast], minlength=n)
+    fitted = (n_breast >= 5) & (radius < 1.5) & (rms <= 0.2 * radius)
+    dbh = np.where(fitted, 2.0 * radius, np.nan)
+    x = np.where(fitted, centre[:, 0], x)
+    y = np.where(fitted, centre[:, 1], y)
+    off = np.hypot(pts[:, 0] - x[group], pts[:, 1] - y[group]) if n else np.zeros(0)
+    in_crown = off > crown_offset + np.nan_to_num(dbh / 2.0)[group] if n else np.zeros(0, dtype=bool)
+    crown_base = np.full(n, np.inf)
+    np.minimum.at(crown_base, group[in_crown], h[in_crown])
+    crown_base[~np.isfinite(crown_base)] = np.nan
+    area = hull_areas(pts[:, :2], group, n)  # the area of the crown polygon of trees.gpkg
+    cm = lambda v: np.round(v, 2)  # noqa: E731 -- centimetres: the precision of a field measurement
+    return {
+        "treeID": ids.astype(np.int32), "x": cm(x), "y": cm(y),
+        "apex_x": cm(pts[apex, 0]) if n else np.zeros(0), "apex_y": cm(pts[apex, 1]) if n else np.zeros(0),
+        "apex_z": cm(pts[apex, 2]) if n else np.zeros(0), "height": cm(h[apex]) if n else np.zeros(0),
+        "dbh": cm(dbh), "crown_base_height": cm(crown_base),
+        "crown_area": cm(area), "crown_diameter": cm(2.0 * np.sqrt(area / np.pi)),
+        "n_points": np.bincount(group, minlength=n).astype(np.int64),
+    }
