@@ -85,12 +85,14 @@ def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
     dtm_memory, _ = _grid(root / "memory" / "dtm.tif")
     assert np.array_equal(np.isnan(dtm), np.isnan(dtm_memory))
     assert np.mean(np.abs(dtm - dtm_memory) > 1e-3) < 1e-3  # the TIN of a tile and 10 m around it (measured: 0)
-    # layer tables from the additive accumulators
-    for name in ("layers.csv", "height_slices.csv"):
+    # layer tables: the same accumulators over the same per-point values (one noise point, judged per
+    # region, moves one point of one vertical slice)
+    for name in ("layers.csv", "height_slices.csv", "vertical_slices.csv"):
         got, expected = [np.genfromtxt(root / d / name, delimiter=",", names=True, dtype=None, encoding="utf-8")
                          for d in ("tiles", "memory")]
         assert len(got) == len(expected), name
-        assert np.abs(got["n_points"] - expected["n_points"]).max() <= 0.02 * expected["n_points"].max(), name
+        assert np.abs(got["n_points"] - expected["n_points"]).max() <= (1 if name == "vertical_slices.csv" else 0)
+        assert np.allclose(got["planarity"], expected["planarity"], rtol=0, atol=1e-3, equal_nan=True), name
 
 
 def test_tiled_run_writes_its_settings_report_and_gis_outputs(two_runs):

@@ -31,10 +31,10 @@ import numpy as np
 from . import __version__, _outputs, io, report
 from ._config import AUTO, build, plain, to_toml
 from .cloud import PointCloud
-from .errors import ForestsegError, InputError, InvalidParameterError
+from .errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from .gis.crs import crs_mismatch
 from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
-                     profile_borders, vegetation_layers, write_outputs)
+                     profile_borders, write_outputs)
 from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, lowest_per_cell, vegetation_mask
 from .raster import dtm_grid, fill_gaps
 from .stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
@@ -266,6 +266,42 @@ def height_stage(config: dict):
     return HeightStage(config["ground"]["dtm_cell"])
 
 
+def layers_stage(resolved: dict, lowest: float = 0.0):
+    """The run's per-point layers (:class:`forestseg.stages.LayersStage`) from the resolved configuration; the
+    cloud it sees has heights already (no ground margin)."""
+    lc, fc = resolved["layers"], resolved["features"]
+    return LayersStage(float(fc["radius"]), tuple(fc["features"]), tuple(lc["heights"]), lc["height_ref"],
+                       float(lowest), 0.0)
+
+
+def _valid_values(cloud: PointCloud, features) -> tuple:
+    """(indices of the points the layer tables average, each feature's values on them)"""
+    valid = np.flatnonzero(np.asarray(cloud["layer"]) > 0)
+    return valid, {f: np.asarray(cloud[f])[valid] for f in features}
+
+
+def layer_tables(stats, min_points: int, source: str) -> tuple:
+    """(height slices, layers, vertical slices) of the accumulated points; EmptyCloudError without vegetation."""
+    if stats.n_vegetation == 0:
+        raise EmptyCloudError(f"{source}: no vegetation points (every point is ground or noise)")
+    return stats.tables(min_points, source)
+
+
+def layers_result(stats, tables, resolved: dict, source: str):
+    """The :class:`forestseg.layers.LayersResult` of the run (no cloud: its points are in the run's clouds),
+    once the density classes are added to `stats`."""
+    lc, fc = resolved["layers"], resolved["features"]
+    height_slices, layers_table, vertical_slices = tables
+    features = tuple(fc["features"])
+    params = {"radius": fc["radius"], "width": lc["width"], "min_points": lc["min_points"],
+              "heights": list(lc["heights"]), "height_ref": lc["height_ref"], "features": list(features),
+              "asprs_classes": False, "min_neighbors": MIN_NEIGHBORS, "density_thresholds": list(DENSITY_THRESHOLDS),
+              "source": source, "n_points": stats.n_points, "n_vegetation": stats.n_vegetation,
+              "n_valid": stats.n_valid}
+    return LayersResult(height_slices, vertical_slices, layers_table, stats.density_table(), tuple(lc["heights"]),
+                        profile_borders(height_slices, features), None, features, params)
+
+
 def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
         quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
         keep_work: bool = False, worker_timeout=None) -> dict:
@@ -327,15 +363,27 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         bar.stage("features and layers")
         layers = None
         lc, fc = resolved["layers"], resolved["features"]
+        # the layers stage on the whole cloud as one region, the tables from its accumulators (as over tiles)
+        lowest = 0.0
+        if lc["height_ref"] == "lowest":  # a low noise point must not shift zero
+            clean = ~np.isin(cls, NOISE_CLASSES)
+            lowest = float(cloud.xyz[clean, 2].min() if clean.any() else cloud.xyz[:, 2].min())
+        values = run_whole(layers_stage(resolved, lowest), cloud)
+        values.pop("classification")  # unchanged: the cloud has ground classes and heights
+        cloud = cloud.with_fields(**values)
+        stats = LayerStats(fc["features"], lc["width"], lc["heights"], tuple(cloud.xyz[:, :2].min(axis=0)))
+        height = cloud.xyz[:, 2] - lowest if lc["height_ref"] == "lowest" else height
+        stats.add(cloud.xyz, cls, height, *_valid_values(cloud, fc["features"]))
         try:
-            layers = vegetation_layers(cloud, fc["radius"], width=lc["width"], min_points=lc["min_points"],
-                                       heights=tuple(lc["heights"]), height_ref=lc["height_ref"],
-                                       features=fc["features"], asprs_classes=False, quiet=True)
+            tables = layer_tables(stats, lc["min_points"], str(cloud.source))
+            density = stats.point_density(cloud.xyz, cls, height)
+            stats.add_density(density, cls, height, *_valid_values(cloud, fc["features"]))
+            cloud = cloud.with_fields(density_class=density)
+            layers = layers_result(stats, tables, resolved, str(cloud.source))
             n_slices = len(layers.height_slices["z_min"])
             if n_slices < 3:
                 log.warning("layers: only %d height slice(s) hold %d points: the profiles are thin "
                             "(lower layers.min_points)", n_slices, lc["min_points"])
-            cloud = layers.cloud
         except ForestsegError as error:
             skipped["layers"] = str(error)
             log.warning("layers skipped: %s", error)
@@ -568,8 +616,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     CHM, the heights and the DTM away from sparse ground (a TIN over the ground of the tile and its buffer,
     see :class:`~forestseg.stages.HeightStage`). Not equal: outlier thresholds and CSF ground are the tile's
     (see :class:`~forestseg.stages.ClassifyStage`), so classes, and what depends on them, can differ near
-    tile borders where the files have no ground class; feature fields are float64 (float32 in memory); the tree
-    ids are numbered by tile, not by height. Needs LAS/LAZ inputs with ``outliers.action = "flag"`` and
+    tile borders where the files have no ground class; the tree ids are numbered by tile, not by height. Needs LAS/LAZ inputs with ``outliers.action = "flag"`` and
     ``layers.height_ref = "ground"``; ``reference`` (evaluation) is not available over tiles.
     """
     from tqdm import tqdm
@@ -613,8 +660,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         bar.stage("classes, heights, layers")
         prepared = [work_root / "prepared" / n for n in names]
         heights = height_stage(config)
-        points = Chain((classify_stage(config, outliers, ground_algorithm), heights,
-                        LayersStage(float(fc["radius"]), features, tuple(lc["heights"]), "ground", 0.0, 0.0)),
+        points = Chain((classify_stage(config, outliers, ground_algorithm), heights, layers_stage(resolved)),
                        rename=(("classification", "forestseg_class"),))
         first = run_tiled(points, inputs, prepared, **tiling)
         bar.stage("trees")
@@ -633,9 +679,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
         def layer_values(chunk):
             cls = np.asarray(chunk["forestseg_class"])
-            height = np.asarray(chunk["HeightAboveGround"], dtype=np.float64)
-            valid_idx = np.flatnonzero(np.asarray(chunk["layer"]) > 0)
-            return cls, height, valid_idx, {f: np.asarray(chunk[f])[valid_idx] for f in features}
+            return (cls, np.asarray(chunk["HeightAboveGround"], dtype=np.float64),
+                    *_valid_values(chunk, features))
 
         for path in tqdm(labelled, desc="tables", disable=quiet, file=sys.stderr, unit="file"):
             flagged.append(0)
@@ -659,8 +704,9 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         resolved = _apply(config, derived)
         lc = resolved["layers"]
         layers = None
+        source = f"{len(inputs)} files"
         try:
-            height_slices, layers_table, vertical_slices = stats.tables(lc["min_points"], f"{len(inputs)} files")
+            tables = layer_tables(stats, lc["min_points"], source)
         except ForestsegError as error:
             skipped["layers"] = str(error)
             log.warning("layers skipped: %s", error)
@@ -699,14 +745,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
                 io.write_las_chunks(chunks(), work / TILED_CLOUDS / name)
             if "layers" not in skipped:
-                layers = LayersResult(
-                    height_slices, vertical_slices, layers_table, stats.density_table(), tuple(lc["heights"]),
-                    profile_borders(height_slices, features), None, features,
-                    {"radius": fc["radius"], "width": lc["width"], "min_points": lc["min_points"],
-                     "heights": list(lc["heights"]), "height_ref": "ground", "features": list(features),
-                     "asprs_classes": False, "min_neighbors": MIN_NEIGHBORS,
-                     "density_thresholds": list(DENSITY_THRESHOLDS), "source": f"{len(inputs)} files",
-                     "n_points": stats.n_points, "n_vegetation": stats.n_vegetation, "n_valid": stats.n_valid})
+                layers = layers_result(stats, tables, resolved, source)
                 write_outputs(layers, work)
                 (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
             settings = {"inputs": [str(p) for p in inputs], **resolved,
