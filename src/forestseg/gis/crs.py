@@ -111,15 +111,15 @@ def same_crs(a, b) -> bool:
 
     True when both declare the same CRS records, or records that pyproj reads as equivalent CRSs (the same
     CRS written by two programs: WKT or GeoTIFF keys), or when either declares none (its coordinates are
-    taken to be in the other's CRS, as PDAL's merge does). Two declared CRSs that differ, or records that
-    do not parse, are not the same.
+    taken to be in the other's CRS). Two declared CRSs that differ, or records that do not parse, are not
+    the same.
     """
     key_a, key_b = crs_key(a), crs_key(b)
     if key_a == key_b or not key_a or not key_b:
         return True
     try:
         crs_a, crs_b = header_crs(a), header_crs(b)
-    except InputError:  # a broken CRS record: nothing says it is the other file's CRS
+    except Exception:  # a broken CRS record (pyproj's or laspy's error): nothing says it is the other's CRS
         return False
     return crs_a is not None and crs_b is not None and crs_a.equals(crs_b)
 
