@@ -107,7 +107,7 @@ class Param:
         InvalidParameterError naming `owner`, the parameter, what is allowed and `value`."""
         if value is None and self.none_ok:
             return None
-        if value is False and self.off_ok:
+        if self.off_ok and isinstance(value, (bool, np.bool_)) and not value:
             return False
         if self.auto and isinstance(value, str) and value == AUTO:
             return AUTO
