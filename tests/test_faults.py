@@ -265,17 +265,17 @@ def test_csf_from_several_threads_gives_identical_classes():
 
 def test_sparse_tile_features_use_no_fake_points(monkeypatch):
     """A region where no point has 3 neighbours gets NaN features from the points it has, nothing added."""
-    import forestseg.features as features
+    import forestseg.stages as stages
     from forestseg.stages import _features_or_none
 
     sizes = []
-    real = features.compute_features
+    real = stages.compute_features
 
     def spy(xyz, *args, **kwargs):
         sizes.append(len(xyz))
         return real(xyz, *args, **kwargs)
 
-    monkeypatch.setattr(features, "compute_features", spy)
+    monkeypatch.setattr(stages, "compute_features", spy)
     xyz = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [10, 10, 0]])
     values = _features_or_none(xyz, 1.0, ("planarity", "number_of_neighbors"), 1)
     assert sizes == [4]

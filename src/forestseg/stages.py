@@ -27,11 +27,21 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .cloud import PointCloud
+from .errors import EmptyCloudError
+from .features import PAPER_FEATURES, compute_features, feature_names
+from .layers import MIN_NEIGHBORS, layer_codes
+from .preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers,
+                            height_above_ground, normalize_height, point_classes, vegetation_mask)
+from .trees import segment_trees
 
 WHOLE = (-np.inf, -np.inf, np.inf, np.inf)  # the core of a single region that covers everything
 
+
 @dataclass
 class TileOutput:
+    """What a stage reports of a region: the points (`index` into the region), their `values` (name ->
+    array), a `priority` per point (None: all 0) and the number of new ids it numbered (`n_ids`)."""
+
     index: np.ndarray
     values: dict
     priority: np.ndarray | None = None
@@ -78,7 +88,8 @@ class Chain:
         return result
 
     def params(self) -> dict:
-        return {"stage": self.name, "stages": [s.params() for s in self.stages], "rename": [list(r) for r in self.rename]}
+        return {"stage": self.name, "stages": [s.params() for s in self.stages],
+                "rename": [list(r) for r in self.rename]}
 
 
 def _algorithm_params(algorithm):
@@ -112,8 +123,6 @@ class ClassifyStage:
         return float(self.margin)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers
-
         if "classification" in cloud.attrs:
             work = np.asarray(cloud.attrs["classification"]).astype(np.uint8)
         else:
@@ -160,8 +169,6 @@ class HeightStage:
         return float(self.margin)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        from .preprocessing import height_above_ground
-
         index = np.flatnonzero(owned)
         return TileOutput(index, {"HeightAboveGround": height_above_ground(cloud, self.dtm_cell)[index]})
 
@@ -185,8 +192,6 @@ class FeaturesStage:
         return float(self.radius)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        from .features import PAPER_FEATURES, compute_features
-
         names = list(self.features) or list(PAPER_FEATURES)
         values = compute_features(cloud.xyz, self.radius, names, n_jobs=self.n_jobs)
         index = np.flatnonzero(owned)
@@ -221,9 +226,6 @@ class TreesStage:
         return 1.5 * float(diameter)  # the crown that leaves the core, and the neighbours that shape it
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        from .errors import EmptyCloudError
-        from .trees import segment_trees
-
         if self.class_field != "classification" and self.class_field in cloud.attrs:
             cloud = cloud.with_fields(classification=cloud.attrs[self.class_field])
         try:
@@ -291,9 +293,6 @@ class LayersStage:
 
     def _height(self, cloud: PointCloud):
         """(height as float64, the array to report, its field name, classification)"""
-        from .errors import EmptyCloudError
-        from .preprocessing import GROUND, classify_ground, normalize_height, point_classes
-
         if self.height_ref == "lowest":
             h = cloud.xyz[:, 2] - float(self.lowest)
             return h, h.astype(np.float32), "HeightAboveLowest", point_classes(cloud)
@@ -309,10 +308,6 @@ class LayersStage:
         return hag.astype(np.float64), hag, "HeightAboveGround", point_classes(cloud)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        from .features import feature_names
-        from .layers import MIN_NEIGHBORS, layer_codes
-        from .preprocessing import vegetation_mask
-
         names = feature_names(list(self.features) or None)
         height, reported, height_field, cls = self._height(cloud)
         veg = vegetation_mask(cls, height)
@@ -344,8 +339,6 @@ class LayersStage:
 def _features_or_none(xyz, radius, names, n_jobs):
     """compute_features, also where no point of a (small) region has 3 neighbours (not strict: a sparse
     region is no mistake) or there is no point at all."""
-    from .features import compute_features
-
     if len(xyz) == 0:
         return {f: np.zeros(0, np.int64 if f == "number_of_neighbors" else np.float64) for f in names}
     return compute_features(xyz, radius, names, n_jobs=n_jobs, strict=False)
