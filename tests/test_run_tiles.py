@@ -26,7 +26,10 @@ def two_runs(tmp_path_factory):
     paths = [io.write(cloud.subset(west), root / "west.laz"), io.write(cloud.subset(~west), root / "east.laz")]
     config, given = load_config(None, ["trees.method=chm"])
     memory = run(paths, root / "memory", config, given, quiet=True)
-    tiles = run(paths, root / "tiles", config, given, quiet=True, tile_size=TILE, workers=1)
+    # the command line, so that its tiling options are what is tested
+    assert main(["run", *map(str, paths), "-o", str(root / "tiles"), "--set", "trees.method=chm",
+                 "--tile-size", str(TILE), "--workers", "1", "-q"]) == 0
+    tiles = tomllib.loads((root / "tiles" / "config.toml").read_text())
     return root, paths, memory, tiles
 
 
@@ -53,15 +56,16 @@ def test_tiled_run_keeps_every_input_point_and_field(two_runs):
 
 def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
     root, paths, memory, tiles = two_runs
-    assert tiles["derived"] == memory["derived"]  # the density is counted over all points, as in memory
-    assert tiles["counts"]["points"] == memory["counts"]["points"]
-    assert tiles["counts"]["ground"] == memory["counts"]["ground"]  # the files' ground class
-    assert abs(tiles["counts"]["noise"] - memory["counts"]["noise"]) <= 2  # outlier thresholds are per region
+    # the density is counted over all points, as in memory
+    assert {k: v for k, v in tiles["derived"].items() if k != "inputs"} == memory["derived"]
     mem = laspy.read(root / "memory" / "cloud.laz")
     outs = [laspy.read(root / "tiles" / "clouds" / p.name) for p in paths]
     xyz = np.vstack([o.xyz for o in outs])
     assert np.allclose(xyz, mem.xyz, rtol=0, atol=1e-9)  # the same points (offsets differ: float rounding)
     cls, hag = _cat(outs, "forestseg_class"), _cat(outs, "HeightAboveGround")
+    assert np.count_nonzero(cls == 2) == memory["counts"]["ground"]  # the files' ground class
+    noise = np.count_nonzero(np.isin(cls, (7, 18)))
+    assert abs(noise - memory["counts"]["noise"]) <= 2  # outlier thresholds are per region
     assert np.mean(cls != np.asarray(mem.forestseg_class)) < 1e-3
     # heights: a TIN over the ground of the tile and its buffer, the TIN over all ground in memory
     assert np.abs(hag - np.asarray(mem.HeightAboveGround)).max() < 1e-4
@@ -70,7 +74,7 @@ def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
     # trees: anchored by apex, whole, ids dense over both files, the same trees as in memory
     tree = _cat(outs, "treeID")
     ids = np.unique(tree[tree > 0])
-    assert ids[0] == 1 and ids[-1] == len(ids) == tiles["counts"]["trees"]
+    assert ids[0] == 1 and ids[-1] == len(ids)
     scores = match_instances(tree, np.asarray(mem.treeID))
     assert scores["precision"] >= 0.95 and scores["recall"] >= 0.95, scores
     assert len((root / "tiles" / "trees.csv").read_text().splitlines()) == 1 + len(ids)
@@ -96,11 +100,10 @@ def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
 
 
 def test_tiled_run_writes_its_settings_report_and_gis_outputs(two_runs):
-    root, _, _, _ = two_runs
+    root, _, _, settings = two_runs
     out = root / "tiles"
     for name in ("trees.gpkg", "report.html", "chm.tif", "dtm.tif", "layers.csv", "summary.md", "config.toml"):
         assert (out / name).is_file(), name
-    settings = tomllib.loads((out / "config.toml").read_text())
     assert settings["tiling"]["tile_size"] == TILE and settings["tiling"]["tiles"] == 2
     assert settings["trees"]["method"] == "chm"
     assert not list(root.glob(".tiles.forestseg-work"))  # the work folder is gone after success
