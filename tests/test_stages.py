@@ -49,3 +49,9 @@ def test_a_chain_gives_each_stage_the_fields_of_the_ones_before_and_adds_their_b
     assert np.array_equal(values["hag"], height_above_ground(cloud, 0.5))
     ground = run_whole(ClassifyStage(use_existing=True), cloud)["classification"] == 2
     assert np.array_equal(ground, np.asarray(cloud["classification"]) == 2)
+
+
+def test_a_region_of_a_few_stray_points_gets_no_ground_and_no_height_instead_of_an_error():
+    stray = PointCloud(np.array([[0.0, 0.0, 100.0], [50.0, 3.0, 140.0]]), {"classification": np.ones(2, np.uint8)})
+    assert run_whole(ClassifyStage(), stray)["classification"].tolist() == [1, 1]  # CSF needs 3 points
+    assert np.isnan(run_whole(Chain((ClassifyStage(), HeightStage())), stray)["HeightAboveGround"]).all()

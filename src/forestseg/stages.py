@@ -102,7 +102,8 @@ class ClassifyStage:
 
     The file's classes are the start (1 where there are none); outliers found by `outliers` become 7 (noise
     already in the file stays); ground is the file's class 2 when `use_existing` and the region has some,
-    else CSF's ground (the other vendor classes are kept). Reports ``classification`` (the working classes).
+    else CSF's ground (the other vendor classes are kept; a region of fewer than 3 points that are not noise
+    gets none). Reports ``classification`` (the working classes).
 
     The in-memory run applies it to each input as a whole (:func:`run_whole`): ground is decided per input.
     Over tiles it runs on each tile and its `margin`, so outliers are judged against the region's own median
@@ -133,7 +134,8 @@ class ClassifyStage:
             flagged &= ~np.isin(work, NOISE_CLASSES)
             work = np.where(flagged, NOISE, work).astype(np.uint8)
             cloud = cloud.with_fields(classification=work)
-        if not (self.use_existing and np.any(work == GROUND)):
+        enough = np.count_nonzero(~np.isin(work, NOISE_CLASSES)) >= 3  # CSF's minimum
+        if not (self.use_existing and np.any(work == GROUND)) and enough:
             classified = classify_ground(cloud, self.ground)
             # the vendor's other classes stay; only ground / not ground comes from CSF
             work = work.copy()
@@ -156,6 +158,7 @@ class HeightStage:
     over the ground of the tile and its `margin`, which differs from the whole TIN only near the region's
     edge (the triangles there, and the nearest-point extrapolation outside the hull): the points the tile
     owns are `margin` metres inside, so their heights are equal except where the ground is sparser than that.
+    A region without any ground point gets NaN heights (no tree, no layer there) rather than failing the run.
     """
 
     dtm_cell: float = 0.5
@@ -170,6 +173,8 @@ class HeightStage:
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         index = np.flatnonzero(owned)
+        if not np.any(point_classes(cloud) == GROUND):  # a region of a few stray points: no height, no error
+            return TileOutput(index, {"HeightAboveGround": np.full(len(index), np.nan, np.float32)})
         return TileOutput(index, {"HeightAboveGround": height_above_ground(cloud, self.dtm_cell)[index]})
 
     def params(self) -> dict:
