@@ -163,13 +163,13 @@ def test_stale_temporaries_of_a_dead_run_are_removed(user_file, tmp_path):
 _SLOW_WRITER = """
 import sys, time
 import forestseg
-from forestseg import io
-real = io._write_las
+from forestseg.io import las
+real = las.write_las
 def slow(cloud, tmp):
     real(cloud, tmp)
     print("written", flush=True)
     time.sleep(60)
-io._write_las = slow
+las.write_las = slow
 from forestseg.cli import main
 sys.exit(main(sys.argv[1:]))
 """
@@ -218,15 +218,14 @@ def test_values_that_fit_are_written_exactly(tmp_path):
 def test_csf_runs_on_one_openmp_thread_in_any_thread(monkeypatch):
     """The OpenMP thread count is per thread: a pin made once in the importing thread does not hold in a Dask
     worker thread. Observe it from inside the filtering call, in a fresh thread."""
-    from forestseg import preprocessing
-    from forestseg.preprocessing import CSF, _csf_single_threaded
+    from forestseg.preprocessing import CSF, ground
 
-    module = _csf_single_threaded()
-    if not preprocessing._OPENMP:
+    module = ground._csf_single_threaded()
+    if not ground._OPENMP:
         pytest.skip("no OpenMP runtime found for CSF")
     if os.cpu_count() == 1:
         pytest.skip("one core: OpenMP uses one thread anyway")
-    runtime = preprocessing._OPENMP[0]
+    runtime = ground._OPENMP[0]
     seen = []
     real = module.CSF
 

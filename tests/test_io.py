@@ -78,7 +78,7 @@ def test_failed_write_leaves_no_file(tmp_path, monkeypatch):
         tmp.write_bytes(b"partial")
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(io, "_write_las", broken)
+    monkeypatch.setattr(io.las, "write_las", broken)
     with pytest.raises(RuntimeError):
         io.write(_cloud(), tmp_path / "out.las")
     assert os.listdir(tmp_path) == []

@@ -1,0 +1,51 @@
+"""x y z text and CSV point files: an optional header line of names, x, y, z first."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..cloud import PointCloud
+from ..errors import InputError
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def read_text(path: Path) -> PointCloud:
+    with open(path, "r", errors="replace") as handle:
+        first = handle.readline()
+    delimiter = "," if "," in first else (";" if ";" in first else None)
+    tokens = [t.strip() for t in (first.split(delimiter) if delimiter else first.split())]
+    has_names = bool(tokens) and not all(_is_number(t) for t in tokens if t)
+    try:
+        data = np.loadtxt(path, delimiter=delimiter, skiprows=int(has_names), ndmin=2, dtype=np.float64)
+    except ValueError as error:
+        raise InputError(f"{path}: not a point-cloud text file ({str(error).splitlines()[0]})") from None
+    if data.size == 0:
+        raise InputError(f"{path}: the file holds no points")
+    if data.shape[1] < 3:
+        raise InputError(f"{path}: needs at least 3 columns (x y z), found {data.shape[1]}")
+    if has_names:
+        names = [re.sub(r"\W", "_", t) or f"field_{i}" for i, t in enumerate(tokens)]
+        if [n.lower() for n in names[:3]] != ["x", "y", "z"]:
+            raise InputError(f"{path}: the first three columns must be x, y, z (found {', '.join(names[:3])})")
+    else:
+        names = ["x", "y", "z"] + [f"field_{i}" for i in range(3, data.shape[1])]
+    attrs = {name: data[:, i].copy() for i, name in enumerate(names) if i >= 3}
+    return PointCloud(data[:, :3], attrs, None, str(path))
+
+
+def write_text(cloud: PointCloud, tmp: Path) -> None:
+    names = cloud.field_names()
+    columns = [cloud.xyz] + [np.asarray(cloud.attrs[n]).reshape(-1, 1) for n in cloud.attrs]
+    data = np.hstack([c.astype(np.float64) for c in columns]) if len(cloud) else np.zeros((0, len(names)))
+    delimiter = "," if tmp.suffix.lower() == ".csv" else " "
+    formats = ["%.6f"] * 3 + [("%d" if cloud.attrs[n].dtype.kind in "iub" else "%.9g") for n in cloud.attrs]
+    np.savetxt(tmp, data, fmt=formats, delimiter=delimiter, header=delimiter.join(names), comments="")

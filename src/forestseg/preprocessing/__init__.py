@@ -1,0 +1,17 @@
+"""Pre-processing: outlier removal, cloth-simulation ground filter, height above ground, voxel downsampling.
+
+Verbs take an algorithm object (lidR style): ``classify_outliers(cloud, StatisticalOutliers(k=8))``,
+``classify_ground(cloud, CSF.preset("steep"))``. Verbs return a new cloud and never modify their input.
+One job per file: :mod:`.classes` (ASPRS classes, the vegetation mask), :mod:`.outliers`, :mod:`.ground`
+(CSF), :mod:`.height` (the ground TIN, ``HeightAboveGround``), :mod:`.voxels`.
+"""
+from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes, vegetation_mask
+from .ground import CSF, classify_ground
+from .height import HEIGHT_PARAMS, ensure_height, ground_model, height_above_ground, lowest_per_cell, normalize_height
+from .outliers import IsolatedOutliers, RadiusOutliers, StatisticalOutliers, classify_outliers
+from .voxels import VOXEL_PARAMS, voxel_downsample, voxelize
+
+__all__ = ["classify_outliers", "IsolatedOutliers", "StatisticalOutliers", "RadiusOutliers", "classify_ground", "CSF",
+           "height_above_ground", "normalize_height", "ensure_height", "ground_model", "lowest_per_cell",
+           "HEIGHT_PARAMS", "voxel_downsample", "voxelize", "VOXEL_PARAMS", "point_classes", "vegetation_mask",
+           "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES"]

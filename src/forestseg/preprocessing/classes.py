@@ -1,0 +1,32 @@
+"""ASPRS classes that forestseg reads and writes, a cloud's classes, and the vegetation mask."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..cloud import PointCloud
+
+
+NOISE = 7
+GROUND = 2
+UNCLASSIFIED = 1
+NOISE_CLASSES = (7, 18)  # ASPRS low and high noise
+
+
+def point_classes(cloud: PointCloud) -> np.ndarray:
+    """The cloud's ASPRS Classification; 0 (created, never classified) for every point of a cloud without
+    one (PLY, text), as LAS tools fill a new Classification."""
+    if "classification" in cloud.attrs:
+        return np.asarray(cloud.attrs["classification"])
+    return np.zeros(len(cloud), dtype=np.uint8)
+
+
+def vegetation_mask(classes: np.ndarray, height: np.ndarray, min_height: float = -np.inf) -> np.ndarray:
+    """The points that may be vegetation: neither noise (7, 18) nor ground (2), with a finite height of at
+    least `min_height`.
+
+    >>> vegetation_mask(np.array([1, 2, 7, 18, 5, 1]), np.array([3.0, 0.0, 9.0, 9.0, np.nan, 0.5]), 0.2).tolist()
+    [True, False, False, False, False, True]
+    """
+    height = np.asarray(height, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return ~np.isin(classes, NOISE_CLASSES) & (classes != GROUND) & np.isfinite(height) & (height >= min_height)

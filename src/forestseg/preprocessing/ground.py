@@ -1,0 +1,155 @@
+"""The cloth-simulation ground filter (CSF) and the verb ``classify_ground``."""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import glob
+import os
+import sys
+
+import numpy as np
+
+from .._params import Configurable, Param, check_family
+from ..cloud import PointCloud
+from ..errors import EmptyCloudError, InvalidParameterError
+from .classes import GROUND, NOISE_CLASSES, UNCLASSIFIED, point_classes
+
+
+# ----------------------------------------------------------------------------------------------- ground
+class CSF(Configurable):
+    """Cloth simulation ground filter (Zhang et al. 2016) through the ``cloth-simulation-filter`` package.
+
+    Parameters: :attr:`PARAMS`; ``CSF.preset("flat" | "steep" | "default")`` applies :attr:`PRESETS`.
+    """
+
+    PARAMS = (
+        # finer than 1 cm only multiplies the cloth's cells (and crashes the C++ library)
+        Param("cloth_resolution", float, 1.0, "cloth grid spacing", unit="m", low=0.01),
+        Param("rigidness", int, 1, "cloth stiffness: 1 soft (follows slopes), 2 or 3 stiff (flat terrain)",
+              choices=(1, 2, 3)),
+        Param("class_threshold", float, 0.5, "points closer than this to the cloth are ground", unit="m",
+              low=0, low_open=True),
+        Param("time_step", float, 0.65, "simulation time step", low=0, low_open=True),
+        Param("iterations", int, 500, "maximum simulation iterations", low=1),
+        Param("slope_smooth", bool, True, "post-process the cloth on steep slopes"),
+    )
+    PRESETS = {
+        # The defaults: a soft cloth with slope post-processing. On the ISPRS filter-test samples it gives
+        # total errors of 4.2 % (samp12) and 10.3 % (samp54), against 7.7 % and 15.6 % without slope smoothing.
+        "default": {},
+        # Flat forest floor: the CSF authors' stiff cloth for flat terrain, finer grid.
+        "flat": dict(cloth_resolution=0.5, rigidness=3, slope_smooth=False),
+        # Steep terrain (lidR book settings): a larger time step lets the cloth follow slopes; 16 % on samp11
+        # against 32 % for the defaults, at the cost of more vegetation taken as ground on gentle terrain.
+        "steep": dict(class_threshold=1.0, time_step=1.0),
+    }
+    family = "ground"
+    MAX_CLOTH_CELLS = 25_000_000  # about 5 GB in the C++ library; larger extents are tiled instead
+
+    def ground_mask(self, xyz: np.ndarray) -> np.ndarray:
+        # the C++ library aborts the process (bad_alloc, length_error) on a cloth it cannot allocate
+        extent = np.ptp(xyz[:, :2], axis=0) if len(xyz) else np.zeros(2)
+        cells = float(np.prod(extent / float(self.cloth_resolution) + 3.0))
+        if cells > self.MAX_CLOTH_CELLS:
+            raise InvalidParameterError(
+                f"CSF: a cloth over {extent[0]:.6g} x {extent[1]:.6g} m at {self.cloth_resolution:g} m has about "
+                f"{cells:.3g} cells (at most {self.MAX_CLOTH_CELLS:.3g}); use a coarser cloth_resolution or tiles")
+        csf_module = _csf_single_threaded()
+        csf = csf_module.CSF()
+        csf.params.bSloopSmooth = bool(self.slope_smooth)
+        csf.params.cloth_resolution = float(self.cloth_resolution)
+        csf.params.rigidness = int(self.rigidness)
+        csf.params.class_threshold = float(self.class_threshold)
+        csf.params.time_step = float(self.time_step)
+        csf.params.interations = int(self.iterations)  # sic: the package's spelling
+        # The cloth is built in single precision internally: centre the coordinates first.
+        csf.setPointCloud(np.ascontiguousarray(xyz - xyz.min(axis=0)))
+        ground, other = csf_module.VecInt(), csf_module.VecInt()
+        with _silenced_stdout(), _one_openmp_thread():  # the C++ library prints its progress on stdout
+            csf.do_filtering(ground, other, False)  # False: do not write cloth_nodes.txt
+        mask = np.zeros(len(xyz), dtype=bool)
+        mask[np.asarray(ground, dtype=np.int64)] = True
+        return mask
+
+
+_CSF_MODULE = None
+_OPENMP = []  # the OpenMP runtimes CSF may use (its bundled libgomp, else the system's)
+
+
+@contextlib.contextmanager
+def _silenced_stdout():
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _csf_single_threaded():
+    """Import CSF and find its OpenMP runtime (see :func:`_one_openmp_thread`)."""
+    global _CSF_MODULE
+    if _CSF_MODULE is None:
+        import CSF as csf_module
+
+        libs = glob.glob(os.path.join(os.path.dirname(csf_module.__file__), "cloth_simulation_filter.libs", "libgomp*"))
+        for lib in libs or ["libgomp.so.1"]:
+            try:
+                runtime = ctypes.CDLL(lib)
+                runtime.omp_get_max_threads.restype = ctypes.c_int
+                runtime.omp_set_num_threads.argtypes = [ctypes.c_int]
+                _OPENMP.append(runtime)
+            except (OSError, AttributeError):
+                continue
+        _CSF_MODULE = csf_module
+    return _CSF_MODULE
+
+
+def _openmp_runtimes() -> list:
+    """CSF's bundled OpenMP runtime and the one the process's global scope resolves ``omp_*`` to. Once
+    torch is imported its libgomp is global, and CSF's parallel loops bind to it, not to the bundled one:
+    pinning only the bundled runtime left CSF on two threads (ground classes differed between calls)."""
+    runtimes = list(_OPENMP)
+    try:
+        process = ctypes.CDLL(None)
+        process.omp_get_max_threads.restype = ctypes.c_int
+        process.omp_set_num_threads.argtypes = [ctypes.c_int]
+        runtimes.append(process)
+    except (OSError, AttributeError):  # no OpenMP runtime in the global scope
+        pass
+    return runtimes
+
+
+@contextlib.contextmanager
+def _one_openmp_thread():
+    """CSF's parallel loop is racy: run it on one OpenMP thread. The OpenMP thread count is a per-thread
+    setting, so it is set around every call, in the calling thread (a Dask worker thread, say), and put back;
+    the runtimes are looked up at every call, as a library imported later (torch) can change them."""
+    runtimes = _openmp_runtimes()
+    previous = [runtime.omp_get_max_threads() for runtime in runtimes]
+    for runtime in runtimes:
+        runtime.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        for runtime, threads in reversed(list(zip(runtimes, previous))):
+            runtime.omp_set_num_threads(threads)
+
+
+def classify_ground(cloud: PointCloud, algorithm=None) -> PointCloud:
+    """Rewrite Classification: 2 ground, 1 other; points already flagged as noise (7, 18) stay noise."""
+    algorithm = CSF() if algorithm is None else algorithm
+    check_family(algorithm, "ground", "classify_ground")
+    cloud.check()
+    classification = point_classes(cloud)
+    noise = np.isin(classification, NOISE_CLASSES)
+    candidates = np.flatnonzero(~noise)
+    if len(candidates) < 3:
+        raise EmptyCloudError(f"{cloud.source}: ground filter needs at least 3 points that are not noise")
+    ground = np.zeros(len(cloud), dtype=bool)
+    ground[candidates] = algorithm.ground_mask(cloud.xyz[candidates])
+    out = np.where(noise, classification, np.where(ground, GROUND, UNCLASSIFIED)).astype(np.uint8)
+    return cloud.with_fields(classification=out)

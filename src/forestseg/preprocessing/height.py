@@ -1,0 +1,95 @@
+"""Height above ground: the ground TIN, ``HeightAboveGround``, and the one rule of where heights come from."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .._params import Param
+from ..cloud import PointCloud
+from ..errors import NoGroundError
+from .classes import GROUND, point_classes
+from .ground import classify_ground
+
+
+#: Options of the height-above-ground step (``forestseg height``, ``[ground]`` of ``forestseg run``).
+HEIGHT_PARAMS = (
+    Param("dtm_cell", float, 0.5, "ground thinning cell for the TIN behind HeightAboveGround", unit="m",
+          low=0, low_open=True),
+)
+
+
+# ----------------------------------------------------------------------------------------------- height
+def lowest_per_cell(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """The lowest point of each `cell`-sized cell (cells on multiples of `cell`), in cell order: the nodes of
+    :func:`ground_model`. The nodes of the parts of a cloud, thinned again, are the nodes of the cloud."""
+    keys = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    order = np.lexsort((xyz[:, 2], keys[:, 1], keys[:, 0]))
+    sorted_keys = keys[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
+    return xyz[order[first]]
+
+
+def ground_model(ground_xyz: np.ndarray, cell: float = 0.5):
+    """A function (x, y) -> ground elevation: a TIN over the ground points thinned to one per grid cell.
+
+    Thinning keeps the lowest ground point of each `cell` (robust to low vegetation misread as ground and
+    bounded in size); outside the TIN's hull the nearest ground point's elevation is used.
+    """
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import QhullError
+
+    nodes = lowest_per_cell(ground_xyz, cell)
+    nearest = cKDTree(nodes[:, :2])
+    tin = None
+    if len(nodes) >= 3:
+        try:
+            tin = LinearNDInterpolator(nodes[:, :2], nodes[:, 2])
+        except QhullError:  # collinear ground points
+            tin = None
+
+    def elevation(xy: np.ndarray) -> np.ndarray:
+        z = tin(xy) if tin is not None else np.full(len(xy), np.nan)
+        outside = ~np.isfinite(z)
+        if outside.any():
+            z[outside] = nodes[nearest.query(xy[outside])[1], 2]
+        return z
+
+    return elevation
+
+
+def height_above_ground(cloud: PointCloud, cell: float = 0.5) -> np.ndarray:
+    """Height of every point above the ground points (class 2), float32."""
+    cell = HEIGHT_PARAMS[0].check(cell, "height_above_ground")
+    ground = point_classes(cloud) == GROUND
+    if not ground.any():
+        raise NoGroundError(f"{cloud.source}: no ground points (class 2); run `forestseg ground` first")
+    elevation = ground_model(cloud.xyz[ground], cell)
+    return (cloud.xyz[:, 2] - elevation(cloud.xyz[:, :2])).astype(np.float32)
+
+
+def normalize_height(cloud: PointCloud, cell: float = 0.5) -> PointCloud:
+    """Add the ``HeightAboveGround`` field."""
+    return cloud.with_fields(HeightAboveGround=height_above_ground(cloud, cell))
+
+
+def ensure_height(cloud: PointCloud, cell: float = 0.5, ground=None) -> tuple[PointCloud, str]:
+    """The cloud with a ``HeightAboveGround`` field, and where its heights came from.
+
+    The one rule "the cloud's own heights, else its ground points (class 2), else CSF ground, then a TIN":
+    a field already there is kept as it is; without ground points `ground` (default :class:`CSF`) classifies
+    them first, so the returned cloud may also have new ground classes. Never absolute z.
+
+    Returns
+    -------
+    cloud : PointCloud
+        A new cloud (the input is not modified) with ``HeightAboveGround``.
+    source : str
+        ``"HeightAboveGround field"``, ``"class 2"`` or ``"CSF"``.
+    """
+    if "HeightAboveGround" in cloud.attrs:
+        return cloud, "HeightAboveGround field"
+    source = "class 2"
+    if not (point_classes(cloud) == GROUND).any():
+        cloud, source = classify_ground(cloud, ground), "CSF"
+    return normalize_height(cloud, cell), source
