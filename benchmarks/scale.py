@@ -3,14 +3,14 @@
 Two synthetic forests (forestseg.synth, cached in benchmarks/.cache): airborne (ALS, `--als-density`
 pts/m², `--als-files` files of `--als-file-size` m, each a grid of 100 m plots) and backpack (`--mls-density`,
 `--mls-files` files of `--mls-file-size` m). Defaults: 4 ALS files of 400 m at 30 pts/m² (19.2 M points) and
-2 backpack files of 40 m at 1500 pts/m² (4.8 M points): 24 M points.
+2 backpack files of 50 m at 1600 pts/m² (8 M points, one 4 M-point tile per file): 27 M points.
 
 Rows (every run writes one output per input, then the outputs are removed):
 - features in process (read all, compute_features on one thread, write), the reference of tiled features;
 - tiled features, 1 worker, tiles of 50, 100 and 250 m (the stage's buffer, one radius): cost per tile size;
 - tiled features, 100 m tiles and a 20 m buffer: read amplification (points decompressed / input points);
-- tiled features and trees (CHM), 1 and 2 workers;
-- backpack: tiled features with the default tile size (4 M points per tile): peak memory per worker.
+- tiled features with 2 workers; tiled trees (CHM) with 1 and 2 workers on the first ALS file;
+- backpack: tiled features, one tile per file (4 M points per tile): peak memory per worker.
 
     python benchmarks/scale.py                      # full size (tens of minutes on 2 cores)
     python benchmarks/scale.py --scale 0.25         # a quarter of every file's side: 1/16 of the points
@@ -80,7 +80,7 @@ def in_process_features(paths, radius, out):
 def row(label, points, seconds, summary=None):
     s = summary or {}
     tiles = s.get("tiles", "")
-    per_tile = f"{points / tiles / 1e6:.2f}" if tiles else ""
+    per_tile = f"{s['largest_tile'] / 1e6:.2f}" if tiles else ""
     amp = f"{s['read_amplification']:.2f}" if "read_amplification" in s else ""
     peak = f"{s['worker_peak_mb']:.0f}" if s.get("worker_peak_mb") else ""
     print(f"| {label} | {points / 1e6:.1f} | {tiles} | {per_tile} | {seconds:.1f} | {points / seconds / 1e3:.0f} | "
@@ -93,8 +93,8 @@ def main():
     parser.add_argument("--als-file-size", type=float, default=400.0)
     parser.add_argument("--als-density", type=float, default=30.0)
     parser.add_argument("--mls-files", type=int, default=2)
-    parser.add_argument("--mls-file-size", type=float, default=40.0)
-    parser.add_argument("--mls-density", type=float, default=1500.0)
+    parser.add_argument("--mls-file-size", type=float, default=50.0)
+    parser.add_argument("--mls-density", type=float, default=1600.0)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply every file's side by this")
     parser.add_argument("--radius", type=float, default=1.0, help="feature radius on ALS (m); backpack: a third")
     parser.add_argument("--tile-sizes", default="50,100,250")
@@ -111,7 +111,7 @@ def main():
     n_mls = sum(f.n_points for f in scan_inputs(mls))
     print(f"ALS: {len(als)} files, {n_als} points; backpack: {len(mls)} files, {n_mls} points "
           f"(ready in {time.perf_counter() - start:.0f} s)", flush=True)
-    print("| run | M points | tiles | M pts/tile | s | k pts/s | read ampl. | worker peak MB |")
+    print("| run | M points | tiles | largest tile, M pts | s | k pts/s | read ampl. | worker peak MB |")
     print("|---|---|---|---|---|---|---|---|")
     root = Path(tempfile.mkdtemp(prefix="forestseg-scale-"))
 
@@ -140,20 +140,20 @@ def main():
         if "buffer" not in skip:
             tiled(f"ALS features r={r:g}, 1 worker, 100 m tiles, buffer 20 m", FeaturesStage(r), als, n_als,
                   tile_size=100.0, buffer=20.0, workers=1)
-        if "workers" not in skip:
-            for workers in (1, 2):
-                tiled(f"ALS features r={r:g}, {workers} worker(s), 100 m tiles", FeaturesStage(r), als, n_als,
-                      tile_size=100.0, workers=workers)
+        if "workers" not in skip:  # the 1-worker row is the 100 m one above
+            tiled(f"ALS features r={r:g}, 2 workers, 100 m tiles", FeaturesStage(r), als, n_als, tile_size=100.0,
+                  workers=2)
         if "trees" not in skip:
             from forestseg.trees import CHMSegmenter
 
+            n_first = scan_inputs(als[:1])[0].n_points  # one file: the CHM stage is the slow one
             for workers in (1, 2):
-                tiled(f"ALS trees (CHM), {workers} worker(s), 100 m tiles", TreesStage(CHMSegmenter()), als, n_als,
-                      tile_size=100.0, workers=workers)
+                tiled(f"ALS trees (CHM), {workers} worker(s), 100 m tiles, first file", TreesStage(CHMSegmenter()),
+                      als[:1], n_first, tile_size=100.0, workers=workers)
         if "mls" not in skip:
-            for workers in (1, 2):
-                tiled(f"backpack features r={r / 3:g}, {workers} worker(s), default tiles (4 M pts)",
-                      FeaturesStage(r / 3), mls, n_mls, workers=workers)
+            size = args.mls_file_size * args.scale  # one tile per file
+            tiled(f"backpack features r={r / 3:.2f}, 1 worker, {size:g} m tiles", FeaturesStage(r / 3), mls, n_mls,
+                  tile_size=size, workers=1)
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(f"total {time.perf_counter() - start:.0f} s", flush=True)

@@ -506,6 +506,17 @@ def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = 
     threads = _check_n_jobs(n_jobs)
     xyz = _check_xyz(xyz)
     n = len(xyz)
+    previous = numba.get_num_threads()
+    # every parallel step on `n_jobs` threads, the grid's too: a tiled worker's small tiles paid ~60 ms each
+    # for parallel regions on threads it had not asked for
+    numba.set_num_threads(threads)
+    try:
+        return _features(xyz, r, names, threads, n, strict)
+    finally:
+        numba.set_num_threads(previous)
+
+
+def _features(xyz, r, names, threads, n, strict):
     check_neighbor_work(xyz, r, "features")
 
     wanted = [FEATURE_NAMES.index(name) for name in names]
@@ -520,18 +531,13 @@ def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = 
     counts = np.empty(n, dtype=np.int64)
     vdens_coef = 4.0 / 3.0 * math.pi * r ** 3
 
-    previous = numba.get_num_threads()
-    numba.set_num_threads(threads)
-    try:
-        # groups of blocks, one compiled call each: Ctrl-C / SIGTERM (handled between calls) stop a long run
-        nblocks = len(block_start) - 1
-        step = max(threads * 8, -(-nblocks // 64))
-        with numba.parallel_chunksize(1):
-            for first in range(0, nblocks, step):
-                _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
-                        block_start[first:first + step + 1], r * r, slot, out, counts, vdens_coef, need_eig)
-    finally:
-        numba.set_num_threads(previous)
+    # groups of blocks, one compiled call each: Ctrl-C / SIGTERM (handled between calls) stop a long run
+    nblocks = len(block_start) - 1
+    step = max(threads * 8, -(-nblocks // 64))
+    with numba.parallel_chunksize(1):
+        for first in range(0, nblocks, step):
+            _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
+                    block_start[first:first + step + 1], r * r, slot, out, counts, vdens_coef, need_eig)
 
     if strict and counts.max() < 3:
         raise InvalidParameterError(

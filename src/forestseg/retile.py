@@ -116,8 +116,16 @@ def index_file(job: dict) -> dict:
 
 
 def peak_mb() -> float:
-    """Peak resident memory of this (worker) process so far, MB."""
-    import resource
+    """Peak resident memory of this (worker) process so far, MB: VmHWM, the high-water mark of the process's
+    own memory (getrusage's maxrss would be the parent's when a big parent started the worker, fork + exec)."""
+    try:
+        with open("/proc/self/status") as handle:
+            for line in handle:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024, 1)
+    except OSError:
+        pass
+    import resource  # not Linux
 
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 

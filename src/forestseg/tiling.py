@@ -3,19 +3,20 @@
 Tiles are aligned to multiples of the tile size (stable keys ``"{ix}_{iy}"`` between runs) and own their
 points half-open (``x0 <= x < x1``, ``y0 <= y < y1``). A retiling task per input file (:mod:`forestseg.retile`)
 decompresses it once, in chunks, into per-tile pieces of the work folder; each tile task reads its tile plus
-a buffer from those pieces (COPC files directly, by bounds), so every point is decompressed once per run and
-point arrays never travel through the scheduler; it writes the values of the points it owns to
-``tiles/{key}.npz`` atomically. The summary counts the points decompressed (``read_amplification``: that
-count over the points of the inputs; writing the outputs streams each input once more). A manifest records the finished tiles, so a
-run that is interrupted resumes without redoing them. Assembly then streams every input file once and writes
-one output per input, with exactly that file's points and the new fields.
+a buffer from those pieces (COPC files directly, by bounds: :mod:`forestseg.copc`), so every point is
+decompressed once per run and point arrays never travel through the scheduler; it writes the values of the
+points it owns to ``tiles/{key}.npz`` atomically. The summary counts the points decompressed
+(``read_amplification``: that count over the points of the inputs; writing the outputs streams each input once
+more). A manifest records the retiled files and the finished tiles, so a run that is interrupted resumes
+without redoing them. Assembly then streams every input file once and writes one output per input, with
+exactly that file's points and the new fields.
 
 Resuming is safe: the work folder (``.forestseg-<stage>-<digest of the outputs>`` in the output folder, one per
 output set) is locked for the whole run, so a second run on the same outputs stops with an error instead of
 mixing its tiles in; the manifest records the settings and each input by content (size, modification time and
-a hash), and every tile file carries the digest of those, so a changed input recomputes, a work folder of the same
-inputs with other settings is refused (resume it with its settings or delete it), and a corrupt manifest or a
-truncated tile is detected and recomputed.
+a hash), and every tile file carries the digest of those, so a changed input recomputes, a work folder of the
+same inputs with other settings is refused (resume it with its settings or delete it), and a corrupt manifest
+or a truncated tile is detected and recomputed.
 """
 from __future__ import annotations
 
@@ -471,20 +472,19 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     clean_stale(work_dir / "tiles")  # temporaries of workers that were killed
     keys = tile_keys(files, tile_size)
     pieces_dir = work_dir / "pieces"
-    ready = {str(i) for i, f in enumerate(files) if copc.is_copc(f.path)} | set(manifest.indexed)
-    to_index = [i for i in range(len(files)) if str(i) not in ready]
-    index_jobs = {i: {"input": files[i], "file_index": i, "tile_size": tile_size, "buffer": buffer,
-                      "fields": stage.fields, "keys": keys, "pieces_dir": str(pieces_dir), "digest": manifest.digest,
-                      "chunk_size": CHUNK_POINTS} for i in to_index}
     todo = [k for k in keys if f"{k[0]}_{k[1]}" not in manifest.done]
     jobs = []
     for k in todo:
-        region = (k[0] * tile_size - buffer, k[1] * tile_size - buffer, (k[0] + 1) * tile_size + buffer,
-                  (k[1] + 1) * tile_size + buffer)
+        region = retile.region_of(k, tile_size, buffer)
         sources = [i for i, f in enumerate(files) if _overlaps(f.bounds, region)]
         jobs.append({"key": k, "tile_size": tile_size, "buffer": buffer, "inputs": files, "stage": stage,
                      "sources": sources, "pieces_dir": str(pieces_dir), "work_dir": str(work_dir),
                      "digest": manifest.digest})
+    ready = {str(i) for i, f in enumerate(files) if copc.is_copc(f.path)} | set(manifest.indexed)
+    needed = sorted({i for job in jobs for i in job["sources"] if str(i) not in ready})  # by the tiles left
+    index_jobs = {i: {"input": files[i], "file_index": i, "tile_size": tile_size, "buffer": buffer,
+                      "fields": stage.fields, "keys": keys, "pieces_dir": str(pieces_dir), "digest": manifest.digest,
+                      "chunk_size": CHUNK_POINTS} for i in needed}
     errors, failed_files, decompressed, region_points = {}, {}, 0, 0
     if jobs or index_jobs:
         client, cluster = _client(workers, scheduler, quiet)
@@ -549,10 +549,14 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         manifest.save()
         raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
     peaks = [t.get("worker_peak_mb", 0.0) for t in (*manifest.done.values(), *manifest.indexed.values())]
+    manifest.indexed.clear()  # every tile is done: the pieces are no longer needed
+    manifest.save()
+    shutil.rmtree(pieces_dir, ignore_errors=True)
     points = sum(f.n_points for f in files)
     return {"tiles": len(keys), "tile_size": tile_size, "buffer": buffer, "work_dir": str(work_dir),
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
-            "read_amplification": round(decompressed / points, 4), "region_points": region_points}
+            "read_amplification": round(decompressed / points, 4), "region_points": region_points,
+            "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0)}
 
 
 def _completed(client, pending: set, scheduler, worker_timeout: float):
