@@ -1,7 +1,15 @@
 """Fixtures shared by the test modules: one small synthetic plot, and the shared (not versioned) data."""
 from __future__ import annotations
 
-import pytest
+import os
+
+# Scipy's Delaunay (the TIN behind every DTM and height) makes one small LAPACK call per triangle; OpenBLAS's
+# threads make each a hand-over between busy cores: 2-16 s instead of 0.02 s per TIN on a loaded machine, the
+# same numbers. Set before numpy or scipy load OpenBLAS; subprocesses inherit it. (OpenMP is left alone: the
+# CSF tests check its pin.)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
 
 from _data import shared_data
 
