@@ -10,7 +10,6 @@ from . import las, npy, ply, text
 from .filetypes import LAS_SUFFIXES, file_type
 
 
-# ----------------------------------------------------------------------------------------------- reading
 def read(path, *, check: bool = True) -> PointCloud:
     """Read a point cloud from LAS/LAZ, PLY, x y z text/CSV or .npy.
 
@@ -34,7 +33,6 @@ def read(path, *, check: bool = True) -> PointCloud:
     return cloud.check() if check else cloud
 
 
-# ----------------------------------------------------------------------------------------------- writing
 def write(cloud: PointCloud, path) -> Path:
     """Write a cloud; the format follows the file extension. Returns the path written.
 

@@ -15,7 +15,6 @@ from ..errors import EmptyCloudError, InvalidParameterError
 from .classes import GROUND, NOISE_CLASSES, UNCLASSIFIED, point_classes
 
 
-# ----------------------------------------------------------------------------------------------- ground
 class CSF(Configurable):
     """Cloth simulation ground filter (Zhang et al. 2016) through the ``cloth-simulation-filter`` package.
 

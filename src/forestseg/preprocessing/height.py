@@ -18,7 +18,6 @@ HEIGHT_PARAMS = (
 )
 
 
-# ----------------------------------------------------------------------------------------------- height
 def lowest_per_cell(xyz: np.ndarray, cell: float) -> np.ndarray:
     """The lowest point of each `cell`-sized cell (cells on multiples of `cell`), in cell order: the nodes of
     :func:`ground_model`. The nodes of the parts of a cloud, thinned again, are the nodes of the cloud."""

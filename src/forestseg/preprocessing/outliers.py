@@ -16,7 +16,6 @@ def _chunks(n: int, size: int):
         yield start, min(n, start + size)
 
 
-# ----------------------------------------------------------------------------------------------- outliers
 def _neighbour_distances(xyz: np.ndarray, k: int, reduce) -> np.ndarray:
     """``reduce`` of each point's distances to its `k` nearest neighbours (itself excluded), (m, k) -> (m,),
     queried in chunks of about 1 GB of results."""

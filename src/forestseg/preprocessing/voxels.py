@@ -14,7 +14,6 @@ VOXEL_PARAMS = (
 )
 
 
-# ----------------------------------------------------------------------------------------------- voxels
 def voxel_downsample(xyz: np.ndarray, voxel_size: float, origin=None):
     """Voxel-centroid downsampling (the GAE paper's Eq. 1).
 
