@@ -469,7 +469,8 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     config = {"inputs": [asdict(f) for f in files], "tile_size": tile_size, "buffer": buffer,
               "stage": stage.params()}
     manifest = _Manifest(work_dir, config)
-    clean_stale(work_dir / "tiles")  # temporaries of workers that were killed
+    for folder in (work_dir, work_dir / "tiles"):  # a killed run's half-written manifest, its workers' tiles
+        clean_stale(folder)
     keys = tile_keys(files, tile_size)
     pieces_dir = work_dir / "pieces"
     todo = [k for k in keys if f"{k[0]}_{k[1]}" not in manifest.done]
