@@ -189,15 +189,17 @@ class GAESegmenter(Configurable):
             return CHMSegmenter(min_height=cfg["min_tree_height"]).segment(ctx)
         stem_of = np.zeros(len(ctx.xyz), dtype=np.int64)
         use_stems = cfg["stem_seeds"] and ctx.info.get("platform") == "dense"
+        share_rule = use_stems and cfg["airborne_crowns"] and cfg["min_stem_share"] > 0
+        tall = ctx.vegetation(cfg["min_tree_height"])
+        canopy = None  # the CHM tops of the points that can be trees: the stem share and the seeds use them
+        if cfg["partition"] == "seeded" or share_rule:
+            canopy = CHMSegmenter(min_height=cfg["min_tree_height"]).tops(ctx.xyz[tall, :2], ctx.hag[tall])
         if use_stems:
             # stems are searched low, where even small trees with low crowns show them; their points join
             # the graph below the understorey cut, so each stem reaches up into its crown
             stem_of, _ = find_stems(ctx.xyz, np.where(ctx.vegetation(-np.inf), ctx.hag, -1.0))
-            if cfg["airborne_crowns"] and cfg["min_stem_share"] > 0:
-                tall = ctx.vegetation(cfg["min_tree_height"])
-                n_tops = len(CHMSegmenter(min_height=cfg["min_tree_height"]).tops(ctx.xyz[tall, :2],
-                                                                                  ctx.hag[tall])[0])
-                share = len(np.unique(stem_of[stem_of > 0])) / max(n_tops, 1)
+            if share_rule:
+                share = len(np.unique(stem_of[stem_of > 0])) / max(len(canopy[0]), 1)
                 ctx.info.update(stem_share=round(share, 3))
                 if share < cfg["min_stem_share"]:
                     # the scan sees the crowns but (almost) none of their stems: crowns from above, as airborne
@@ -231,7 +233,7 @@ class GAESegmenter(Configurable):
             d = xyz[dst] - xyz[src]
             cost = cfg["horizontal_weight"] * np.hypot(d[:, 0], d[:, 1]) + np.abs(d[:, 2]) + 1e-9  # csgraph drops 0
             graph = csr_matrix((cost, (src, dst)), shape=(n, n))
-            seeds, seed_label = self._seeds(xyz, hag, graph, node_stem, cfg, ctx)
+            seeds, seed_label = self._seeds(xyz, hag, graph, node_stem, cfg, ctx, tall, canopy)
             if cfg["edge_cost"] == "gae" and len(seeds):
                 cross = None
                 if cfg["negatives"] == "crowns":
@@ -265,10 +267,10 @@ class GAESegmenter(Configurable):
         ctx.info.update(stats, n_nodes=n, n_edges=len(src), train_time_s=time.perf_counter() - t0)
         return prob
 
-    def _seeds(self, xyz, hag, graph, node_stem, cfg, ctx):
-        """Seed nodes and their tree labels: the stems found, and the CHM tree tops that no stem explains."""
-        veg = ctx.vegetation(cfg["min_tree_height"])
-        top_nodes = _top_nodes(ctx.xyz[veg], ctx.hag[veg], xyz, cfg["min_tree_height"])
+    def _seeds(self, xyz, hag, graph, node_stem, cfg, ctx, tall, canopy):
+        """Seed nodes and their tree labels: the stems found, and the CHM tree tops that no stem explains
+        (`canopy`: CHMSegmenter.tops of the points `tall`)."""
+        top_nodes = _top_nodes(ctx.xyz[tall], ctx.hag[tall], xyz, canopy)
         n = len(xyz)
         stem_nodes = np.flatnonzero(node_stem > 0)
         n_stems = len(np.unique(node_stem[stem_nodes]))
@@ -318,11 +320,10 @@ def _one_crown(xyz, hag, piece, crown_ratio):
     return group.astype(np.int64)
 
 
-def _top_nodes(pts_xyz, pts_hag, node_xyz, min_height):
-    """Graph nodes of the CHM tree tops: the node nearest to the highest point of each top's cell."""
-    if not len(pts_xyz):
-        return np.zeros(0, dtype=np.int64)
-    tops, chm, _, cell = CHMSegmenter(min_height=min_height).tops(pts_xyz[:, :2], pts_hag)
+def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
+    """Graph nodes of the CHM tree tops (`canopy`: CHMSegmenter.tops of the points): the node nearest to the
+    highest point of each top's cell."""
+    tops, chm, _, cell = canopy
     cell_key = cell[:, 0] * chm.shape[1] + cell[:, 1]
     top_key = tops[:, 0] * chm.shape[1] + tops[:, 1]
     order = np.lexsort((-pts_hag, cell_key))
