@@ -110,6 +110,42 @@ def test_failed_tile_is_reported_by_key_and_the_rerun_resumes(four_files, tmp_pa
     _assert_equal_to_untiled(inputs, outputs)
 
 
+@dataclass(frozen=True)
+class LogTiles(FeaturesStage):
+    """Appends the core of every tile it runs to a log file."""
+
+    log: str = ""
+
+    def run(self, cloud, owned, core):
+        with open(self.log, "a") as handle:
+            handle.write(f"{core[0]!r}_{core[1]!r}\n")
+        return super().run(cloud, owned, core)
+
+
+def test_a_tile_file_already_written_is_not_computed_again(four_files, tmp_path):
+    """A tile whose worker died after writing its file (its result lost with the worker), or whose client died
+    before recording it, is taken from its file when Dask runs the task again."""
+    import json
+
+    import cloudpickle
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    log = tmp_path / "tiles.log"
+    stage, inputs = LogTiles(RADIUS, log=str(log)), four_files[:2]
+    first = [tmp_path / "a" / p.name for p in inputs]
+    run_tiled(stage, inputs, first, tile_size=10.0, workers=1, quiet=True, work_dir=tmp_path / "w")
+    ran = log.read_text().split()
+    assert len(ran) == len(set(ran)) > 1
+    manifest = tmp_path / "w" / "manifest.json"
+    state = json.loads(manifest.read_text())
+    state["done"] = {}  # as if no result had reached the client
+    manifest.write_text(json.dumps(state))
+    second = [tmp_path / "b" / p.name for p in inputs]
+    run_tiled(stage, inputs, second, tile_size=10.0, workers=1, quiet=True, work_dir=tmp_path / "w")
+    assert log.read_text().split() == ran  # no tile ran again
+    _assert_equal_to_untiled(inputs, second)
+
+
 def test_bad_inputs(four_files, tmp_path):
     with pytest.raises(InputError, match="duplicates"):
         scan_inputs([four_files[0], Path(io.write(io.read(four_files[0]), tmp_path / "copy.laz"))])

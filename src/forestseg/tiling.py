@@ -239,6 +239,9 @@ def run_tile(job: dict) -> dict:
     key, tile_size = tuple(job["key"]), job["tile_size"]
     stage = job["stage"]
     out = Path(job["work_dir"]) / "tiles" / f"{key[0]}_{key[1]}.npz"
+    done = _finished_tile(out, job.get("digest", ""))
+    if done is not None:  # run again because the worker holding its result died: the file is already there
+        return done
     core = _tile_region(key, tile_size)
     x0, y0, x1, y1 = core
     cloud, file_index, point_index, decompressed = read_tile(job)
@@ -253,12 +256,26 @@ def run_tile(job: dict) -> dict:
         arrays.update({f"value_{name}": v for name, v in result.values.items()})
         n_ids = result.n_ids
     arrays["digest"] = np.frombuffer(job.get("digest", "").encode(), np.uint8)  # settings + inputs it came from
+    summary = {"key": f"{key[0]}_{key[1]}", "points": int(owned.sum()), "read": len(cloud), "n_ids": n_ids,
+               "decompressed": decompressed, "worker_peak_mb": retile.peak_mb()}
+    arrays["summary"] = np.frombuffer(json.dumps(summary).encode(), np.uint8)
     with io.atomic_path(out) as tmp:
         with open(tmp, "wb") as handle:
             np.savez(handle, **arrays)
         size = os.path.getsize(tmp)
-    return {"key": f"{key[0]}_{key[1]}", "points": int(owned.sum()), "read": len(cloud), "n_ids": n_ids,
-            "decompressed": decompressed, "worker_peak_mb": retile.peak_mb(), "bytes": size}
+    return {**summary, "bytes": size}
+
+
+def _finished_tile(out: Path, digest: str) -> dict | None:
+    """The summary of a tile file this run already wrote (nothing decompressed for it this time), else None."""
+    if not out.exists() or not _tile_ok(out, digest, None):
+        return None
+    try:
+        with np.load(out) as tile:
+            summary = json.loads(bytes(tile["summary"]).decode())
+    except Exception:  # written by an older version, or damaged: computed again
+        return None
+    return {**summary, "decompressed": 0, "bytes": out.stat().st_size}
 
 
 # ----------------------------------------------------------------------------------------------- engine
