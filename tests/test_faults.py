@@ -153,10 +153,17 @@ def test_stale_temporaries_of_a_dead_run_are_removed(user_file, tmp_path):
     dead.wait()
     stale = tmp_path / f".o.laz.{dead.pid}-0123abcd.tmp.laz"
     stale.write_bytes(b"half a file")
+    killed = subprocess.Popen([sys.executable, "-c", "pass"])  # dead, not yet reaped: a zombie
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and b") Z" not in Path(f"/proc/{killed.pid}/stat").read_bytes():
+        time.sleep(0.05)
+    zombie = tmp_path / f".o.laz.{killed.pid}-0123abcd.tmp.laz"
+    zombie.write_bytes(b"half a file")
     mine = tmp_path / f".o.laz.{os.getpid()}-0123abcd.tmp.laz"  # a live process's: left alone
     mine.write_bytes(b"in progress")
     assert main(["voxelize", str(user_file), "-o", str(tmp_path / "o.laz"), "--size", "1", "-q"]) == 0
-    assert not stale.exists() and mine.exists()
+    assert not stale.exists() and not zombie.exists() and mine.exists()
+    killed.wait()
 
 
 # ----------------------------------------------------------------------------------------------- signals

@@ -123,7 +123,11 @@ def _alive(pid: int) -> bool:
         return False
     except PermissionError:  # someone else's process
         return True
-    return True
+    try:  # a killed process nobody has reaped yet (a zombie) still answers signal 0 but writes nothing more
+        with open(f"/proc/{pid}/stat", "rb") as handle:
+            return handle.read().rsplit(b")", 1)[1].split()[0] != b"Z"
+    except (OSError, IndexError):  # no /proc (macOS, Windows): trust the signal
+        return True
 
 
 def clean_stale(folder) -> list[Path]:
