@@ -9,7 +9,7 @@ from forestseg import PointCloud, make_plot  # noqa: E402
 from forestseg.errors import EmptyCloudError, InvalidParameterError  # noqa: E402
 from forestseg.evaluation import match_instances, match_positions  # noqa: E402
 from forestseg.trees import (TABLE_FIELDS, CHMSegmenter, GAESegmenter, canopy_height_model, locate_tops,  # noqa: E402
-                             segment_trees, tree_table)
+                             segment_trees, top_dynamics, tree_table)
 
 FAST = dict(epochs=15)
 
@@ -105,6 +105,49 @@ def test_chm_smoothing_makes_one_top_of_a_crown_with_two_bumps():
     height = 15.0 - 0.15 * (xy ** 2).sum(axis=1) + bump([-1.5, 0.0]) + bump([1.5, 0.0])  # 3 m apart
     assert len(CHMSegmenter().tops(xy, height)[0]) == 2  # both beyond the other's 2 m window radius
     assert len(CHMSegmenter(smoothing=0.5).tops(xy, height)[0]) == 1
+
+
+def _dynamics_by_thresholds(chm, tops):
+    """Independent reference: lower a threshold level by level until the top's 8-connected patch holds a
+    higher cell; its dynamic is its height minus that level."""
+    from scipy import ndimage
+
+    levels = np.unique(chm)[::-1]
+    out = []
+    for r, c in tops:
+        for level in levels[levels <= chm[r, c]]:
+            patches, _ = ndimage.label(chm >= level, structure=np.ones((3, 3)))
+            if (chm[patches == patches[r, c]] > chm[r, c]).any():
+                out.append(chm[r, c] - level)
+                break
+        else:
+            out.append(np.inf)
+    return np.array(out)
+
+
+def test_top_dynamics_agree_with_lowering_a_threshold():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    chm = ndimage.gaussian_filter(rng.normal(size=(30, 30)) * 4.0, 1.5) + rng.uniform(0, 0.01, (30, 30))  # no ties
+    tops = locate_tops(chm, 0.5, min_height=-np.inf, window=1.0)
+    assert len(tops) > 5
+    assert np.allclose(top_dynamics(chm, tops), _dynamics_by_thresholds(chm, tops))
+
+
+def test_min_dynamic_joins_the_second_top_of_a_crown_and_keeps_its_neighbour():
+    g = np.arange(-8.0, 18.0, 0.2)
+    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, np.arange(-8.0, 8.0, 0.2))])
+    bump = lambda c: 0.5 * np.exp(-((xy - c) ** 2).sum(axis=1) / 0.1)  # noqa: E731
+    dome = lambda c, top: top - 0.15 * ((xy - c) ** 2).sum(axis=1)  # noqa: E731
+    broad = dome([0.0, 0.0], 15.0) + bump([-1.5, 0.0]) + bump([1.5, 0.0])  # two tops 3 m apart, saddle < 1 m
+    height = np.maximum(np.maximum(broad, dome([10.0, 0.0], 14.0)), 0.0)  # a neighbour behind a 3 m saddle
+    cloud = PointCloud(np.column_stack([xy, height]), {"classification": np.where(height > 0, 1, 2).astype(np.uint8)})
+    truth = np.where(height < 2.0, 0, np.where(broad >= dome([10.0, 0.0], 14.0), 1, 2))
+    assert len(segment_trees(cloud, CHMSegmenter(min_dynamic=0))[1]["treeID"]) == 3
+    out, table = segment_trees(cloud, CHMSegmenter())
+    assert len(table["treeID"]) == 2
+    assert match_instances(out["treeID"], truth)["f1"] == 1.0
 
 
 def test_locate_tops_fixed_and_variable_window():

@@ -32,7 +32,7 @@ scanning and hyperspectral data. Methods Ecol. Evol. 7, 1236-1245.
 Popescu, S. C., Wynne, R. H. (2004). Seeing the trees in the forest (variable window filter). PE&RS 70.
 """
 from ..raster import canopy_height_model
-from .chm import CHMSegmenter, locate_tops, locate_tops_points
+from .chm import CHMSegmenter, locate_tops, locate_tops_points, top_dynamics
 from .gae import GAESegmenter
 from .measure import DENSE_POINTS_PER_M2, isolated_points, lower_envelope, measure_cloud
 from .segment import GROUND_HEIGHT, PLATFORMS, TREE_ONLY_SHARE, SegmentContext, prepare, segment_trees
@@ -40,6 +40,6 @@ from .stems import STEM_BAND, find_stems
 from .table import TABLE_FIELDS, tree_table
 
 __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model",
-           "locate_tops", "locate_tops_points", "TABLE_FIELDS", "find_stems", "measure_cloud", "isolated_points",
+           "locate_tops", "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "find_stems", "measure_cloud", "isolated_points",
            "lower_envelope", "prepare", "SegmentContext", "PLATFORMS", "DENSE_POINTS_PER_M2", "STEM_BAND",
            "GROUND_HEIGHT", "TREE_ONLY_SHARE"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
@@ -49,6 +50,60 @@ def locate_tops(chm: np.ndarray, resolution: float, min_height: float = 2.0, win
     _, first = np.unique(lab, return_index=True)
     cells = flat[first]
     return np.column_stack(np.unravel_index(cells, chm.shape)).astype(np.int64)
+
+
+@njit(cache=True)
+def _peak_dynamics(h: np.ndarray) -> np.ndarray:
+    """The dynamic of every regional maximum of the grid `h` (-inf = no data): how far one descends from it
+    to the saddle where it meets a higher peak, flooding the cells from the highest down (union-find,
+    8-connected). Inf for the highest peak of a patch, 0 for cells that are no peak."""
+    rows, cols = h.shape
+    flat = h.ravel()
+    order = np.argsort(-flat, kind="mergesort")  # ties in raster order, as locate_tops keeps the first
+    parent = np.full(flat.size, -1, np.int64)
+    peak = np.zeros(flat.size, np.int64)  # per root: the cell of its highest peak
+    dynamic = np.zeros(flat.size)
+    for i in order:
+        if flat[i] == -np.inf:
+            break
+        parent[i] = i
+        peak[i] = i
+        r, c = i // cols, i % cols
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                rr, cc = r + dr, c + dc
+                if (dr == 0 and dc == 0) or rr < 0 or rr >= rows or cc < 0 or cc >= cols:
+                    continue
+                j = rr * cols + cc
+                if parent[j] < 0:
+                    continue
+                a, b = i, j
+                while parent[a] != a:
+                    a = parent[a]
+                while parent[b] != b:
+                    b = parent[b]
+                while parent[j] != b:  # path compression
+                    parent[j], j = b, parent[j]
+                if a == b:
+                    continue
+                if flat[peak[a]] < flat[peak[b]] or (flat[peak[a]] == flat[peak[b]] and peak[a] > peak[b]):
+                    a, b = b, a
+                dynamic[peak[b]] = flat[peak[b]] - flat[i]  # b's peak is the lower: it meets a higher one here
+                parent[b] = a
+    for i in range(flat.size):
+        if parent[i] == i:
+            dynamic[peak[i]] = np.inf
+    return dynamic.reshape(rows, cols)
+
+
+def top_dynamics(chm: np.ndarray, tops: np.ndarray) -> np.ndarray:
+    """The dynamic (m) of each (row, col) top of a CHM: how far below it lies the saddle towards a higher
+    top (inf for the highest of a patch). A second top of one broad crown sits behind a shallow saddle;
+    neighbouring trees are parted by a deeper one."""
+    if not len(tops):
+        return np.zeros(0)
+    h = np.where(np.isnan(chm), -np.inf, chm).astype(np.float64)
+    return _peak_dynamics(h)[tops[:, 0], tops[:, 1]]
 
 
 def locate_tops_points(xy: np.ndarray, height: np.ndarray, min_height: float = 2.0, window=None,
@@ -127,7 +182,10 @@ class CHMSegmenter(Configurable):
 
     Parameters: :attr:`PARAMS`. The variable window is lidR's example ``f(h) = 0.07 h + 3``; a crown cell
     must be higher than ``th_seed`` x its tree-top height and ``th_crown`` x the mean height of the crown
-    grown so far (dalponte2016).
+    grown so far (dalponte2016). A local maximum whose saddle towards a higher one is less than
+    ``min_dynamic`` below it is a second top of that crown, not a tree (the "dynamic" of watershed
+    segmentation): broad crowns with several bumps stay one tree, neighbours parted by a deeper saddle stay two.
+    The defaults were chosen on the real ALS references (README, "Trees on real data").
     """
 
     PARAMS = (
@@ -142,13 +200,16 @@ class CHMSegmenter(Configurable):
         Param("th_seed", float, 0.45, "a crown cell is higher than th_seed x its tree-top height", low=0, high=1),
         Param("th_crown", float, 0.55, "... and higher than th_crown x the mean height of the crown so far",
               low=0, high=1),
-        Param("max_crown_diameter", float, 10.0, "largest crown diameter: cells farther than half of it from the "
+        Param("max_crown_diameter", float, 14.0, "largest crown diameter: cells farther than half of it from the "
               "top are not added", unit="m", low=0, low_open=True),
         Param("fill_passes", int, 2, "gap-filling passes on the CHM", low=0),
         Param("smoothing", float, 0.0, "sigma of the gaussian that smooths the CHM before tops and crowns; 0: "
               "none (0.5 m: fewer tops on broad crowns, fewer trees found in dense stands, README)", unit="m",
               low=0),
-        Param("join_distance", float, 3.0, "CHM cells of min_height or more that no crown grew into join the "
+        Param("min_dynamic", float, 0.75, "a top behind a saddle shallower than this towards a higher top is a "
+              "second top of that crown, not a tree (its crown grows from the first); 0: every local maximum "
+              "is a tree", unit="m", low=0),
+        Param("join_distance", float, 6.0, "CHM cells of min_height or more that no crown grew into join the "
               "nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
     )
     family = "its"
@@ -172,6 +233,9 @@ class CHMSegmenter(Configurable):
         veg = ctx.vegetation(self.min_height)
         xy, hag = ctx.xyz[veg, :2], ctx.hag[veg]
         tops, chm, _, cell = self.tops(xy, hag)
+        n_maxima = len(tops)
+        if self.min_dynamic > 0 and n_maxima:  # second tops of one crown: the crown grows from its first
+            tops = tops[top_dynamics(chm, tops) >= self.min_dynamic]
         crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
                               self.max_crown_diameter)
         if self.join_distance > 0 and crowns.any():
@@ -183,5 +247,5 @@ class CHMSegmenter(Configurable):
             crowns[near] = crowns[rr[near], cc[near]]
         labels = np.zeros(len(ctx.xyz), dtype=np.int64)
         labels[veg] = crowns[cell[:, 0], cell[:, 1]]
-        ctx.info.update(n_tops=len(tops))
+        ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops))
         return labels
