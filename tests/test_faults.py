@@ -167,7 +167,12 @@ def test_stale_temporaries_of_a_dead_run_are_removed(user_file, tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------- signals
-_SLOW_WRITER = """
+# A test runner started in the background (`cmd &` in a script) hands its children SIGINT ignored, and Python
+# then keeps it ignored; a user's Ctrl-C reaches a foreground command, so the children here get it back.
+_CTRL_C = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+_CLI = _CTRL_C + "import sys; from forestseg.cli import main; sys.exit(main(sys.argv[1:]))"
+
+_SLOW_WRITER = _CTRL_C + """
 import sys, time
 import forestseg
 from forestseg.io import las
@@ -382,7 +387,7 @@ def test_tiling_options_refused_before_any_work(option, value, small_plot, tmp_p
 @pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
 def test_killed_tiled_run_then_rerun_equals_a_clean_run(signum, small_plot, tmp_path, clean_tiled):
     out = tmp_path / "a.laz"
-    command = [sys.executable, "-m", "forestseg.cli", "features", str(small_plot), "-o", str(out), *TILED]
+    command = [sys.executable, "-c", _CLI, "features", str(small_plot), "-o", str(out), *TILED]
     env = {**os.environ, "PYTHONPATH": SRC}
     proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)

@@ -39,7 +39,7 @@ from .segment import GROUND_HEIGHT, PLATFORMS, TREE_ONLY_SHARE, SegmentContext, 
 from .stems import STEM_BAND, find_stems
 from .table import TABLE_FIELDS, tree_table
 
-__all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model",
-           "locate_tops", "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "find_stems", "measure_cloud", "isolated_points",
+__all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model", "locate_tops",
+           "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "find_stems", "measure_cloud", "isolated_points",
            "lower_envelope", "prepare", "SegmentContext", "PLATFORMS", "DENSE_POINTS_PER_M2", "STEM_BAND",
            "GROUND_HEIGHT", "TREE_ONLY_SHARE"]
