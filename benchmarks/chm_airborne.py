@@ -1,6 +1,6 @@
 """CHMSegmenter settings on the airborne references: how its defaults were chosen.
 
-    PYTHONPATH=src python benchmarks/chm_airborne.py                          # the README's sweep (~10 min)
+    PYTHONPATH=src python benchmarks/chm_airborne.py                          # the README's sweep (a few minutes)
     PYTHONPATH=src python benchmarks/chm_airborne.py --set min_dynamic=1.0 --set smoothing=0.5
 
 Each --set (or, without any, each row of SWEEP) is one CHMSegmenter; one line per setting: the Flanders ALS
