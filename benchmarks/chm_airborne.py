@@ -70,12 +70,13 @@ def _load(name, loader):
 
 
 def _row(settings, data) -> dict:
-    from forestseg.trees import CHMSegmenter, segment_trees
+    from forestseg.trees import CHMSegmenter
 
     row, positions, in_tree = {}, [], []
     for name, (cloud, ref, stems, ctx) in data.items():
-        out = segment_trees(cloud, CHMSegmenter(**settings))[0]
-        pred = np.asarray(out["treeID"], dtype=np.int64)
+        # the algorithm on the context prepared once per data set (what segment_trees does, without preparing
+        # noise, ground and heights again for every setting; the scores do not depend on the tree numbering)
+        pred = CHMSegmenter(**settings).segment(ctx)
         scorer = "IoU+pos" if name in COMPOSITES else "IoU, single trees" if "flanders" in name else "IoU"
         scored = RT._score(pred, ref, stems, scorer, cloud.xyz, ctx.hag, ~ctx.noise & ~ctx.ground)
         if name in COMPOSITES:
