@@ -106,6 +106,25 @@ def test_height_above_ground_on_known_terrain():
         height_above_ground(cloud.with_fields(classification=np.ones(len(cloud), np.uint8)))
 
 
+def test_ground_heights_do_not_depend_on_map_coordinates_or_query_order():
+    # lowest points of 0.5 m cells at LAS precision (1 cm): near-cocircular nodes, where Qhull in UTM
+    # coordinates leaves overlapping triangles and a point's height depended on the walk that reached it
+    from forestseg.preprocessing import ground_model
+
+    rng = np.random.default_rng(1)
+    gx, gy = np.meshgrid(np.arange(60) * 0.5, np.arange(60) * 0.5)
+    xy = np.column_stack([gx.ravel(), gy.ravel()]) + np.round(rng.uniform(0, 0.5, (3600, 2)), 2)
+    nodes = np.column_stack([xy, 2280 + 0.1 * xy[:, 0] + np.round(rng.normal(0, 0.2, 3600), 2)])
+    query = np.round(rng.uniform(0.5, 29.5, (50_000, 2)), 2)
+    local = ground_model(nodes)(query)
+    utm = np.array([470627.0, 3810222.0])
+    mapped = ground_model(nodes + np.r_[utm, 0.0])
+    assert np.abs(mapped(query + utm) - local).max() < 1e-6
+    half = len(query) // 2
+    parts = np.concatenate([mapped(query[half:] + utm), mapped(query[:half] + utm)])
+    assert np.abs(parts - np.concatenate([local[half:], local[:half]])).max() < 1e-6
+
+
 def test_ground_filter_rejects_tiny_clouds():
     with pytest.raises(EmptyCloudError):
         classify_ground(PointCloud(np.zeros((2, 3))))

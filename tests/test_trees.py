@@ -92,7 +92,9 @@ def test_chm_finds_tops_of_separated_trees():
     cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="airborne")
     out, table = segment_trees(cloud, CHMSegmenter())
     assert len(table["treeID"]) == 9
-    pos = match_positions(np.column_stack([table["apex_x"], table["apex_y"]]), table["height"],
+    # the table's position (the crown's centroid when no stem is seen), not the apex: a flat broadleaf crown's
+    # highest point can lie 4 m off its stem
+    pos = match_positions(np.column_stack([table["x"], table["y"]]), table["height"],
                           np.column_stack([stems["x"], stems["y"]]), stems["height"], max_distance=3.0)
     assert pos["tp"] == 9
     assert match_instances(out["treeID"], cloud["treeID"])["f1"] == 1.0

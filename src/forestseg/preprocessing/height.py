@@ -48,17 +48,27 @@ def ground_model(ground_xyz: np.ndarray, cell: float = 0.5):
 
     nodes = lowest_per_cell(ground_xyz, cell)
     nearest = cKDTree(nodes[:, :2])
+    # Qhull in map coordinates (UTM: 10^5-10^6 m) leaves overlapping slivers, so a point's height depended on
+    # the order of the queries (up to 3.7 cm on the spanner drone clip); near the origin it does not
+    origin = np.floor(nodes[:, :2].min(axis=0)) if len(nodes) else np.zeros(2)
     tin = None
     if len(nodes) >= 3:
         try:
             with _one_blas_thread():
-                tin = LinearNDInterpolator(nodes[:, :2], nodes[:, 2])
+                tin = LinearNDInterpolator(nodes[:, :2] - origin, nodes[:, 2])
         except QhullError:  # collinear ground points
             tin = None
 
     def elevation(xy: np.ndarray) -> np.ndarray:
-        with _one_blas_thread():
-            z = tin(xy) if tin is not None else np.full(len(xy), np.nan)
+        z = np.full(len(xy), np.nan)
+        if tin is not None and len(xy):
+            # Qhull walks from the last point's triangle to the next one's: queried in grid order, each walk is
+            # a step or two (a 5 M-point plot stored tree by tree: 18.8 s -> 2.0 s, the same values)
+            local = xy - origin
+            cells = np.floor(local / cell).astype(np.int64)
+            order = np.lexsort((cells[:, 0], cells[:, 1]))
+            with _one_blas_thread():
+                z[order] = tin(local[order])
         outside = ~np.isfinite(z)
         if outside.any():
             z[outside] = nodes[nearest.query(xy[outside])[1], 2]
