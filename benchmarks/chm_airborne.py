@@ -54,9 +54,13 @@ OTHERS = {
     "plantation-airborne": lambda: _synthetic(7, "plantation"),
     "natural-airborne": lambda: _synthetic(3, "natural"),
 }
-# (min_dynamic, max_crown_diameter, join_distance): the defaults before (0, 10, 3), then the sweep
-SWEEP = [dict(min_dynamic=0.0, max_crown_diameter=10.0, join_distance=3.0)] + \
-    [dict(min_dynamic=d) for d in (0.0, 0.5, 0.75, 1.0, 1.5)]
+# the defaults before (min_dynamic 0, max_crown_diameter 10, join_distance 3, no low points), then the sweep
+SWEEP = [dict(min_dynamic=0.0, max_crown_diameter=10.0, join_distance=3.0, low_points_from=None)] + \
+    [dict(min_dynamic=d) for d in (0.0, 0.5, 0.75, 1.0, 1.5)] + [dict(low_points_from=None)]
+
+
+def _value(text: str):
+    return None if text.lower() == "none" else float(text)
 
 
 def _load(name, loader):
@@ -101,7 +105,7 @@ def main(argv=None):
     for name, loader in {**COMPOSITES, **OTHERS}.items():
         cloud, ref, stems = _load(name, loader)
         data[name] = (cloud, ref, stems, prepare(cloud))
-    settings = [dict((k, float(v)) for k, v in (s.split("=", 1) for s in args.set))] if args.set else SWEEP
+    settings = [dict((k, _value(v)) for k, v in (s.split("=", 1) for s in args.set))] if args.set else SWEEP
     header = None
     for s in settings:
         row = _row(s, data)
@@ -110,7 +114,8 @@ def main(argv=None):
             print("| settings | " + " | ".join(header) + " |")
             print("|---" * (len(header) + 1) + "|")
         cells = [f"{row[k]:.2f}" if isinstance(row[k], float) else str(row[k]) for k in header]
-        print(f"| {', '.join(f'{k}={v:g}' for k, v in s.items())} | " + " | ".join(cells) + " |", flush=True)
+        name = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items())
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":

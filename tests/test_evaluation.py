@@ -152,9 +152,9 @@ def test_evaluate_cloud_rejects_other_points_of_the_same_count(small_plot, tmp_p
 def test_evaluate_cloud_reference_table_uses_reference_heights(tmp_path):
     xyz = np.array([[10.0, 0.0, 0.0], [10.0, 0.2, 0.1], [10.2, 0.0, 0.2], [12.0, 0.0, 0.3]])
     ids = np.array([1, 1, 1, 1])
-    # the reference's heights put three points in the stem band (position: their mean); the prediction's
+    # the reference's heights put three points through the stem band (position: their mean); the prediction's
     # heights would make the centroid of all four points the position
-    reference = _las(PointCloud(xyz, {"treeID": ids, "HeightAboveGround": np.array([1.0, 1.0, 1.0, 8.0])}),
+    reference = _las(PointCloud(xyz, {"treeID": ids, "HeightAboveGround": np.array([0.4, 1.2, 1.9, 8.0])}),
                      tmp_path / "ref.las")
     cloud = PointCloud(xyz, {"treeID": np.zeros(4, int), "HeightAboveGround": np.array([4.0, 4.0, 4.0, 9.0])})
     out = evaluate_cloud(cloud, reference)

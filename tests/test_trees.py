@@ -152,6 +152,41 @@ def test_min_dynamic_joins_the_second_top_of_a_crown_and_keeps_its_neighbour():
     assert match_instances(out["treeID"], truth)["f1"] == 1.0
 
 
+
+def test_chm_crowns_take_the_stem_below_them_but_not_ground_or_noise():
+    g = np.arange(-4.0, 4.0, 0.25)
+    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
+    crown = np.column_stack([xy, 12.0 - 0.3 * (xy ** 2).sum(axis=1)])
+    crown = crown[crown[:, 2] > 6.0]
+    stem = np.column_stack([np.full(25, 0.1), np.full(25, 0.1), np.linspace(0.5, 6.5, 25)])
+    shrub = np.array([[5.0, 5.0, 1.0], [5.1, 5.0, 1.2], [5.0, 5.1, 1.1]])  # under no crown
+    ground = np.column_stack([xy * 1.5, np.zeros(len(xy))])
+    xyz = np.vstack([crown, stem, shrub, [[0.2, 0.2, 1.0]], ground])
+    cls = np.r_[np.ones(len(crown) + len(stem) + 3, np.uint8), [7], np.full(len(ground), 2, np.uint8)]
+    cloud = PointCloud(xyz, {"classification": cls})
+    out, table = segment_trees(cloud, CHMSegmenter())
+    tree = np.asarray(out["treeID"])
+    n_crown = len(crown)
+    assert len(table["treeID"]) == 1 and (tree[:n_crown + len(stem)] == 1).all()
+    assert (tree[n_crown + len(stem):] == 0).all()  # the lone shrub, the noise point and the ground
+    assert (table["x"][0], table["y"][0]) == (0.1, 0.1)  # a stem through the band: its position
+    off = np.asarray(segment_trees(cloud, CHMSegmenter(low_points_from=None))[0]["treeID"])
+    assert np.array_equal(off, np.where((cls == 1) & (xyz[:, 2] >= 2.0) & (tree == 1), 1, 0))  # from 2 m up
+    grass = np.asarray(segment_trees(cloud, CHMSegmenter(low_points_from=1.0))[0]["treeID"])
+    assert np.array_equal(grass, np.where((cls == 1) & (xyz[:, 2] >= 1.0) & (tree == 1), 1, 0))
+
+
+def test_tree_position_ignores_low_points_that_are_no_stem():
+    crown = np.array([[0, 0, 10], [4, 0, 10], [4, 4, 10], [0, 4, 12.0]])
+    spread = np.array([[0.2, 0.2, 1.0], [3.8, 0.2, 1.2], [3.8, 3.8, 0.9], [0.2, 3.8, 1.1]])  # over the footprint
+    hanging = np.array([[0.5, 3.5, 1.8], [0.6, 3.4, 1.9], [0.4, 3.6, 1.7]])  # a crown's underside, at the top
+    xyz = np.vstack([crown, spread, crown + [10, 0, 0], hanging + [10, 0, 0]]).astype(float)
+    t = tree_table(xyz, xyz[:, 2].copy(), np.repeat([1, 2], [8, 7]))
+    assert (t["x"][0], t["y"][0]) == (2.0, 2.0)  # the centroid of its points
+    assert (t["x"][1], t["y"][1]) == (np.round(np.r_[crown[:, 0] + 10, hanging[:, 0] + 10].mean(), 2),
+                                      np.round(np.r_[crown[:, 1], hanging[:, 1]].mean(), 2))
+
+
 def test_locate_tops_fixed_and_variable_window():
     chm = np.zeros((40, 40))
     yy, xx = np.mgrid[0:40, 0:40]

@@ -211,6 +211,9 @@ class CHMSegmenter(Configurable):
               "is a tree", unit="m", low=0),
         Param("join_distance", float, 6.0, "CHM cells of min_height or more that no crown grew into join the "
               "nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
+        Param("low_points_from", float, 0.5, "vegetation points from this height up to min_height (not ground, "
+              "not noise) belong to the crown above them: its stem and low branches (grass below it does not); "
+              "none: they stay no tree", unit="m", low=0, none_ok=True),
     )
     family = "its"
 
@@ -232,7 +235,7 @@ class CHMSegmenter(Configurable):
         """Tree label per point of the cloud :func:`segment_trees` prepared (0: no tree; any numbering)."""
         veg = ctx.vegetation(self.min_height)
         xy, hag = ctx.xyz[veg, :2], ctx.hag[veg]
-        tops, chm, _, cell = self.tops(xy, hag)
+        tops, chm, origin, cell = self.tops(xy, hag)
         n_maxima = len(tops)
         if self.min_dynamic > 0 and n_maxima:  # second tops of one crown: the crown grows from its first
             tops = tops[top_dynamics(chm, tops) >= self.min_dynamic]
@@ -247,5 +250,12 @@ class CHMSegmenter(Configurable):
             crowns[near] = crowns[rr[near], cc[near]]
         labels = np.zeros(len(ctx.xyz), dtype=np.int64)
         labels[veg] = crowns[cell[:, 0], cell[:, 1]]
+        if self.low_points_from is not None and self.low_points_from < self.min_height:
+            # a crown is a tree down to its stem's foot, as lidR's raster methods give a crown the points of its
+            # cells (they give it the ground too; forestseg keeps ground, grass and noise out of trees)
+            low = np.flatnonzero(ctx.vegetation(self.low_points_from) & ~veg)
+            rc = np.floor((ctx.xyz[low, 1::-1] - origin[::-1]) / self.resolution).astype(np.int64)
+            inside = (rc >= 0).all(axis=1) & (rc < crowns.shape).all(axis=1)
+            labels[low[inside]] = crowns[rc[inside, 0], rc[inside, 1]]
         ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops))
         return labels

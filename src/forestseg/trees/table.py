@@ -53,7 +53,8 @@ def _circle_fits(xy: np.ndarray, group: np.ndarray, n: int):
 
 
 def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=(0.3, 2.0),
-               min_stem_points: int = 3, dbh_band=(1.2, 1.4), crown_offset: float = 1.0) -> dict[str, np.ndarray]:
+               min_stem_points: int = 3, max_stem_spread: float = 1.5, dbh_band=(1.2, 1.4),
+               crown_offset: float = 1.0) -> dict[str, np.ndarray]:
     """Per-tree attributes, as a dict of columns (:data:`TABLE_FIELDS`), one row per tree id > 0, lengths
     in metres rounded to the centimetre.
 
@@ -62,9 +63,10 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     within 20 % of the radius of the circle on average, diameter under 3 m); NaN where the stem is not
     seen (airborne data). ``x, y`` is the stem position: that circle's centre, else the mean xy of the
     tree's points between ``stem_band`` metres above ground when it has at least `min_stem_points`
-    there, else the centroid of its points (the crown seen from above). ``apex_*`` is the highest point
-    (``apex_z`` absolute), ``height`` its height above ground, ``crown_base_height`` the height of the tree's lowest point more than `crown_offset`
-    (m) plus the stem radius from the stem axis, ``crown_area`` the area of the convex hull of the tree's
+    there, spanning at least half the band's height within `max_stem_spread` (m, RMS) of their mean (a
+    stem), else the centroid of its points (the crown seen from above). ``apex_*`` is the highest point
+    (``apex_z`` absolute), ``height`` its height above ground, ``crown_base_height`` the height of the
+    tree's lowest point more than `crown_offset` (m) plus the stem radius from the stem axis, ``crown_area`` the area of the convex hull of the tree's
     xy (m²), ``crown_diameter`` the diameter of the disc of that area.
     """
     tree_id = np.asarray(tree_id)
@@ -78,7 +80,16 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     n_stem = np.bincount(group[stem], minlength=n)
     sx = np.bincount(group[stem], weights=pts[stem, 0], minlength=n)
     sy = np.bincount(group[stem], weights=pts[stem, 1], minlength=n)
-    has_stem = n_stem >= min_stem_points
+    # a stem is narrow and stands through the band: the low points of an airborne crown (its underside,
+    # shrubs under it) spread over its footprint or hang at the band's top, and their mean is no position
+    stem_mean = np.column_stack([sx, sy]) / np.maximum(n_stem, 1)[:, None]
+    off2 = ((pts[stem, :2] - stem_mean[group[stem]]) ** 2).sum(axis=1)
+    spread2 = np.bincount(group[stem], weights=off2, minlength=n) / np.maximum(n_stem, 1)
+    low, high = np.full(n, np.inf), np.full(n, -np.inf)
+    np.minimum.at(low, group[stem], h[stem])
+    np.maximum.at(high, group[stem], h[stem])
+    has_stem = (n_stem >= min_stem_points) & (spread2 <= max_stem_spread ** 2) & \
+        (high - low >= 0.5 * (stem_band[1] - stem_band[0]))
     # no stem seen (airborne): the crown's centroid, nearer the stem than the apex of a broad or leaning
     # crown (ALS views of the composed real trees, reference crowns: stems within 3 m F1 0.78 against 0.65)
     count = np.maximum(np.bincount(group, minlength=n), 1)
