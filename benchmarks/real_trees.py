@@ -8,7 +8,8 @@ Data (../shared/data, or $FORESTSEG_SHARED_DATA), scorer in the `scorer` column:
   {conifer,broadleaf,mixed}-{0.1,0.25,0.4}  real single-tree scans of singletrees/ composed at that crown
                         overlap, on a sloped undulating ground with grass, shrubs and unclassified noise;
                         every point class 1, as from the scanner (forestseg.composite.compose_plot).
-                        IoU: FOR-instance point matching, IoU >= 0.5, exact ids.
+                        IoU: FOR-instance point matching, IoU >= 0.5, exact ids. With -s1 or -s2: laid
+                        out with another seed (only when named in --datasets).
   {mixed,broadleaf}-0.25-als  the same plots seen by a simulated discrete-return ALS (10 pulses/m²,
                         ~14 pts/m²). IoU, and pos: stems >= 10 m matched within 3 m (Hungarian).
   forest-{0.1,0.3}-als  a stand of 36 trees (every distinct single tree three times, rescaled), ALS view.
@@ -91,6 +92,10 @@ def _unlabelled(*parts):
 
 DATASETS = {f"{kind}-{ov:g}": (lambda kind=kind, ov=ov: R.composed(kind, ov), "IoU")
             for kind in R.SETS for ov in R.OVERLAPS}
+# the same composites laid out with other seeds (other neighbours, spacings and rotations): not in the default
+# run, for how much one layout's score says
+SEEDED = {f"{kind}-{ov:g}-s{seed}": (lambda kind=kind, ov=ov, seed=seed: R.composed(kind, ov, seed=seed), "IoU")
+          for kind in R.SETS for ov in R.OVERLAPS for seed in (1, 2)}
 DATASETS.update({
     "mixed-0.25-als": (lambda: R.composed_airborne("mixed", 0.25), "IoU+pos"),
     "broadleaf-0.25-als": (lambda: R.composed_airborne("broadleaf", 0.25), "IoU+pos"),
@@ -108,7 +113,7 @@ DATASETS.update({
     "topography": (_unlabelled("lidR", "Topography.laz"), "counts"),
     "pyfor": (_unlabelled("pyfor", "test.laz"), "counts"),
     "bcts-1": (_unlabelled("lasR_bcts", "bcts_1.laz"), "counts"),
-})
+}, **SEEDED)
 
 
 def _score(pred, ref, stems, scorer, xyz, hag, veg):
@@ -202,7 +207,8 @@ def matrix(rows) -> str:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=list(DATASETS))
+    parser.add_argument("--datasets", nargs="+", default=[d for d in DATASETS if d not in SEEDED],
+                        choices=list(DATASETS), help="default: all but the composites with other seeds (-s1, -s2)")
     parser.add_argument("--methods", nargs="+", default=None, choices=list(FORESTSEG) + PEERS,
                         help="default: gae, gae-learned, gae-uniform, chm and every installed peer")
     parser.add_argument("--with-paper", action="store_true", help="also the paper preset (slow)")

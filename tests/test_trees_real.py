@@ -93,6 +93,33 @@ def test_stems_are_found_in_synthetic_plots_one_per_tree():
     assert len(centres) <= len(ref) + 1  # a dense shrub may pass for a stem; segments below 2 m are dropped
 
 
+
+def _ring(centre, radius, z, n=24):
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([centre[0] + radius * np.cos(a)[:, None].repeat(len(z), 1).ravel(),
+                            centre[1] + radius * np.sin(a)[:, None].repeat(len(z), 1).ravel(),
+                            np.tile(z, len(a))])
+
+
+def test_neighbouring_stems_joined_by_branches_and_pieces_stay_two():
+    z = np.arange(0.55, 2.0, 0.1)
+    stems = [_ring((0.0, 0.0), 0.15, z), _ring((2.0, 0.0), 0.15, z)]
+    rng = np.random.default_rng(0)
+    # low branches between them fill two thirds of the layers of the columns from one stem to the other
+    xs = np.arange(0.25, 1.8, 0.1) + 0.05
+    branches = np.column_stack([np.repeat(xs, 10), np.zeros(10 * len(xs)) + 0.05,
+                                rng.choice(z, size=(len(xs), 10)).ravel()])
+    xyz = np.vstack(stems + [branches])
+    _, centres = find_stems(xyz, xyz[:, 2].copy())
+    assert len(centres) == 2 and np.abs(np.sort(centres[:, 0]) - [0.0, 2.0]).max() < 0.2
+    # a small piece of full columns within 1 m of two stems 1.8 m apart joins one of them, not both into one
+    stems[1][:, 0] -= 0.2
+    piece = _ring((0.9, 0.2), 0.1, z, n=8)
+    xyz = np.vstack(stems + [piece])
+    _, centres = find_stems(xyz, xyz[:, 2].copy())
+    assert len(centres) == 2 and np.abs(np.sort(centres[:, 1])).max() < 0.1
+
+
 def test_platform_is_measured_and_can_be_overridden():
     dense, _ = make_plot(seed=1, size=15.0, density=800.0)
     sparse, _ = make_plot(seed=1, size=15.0, density=12.0, platform="airborne")

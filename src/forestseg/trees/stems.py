@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .cells import OFFSETS_2D, cell_components, cell_keys
@@ -17,8 +15,9 @@ def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0
     space from bottom to top. Points between `band` metres above ground are binned into `cell`-wide
     columns and `layer`-thick layers; columns with at least `min_fill` of their layers occupied are stem
     columns (grass and shrubs fill the lowest layers only, foliage and branches a few), and stem columns
-    within two cells of each other form one stem when it is at most `max_width` across; stems whose
-    centres are within `merge_distance` of each other are one stem.
+    within two cells of each other form one stem when it is at most `max_width` across, grown from the
+    fullest columns down so that neighbouring stems joined by branches at lower fills stay two; a piece
+    whose centre is within `merge_distance` of a bigger stem's is part of it.
 
     Returns (stem label of every point, 0 = none; centres (n, 2) of the stems)."""
     sel = np.flatnonzero((hag >= band[0]) & (hag < band[1]))
@@ -30,35 +29,64 @@ def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0
     ckey, dims = cell_keys(xyz[sel, :2], cell)
     col_layer = np.unique(ckey * n_layers + lay)
     cols, fill = np.unique(col_layer // n_layers, return_counts=True)
-    stem_cols = cols[fill >= min_fill * n_layers]
-    if len(stem_cols) == 0:
+    # the fullest columns are stems' cores: from full down to min_fill, a group of columns grows the one
+    # stem core it holds, becomes a stem when it holds none, and stays apart when it holds several (the
+    # low branches of neighbouring conifers join their stems' columns at lower fills, not at full)
+    point_col = np.searchsorted(cols, ckey)  # every point of the band is in one of the columns
+    stem_of_col = np.zeros(len(cols), dtype=np.int64)
+    n_stems = 0
+    levels = np.arange(1.0, min_fill - 1e-9, -0.1)
+    for level in levels:
+        cand = np.flatnonzero(fill >= level * n_layers - 1e-9)
+        if len(cand) == 0:
+            continue
+        _, comp, _ = cell_components(cols[cand], dims, OFFSETS_2D)
+        nc = int(comp.max()) + 1
+        of_cand = np.full(len(cols), -1, dtype=np.int64)
+        of_cand[cand] = comp
+        c = of_cand[point_col]
+        on = c >= 0
+        lo = np.full((nc, 2), np.inf)
+        hi = np.full((nc, 2), -np.inf)
+        for a in range(2):
+            np.minimum.at(lo[:, a], c[on], xyz[sel[on], a])
+            np.maximum.at(hi[:, a], c[on], xyz[sel[on], a])
+        narrow = np.hypot(*(hi - lo).T) <= max_width
+        held = stem_of_col[cand]
+        pairs = np.unique(np.column_stack([comp[held > 0], held[held > 0]]), axis=0)
+        n_held = np.bincount(pairs[:, 0], minlength=nc)
+        its_stem = np.zeros(nc, dtype=np.int64)
+        its_stem[pairs[:, 0]] = pairs[:, 1]  # meaningful where n_held == 1
+        new = (n_held == 0) & narrow & (np.bincount(comp, minlength=nc) >= min_cells)
+        its_stem[new] = n_stems + np.arange(1, int(new.sum()) + 1)
+        n_stems += int(new.sum())
+        grow = ((n_held == 1) & narrow) | new
+        stem_of_col[cand] = np.where(grow[comp], its_stem[comp], held)
+    labels[sel] = stem_of_col[point_col]
+    if n_stems == 0:
         return labels, np.zeros((0, 2))
-    ukey, comp, _ = cell_components(stem_cols, dims, OFFSETS_2D)
-    of_point = np.full(len(sel), -1, dtype=np.int64)
-    pos = np.minimum(np.searchsorted(ukey, ckey), len(ukey) - 1)
-    on = ukey[pos] == ckey
-    of_point[on] = comp[pos[on]]
-    nc = int(comp.max()) + 1
-    pts = xyz[sel[on], :2]
-    c = of_point[on]
-    lo = np.full((nc, 2), np.inf)
-    hi = np.full((nc, 2), -np.inf)
-    for a in range(2):
-        np.minimum.at(lo[:, a], c, pts[:, a])
-        np.maximum.at(hi[:, a], c, pts[:, a])
-    n_cells = np.bincount(comp, minlength=nc)
-    good = (n_cells >= min_cells) & (np.hypot(*(hi - lo).T) <= max_width)
-    new = np.zeros(nc + 1, dtype=np.int64)
-    new[np.flatnonzero(good)] = np.arange(1, int(good.sum()) + 1)
-    labels[sel] = new[of_point]  # of_point = -1 maps to new[-1] = 0
     centres = _centres(xyz[sel, :2], labels[sel])
     if len(centres) > 1 and merge_distance > 0:
-        # pieces of one stem (an occluded ring seen as arcs, a branch whorl beside the stem) are one stem
+        # pieces of one stem (an occluded ring seen as arcs, a branch whorl beside the stem) join the biggest
+        # stem within merge_distance, not a chain of pieces from stem to stem
+        size = np.bincount(labels[sel], minlength=len(centres) + 1)[1:]
         pairs = cKDTree(centres).query_pairs(merge_distance, output_type="ndarray")
-        m = len(centres)
-        _, group = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
-                                                   shape=(m, m)), directed=False)
-        labels[sel] = np.concatenate([[0], group + 1])[labels[sel]]
+        target = np.arange(len(centres))
+        if len(pairs):
+            both = np.concatenate([pairs, pairs[:, ::-1]])
+            order = np.lexsort((-size[both[:, 1]], both[:, 0]))  # per piece, its biggest neighbour first
+            both = both[order]
+            first = np.concatenate([[True], both[1:, 0] != both[:-1, 0]])
+            big = both[first]
+            bigger = size[big[:, 1]] > size[big[:, 0]]
+            target[big[bigger, 0]] = big[bigger, 1]
+            for _ in range(len(centres)):  # follow to the biggest (sizes rise along the way: few steps)
+                nxt = target[target]
+                if np.array_equal(nxt, target):
+                    break
+                target = nxt
+        _, group = np.unique(target, return_inverse=True)
+        labels[sel] = np.concatenate([[0], group.ravel() + 1])[labels[sel]]
         centres = _centres(xyz[sel, :2], labels[sel])
     return labels, centres
 
