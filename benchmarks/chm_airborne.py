@@ -55,12 +55,12 @@ OTHERS = {
     "natural-airborne": lambda: _synthetic(3, "natural"),
 }
 # the defaults before (min_dynamic 0, max_crown_diameter 10, join_distance 3, no low points), then the sweep
-SWEEP = [dict(min_dynamic=0.0, max_crown_diameter=10.0, join_distance=3.0, low_points_from=None)] + \
-    [dict(min_dynamic=d) for d in (0.0, 0.5, 0.75, 1.0, 1.5)] + [dict(low_points_from=None)]
+SWEEP = [dict(min_dynamic=0.0, max_crown_diameter=10.0, join_distance=3.0, low_points_from=False)] + \
+    [dict(min_dynamic=d) for d in (0.0, 0.5, 0.75, 1.0, 1.5)] + [dict(low_points_from=False)]
 
 
 def _value(text: str):
-    return None if text.lower() == "none" else float(text)
+    return False if text.lower() == "false" else float(text)
 
 
 def _load(name, loader):
@@ -114,7 +114,7 @@ def main(argv=None):
             print("| settings | " + " | ".join(header) + " |")
             print("|---" * (len(header) + 1) + "|")
         cells = [f"{row[k]:.2f}" if isinstance(row[k], float) else str(row[k]) for k in header]
-        name = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items())
+        name = ", ".join(f"{k}={v}" if isinstance(v, bool) else f"{k}={v:g}" for k, v in s.items())
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
 
 

@@ -170,7 +170,7 @@ def test_chm_crowns_take_the_stem_below_them_but_not_ground_or_noise():
     assert len(table["treeID"]) == 1 and (tree[:n_crown + len(stem)] == 1).all()
     assert (tree[n_crown + len(stem):] == 0).all()  # the lone shrub, the noise point and the ground
     assert (table["x"][0], table["y"][0]) == (0.1, 0.1)  # a stem through the band: its position
-    off = np.asarray(segment_trees(cloud, CHMSegmenter(low_points_from=None))[0]["treeID"])
+    off = np.asarray(segment_trees(cloud, CHMSegmenter(low_points_from=False))[0]["treeID"])
     assert np.array_equal(off, np.where((cls == 1) & (xyz[:, 2] >= 2.0) & (tree == 1), 1, 0))  # from 2 m up
     grass = np.asarray(segment_trees(cloud, CHMSegmenter(low_points_from=1.0))[0]["treeID"])
     assert np.array_equal(grass, np.where((cls == 1) & (xyz[:, 2] >= 1.0) & (tree == 1), 1, 0))

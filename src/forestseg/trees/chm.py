@@ -213,7 +213,7 @@ class CHMSegmenter(Configurable):
               "nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
         Param("low_points_from", float, 0.5, "vegetation points from this height up to min_height (not ground, "
               "not noise) belong to the crown above them: its stem and low branches (grass below it does not); "
-              "none: they stay no tree", unit="m", low=0, none_ok=True),
+              "false: they stay no tree", unit="m", low=0, off_ok=True),
     )
     family = "its"
 
@@ -250,7 +250,7 @@ class CHMSegmenter(Configurable):
             crowns[near] = crowns[rr[near], cc[near]]
         labels = np.zeros(len(ctx.xyz), dtype=np.int64)
         labels[veg] = crowns[cell[:, 0], cell[:, 1]]
-        if self.low_points_from is not None and self.low_points_from < self.min_height:
+        if self.low_points_from is not False and self.low_points_from < self.min_height:
             # a crown is a tree down to its stem's foot, as lidR's raster methods give a crown the points of its
             # cells (they give it the ground too; forestseg keeps ground, grass and noise out of trees)
             low = np.flatnonzero(ctx.vegetation(self.low_points_from) & ~veg)
