@@ -59,10 +59,6 @@ SWEEP = [dict(min_dynamic=0.0, max_crown_diameter=10.0, join_distance=3.0, low_p
     [dict(min_dynamic=d) for d in (0.0, 0.5, 0.75, 1.0, 1.5)] + [dict(low_points_from=False)]
 
 
-def _value(text: str):
-    return False if text.lower() == "false" else float(text)
-
-
 def _load(name, loader):
     path = CACHE / f"{name}.pkl"
     if path.exists():
@@ -99,13 +95,16 @@ def main(argv=None):
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="one CHMSegmenter setting (repeat); without any, the README's sweep")
     args = parser.parse_args(argv)
-    from forestseg.trees import prepare
+    from forestseg._params import parse_text
+    from forestseg.trees import CHMSegmenter, prepare
 
     data = {}
     for name, loader in {**COMPOSITES, **OTHERS}.items():
         cloud, ref, stems = _load(name, loader)
         data[name] = (cloud, ref, stems, prepare(cloud))
-    settings = [dict((k, _value(v)) for k, v in (s.split("=", 1) for s in args.set))] if args.set else SWEEP
+    declared = {p.name: p for p in CHMSegmenter.PARAMS}
+    settings = [dict((k, parse_text(declared[k], v)) for k, v in (s.split("=", 1) for s in args.set))] \
+        if args.set else SWEEP
     header = None
     for s in settings:
         row = _row(s, data)

@@ -19,8 +19,8 @@ from scipy import ndimage
 from .errors import EmptyCloudError, InputError, InvalidParameterError
 from .preprocessing import ground_model
 
-__all__ = ["cell_size", "grid_extent", "canopy_height_model", "fill_gaps", "chm_grid", "dtm_grid", "hull_rings",
-           "ring_area", "hull_areas", "crown_polygons"]
+__all__ = ["cell_size", "grid_extent", "grid_cells", "canopy_height_model", "fill_gaps", "chm_grid", "dtm_grid",
+           "hull_rings", "ring_area", "hull_areas", "crown_polygons"]
 
 
 def cell_size(cell) -> float:
@@ -53,6 +53,14 @@ def grid_extent(xy: np.ndarray, cell: float = 0.5) -> tuple[float, float, int, i
 
 
 # ================================================================================================ CHM
+def grid_cells(xy: np.ndarray, origin, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) int64 of every point's cell on the grid of `origin` (x, y) and `resolution`; row = y index,
+    negative or beyond the grid for points outside it."""
+    rows = np.floor((xy[:, 1] - origin[1]) / resolution).astype(np.int64)
+    cols = np.floor((xy[:, 0] - origin[0]) / resolution).astype(np.int64)
+    return rows, cols
+
+
 def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 0.5, fill_passes: int = 2,
                         origin=None, shape=None):
     """Grid of the highest ``height`` per cell; empty cells with >= 3 filled 8-neighbours take their mean,
@@ -70,8 +78,7 @@ def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 
     if origin is None:  # cells on multiples of the resolution: the same grid in every tile
         origin = np.floor(xy.min(axis=0) / resolution) * resolution
     origin = np.asarray(origin, dtype=np.float64)
-    cols = np.floor((xy[:, 0] - origin[0]) / resolution).astype(np.int64)
-    rows = np.floor((xy[:, 1] - origin[1]) / resolution).astype(np.int64)
+    rows, cols = grid_cells(xy, origin, resolution)
     if shape is None:
         shape = (int(rows.max()) + 1, int(cols.max()) + 1)
     shape = (int(shape[0]), int(shape[1]))
@@ -140,8 +147,7 @@ def chm_grid(xyz: np.ndarray, height: np.ndarray | None = None, cell: float = 0.
     xmin, ymax, rows, cols = grid_extent(xyz[:, :2], cell) if extent is None else extent
     rows, cols = int(rows), int(cols)
     origin = (float(xmin), float(ymax) - rows * cell)
-    c = np.floor((xyz[:, 0] - origin[0]) / cell)
-    r = np.floor((xyz[:, 1] - origin[1]) / cell)
+    r, c = grid_cells(xyz, origin, cell)
     keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols) & np.isfinite(values)
     if keep.any():
         chm, _, _ = canopy_height_model(xyz[keep, :2], values[keep], cell, fill_passes if fill_holes else 0,

@@ -9,7 +9,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .._params import Configurable, Param
-from ..raster import canopy_height_model
+from ..raster import canopy_height_model, grid_cells
 
 if TYPE_CHECKING:
     from .segment import SegmentContext
@@ -254,8 +254,8 @@ class CHMSegmenter(Configurable):
             # a crown is a tree down to its stem's foot, as lidR's raster methods give a crown the points of its
             # cells (they give it the ground too; forestseg keeps ground, grass and noise out of trees)
             low = np.flatnonzero(ctx.vegetation(self.low_points_from) & ~veg)
-            rc = np.floor((ctx.xyz[low, 1::-1] - origin[::-1]) / self.resolution).astype(np.int64)
-            inside = (rc >= 0).all(axis=1) & (rc < crowns.shape).all(axis=1)
-            labels[low[inside]] = crowns[rc[inside, 0], rc[inside, 1]]
+            rows, cols = grid_cells(ctx.xyz[low], origin, self.resolution)
+            inside = (rows >= 0) & (rows < crowns.shape[0]) & (cols >= 0) & (cols < crowns.shape[1])
+            labels[low[inside]] = crowns[rows[inside], cols[inside]]
         ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops))
         return labels
