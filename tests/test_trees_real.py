@@ -120,6 +120,20 @@ def test_neighbouring_stems_joined_by_branches_and_pieces_stay_two():
     assert len(centres) == 2 and np.abs(np.sort(centres[:, 1])).max() < 0.1
 
 
+def test_a_thinly_sampled_stem_ring_is_a_stem_and_a_thin_bush_is_not():
+    # a backpack's few passes: ~8 points per 10 cm column across the band, too few to fill 10 cm layers
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0, 2 * np.pi, 110)
+    ring = np.column_stack([0.2 * np.cos(a), 0.2 * np.sin(a), rng.uniform(0.5, 2.0, 110)])
+    r, t = 0.4 * np.sqrt(rng.uniform(0, 1, 250)), rng.uniform(0, 2 * np.pi, 250)
+    bush = np.column_stack([3.0 + r * np.cos(t), r * np.sin(t), rng.uniform(0.5, 2.0, 250)])
+    xyz = np.vstack([ring, bush])
+    _, fine_only = find_stems(xyz, xyz[:, 2].copy(), ring_layer=0)
+    assert len(fine_only) == 0
+    _, centres = find_stems(xyz, xyz[:, 2].copy())
+    assert len(centres) == 1 and np.hypot(*centres[0]) < 0.05  # the ring, at its centre; the bush fills its middle
+
+
 def test_platform_is_measured_and_can_be_overridden():
     dense, _ = make_plot(seed=1, size=15.0, density=800.0)
     sparse, _ = make_plot(seed=1, size=15.0, density=12.0, platform="airborne")

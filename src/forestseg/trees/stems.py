@@ -10,7 +10,8 @@ STEM_BAND = (0.5, 2.0)  # m above ground: below most crowns, above grass and mos
 
 
 def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0.1, layer: float = 0.1,
-               min_fill: float = 0.6, max_width: float = 3.0, min_cells: int = 3, merge_distance: float = 1.0):
+               min_fill: float = 0.6, max_width: float = 3.0, min_cells: int = 3, merge_distance: float = 1.0,
+               ring_layer: float = 0.2):
     """Stems seen in a height band: a stem is the one thing in a forest that fills a narrow column of
     space from bottom to top. Points between `band` metres above ground are binned into `cell`-wide
     columns and `layer`-thick layers; columns with at least `min_fill` of their layers occupied are stem
@@ -19,50 +20,22 @@ def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0
     fullest columns down so that neighbouring stems joined by branches at lower fills stay two; a piece
     whose centre is within `merge_distance` of a bigger stem's is part of it.
 
+    A sparse scan (a backpack's few passes: spanner's MLS clip, ~10 points per column across the band) samples
+    a stem too thinly to fill `layer`-thick layers; columns filled at `ring_layer` then also make a stem, when
+    its points lie on a circle around an empty centre, as only a stem's surface does (foliage and shrubs fill
+    their middle), and no stem of the fine layers is within `merge_distance`. 0: no second pass.
+
     Returns (stem label of every point, 0 = none; centres (n, 2) of the stems)."""
     sel = np.flatnonzero((hag >= band[0]) & (hag < band[1]))
     labels = np.zeros(len(xyz), dtype=np.int64)
     if len(sel) == 0:
         return labels, np.zeros((0, 2))
-    n_layers = int(np.ceil((band[1] - band[0]) / layer))
-    lay = np.minimum(((hag[sel] - band[0]) / layer).astype(np.int64), n_layers - 1)
-    ckey, dims = cell_keys(xyz[sel, :2], cell)
-    col_layer = np.unique(ckey * n_layers + lay)
-    cols, fill = np.unique(col_layer // n_layers, return_counts=True)
-    # the fullest columns are stems' cores: from full down to min_fill, a group of columns grows the one
-    # stem core it holds, becomes a stem when it holds none, and stays apart when it holds several (the
-    # low branches of neighbouring conifers join their stems' columns at lower fills, not at full)
-    point_col = np.searchsorted(cols, ckey)  # every point of the band is in one of the columns
-    stem_of_col = np.zeros(len(cols), dtype=np.int64)
-    n_stems = 0
-    levels = np.arange(1.0, min_fill - 1e-9, -0.1)
-    for level in levels:
-        cand = np.flatnonzero(fill >= level * n_layers - 1e-9)
-        if len(cand) == 0:
-            continue
-        _, comp, _ = cell_components(cols[cand], dims, OFFSETS_2D)
-        nc = int(comp.max()) + 1
-        of_cand = np.full(len(cols), -1, dtype=np.int64)
-        of_cand[cand] = comp
-        c = of_cand[point_col]
-        on = c >= 0
-        lo = np.full((nc, 2), np.inf)
-        hi = np.full((nc, 2), -np.inf)
-        for a in range(2):
-            np.minimum.at(lo[:, a], c[on], xyz[sel[on], a])
-            np.maximum.at(hi[:, a], c[on], xyz[sel[on], a])
-        narrow = np.hypot(*(hi - lo).T) <= max_width
-        held = stem_of_col[cand]
-        pairs = np.unique(np.column_stack([comp[held > 0], held[held > 0]]), axis=0)
-        n_held = np.bincount(pairs[:, 0], minlength=nc)
-        its_stem = np.zeros(nc, dtype=np.int64)
-        its_stem[pairs[:, 0]] = pairs[:, 1]  # meaningful where n_held == 1
-        new = (n_held == 0) & narrow & (np.bincount(comp, minlength=nc) >= min_cells)
-        its_stem[new] = n_stems + np.arange(1, int(new.sum()) + 1)
-        n_stems += int(new.sum())
-        grow = ((n_held == 1) & narrow) | new
-        stem_of_col[cand] = np.where(grow[comp], its_stem[comp], held)
-    labels[sel] = stem_of_col[point_col]
+    band_labels = _grow_stems(xyz[sel, :2], hag[sel], band, cell, layer, min_fill, max_width, min_cells)
+    if ring_layer > layer:
+        coarse = _grow_stems(xyz[sel, :2], hag[sel], band, cell, ring_layer, min_fill, max_width, min_cells)
+        band_labels = _add_ring_stems(xyz[sel, :2], band_labels, coarse, merge_distance)
+    labels[sel] = band_labels
+    n_stems = int(band_labels.max())
     if n_stems == 0:
         return labels, np.zeros((0, 2))
     centres = _centres(xyz[sel, :2], labels[sel])
@@ -89,6 +62,97 @@ def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0
         labels[sel] = np.concatenate([[0], group.ravel() + 1])[labels[sel]]
         centres = _centres(xyz[sel, :2], labels[sel])
     return labels, centres
+
+
+def _grow_stems(xy, hag, band, cell, layer, min_fill, max_width, min_cells) -> np.ndarray:
+    """Stem label (0 = none) of every point (xy, hag) of the band, stems grown from the fullest columns down."""
+    n_layers = int(np.ceil((band[1] - band[0]) / layer))
+    lay = np.minimum(((hag - band[0]) / layer).astype(np.int64), n_layers - 1)
+    ckey, dims = cell_keys(xy, cell)
+    col_layer = np.unique(ckey * n_layers + lay)
+    cols, fill = np.unique(col_layer // n_layers, return_counts=True)
+    # the fullest columns are stems' cores: from full down to min_fill, a group of columns grows the one
+    # stem core it holds, becomes a stem when it holds none, and stays apart when it holds several (the
+    # low branches of neighbouring conifers join their stems' columns at lower fills, not at full)
+    point_col = np.searchsorted(cols, ckey)  # every point of the band is in one of the columns
+    stem_of_col = np.zeros(len(cols), dtype=np.int64)
+    n_stems = 0
+    levels = np.arange(1.0, min_fill - 1e-9, -0.1)
+    for level in levels:
+        cand = np.flatnonzero(fill >= level * n_layers - 1e-9)
+        if len(cand) == 0:
+            continue
+        _, comp, _ = cell_components(cols[cand], dims, OFFSETS_2D)
+        nc = int(comp.max()) + 1
+        of_cand = np.full(len(cols), -1, dtype=np.int64)
+        of_cand[cand] = comp
+        c = of_cand[point_col]
+        on = c >= 0
+        lo = np.full((nc, 2), np.inf)
+        hi = np.full((nc, 2), -np.inf)
+        for a in range(2):
+            np.minimum.at(lo[:, a], c[on], xy[on, a])
+            np.maximum.at(hi[:, a], c[on], xy[on, a])
+        narrow = np.hypot(*(hi - lo).T) <= max_width
+        held = stem_of_col[cand]
+        pairs = np.unique(np.column_stack([comp[held > 0], held[held > 0]]), axis=0)
+        n_held = np.bincount(pairs[:, 0], minlength=nc)
+        its_stem = np.zeros(nc, dtype=np.int64)
+        its_stem[pairs[:, 0]] = pairs[:, 1]  # meaningful where n_held == 1
+        new = (n_held == 0) & narrow & (np.bincount(comp, minlength=nc) >= min_cells)
+        its_stem[new] = n_stems + np.arange(1, int(new.sum()) + 1)
+        n_stems += int(new.sum())
+        grow = ((n_held == 1) & narrow) | new
+        stem_of_col[cand] = np.where(grow[comp], its_stem[comp], held)
+    return stem_of_col[point_col]
+
+
+def _add_ring_stems(xy: np.ndarray, fine: np.ndarray, coarse: np.ndarray, merge_distance: float) -> np.ndarray:
+    """`fine` stem labels plus the `coarse` stems that lie on a circle and have no fine stem within
+    `merge_distance` (their points that no fine stem holds)."""
+    n = int(coarse.max())
+    if n == 0:
+        return fine
+    on = coarse > 0
+    lab, q = coarse[on], xy[on]
+    count = np.bincount(lab, minlength=n + 1).astype(float)
+    mean = np.column_stack([np.bincount(lab, weights=q[:, a], minlength=n + 1) for a in range(2)])
+    mean /= np.maximum(count, 1)[:, None]
+    u = q - mean[lab]
+    # algebraic circle fit per stem (x² + y² = 2 a x + 2 b y + c), by its 3 x 3 normal equations
+    cols = np.column_stack([2 * u[:, 0], 2 * u[:, 1], np.ones(len(u))])
+    rhs = (u ** 2).sum(axis=1)
+    ata = np.stack([[np.bincount(lab, weights=cols[:, i] * cols[:, j], minlength=n + 1) for j in range(3)]
+                    for i in range(3)]).transpose(2, 0, 1)
+    atb = np.stack([np.bincount(lab, weights=cols[:, i] * rhs, minlength=n + 1) for i in range(3)], axis=1)
+    ata[count < 8] = np.eye(3)  # too few points to fit: no ring (and no singular system)
+    a, b, c = np.linalg.solve(ata, atb[..., None])[..., 0].T
+    radius = np.sqrt(np.maximum(c + a * a + b * b, 1e-12))
+    d = np.hypot(u[:, 0] - a[lab], u[:, 1] - b[lab])
+    misfit = np.bincount(lab, weights=np.abs(d - radius[lab]), minlength=n + 1) / np.maximum(count, 1)
+    inside = np.bincount(lab, weights=(d < 0.5 * radius[lab]).astype(float), minlength=n + 1) / np.maximum(count, 1)
+    sector = (np.floor((np.arctan2(u[:, 1] - b[lab], u[:, 0] - a[lab]) + np.pi) / (np.pi / 8)).astype(np.int64)) % 16
+    seen = np.bincount(np.unique(lab * 16 + sector) // 16, minlength=n + 1) / 16.0
+    ring = (count >= 8) & (radius >= 0.05) & (radius <= 0.6) & (misfit <= 0.15 * radius) & (inside <= 0.05) & \
+        (seen >= 0.5)
+    centre = mean + np.column_stack([a, b])
+    # hollow among all the band's points too: a few columns of a bush's surface can pass for an arc
+    hollow = np.zeros(n + 1, dtype=bool)
+    cand = np.flatnonzero(ring)
+    if len(cand):
+        hollow[cand] = cKDTree(xy).query_ball_point(centre[cand], 0.5 * radius[cand],
+                                                    return_length=True) <= 0.05 * count[cand]
+    ring &= hollow
+    if fine.max() > 0:
+        near, _ = cKDTree(_centres(xy, fine)).query(centre, distance_upper_bound=merge_distance)
+        ring &= ~np.isfinite(near)
+    ring[0] = False
+    new_id = np.zeros(n + 1, dtype=np.int64)
+    new_id[ring] = fine.max() + np.arange(1, int(ring.sum()) + 1)
+    add = (fine == 0) & (new_id[coarse] > 0)
+    out = fine.copy()
+    out[add] = new_id[coarse[add]]
+    return out
 
 
 def _centres(xy: np.ndarray, label: np.ndarray) -> np.ndarray:
