@@ -226,6 +226,27 @@ def test_tree_table_stem_position_and_hull():
     assert t["crown_base_height"][0] == 10.0 and np.isnan(t["dbh"]).all()
 
 
+def test_tree_table_stands_a_tree_at_its_stem_not_among_its_saplings():
+    rng = np.random.default_rng(5)
+    a, z = np.linspace(0, 2 * np.pi, 60, endpoint=False), np.arange(0.35, 2.0, 0.05)
+    ring = np.column_stack([0.2 * np.cos(a).repeat(len(z)), 0.2 * np.sin(a).repeat(len(z)), np.tile(z, len(a))])
+    # the same tree's crown and, 4 m off, a thicket of saplings through the stem band (spread of its low
+    # points: 2 m RMS, more than max_stem_spread)
+    crown = np.column_stack([rng.uniform(-1, 5, 3000), rng.uniform(-2, 2, 3000), rng.uniform(5, 10, 3000)])
+    r, t = 0.6 * np.sqrt(rng.uniform(0, 1, 3000)), rng.uniform(0, 2 * np.pi, 3000)
+    thicket = np.column_stack([4 + r * np.cos(t), r * np.sin(t), rng.uniform(0.3, 2.0, 3000)])
+    # tree 2: a noisy ring of branch stubs 0.45 m round a hidden stem passes the 20 % misfit, not a stem's few cm
+    b = rng.uniform(0, 2 * np.pi, 400)
+    rb = 0.45 + rng.normal(0, 0.06, 400)
+    whorl = np.column_stack([20 + rb * np.cos(b), rb * np.sin(b), rng.uniform(1.2, 1.4, 400)])
+    top = np.array([[20.0, 0.0, 8.0]])
+    xyz = np.vstack([ring, crown, thicket, whorl, top])
+    tree = np.repeat([1, 2], [len(ring) + len(crown) + len(thicket), len(whorl) + 1])
+    t = tree_table(xyz, xyz[:, 2].copy(), tree)
+    assert np.hypot(t["x"][0], t["y"][0]) < 0.02 and t["dbh"][0] == pytest.approx(0.4, abs=0.01)
+    assert np.isnan(t["dbh"][1])
+
+
 def test_ground_by_csf_when_no_class_2():
     cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="airborne")
     cls = cloud["classification"].copy()

@@ -4,8 +4,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..raster import hull_areas
+from .stems import find_stems
 
 #: Columns of the per-tree table returned by :func:`segment_trees` (and :func:`tree_table`).
+MAX_RING_RMS = 0.04  # m: a stem's section seen from the ground lies within a few cm of its circle
 TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh", "crown_base_height",
                 "crown_area", "crown_diameter", "n_points")
 
@@ -52,6 +54,21 @@ def _circle_fits(xy: np.ndarray, group: np.ndarray, n: int):
     return centre, radius, rms
 
 
+def _main_stem_points(pts: np.ndarray, h: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
+    """Mask of the points of each tree's biggest stem (:func:`find_stems` on the trees' points)."""
+    stem, _ = find_stems(pts, h)
+    on = np.flatnonzero(stem > 0)
+    if not len(on):
+        return np.zeros(len(pts), dtype=bool)
+    pair, size = np.unique(np.column_stack([group[on], stem[on]]), axis=0, return_counts=True)
+    order = np.lexsort((-size, pair[:, 0]))  # per tree, its biggest stem first
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = pair[order[1:], 0] != pair[order[:-1], 0]
+    biggest = np.zeros(n, dtype=np.int64)
+    biggest[pair[order[first], 0]] = pair[order[first], 1]
+    return (stem > 0) & (stem == biggest[group])
+
+
 def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=(0.3, 2.0),
                min_stem_points: int = 3, max_stem_spread: float = 1.5, dbh_band=(1.2, 1.4),
                crown_offset: float = 1.0) -> dict[str, np.ndarray]:
@@ -59,12 +76,13 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     in metres rounded to the centimetre.
 
     ``dbh`` is the diameter of the circle fitted to the tree's points between `dbh_band` metres above
-    ground (breast height, 1.3 m), where at least 5 points are there and the fit is plausible (points
-    within 20 % of the radius of the circle on average, diameter under 3 m); NaN where the stem is not
-    seen (airborne data). ``x, y`` is the stem position: that circle's centre, else the mean xy of the
-    tree's points between ``stem_band`` metres above ground when it has at least `min_stem_points`
-    there, spanning at least half the band's height within `max_stem_spread` (m, RMS) of their mean (a
-    stem), else the centroid of its points (the crown seen from above). ``apex_*`` is the highest point
+    ground (breast height, 1.3 m) — those of its biggest stem when :func:`find_stems` sees one in it —
+    where at least 5 points are there and they lie on a ring (RMS distance to the circle within 20 % of its
+    radius and :data:`MAX_RING_RMS`, at most a tenth of them in its inner half, diameter under 3 m); NaN
+    where the stem is not seen (airborne data). ``x, y`` is the stem position: that circle's centre, else
+    the mean xy of its biggest stem's points, else of the tree's points between ``stem_band`` metres above
+    ground when it has at least `min_stem_points` there, spanning at least half the band's height within
+    `max_stem_spread` (m, RMS) of their mean, else the centroid of its points (the crown seen from above). ``apex_*`` is the highest point
     (``apex_z`` absolute), ``height`` its height above ground, ``crown_base_height`` the height of the
     tree's lowest point more than `crown_offset` (m) plus the stem radius from the stem axis,
     ``crown_area`` the area of the convex hull of the tree's xy (m²), ``crown_diameter`` the diameter of the
@@ -97,10 +115,22 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     cx, cy = (np.bincount(group, weights=pts[:, a], minlength=n) / count for a in (0, 1))
     x = np.where(has_stem, stem_mean[:, 0], cx)
     y = np.where(has_stem, stem_mean[:, 1], cy)
-    breast = (h >= dbh_band[0]) & (h <= dbh_band[1])
+    # a tree holding a stem the stem finder sees stands at it, and its DBH is that stem's: saplings, shrubs and
+    # branches of the same tree spread its low points (a backpack plot's tree held a ring 5 m from their mean)
+    main = _main_stem_points(pts, h, group, n)
+    has_main = np.bincount(group[main], minlength=n) > 0
+    mx, my = (np.bincount(group[main], weights=pts[main, a], minlength=n) / np.maximum(
+        np.bincount(group[main], minlength=n), 1) for a in (0, 1))
+    x = np.where(has_main, mx, x)
+    y = np.where(has_main, my, y)
+    breast = (h >= dbh_band[0]) & (h <= dbh_band[1]) & (main | ~has_main[group])
     centre, radius, rms = _circle_fits(pts[breast, :2], group[breast], n)
     n_breast = np.bincount(group[breast], minlength=n)
-    fitted = (n_breast >= 5) & (radius < 1.5) & (rms <= 0.2 * radius)
+    # a stem's section is a ring: points in the middle of the circle are branches or foliage around the stem
+    gb = group[breast]
+    inner = np.hypot(*(pts[breast, :2] - centre[gb]).T) < 0.5 * radius[gb]
+    inner_share = np.bincount(gb, weights=inner.astype(float), minlength=n) / np.maximum(n_breast, 1)
+    fitted = (n_breast >= 5) & (radius < 1.5) & (rms <= np.minimum(0.2 * radius, MAX_RING_RMS)) & (inner_share <= 0.1)
     dbh = np.where(fitted, 2.0 * radius, np.nan)
     x = np.where(fitted, centre[:, 0], x)
     y = np.where(fitted, centre[:, 1], y)
