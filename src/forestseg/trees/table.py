@@ -82,11 +82,11 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     where the stem is not seen (airborne data). ``x, y`` is the stem position: that circle's centre, else
     the mean xy of its biggest stem's points, else of the tree's points between ``stem_band`` metres above
     ground when it has at least `min_stem_points` there, spanning at least half the band's height within
-    `max_stem_spread` (m, RMS) of their mean, else the centroid of its points (the crown seen from above). ``apex_*`` is the highest point
-    (``apex_z`` absolute), ``height`` its height above ground, ``crown_base_height`` the height of the
-    tree's lowest point more than `crown_offset` (m) plus the stem radius from the stem axis,
-    ``crown_area`` the area of the convex hull of the tree's xy (m²), ``crown_diameter`` the diameter of the
-    disc of that area.
+    `max_stem_spread` (m, RMS) of their mean, else the centroid of its points (the crown seen from above).
+    ``apex_*`` is the highest point (``apex_z`` absolute), ``height`` its height above ground,
+    ``crown_base_height`` the height of the tree's lowest point more than `crown_offset` (m) plus the stem
+    radius from the stem axis, ``crown_area`` the area of the convex hull of the tree's xy (m²),
+    ``crown_diameter`` the diameter of the disc of that area.
     """
     tree_id = np.asarray(tree_id)
     mask = tree_id > 0
