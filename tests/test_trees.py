@@ -290,3 +290,19 @@ def test_locate_tops_points():
     assert locate_tops_points(xy, h, min_height=2.0, window=30.0).tolist() == [0]
     # equal heights within a window: one top
     assert locate_tops_points(np.array([[0, 0], [1, 0.0]]), np.array([5.0, 5.0])).tolist() == [0]
+
+
+def test_a_stemless_tree_above_the_stem_band_joins_the_tree_it_touches_most():
+    from forestseg.trees.gae import _join_floating
+
+    # nodes: stem trees 1 and 2 (labels <= n_stems); tree 3 (no stem) floats at 4-6 m beside tree 1;
+    # tree 4 (no stem) comes down to the ground and stays
+    label = np.array([1, 1, 1, 2, 2, 3, 3, 3, 4, 4, 4])
+    hag = np.array([0.5, 3.0, 6.0, 0.5, 6.0, 4.0, 5.0, 6.0, 0.3, 0.8, 1.5])
+    src = np.array([0, 1, 2, 2, 4, 5, 6, 8, 9, 10])
+    dst = np.array([1, 2, 5, 6, 7, 6, 7, 9, 10, 4])
+    info = {}
+    ctx = type("Ctx", (), {"info": info})()
+    out = _join_floating(label, hag, src, dst, 2, ctx)
+    assert out.tolist() == [1, 1, 1, 2, 2, 1, 1, 1, 4, 4, 4]  # tree 3: two edges to tree 1, one to tree 2
+    assert info["n_floating_crowns"] == 1

@@ -39,6 +39,18 @@ def test_composed_real_trees_with_noise_and_no_ground_class_are_found_whole():
     assert np.isfinite(table["dbh"]).sum() >= 2 and np.nanmax(table["dbh"]) < 1.0
 
 
+def test_a_branch_reaching_out_of_a_real_crown_stays_its_tree():
+    # AdTree tree33: a broadleaf whose longest branch reaches 8 m out, its tip a CHM top far beyond the
+    # stem's reach; the tip's tree would hold no point of the stem band (IoU 0.24 with the tree, 0.74 left)
+    broad = normalise_tree(np.loadtxt(shared_data("singletrees", "AdTree", "tree33.xyz"), usecols=(0, 1, 2)))
+    pine, _, small = _real_trees()
+    cloud, _ = compose_plot([broad, pine, small], overlap=0.25, seed=0)
+    out, _, info = segment_trees(_without_ids(cloud), GAESegmenter(), return_info=True)
+    m = match_instances(out["treeID"], cloud["treeID"])
+    assert (m["tp"], m["fp"], m["fn"]) == (3, 0, 0) and m["coverage"] > 0.95  # before: 1 false tree, 0.90
+    assert info["n_floating_crowns"] == 1
+
+
 def test_noise_above_the_canopy_never_becomes_a_tree():
     cloud, stems = make_plot(seed=4, kind="natural", size=20.0, density=500.0)
     ref = cloud["treeID"]

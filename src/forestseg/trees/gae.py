@@ -83,9 +83,11 @@ class GAESegmenter(Configurable):
     ``max(max_stem_offset, crown_ratio x top height)`` of it belongs to that stem's tree; the other tops
     (trees whose stem was not seen) seed trees of their own, and with ``merge_tops`` two of one graph piece
     closer than `crown_ratio` x the higher one's height seed one tree (a broad crown whose stem is hidden
-    has several tops). Airborne data keep the tops, and with ``airborne_crowns`` their trees are the CHM
-    crowns of :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems
-    and branches the graph follows. Dense data whose stems are hidden are treated the same way: when
+    has several tops); a tree grown from such a top that holds (almost) no node in the stem band is a branch
+    reaching out of a crown (AdTree tree33's, 8 m long) and joins the tree it shares most edges with.
+    Airborne data keep the tops, and with ``airborne_crowns`` their trees are the CHM crowns of
+    :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems and
+    branches the graph follows. Dense data whose stems are hidden are treated the same way: when
     :func:`find_stems` finds fewer stems than `min_stem_share` of the CHM tops (a drone over a closed canopy:
     spanner's UAS clip, 1 stem for 20 tops, where the ground-based scans of the same plot show 10 for 22),
     the trees are the CHM crowns; the share measured is ``stem_share`` in the info.
@@ -247,6 +249,7 @@ class GAESegmenter(Configurable):
             if len(seeds):
                 node_label = _multi_source(graph, seeds, seed_label, n)
                 node_label = _join_nearest(xyz, hag, node_label, cfg["min_tree_height"], cfg["join_distance"])
+                node_label = _join_floating(node_label, hag, src, dst, ctx.info.get("n_stems", 0), ctx)
         node_label = _filter_segments(node_label, hag, cfg["min_tree_height"], cfg["min_tree_voxels"],
                                       cfg["min_relative_height"])
 
@@ -336,6 +339,36 @@ def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
         return np.zeros(0, dtype=np.int64)
     _, nodes = cKDTree(node_xyz).query(pts_xyz[apex])
     return np.unique(np.asarray(nodes, dtype=np.int64))
+
+
+def _join_floating(label, hag, src, dst, n_stems, ctx, min_low_nodes=3):
+    """A tree grown from a top no stem explains whose nodes do not come down into the stem band (fewer than
+    `min_low_nodes` below its top, 2 m) is a part of a crown reaching out, a long branch, not a tree: it
+    joins the tree it shares most graph edges with. Labels 1..n_stems are the stems' trees."""
+    if n_stems == 0 or label.max() <= n_stems:
+        return label
+    n_low = np.bincount(label[hag < STEM_BAND[1]], minlength=label.max() + 1)
+    floating = np.flatnonzero(n_low < min_low_nodes)
+    floating = floating[floating > n_stems]
+    if not len(floating):
+        return label
+    a, b = label[src], label[dst]
+    cross = (a != b) & (a > 0) & (b > 0)
+    a, b = np.concatenate([a[cross], b[cross]]), np.concatenate([b[cross], a[cross]])
+    on = np.isin(a, floating)
+    pair, count = np.unique(np.column_stack([a[on], b[on]]), axis=0, return_counts=True)
+    order = np.lexsort((-count, pair[:, 0]))  # per floating tree, its most connected neighbour first
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = pair[order[1:], 0] != pair[order[:-1], 0]
+    target = np.arange(label.max() + 1)
+    target[pair[order[first], 0]] = pair[order[first], 1]
+    for _ in range(len(floating)):  # a floating tree joined to another floating one follows it
+        nxt = target[target]
+        if np.array_equal(nxt, target):
+            break
+        target = nxt
+    ctx.info.update(n_floating_crowns=int((target[floating] != floating).sum()))
+    return target[label]
 
 
 def _join_nearest(xyz, hag, label, min_height, max_distance):
