@@ -144,7 +144,29 @@ def _score(pred, ref, stems, scorer, xyz, hag, veg):
     return row
 
 
-def run_case(method: str, dataset: str) -> dict:
+def picture(path: Path, xyz: np.ndarray, pred: np.ndarray, title: str, max_points: int = 150_000) -> None:
+    """A top and a side view of the cloud, each tree in its own colour (no tree: grey)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    keep = np.sort(rng.choice(len(xyz), max_points, replace=False)) if len(xyz) > max_points else slice(None)
+    p, t = xyz[keep] - xyz.min(axis=0), pred[keep]
+    palette = rng.uniform(0.1, 0.9, (int(pred.max()) + 1, 3))
+    colour = np.where((t > 0)[:, None], palette[t], 0.8)
+    fig, axes = plt.subplots(1, 2, figsize=(16, 8))
+    for ax, (a, b), label in zip(axes, ((0, 1), (0, 2)), ("top (x, y)", "side (x, z)")):
+        order = np.argsort(p[:, 2]) if b == 1 else np.argsort(-p[:, 1])  # the nearest points drawn last
+        ax.scatter(p[order, a], p[order, b], s=0.3, c=colour[order], linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_title(f"{title}: {label}, m")
+    fig.savefig(path, dpi=60, bbox_inches="tight")
+    plt.close(fig)
+
+
+def run_case(method: str, dataset: str, pictures: Path | None = None) -> dict:
     from forestseg.trees import CHMSegmenter, GAESegmenter, prepare, segment_trees
 
     load, scorer = DATASETS[dataset]
@@ -170,6 +192,8 @@ def run_case(method: str, dataset: str) -> dict:
     row = {"method": method, "dataset": dataset, "scorer": scorer, "points": len(cloud), "time_s": seconds,
            "peak_mb": peak / 2**20, **extra}
     row.update(_score(pred, ref, stems, scorer, cloud.xyz, ctx.hag, veg))
+    if pictures is not None:
+        picture(pictures / f"{dataset}-{method}.png", cloud.xyz, pred, f"{dataset}, {method}, {row['trees']} trees")
     return row
 
 
@@ -215,14 +239,18 @@ def main(argv=None):
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
     parser.add_argument("--matrix", nargs="+", type=Path, metavar="JSON",
                         help="print the README's table (F1 / coverage per data set and method) from --json files")
+    parser.add_argument("--pictures", type=Path, metavar="DIR",
+                        help="also draw every row's trees, top and side view, as DIR/DATASET-METHOD.png")
     parser.add_argument("--case", nargs=2, help=argparse.SUPPRESS)  # child mode: METHOD DATASET
     args = parser.parse_args(argv)
     if args.matrix:
         print(matrix([r for path in args.matrix for r in json.loads(path.read_text())]))
         return
     if args.case:
-        print(json.dumps(run_case(*args.case)))
+        print(json.dumps(run_case(*args.case, pictures=args.pictures)))
         return
+    if args.pictures:
+        args.pictures.mkdir(parents=True, exist_ok=True)
     if args.methods is None:
         from _peers import available_peers
 
@@ -233,7 +261,8 @@ def main(argv=None):
     rows = []
     for dataset in args.datasets:
         for method in args.methods:
-            proc = subprocess.run([sys.executable, __file__, "--case", method, dataset], capture_output=True,
+            more = ["--pictures", str(args.pictures)] if args.pictures else []
+            proc = subprocess.run([sys.executable, __file__, "--case", method, dataset, *more], capture_output=True,
                                   text=True)
             if proc.returncode != 0:
                 last = (proc.stderr.strip().splitlines() or ["?"])[-1]

@@ -130,6 +130,32 @@ def test_ground_filter_rejects_tiny_clouds():
         classify_ground(PointCloud(np.zeros((2, 3))))
 
 
+def test_the_cloth_reaches_the_upper_side_of_a_slope():
+    rng = np.random.default_rng(1)
+    ground = np.column_stack([rng.uniform(0, 40, 4000), rng.uniform(0, 30, 4000)])
+    ground = np.column_stack([ground, 0.2 * ground[:, 0] + rng.normal(0, 0.03, len(ground))])  # 20 % slope
+    trees = np.column_stack([rng.uniform(0, 40, 20000), rng.uniform(0, 30, 20000)])
+    trees = np.column_stack([trees, 0.2 * trees[:, 0] + rng.uniform(0.5, 20, len(trees))])
+    xyz = np.vstack([ground, trees])
+    upper = ground[:, 0] > 30
+    flat_cloth = CSF(detrend=False).ground_mask(xyz)
+    assert flat_cloth[:len(ground)][upper].mean() < 0.1  # a cloth falling on the slope hangs above its top
+    found = CSF().ground_mask(xyz)
+    assert found[:len(ground)].mean() > 0.99 and found[len(ground):].mean() < 0.01
+
+
+def test_backpack_ground_on_a_slope_agrees_with_the_vendor_ground_of_the_airborne_scan():
+    # spanner's patch rises 7 m across; its MLS clip has no classes, its ALS clip the vendor's ground
+    from forestseg.preprocessing import ground_model
+
+    mls = io.read(shared_data("spanner_4platforms", "MLS_Clip.laz")).xyz
+    als = io.read(shared_data("spanner_4platforms", "ALS_Clip.laz"))
+    vendor = als.xyz[als["classification"] == 2]
+    inner = np.all((vendor[:, :2] > mls[:, :2].min(axis=0) + 1) & (vendor[:, :2] < mls[:, :2].max(axis=0) - 1), axis=1)
+    dtm = ground_model(mls[CSF().ground_mask(mls)])(vendor[inner, :2])
+    assert np.mean(np.abs(dtm - vendor[inner, 2]) > 0.5) < 0.1  # 0.38 with the cloth falling on the slope
+
+
 def _total_error(name, algorithm):
     cloud = io.read(shared_data("isprs_filtertest", f"{name}.laz"))
     reference = cloud["classification"] == 2

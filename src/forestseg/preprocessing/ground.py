@@ -31,15 +31,18 @@ class CSF(Configurable):
         Param("time_step", float, 0.65, "simulation time step", low=0, low_open=True),
         Param("iterations", int, 500, "maximum simulation iterations", low=1),
         Param("slope_smooth", bool, True, "post-process the cloth on steep slopes"),
+        Param("detrend", bool, True, "let the cloth fall on the cloud with the terrain's mean slope taken out (a "
+              "plane through the lowest point of every 5 m cell): a cloth hangs above the upper side of a slope"),
     )
     PRESETS = {
-        # The defaults: a soft cloth with slope post-processing. On the ISPRS filter-test samples it gives
-        # total errors of 4.2 % (samp12) and 10.3 % (samp54), against 7.7 % and 15.6 % without slope smoothing.
+        # The defaults: a soft cloth with slope post-processing, falling on the detrended cloud. ISPRS
+        # filter-test total errors 4.7 % (samp12) and 7.6 % (samp54); 4.2 % and 10.3 % on the cloud as it
+        # lies, 7.7 % and 15.6 % without slope smoothing (benchmarks/ground.py).
         "default": {},
         # Flat forest floor: the CSF authors' stiff cloth for flat terrain, finer grid.
         "flat": dict(cloth_resolution=0.5, rigidness=3, slope_smooth=False),
-        # Steep terrain (lidR book settings): a larger time step lets the cloth follow slopes; 16 % on samp11
-        # against 32 % for the defaults, at the cost of more vegetation taken as ground on gentle terrain.
+        # Steep terrain (lidR book settings): a larger time step lets the cloth follow slopes; 13 % on samp11
+        # against 33 % for the defaults, at the cost of more vegetation taken as ground on gentle terrain.
         "steep": dict(class_threshold=1.0, time_step=1.0),
     }
     family = "ground"
@@ -62,13 +65,38 @@ class CSF(Configurable):
         csf.params.time_step = float(self.time_step)
         csf.params.interations = int(self.iterations)  # sic: the package's spelling
         # The cloth is built in single precision internally: centre the coordinates first.
-        csf.setPointCloud(np.ascontiguousarray(xyz - xyz.min(axis=0)))
+        local = xyz - xyz.min(axis=0)
+        if self.detrend:
+            local[:, 2] -= terrain_plane(local)(local[:, :2])
+        csf.setPointCloud(np.ascontiguousarray(local))
         ground, other = csf_module.VecInt(), csf_module.VecInt()
         with _silenced_stdout(), _one_openmp_thread():  # the C++ library prints its progress on stdout
             csf.do_filtering(ground, other, False)  # False: do not write cloth_nodes.txt
         mask = np.zeros(len(xyz), dtype=bool)
         mask[np.asarray(ground, dtype=np.int64)] = True
         return mask
+
+
+def terrain_plane(xyz: np.ndarray, cell: float = 5.0):
+    """The plane through the lowest point of every `cell`-wide column, refitted without the columns whose
+    lowest point lies well above it (canopy where no ground was seen). Returns z(xy)."""
+    ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell).astype(np.int64)
+    col = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    lowest_z = np.full(int(col.max()) + 1, np.inf)
+    np.minimum.at(lowest_z, col, xyz[:, 2])
+    at_lowest = np.flatnonzero(xyz[:, 2] == lowest_z[col])
+    _, first = np.unique(col[at_lowest], return_index=True)  # one point per column
+    lowest = xyz[at_lowest[first]]
+    design = np.column_stack([lowest[:, :2], np.ones(len(lowest))])
+    keep = np.ones(len(lowest), dtype=bool)
+    coef = np.array([0.0, 0.0, float(np.median(lowest[:, 2]))])
+    for _ in range(3):
+        if keep.sum() < 3:
+            break
+        coef = np.linalg.lstsq(design[keep], lowest[keep, 2], rcond=None)[0]
+        above = lowest[:, 2] - design @ coef
+        keep = above < np.percentile(above, 90) + 0.5
+    return lambda xy: xy @ coef[:2] + coef[2]
 
 
 _CSF_MODULE = None
