@@ -5,6 +5,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .cells import OFFSETS_2D, cell_components, cell_keys
+from .circles import circle_fits
 
 STEM_BAND = (0.5, 2.0)  # m above ground: below most crowns, above grass and most shrubs
 
@@ -116,37 +117,24 @@ def _add_ring_stems(xy: np.ndarray, fine: np.ndarray, coarse: np.ndarray, merge_
     on = coarse > 0
     lab, q = coarse[on], xy[on]
     count = np.bincount(lab, minlength=n + 1).astype(float)
-    mean = np.column_stack([np.bincount(lab, weights=q[:, a], minlength=n + 1) for a in range(2)])
-    mean /= np.maximum(count, 1)[:, None]
-    u = q - mean[lab]
-    # algebraic circle fit per stem (x² + y² = 2 a x + 2 b y + c), by its 3 x 3 normal equations
-    cols = np.column_stack([2 * u[:, 0], 2 * u[:, 1], np.ones(len(u))])
-    rhs = (u ** 2).sum(axis=1)
-    ata = np.stack([[np.bincount(lab, weights=cols[:, i] * cols[:, j], minlength=n + 1) for j in range(3)]
-                    for i in range(3)]).transpose(2, 0, 1)
-    atb = np.stack([np.bincount(lab, weights=cols[:, i] * rhs, minlength=n + 1) for i in range(3)], axis=1)
-    ata[count < 8] = np.eye(3)  # too few points to fit: no ring (and no singular system)
-    a, b, c = np.linalg.solve(ata, atb[..., None])[..., 0].T
-    radius = np.sqrt(np.maximum(c + a * a + b * b, 1e-12))
-    d = np.hypot(u[:, 0] - a[lab], u[:, 1] - b[lab])
+    centre, radius, _ = circle_fits(q, lab, n + 1)
+    d = np.hypot(*(q - centre[lab]).T)
     misfit = np.bincount(lab, weights=np.abs(d - radius[lab]), minlength=n + 1) / np.maximum(count, 1)
     inside = np.bincount(lab, weights=(d < 0.5 * radius[lab]).astype(float), minlength=n + 1) / np.maximum(count, 1)
-    sector = (np.floor((np.arctan2(u[:, 1] - b[lab], u[:, 0] - a[lab]) + np.pi) / (np.pi / 8)).astype(np.int64)) % 16
+    sector = (np.floor((np.arctan2(*(q - centre[lab]).T[::-1]) + np.pi) / (np.pi / 8)).astype(np.int64)) % 16
     seen = np.bincount(np.unique(lab * 16 + sector) // 16, minlength=n + 1) / 16.0
-    ring = (count >= 8) & (radius >= 0.05) & (radius <= 0.6) & (misfit <= 0.15 * radius) & (inside <= 0.05) & \
-        (seen >= 0.5)
-    centre = mean + np.column_stack([a, b])
-    # hollow among all the band's points too: a few columns of a bush's surface can pass for an arc
-    hollow = np.zeros(n + 1, dtype=bool)
+    with np.errstate(invalid="ignore"):  # no circle (too few points, collinear): NaN radius, no ring
+        ring = (count >= 8) & (radius >= 0.05) & (radius <= 0.6) & (misfit <= 0.15 * radius) & (inside <= 0.05) & \
+            (seen >= 0.5)
+    ring[0] = False
     cand = np.flatnonzero(ring)
     if len(cand):
-        hollow[cand] = cKDTree(xy).query_ball_point(centre[cand], 0.5 * radius[cand],
-                                                    return_length=True) <= 0.05 * count[cand]
-    ring &= hollow
-    if fine.max() > 0:
-        near, _ = cKDTree(_centres(xy, fine)).query(centre, distance_upper_bound=merge_distance)
-        ring &= ~np.isfinite(near)
-    ring[0] = False
+        # hollow among all the band's points too: a few columns of a bush's surface can pass for an arc
+        ring[cand] = cKDTree(xy).query_ball_point(centre[cand], 0.5 * radius[cand],
+                                                  return_length=True) <= 0.05 * count[cand]
+        if fine.max() > 0:
+            near, _ = cKDTree(_centres(xy, fine)).query(centre[cand], distance_upper_bound=merge_distance)
+            ring[cand] &= ~np.isfinite(near)
     new_id = np.zeros(n + 1, dtype=np.int64)
     new_id[ring] = fine.max() + np.arange(1, int(ring.sum()) + 1)
     add = (fine == 0) & (new_id[coarse] > 0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..raster import hull_areas
+from .circles import circle_fits
 from .stems import find_stems
 
 #: Columns of the per-tree table returned by :func:`segment_trees` (and :func:`tree_table`).
@@ -20,38 +21,6 @@ def apex_index(group: np.ndarray, hag: np.ndarray, n_groups: int) -> np.ndarray:
     apex = np.full(n_groups, -1, dtype=np.int64)
     apex[group[order[first]]] = order[first]
     return apex
-
-
-def _circle_fits(xy: np.ndarray, group: np.ndarray, n: int):
-    """Least-squares circle (Kasa fit: x² + y² + D x + E y + F = 0) through the points of each group,
-    all groups at once from per-group sums. Returns centres (n, 2), radii (n,) and the RMS distance of the
-    points to their circle (n,); NaN where a group has fewer than 3 points or a degenerate fit."""
-    count = np.bincount(group, minlength=n).astype(np.float64)
-    safe = np.maximum(count, 1.0)
-    mean = np.column_stack([np.bincount(group, weights=xy[:, a], minlength=n) / safe for a in range(2)])
-    u, v = (xy - mean[group]).T  # centred per group: well conditioned
-    w = u * u + v * v
-
-    def s(values):
-        return np.bincount(group, weights=values, minlength=n)
-
-    suu, svv, suv, su, sv = s(u * u), s(v * v), s(u * v), s(u), s(v)
-    a = np.stack([np.stack([suu, suv, su], -1), np.stack([suv, svv, sv], -1), np.stack([su, sv, count], -1)], 1)
-    rhs = -np.stack([s(u * w), s(v * w), s(w)], -1)
-    centre = np.full((n, 2), np.nan)
-    radius = np.full(n, np.nan)
-    ok = count >= 3
-    ok[ok] = np.abs(np.linalg.det(a[ok])) > 1e-12
-    if ok.any():
-        d, e, f = np.linalg.solve(a[ok], rhs[ok][..., None])[..., 0].T
-        cu, cv = -d / 2.0, -e / 2.0
-        r2 = cu * cu + cv * cv - f
-        centre[ok] = mean[ok] + np.column_stack([cu, cv])
-        radius[ok] = np.sqrt(np.where(r2 > 0, r2, np.nan))
-    dist = np.hypot(*(xy - centre[group]).T) - radius[group]
-    rms = np.sqrt(np.bincount(group, weights=np.nan_to_num(dist * dist, nan=0.0), minlength=n) / safe)
-    rms[~np.isfinite(radius)] = np.nan
-    return centre, radius, rms
 
 
 def _main_stem_points(pts: np.ndarray, h: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
@@ -124,7 +93,7 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     x = np.where(has_main, mx, x)
     y = np.where(has_main, my, y)
     breast = (h >= dbh_band[0]) & (h <= dbh_band[1]) & (main | ~has_main[group])
-    centre, radius, rms = _circle_fits(pts[breast, :2], group[breast], n)
+    centre, radius, rms = circle_fits(pts[breast, :2], group[breast], n)
     n_breast = np.bincount(group[breast], minlength=n)
     # a stem's section is a ring: points in the middle of the circle are branches or foliage around the stem
     gb = group[breast]
