@@ -343,8 +343,8 @@ def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
 
 def _join_floating(label, hag, src, dst, n_stems, ctx, min_low_nodes=3):
     """A tree grown from a top no stem explains whose nodes do not come down into the stem band (fewer than
-    `min_low_nodes` below its top, 2 m) is a part of a crown reaching out, a long branch, not a tree: it
-    joins the tree it shares most graph edges with. Labels 1..n_stems are the stems' trees."""
+    `min_low_nodes` nodes below the band's top, 2 m) is a part of a crown reaching out, a long branch, not a
+    tree: it joins the tree it shares most graph edges with. Labels 1..n_stems are the stems' trees."""
     if n_stems == 0 or label.max() <= n_stems:
         return label
     n_low = np.bincount(label[hag < STEM_BAND[1]], minlength=label.max() + 1)

@@ -8,9 +8,11 @@ from .circles import circle_fits
 from .stems import find_stems
 
 #: Columns of the per-tree table returned by :func:`segment_trees` (and :func:`tree_table`).
-MAX_RING_RMS = 0.04  # m: a stem's section seen from the ground lies within a few cm of its circle
 TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh", "crown_base_height",
                 "crown_area", "crown_diameter", "n_points")
+#: Largest RMS distance (m) of a DBH section's points to their circle: a stem seen from the ground lies within
+#: a few cm of it, a whorl of branch stubs around a hidden stem does not.
+MAX_RING_RMS = 0.04
 
 
 def apex_index(group: np.ndarray, hag: np.ndarray, n_groups: int) -> np.ndarray:
