@@ -89,7 +89,7 @@ class GAESegmenter(Configurable):
     :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems and
     branches the graph follows. Dense data whose stems are hidden are treated the same way: when
     :func:`find_stems` finds fewer stems than `min_stem_share` of the CHM tops (a drone over a closed canopy:
-    spanner's UAS clip, 1 stem for 20 tops, where the ground-based scans of the same plot show 10 for 22),
+    spanner's UAS clip, 2 stems for 20 tops, where its backpack scan shows 28 for 23 and its TLS scan 10 for 7),
     the trees are the CHM crowns; the share measured is ``stem_share`` in the info.
 
     ``negatives="crowns"``: half of the autoencoder's negative pairs are the graph edges that join two
