@@ -67,7 +67,8 @@ class CSF(Configurable):
         # The cloth is built in single precision internally: centre the coordinates first.
         local = xyz - xyz.min(axis=0)
         if self.detrend:
-            local[:, 2] -= terrain_plane(local)(local[:, :2])
+            slope_x, slope_y, offset = terrain_plane(local)
+            local[:, 2] -= local[:, 0] * slope_x + local[:, 1] * slope_y + offset
         csf.setPointCloud(np.ascontiguousarray(local))
         ground, other = csf_module.VecInt(), csf_module.VecInt()
         with _silenced_stdout(), _one_openmp_thread():  # the C++ library prints its progress on stdout
@@ -79,7 +80,7 @@ class CSF(Configurable):
 
 def terrain_plane(xyz: np.ndarray, cell: float = 5.0):
     """The plane through the lowest point of every `cell`-wide column, refitted without the columns whose
-    lowest point lies well above it (canopy where no ground was seen). Returns z(xy)."""
+    lowest point lies well above it (canopy where no ground was seen). Returns (dz/dx, dz/dy, z at x = y = 0)."""
     ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell).astype(np.int64)
     col = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
     lowest_z = np.full(int(col.max()) + 1, np.inf)
@@ -96,7 +97,7 @@ def terrain_plane(xyz: np.ndarray, cell: float = 5.0):
         coef = np.linalg.lstsq(design[keep], lowest[keep, 2], rcond=None)[0]
         above = lowest[:, 2] - design @ coef
         keep = above < np.percentile(above, 90) + 0.5
-    return lambda xy: xy @ coef[:2] + coef[2]
+    return float(coef[0]), float(coef[1]), float(coef[2])
 
 
 _CSF_MODULE = None

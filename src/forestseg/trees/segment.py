@@ -10,6 +10,7 @@ from .._params import check_family
 from ..cloud import PointCloud
 from ..errors import EmptyCloudError, InvalidParameterError
 from ..preprocessing import CSF, GROUND, NOISE_CLASSES, ground_model, point_classes
+from ..preprocessing.ground import terrain_plane
 from .gae import GAESegmenter
 from .measure import isolated_points, lower_envelope, measure_cloud
 from .table import apex_index, tree_table
@@ -78,6 +79,8 @@ def prepare(cloud: PointCloud, platform: str | None = None) -> SegmentContext:
             ground = np.zeros(len(cloud), dtype=bool)
             ground[cand] = CSF().ground_mask(xyz[cand])
             measured.setdefault("ground", "CSF")
+            slope_x, slope_y, _ = terrain_plane(xyz[cand] - xyz[cand].min(axis=0))
+            measured["terrain_slope_percent"] = round(100.0 * float(np.hypot(slope_x, slope_y)), 1)
     else:
         measured.setdefault("ground", "class 2")
     if hag is None:
