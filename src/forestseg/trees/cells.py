@@ -1,4 +1,4 @@
-"""Integer cells of points and the connected groups of occupied cells (the grids of the tree steps)."""
+"""Integer cells of points, the connected groups of occupied cells, and per-group picks (the tree steps' grids)."""
 from __future__ import annotations
 
 import numpy as np
@@ -40,3 +40,23 @@ def cell_components(key: np.ndarray, dims: np.ndarray, offsets) -> tuple[np.ndar
     m = len(ukey)
     _, comp = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, m)), directed=False)
     return ukey, comp, comp[inv.ravel()]
+
+
+def argmax_per_group(group: np.ndarray, value: np.ndarray, n_groups: int) -> np.ndarray:
+    """Index of the largest `value` of every group 0..n_groups-1 (-1 for an empty group; ties: the first)."""
+    order = np.lexsort((-value, group))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = group[order[1:]] != group[order[:-1]]
+    best = np.full(n_groups, -1, dtype=np.int64)
+    best[group[order[first]]] = order[first]
+    return best
+
+
+def follow_to_root(target: np.ndarray) -> np.ndarray:
+    """Each index's last one along ``i -> target[i]`` (chains without cycles but fixed points)."""
+    for _ in range(len(target)):
+        nxt = target[target]
+        if np.array_equal(nxt, target):
+            break
+        target = nxt
+    return target

@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 from .._params import Configurable, Param, check_values
 from ..errors import EmptyCloudError
 from ..preprocessing import RadiusOutliers, voxel_downsample
+from .cells import argmax_per_group, follow_to_root
 from .chm import CHMSegmenter
 from .stems import STEM_BAND, find_stems
 
@@ -329,12 +330,7 @@ def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
     tops, chm, _, cell = canopy
     cell_key = cell[:, 0] * chm.shape[1] + cell[:, 1]
     top_key = tops[:, 0] * chm.shape[1] + tops[:, 1]
-    order = np.lexsort((-pts_hag, cell_key))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = cell_key[order[1:]] != cell_key[order[:-1]]
-    highest = np.full(int(cell_key.max()) + 1, -1, dtype=np.int64)
-    highest[cell_key[order[first]]] = order[first]
-    apex = highest[top_key]
+    apex = argmax_per_group(cell_key, pts_hag, int(cell_key.max()) + 1)[top_key]
     if not len(apex):
         return np.zeros(0, dtype=np.int64)
     _, nodes = cKDTree(node_xyz).query(pts_xyz[apex])
@@ -357,16 +353,9 @@ def _join_floating(label, hag, src, dst, n_stems, ctx, min_low_nodes=3):
     a, b = np.concatenate([a[cross], b[cross]]), np.concatenate([b[cross], a[cross]])
     on = np.isin(a, floating)
     pair, count = np.unique(np.column_stack([a[on], b[on]]), axis=0, return_counts=True)
-    order = np.lexsort((-count, pair[:, 0]))  # per floating tree, its most connected neighbour first
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = pair[order[1:], 0] != pair[order[:-1], 0]
-    target = np.arange(label.max() + 1)
-    target[pair[order[first], 0]] = pair[order[first], 1]
-    for _ in range(len(floating)):  # a floating tree joined to another floating one follows it
-        nxt = target[target]
-        if np.array_equal(nxt, target):
-            break
-        target = nxt
+    best = argmax_per_group(pair[:, 0], count, label.max() + 1)  # per floating tree, its most connected neighbour
+    target = np.where(best >= 0, pair[np.maximum(best, 0), 1], np.arange(label.max() + 1))
+    target = follow_to_root(target)  # a floating tree joined to another floating one follows it
     ctx.info.update(n_floating_crowns=int((target[floating] != floating).sum()))
     return target[label]
 

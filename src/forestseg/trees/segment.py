@@ -13,7 +13,8 @@ from ..preprocessing import CSF, GROUND, NOISE_CLASSES, ground_model, point_clas
 from ..preprocessing.ground import terrain_plane
 from .gae import GAESegmenter
 from .measure import isolated_points, lower_envelope, measure_cloud
-from .table import apex_index, tree_table
+from .cells import argmax_per_group
+from .table import tree_table
 
 
 class SegmentContext:
@@ -100,7 +101,7 @@ def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarra
         inv = inv + 1
     top = np.full(len(ids), -np.inf)
     np.maximum.at(top, inv, hag)
-    apex = apex_index(inv, hag, len(ids))
+    apex = argmax_per_group(inv, hag, len(ids))
     ax = np.where(apex >= 0, xyz[np.maximum(apex, 0), 0], 0.0)
     ay = np.where(apex >= 0, xyz[np.maximum(apex, 0), 1], 0.0)
     order = np.lexsort((ay[1:], ax[1:], -top[1:])) + 1

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .cells import OFFSETS_2D, cell_components, cell_keys
+from .cells import OFFSETS_2D, argmax_per_group, cell_components, cell_keys, follow_to_root
 from .circles import circle_fits
 
 STEM_BAND = (0.5, 2.0)  # m above ground: below most crowns, above grass and most shrubs
@@ -48,17 +48,11 @@ def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0
         target = np.arange(len(centres))
         if len(pairs):
             both = np.concatenate([pairs, pairs[:, ::-1]])
-            order = np.lexsort((-size[both[:, 1]], both[:, 0]))  # per piece, its biggest neighbour first
-            both = both[order]
-            first = np.concatenate([[True], both[1:, 0] != both[:-1, 0]])
-            big = both[first]
+            best = argmax_per_group(both[:, 0], size[both[:, 1]], len(centres))  # per piece, its biggest neighbour
+            big = both[best[best >= 0]]
             bigger = size[big[:, 1]] > size[big[:, 0]]
             target[big[bigger, 0]] = big[bigger, 1]
-            for _ in range(len(centres)):  # follow to the biggest (sizes rise along the way: few steps)
-                nxt = target[target]
-                if np.array_equal(nxt, target):
-                    break
-                target = nxt
+            target = follow_to_root(target)  # to the biggest (sizes rise along the way: few steps)
         _, group = np.unique(target, return_inverse=True)
         labels[sel] = np.concatenate([[0], group.ravel() + 1])[labels[sel]]
         centres = _centres(xyz[sel, :2], labels[sel])

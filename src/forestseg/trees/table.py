@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..raster import hull_areas
+from .cells import argmax_per_group
 from .circles import circle_fits
 from .stems import find_stems
 
@@ -15,16 +16,6 @@ TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh
 MAX_RING_RMS = 0.04
 
 
-def apex_index(group: np.ndarray, hag: np.ndarray, n_groups: int) -> np.ndarray:
-    """Index of the highest point of every group (-1 for an empty group)."""
-    order = np.lexsort((-hag, group))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = group[order[1:]] != group[order[:-1]]
-    apex = np.full(n_groups, -1, dtype=np.int64)
-    apex[group[order[first]]] = order[first]
-    return apex
-
-
 def _main_stem_points(pts: np.ndarray, h: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
     """Mask of the points of each tree's biggest stem (:func:`find_stems` on the trees' points)."""
     stem, _ = find_stems(pts, h)
@@ -32,11 +23,8 @@ def _main_stem_points(pts: np.ndarray, h: np.ndarray, group: np.ndarray, n: int)
     if not len(on):
         return np.zeros(len(pts), dtype=bool)
     pair, size = np.unique(np.column_stack([group[on], stem[on]]), axis=0, return_counts=True)
-    order = np.lexsort((-size, pair[:, 0]))  # per tree, its biggest stem first
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = pair[order[1:], 0] != pair[order[:-1], 0]
-    biggest = np.zeros(n, dtype=np.int64)
-    biggest[pair[order[first], 0]] = pair[order[first], 1]
+    best = argmax_per_group(pair[:, 0], size, n)  # per tree, its biggest stem
+    biggest = np.where(best >= 0, pair[np.maximum(best, 0), 1], 0)
     return (stem > 0) & (stem == biggest[group])
 
 
@@ -65,7 +53,7 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     group = group.ravel()
     n = len(ids)
     pts, h = xyz[mask], hag[mask]
-    apex = apex_index(group, h, n) if n else np.zeros(0, dtype=np.int64)
+    apex = argmax_per_group(group, h, n) if n else np.zeros(0, dtype=np.int64)
     stem = (h >= stem_band[0]) & (h <= stem_band[1])
     n_stem = np.bincount(group[stem], minlength=n)
     sx = np.bincount(group[stem], weights=pts[stem, 0], minlength=n)
@@ -89,9 +77,9 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     # a tree holding a stem the stem finder sees stands at it, and its DBH is that stem's: saplings, shrubs and
     # branches of the same tree spread its low points (a backpack plot's tree held a ring 5 m from their mean)
     main = _main_stem_points(pts, h, group, n)
-    has_main = np.bincount(group[main], minlength=n) > 0
-    mx, my = (np.bincount(group[main], weights=pts[main, a], minlength=n) / np.maximum(
-        np.bincount(group[main], minlength=n), 1) for a in (0, 1))
+    n_main = np.bincount(group[main], minlength=n)
+    has_main = n_main > 0
+    mx, my = (np.bincount(group[main], weights=pts[main, a], minlength=n) / np.maximum(n_main, 1) for a in (0, 1))
     x = np.where(has_main, mx, x)
     y = np.where(has_main, my, y)
     breast = (h >= dbh_band[0]) & (h <= dbh_band[1]) & (main | ~has_main[group])
