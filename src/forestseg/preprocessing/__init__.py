@@ -6,8 +6,8 @@ One job per file: :mod:`.classes` (ASPRS classes, the vegetation mask), :mod:`.o
 (CSF), :mod:`.height` (the ground TIN, ``HeightAboveGround``), :mod:`.voxels`.
 """
 from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes, vegetation_mask
-from .ground import CSF, classify_ground
-from .height import HEIGHT_PARAMS, ensure_height, ground_model, height_above_ground, lowest_per_cell, normalize_height
+from .ground import CSF, classify_ground, lowest_per_cell
+from .height import HEIGHT_PARAMS, ensure_height, ground_model, height_above_ground, normalize_height
 from .outliers import IsolatedOutliers, RadiusOutliers, StatisticalOutliers, classify_outliers
 from .voxels import VOXEL_PARAMS, voxel_downsample, voxelize
 

@@ -9,7 +9,7 @@ from .._params import Param
 from ..cloud import PointCloud
 from ..errors import NoGroundError
 from .classes import GROUND, point_classes
-from .ground import classify_ground
+from .ground import classify_ground, lowest_per_cell
 
 
 #: Options of the height-above-ground step (``forestseg height``, ``[ground]`` of ``forestseg run``).
@@ -17,17 +17,6 @@ HEIGHT_PARAMS = (
     Param("dtm_cell", float, 0.5, "ground thinning cell for the TIN behind HeightAboveGround", unit="m",
           low=0, low_open=True),
 )
-
-
-def lowest_per_cell(xyz: np.ndarray, cell: float) -> np.ndarray:
-    """The lowest point of each `cell`-sized cell (cells on multiples of `cell`), in cell order: the nodes of
-    :func:`ground_model`. The nodes of the parts of a cloud, thinned again, are the nodes of the cloud."""
-    keys = np.floor(xyz[:, :2] / cell).astype(np.int64)
-    order = np.lexsort((xyz[:, 2], keys[:, 1], keys[:, 0]))
-    sorted_keys = keys[order]
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
-    return xyz[order[first]]
 
 
 def _one_blas_thread():
