@@ -37,7 +37,7 @@ def load_tree(name: str) -> np.ndarray:
 def _forest(seed: int) -> list:
     """Every distinct tree of the sets three times, rescaled around 0.8, 1.0 and 1.2, in a seeded order:
     36 trees of 4-32 m, a stand rather than a group."""
-    from forestseg.composite import normalise_tree
+    from forestseg.testing.composite import normalise_tree
 
     rng = np.random.default_rng(100 + seed)
     names = sorted({n for trees in SETS.values() for n, _ in trees})
@@ -49,7 +49,7 @@ def composed(kind: str, overlap: float, seed: int = 0, **kw):
     """(cloud without treeID, reference treeID, stems) of one composed plot (`kind` a key of SETS, or
     "forest": :func:`_forest`)."""
     from forestseg import PointCloud
-    from forestseg.composite import compose_plot, normalise_tree
+    from forestseg.testing.composite import compose_plot, normalise_tree
 
     trees = _forest(seed) if kind == "forest" else [normalise_tree(load_tree(n)) * s for n, s in SETS[kind]]
     cloud, stems = compose_plot(trees, overlap=overlap, seed=seed, source=f"{kind}-{overlap:g}", **kw)
@@ -59,8 +59,8 @@ def composed(kind: str, overlap: float, seed: int = 0, **kw):
 
 
 def composed_airborne(kind: str, overlap: float, pulse_density: float = 10.0, seed: int = 0):
-    """A composed plot as an airborne scanner would see it (:func:`forestseg.composite.airborne_sample`)."""
-    from forestseg.composite import airborne_sample
+    """A composed plot as an airborne scanner would see it (:func:`forestseg.testing.composite.airborne_sample`)."""
+    from forestseg.testing.composite import airborne_sample
 
     cloud, ref, stems = composed(kind, overlap, seed=seed)
     full = cloud.with_fields(treeID=ref)
@@ -75,7 +75,7 @@ def composed_airborne(kind: str, overlap: float, pulse_density: float = 10.0, se
 def tree_only(seed: int = 0):
     """Three neighbouring big broadleaf TLS trees with no ground, no understorey, no noise."""
     from forestseg import PointCloud
-    from forestseg.composite import compose_plot, normalise_tree
+    from forestseg.testing.composite import compose_plot, normalise_tree
 
     names = ["ITSMe/tree_1_pc.txt", "ITSMe/tree_2_pc.txt", "ITSMe/buttressed_tree_1_pc.txt"]
     cloud, stems = compose_plot([normalise_tree(load_tree(n)) for n in names], overlap=0.25, seed=seed,

@@ -95,7 +95,7 @@ def main(argv=None):
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="one CHMSegmenter setting (repeat); without any, the README's sweep")
     args = parser.parse_args(argv)
-    from forestseg._params import parse_text
+    from forestseg.core.params import parse_text
     from forestseg.trees import CHMSegmenter, prepare
 
     data = {}

@@ -1,4 +1,4 @@
-"""Benchmark forestseg.features.compute_features against pgeof and jakteristics on a synthetic cloud.
+"""Benchmark forestseg.features.geometric.compute_features against pgeof and jakteristics on a synthetic cloud.
 
     PYTHONPATH=src python benchmarks/features.py                 # 1M points, r = 1, ~30 neighbours
     PYTHONPATH=src python benchmarks/features.py --cloud surface --points 500000
@@ -57,7 +57,7 @@ import sys, time, numpy as np
 sys.path.insert(0, {src!r})
 xyz = np.load({path!r})
 t0 = time.perf_counter()
-from forestseg.features import compute_features
+from forestseg.features.geometric import compute_features
 compute_features(xyz, {radius!r})
 print(time.perf_counter() - t0)
 """
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
         rows.append(("forestseg cold (new process, empty numba cache)", cold_in_child(xyz, r), "8 paper", ""))
 
     t0 = time.perf_counter()
-    from forestseg.features import compute_features
+    from forestseg.features.geometric import compute_features
 
     first, _ = timed(lambda: compute_features(xyz, r, n_jobs=args.threads))
     rows.append(("forestseg first call (this process, import incl.)", time.perf_counter() - t0, "8 paper", ""))

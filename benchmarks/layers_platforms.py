@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 from forestseg import read
-from forestseg.features import PAPER_FEATURES
-from forestseg.layers import vegetation_layers
+from forestseg.features.geometric import PAPER_FEATURES
+from forestseg.layers.vegetation import vegetation_layers
 
 PLATFORMS = [("ALS", "ALS_Clip.laz", 1.0), ("UAS", "UAS_Clip.laz", 0.5), ("MLS", "MLS_Clip.laz", 0.5),
              ("TLS", "TLS_Clip.laz", 0.5)]

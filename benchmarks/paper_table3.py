@@ -12,8 +12,8 @@ import time
 import numpy as np
 
 from forestseg import PointCloud
-from forestseg.evaluation import match_instances, match_positions
-from forestseg.synth import make_plot
+from forestseg.evaluation.matching import match_instances, match_positions
+from forestseg.testing.synth import make_plot
 from forestseg.trees import GAESegmenter, segment_trees
 
 # plot: species, DBH (cm), H (m), stand density (1/ha)  -- the paper's Table 1

@@ -7,7 +7,7 @@
 Data (../shared/data, or $FORESTSEG_SHARED_DATA), scorer in the `scorer` column:
   {conifer,broadleaf,mixed}-{0.1,0.25,0.4}  real single-tree scans of singletrees/ composed at that crown
                         overlap, on a sloped undulating ground with grass, shrubs and unclassified noise;
-                        every point class 1, as from the scanner (forestseg.composite.compose_plot).
+                        every point class 1, as from the scanner (forestseg.testing.composite.compose_plot).
                         IoU: FOR-instance point matching, IoU >= 0.5, exact ids. With -s1 or -s2: laid
                         out with another seed (only when named in --datasets).
   {mixed,broadleaf}-0.25-als  the same plots seen by a simulated discrete-return ALS (10 pulses/m²,
@@ -117,7 +117,7 @@ DATASETS.update({
 
 
 def _score(pred, ref, stems, scorer, xyz, hag, veg):
-    from forestseg.evaluation import match_instances, match_positions
+    from forestseg.evaluation.matching import match_instances, match_positions
 
     row = {"trees": int(len(np.unique(pred[pred > 0])))}
     above = veg & (hag >= 2.0)

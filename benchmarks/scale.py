@@ -1,6 +1,6 @@
 """Tiled runs at forest size: throughput per stage, read amplification, peak memory per worker, cost per tile size.
 
-Two synthetic forests (forestseg.synth, cached in benchmarks/.cache): airborne (ALS, `--als-density`
+Two synthetic forests (forestseg.testing.synth, cached in benchmarks/.cache): airborne (ALS, `--als-density`
 pts/m², `--als-files` files of `--als-file-size` m, each a grid of 100 m plots) and backpack (`--mls-density`,
 `--mls-files` files of `--mls-file-size` m). Defaults: 4 ALS files of 400 m at 30 pts/m² (19.2 M points) and
 2 backpack files of 50 m at 1600 pts/m² (8 M points, one 4 M-point tile per file): 27 M points.
@@ -27,8 +27,8 @@ import numpy as np
 
 from forestseg import io
 from forestseg.stages import FeaturesStage, TreesStage
-from forestseg.synth import make_plot
-from forestseg.tiling import run_tiled
+from forestseg.testing.synth import make_plot
+from forestseg.engine.tiling import run_tiled
 
 CACHE = Path(__file__).parent / ".cache"
 PLOT = 100.0  # side of one synthetic plot (m); a file is a grid of them
@@ -58,7 +58,7 @@ def build(name, n_files, file_size, density, platform, seed):
 
 
 def _concat(parts):
-    from forestseg.cloud import PointCloud
+    from forestseg.core.cloud import PointCloud
 
     names = set.intersection(*(set(p.attrs) for p in parts))
     return PointCloud(np.vstack([p.xyz for p in parts]), {n: np.concatenate([p.attrs[n] for p in parts]) for n in names},
@@ -66,7 +66,7 @@ def _concat(parts):
 
 
 def in_process_features(paths, radius, out):
-    from forestseg.features import compute_features
+    from forestseg.features.geometric import compute_features
 
     clouds = [io.read(p) for p in paths]
     values = compute_features(np.vstack([c.xyz for c in clouds]), radius, n_jobs=1)
@@ -105,7 +105,7 @@ def main():
     start = time.perf_counter()
     als = build("als", args.als_files, args.als_file_size * args.scale, args.als_density, "airborne", 1)
     mls = build("mls", args.mls_files, args.mls_file_size * args.scale, args.mls_density, "backpack", 2)
-    from forestseg.tiling import scan_inputs
+    from forestseg.engine.tiling import scan_inputs
 
     n_als = sum(f.n_points for f in scan_inputs(als))
     n_mls = sum(f.n_points for f in scan_inputs(mls))

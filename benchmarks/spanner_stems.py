@@ -94,7 +94,7 @@ def main(argv=None):
     ap.add_argument("--plot", help="write a picture of the MLS stem band, the rings and each platform's trees")
     args = ap.parse_args(argv)
     from forestseg import read
-    from forestseg.evaluation import match_positions
+    from forestseg.evaluation.matching import match_positions
     from forestseg.trees import GAESegmenter, find_stems, prepare, segment_trees
 
     clouds = {p: read(str(R.SHARED / "spanner_4platforms" / f"{p}_Clip.laz")) for p in ("ALS", "UAS", "MLS")}

@@ -110,7 +110,7 @@ def run_case(method: str, dataset: str, density: float, size: float, epochs: int
     import numpy as np
 
     from forestseg import PointCloud, make_plot
-    from forestseg.evaluation import match_instances, match_positions
+    from forestseg.evaluation.matching import match_instances, match_positions
     from forestseg.trees import CHMSegmenter, GAESegmenter, segment_trees
 
     if dataset == "real-composed":

@@ -19,7 +19,7 @@ def synthetic_plot():
     """``(cloud, stems)``: a 12 m plantation plot of 4 trees, about 5 700 points, classes 2 / 1 / 7 and the
     true ``treeID`` (seeded: the same arrays on every run). Tests must not modify it; ``plot_copy`` gives
     a private copy."""
-    from forestseg.synth import make_plot
+    from forestseg.testing.synth import make_plot
 
     cloud, stems = make_plot(seed=3, size=12.0, density=40, n_trees=4)
     cloud.xyz.setflags(write=False)  # a test that writes into the shared plot fails at once

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from forestseg import io
-from forestseg.cli import main
-from forestseg.synth import make_plot, make_terrain
+from forestseg.cli.main import main
+from forestseg.testing.synth import make_plot, make_terrain
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +120,7 @@ def test_synth_and_demo_through_the_console_script(tmp_path):
     result = run("demo", "-o", str(tmp_path / "demo"), "-q")
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == str(tmp_path / "demo" / "report.html")
-    from forestseg.pipeline import OUTPUT_FILES
+    from forestseg.products.run import OUTPUT_FILES
 
     for name in OUTPUT_FILES:
         assert (tmp_path / "demo" / name).exists(), name
@@ -138,7 +138,7 @@ def test_trees_and_evaluate_commands(tmp_path, capsys):
 
     cloud, stems = make_plot(seed=7, density=40)
     source = io.write(cloud.with_fields(truth=cloud["treeID"]), tmp_path / "plot.laz")
-    from forestseg.synth import write_stems_csv
+    from forestseg.testing.synth import write_stems_csv
 
     stems_csv = write_stems_csv(stems, tmp_path / "stems.csv")
     out, table = tmp_path / "trees.laz", tmp_path / "trees.csv"
@@ -214,7 +214,7 @@ def test_demo_refuses_a_non_empty_folder(tmp_path, capsys):
 
 
 def test_every_help_has_an_example(capsys):
-    from forestseg.cli import build_parser
+    from forestseg.cli.main import build_parser
 
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command").choices
@@ -239,7 +239,7 @@ def test_tiled_work_folder_removed_after_success_unless_kept(plot, tmp_path, cap
 def test_every_command_writes_settings_that_run_accepts(plot, tmp_path):
     import tomllib
 
-    from forestseg._config import load_config
+    from forestseg.products.config import load_config
 
     commands = {
         "ground": (["ground", str(plot), "-o", str(tmp_path / "g.laz")], tmp_path / "g.config.toml"),

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from forestseg import io
-from forestseg.cli import main
+from forestseg.cli.main import main
 from forestseg.stages import FeaturesStage
-from forestseg.synth import make_plot
-from forestseg.tiling import TileError, run_tiled
+from forestseg.testing.synth import make_plot
+from forestseg.engine.tiling import TileError, run_tiled
 
 BIN = Path(sys.executable).parent
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import forestseg
-from forestseg import _config
-from forestseg._params import REQUIRED, params_of
-from forestseg.errors import InvalidParameterError
+from forestseg.products import config as _config
+from forestseg.core.params import REQUIRED, params_of
+from forestseg.core.errors import InvalidParameterError
 from forestseg.preprocessing import CSF, classify_ground, classify_outliers
 
 

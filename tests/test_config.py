@@ -1,13 +1,14 @@
-"""Parameters declared once (forestseg._params) and the run configuration built from them (forestseg._config)."""
+"""Parameters declared once (forestseg.core.params) and the run configuration built from them
+(forestseg.products.config)."""
 import tomllib
 
 import pytest
 
 from forestseg import CSF, InvalidParameterError, RadiusOutliers, StatisticalOutliers
-from forestseg._config import (SECTIONS, default_config, key_lines, load_config, markdown, section_params,
-                               to_toml)
-from forestseg._params import Param, check_values, params_of
-from forestseg.cli import build_parser, main
+from forestseg.io.settings import to_toml
+from forestseg.products.config import SECTIONS, default_config, key_lines, load_config, markdown, section_params
+from forestseg.core.params import Param, check_values, params_of
+from forestseg.cli.main import build_parser, main
 from forestseg.preprocessing import IsolatedOutliers
 
 CLASSES = [CSF, StatisticalOutliers, RadiusOutliers, IsolatedOutliers]

@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from _copc import write_copc
-from forestseg import copc, io
-from forestseg.cli import main
+from forestseg.io import copc
+from forestseg import io
+from forestseg.cli.main import main
 from forestseg.stages import FeaturesStage
-from forestseg.synth import make_plot
-from forestseg.tiling import read_region, run_tiled, scan_inputs
+from forestseg.testing.synth import make_plot
+from forestseg.engine.tiling import read_region, run_tiled, scan_inputs
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from forestseg.errors import InputError, InvalidParameterError
-from forestseg.evaluation import detection_scores, match_instances, match_positions
+from forestseg.core.errors import InputError, InvalidParameterError
+from forestseg.evaluation.matching import detection_scores, match_instances, match_positions
 
 
 # ------------------------------------------------------------------------------------------ positions
@@ -114,8 +114,8 @@ def test_instances_errors():
 
 
 # ------------------------------------------------------------------------------------------ evaluate_cloud
-from forestseg.cloud import PointCloud  # noqa: E402
-from forestseg.evaluation import evaluate_cloud  # noqa: E402
+from forestseg.core.cloud import PointCloud  # noqa: E402
+from forestseg.evaluation.matching import evaluate_cloud  # noqa: E402
 
 
 def _las(cloud, path):
@@ -127,7 +127,7 @@ def _las(cloud, path):
 
 @pytest.fixture(scope="module")
 def small_plot():
-    from forestseg.synth import make_plot
+    from forestseg.testing.synth import make_plot
 
     return make_plot(seed=5, size=14.0, density=60, n_trees=4, noise_fraction=0.0)
 
@@ -164,7 +164,7 @@ def test_evaluate_cloud_reference_table_uses_reference_heights(tmp_path):
 
 @pytest.mark.parametrize("ground", ["class 2", "CSF"])
 def test_evaluate_cloud_without_height_field_computes_heights(small_plot, tmp_path, ground):
-    from forestseg.synth import write_stems_csv
+    from forestseg.testing.synth import write_stems_csv
 
     cloud, stems = small_plot  # ground near z = 100 m, no HeightAboveGround field
     assert "HeightAboveGround" not in cloud.attrs
@@ -177,7 +177,7 @@ def test_evaluate_cloud_without_height_field_computes_heights(small_plot, tmp_pa
 
 # ------------------------------------------------------------------------------------------ read_positions
 def test_read_positions_aliases_case_and_optional_height(tmp_path):
-    from forestseg.evaluation import read_positions
+    from forestseg.evaluation.matching import read_positions
 
     path = tmp_path / "field.csv"
     path.write_text("TreeNo,Field_Xpj,FIELD_YPJ,dbh\n1,500010.5,4000020.25,0.3\n2,500011,4000021,0.4\n")
@@ -197,7 +197,7 @@ def test_read_positions_aliases_case_and_optional_height(tmp_path):
     ("x,y\n1,abc\n", "column 'y' is not numeric"),
 ])
 def test_read_positions_errors_name_the_file(tmp_path, text, message):
-    from forestseg.evaluation import read_positions
+    from forestseg.evaluation.matching import read_positions
 
     path = tmp_path / "stems.csv"
     path.write_text(text)

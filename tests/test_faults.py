@@ -17,9 +17,9 @@ import pytest
 
 import forestseg
 from forestseg import io
-from forestseg.cli import main
+from forestseg.cli.main import main
 from forestseg.stages import FeaturesStage
-from forestseg.synth import make_plot
+from forestseg.testing.synth import make_plot
 
 SRC = str(Path(forestseg.__file__).resolve().parents[1])  # the forestseg under test, for subprocesses
 
@@ -117,7 +117,7 @@ def test_run_refuses_an_input_inside_its_output_folder(user_file, tmp_path, caps
 
 def test_a_failing_later_write_leaves_no_output(user_file, tmp_path, capsys, monkeypatch):
     """The cloud is written, then the settings file fails (disk full): neither may stay behind."""
-    import forestseg._config as config
+    import forestseg.products.config as config
 
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device", str(tmp_path / "o.config.toml"))
@@ -182,7 +182,7 @@ def slow(cloud, tmp):
     print("written", flush=True)
     time.sleep(60)
 las.write_las = slow
-from forestseg.cli import main
+from forestseg.cli.main import main
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -230,7 +230,8 @@ def test_values_that_fit_are_written_exactly(tmp_path):
 def test_csf_runs_on_one_openmp_thread_in_any_thread(monkeypatch):
     """The OpenMP thread count is per thread: a pin made once in the importing thread does not hold in a Dask
     worker thread. Observe it from inside the filtering call, in a fresh thread."""
-    from forestseg.preprocessing import CSF, ground
+    from forestseg.preprocessing import CSF
+    from forestseg.preprocessing import ground
 
     module = ground._csf_single_threaded()
     if not ground._OPENMP:
@@ -337,7 +338,7 @@ def test_tiled_rerun_after_the_input_changed_recomputes(user_file, tmp_path, cle
 
 def test_a_second_run_on_the_same_outputs_stops_at_once(small_plot, tmp_path, capsys):
     from forestseg.stages import FeaturesStage
-    from forestseg.tiling import _locked, default_work_dir
+    from forestseg.engine.tiling import _locked, default_work_dir
 
     out = tmp_path / "a.laz"
     with _locked(default_work_dir(FeaturesStage(0.5), [out])):  # a run in progress on these outputs
@@ -350,7 +351,7 @@ def test_a_second_run_on_the_same_outputs_stops_at_once(small_plot, tmp_path, ca
 
 def test_work_folder_is_absolute_and_in_the_output_folder(tmp_path, monkeypatch):
     from forestseg.stages import FeaturesStage
-    from forestseg.tiling import default_work_dir
+    from forestseg.engine.tiling import default_work_dir
 
     monkeypatch.chdir(tmp_path)
     work = default_work_dir(FeaturesStage(0.5), ["rel/a.laz"])
@@ -425,7 +426,7 @@ class KillWorkerOnce(FeaturesStage):
 def test_a_dask_worker_killed_by_pid_mid_run(small_plot, tmp_path, clean_tiled):
     import cloudpickle
 
-    from forestseg.tiling import run_tiled
+    from forestseg.engine.tiling import run_tiled
 
     cloudpickle.register_pickle_by_value(sys.modules[__name__])
     marker = tmp_path / "kill-now"
@@ -508,7 +509,7 @@ def test_damaged_laz_chunk_table_is_one_line_not_an_abort(tmp_path):
 
     import laspy
 
-    from forestseg.errors import InputError
+    from forestseg.core.errors import InputError
 
     cloud, _ = make_plot(seed=4, size=30.0, density=140)  # more than one 50 000-point chunk
     source = io.write(cloud, tmp_path / "multi.laz")
@@ -622,7 +623,7 @@ def test_evaluate_json_has_null_not_nan(tmp_path, capsys):
 def test_local_dask_cluster_listens_on_loopback_only(monkeypatch):
     import distributed
 
-    from forestseg import tiling
+    from forestseg.engine import tiling
 
     seen = {}
 

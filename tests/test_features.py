@@ -9,11 +9,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from forestseg.errors import EmptyCloudError, InputError, InvalidParameterError
-from forestseg.features import FEATURE_NAMES, PAPER_FEATURES, compute_features
+from forestseg.core.errors import EmptyCloudError, InputError, InvalidParameterError
+from forestseg.features.geometric import FEATURE_NAMES, PAPER_FEATURES, compute_features
 
 try:
-    from ._data import shared_data
+    from _data import shared_data
 except ImportError:  # tests/ is not a package
     from _data import shared_data
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import forestseg
-from forestseg import PointCloud, io
-from forestseg.errors import InputError, MissingDimensionError
+from forestseg import PointCloud
+from forestseg import io
+from forestseg.core.errors import InputError, MissingDimensionError
 
 from _data import shared_data
 
@@ -170,7 +171,7 @@ def test_extra_bytes_no_data_reads_as_missing_and_writes_back(tmp_path):
 def test_one_csv_format_for_every_table(tmp_path):
     import csv
 
-    from forestseg.synth import write_stems_csv
+    from forestseg.testing.synth import write_stems_csv
 
     table = {"treeID": np.array([1, 2], np.int32), "height": np.array([0.1 + 0.2, np.nan], np.float64),
              "area": np.array([np.inf, 2.5], np.float32)}

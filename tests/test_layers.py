@@ -13,13 +13,13 @@ except ImportError:  # Python 3.10
     tomllib = pytest.importorskip("tomli")
 
 import forestseg
-from forestseg.cloud import PointCloud
-from forestseg.errors import EmptyCloudError, InvalidParameterError
-from forestseg.features import PAPER_FEATURES, compute_features
-from forestseg.layers import OUTPUT_FILES, LayersResult, detect_borders, vegetation_layers
+from forestseg.core.cloud import PointCloud
+from forestseg.core.errors import EmptyCloudError, InvalidParameterError
+from forestseg.features.geometric import PAPER_FEATURES, compute_features
+from forestseg.layers.vegetation import OUTPUT_FILES, LayersResult, detect_borders, vegetation_layers
 
 try:
-    from ._data import shared_data
+    from _data import shared_data
 except ImportError:  # tests/ is not a package
     from _data import shared_data
 
@@ -372,7 +372,7 @@ def h_key(cloud):
 @pytest.mark.parametrize("mode", ["merge", "sequential"])
 @pytest.mark.parametrize("make", [height_cloud, vertical_cloud])
 def test_layer_stats_in_pieces_equal_the_whole(make, mode):
-    from forestseg.layers import LayerStats
+    from forestseg.layers.vegetation import LayerStats
 
     cloud = make()
     radius, min_points = 0.5, 100

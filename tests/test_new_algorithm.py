@@ -6,9 +6,11 @@ import tomllib
 import numpy as np
 import pytest
 
-from forestseg import _config, io, make_plot
-from forestseg._params import Configurable, Param
-from forestseg.cli import main
+from forestseg import make_plot
+from forestseg.products import config as _config
+from forestseg import io
+from forestseg.core.params import Configurable, Param
+from forestseg.cli.main import main
 from forestseg.trees import segment_trees
 
 
@@ -71,7 +73,7 @@ def test_a_registered_class_runs_from_the_cli_the_toml_and_the_tiles(registered,
 
 
 def test_its_parameters_are_validated_like_the_shipped_ones(registered):
-    from forestseg.errors import InvalidParameterError
+    from forestseg.core.errors import InvalidParameterError
 
     with pytest.raises(InvalidParameterError, match="grid_cell"):
         GridSegmenter(grid_cell=0.0)

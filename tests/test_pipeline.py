@@ -4,11 +4,12 @@ import laspy
 import numpy as np
 import pytest
 
-from forestseg import PointCloud, io
-from forestseg._config import default_config, load_config
-from forestseg.cli import main
-from forestseg.pipeline import OUTPUT_FILES
-from forestseg.synth import make_plot
+from forestseg import PointCloud
+from forestseg import io
+from forestseg.products.config import default_config, load_config
+from forestseg.cli.main import main
+from forestseg.products.run import OUTPUT_FILES
+from forestseg.testing.synth import make_plot
 
 
 def test_default_config_round_trips(capsys):

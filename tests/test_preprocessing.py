@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from forestseg import (CSF, PointCloud, RadiusOutliers, StatisticalOutliers, classify_ground, classify_outliers,
-                       height_above_ground, io, voxel_downsample, voxelize)
-from forestseg.errors import EmptyCloudError, InvalidParameterError, NoGroundError
-from forestseg.synth import make_plot, make_terrain
+from forestseg import CSF, PointCloud, RadiusOutliers, StatisticalOutliers, classify_ground, classify_outliers, height_above_ground, voxel_downsample, voxelize
+from forestseg import io
+from forestseg.core.errors import EmptyCloudError, InvalidParameterError, NoGroundError
+from forestseg.testing.synth import make_plot, make_terrain
 
 from _data import shared_data
 
@@ -183,7 +183,7 @@ import sys
 import numpy as np
 import torch  # noqa: F401 -- its OpenMP runtime becomes the process's global one
 from forestseg.preprocessing import CSF
-from forestseg.synth import make_plot
+from forestseg.testing.synth import make_plot
 
 cloud, _ = make_plot(seed=3, size=12.0, density=40, n_trees=4)
 xyz = cloud.xyz[cloud["classification"] != 7]

@@ -12,8 +12,8 @@ import pytest
 
 from _data import shared_data
 from forestseg import io
-from forestseg._config import load_config
-from forestseg.cli import main
+from forestseg.products.config import load_config
+from forestseg.cli.main import main
 
 pytestmark = pytest.mark.slow
 

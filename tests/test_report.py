@@ -18,7 +18,10 @@ import pytest
 
 from _data import shared_data
 from forestseg import report
-from forestseg.errors import MissingDimensionError
+from forestseg.gis import crs_wkt, write_geotiff, write_gpkg
+from forestseg.grid.raster import chm_grid, crown_polygons, grid_extent
+from forestseg.preprocessing import dtm_grid
+from forestseg.core.errors import MissingDimensionError
 
 pyproj = pytest.importorskip("pyproj")
 
@@ -34,7 +37,7 @@ EXTERNAL = re.compile(r"""(?:src|href|action|poster|data)\s*=\s*["']?\s*(?:https
 @pytest.fixture(scope="module")
 def plot():
     from forestseg.preprocessing import ground_model
-    from forestseg.synth import make_plot
+    from forestseg.testing.synth import make_plot
     from forestseg.trees import tree_table
 
     cloud, stems = make_plot(seed=0, density=50)
@@ -45,8 +48,8 @@ def plot():
     hag = (cloud.xyz[:, 2] - ground_model(ground, 0.5)(cloud.xyz[:, :2])).astype(np.float32)
     cloud = cloud.with_fields(HeightAboveGround=hag)
     trees = tree_table(cloud.xyz, hag.astype(np.float64), cloud["treeID"])
-    crowns = report.crown_polygons(cloud.xyz, cloud["treeID"])
-    chm = report.chm_grid(cloud.xyz, hag, 0.5)
+    crowns = crown_polygons(cloud.xyz, cloud["treeID"])
+    chm = chm_grid(cloud.xyz, hag, 0.5)
     return {"cloud": cloud, "stems": stems, "hag": hag, "ground": ground, "trees": trees, "crowns": crowns,
             "chm": chm}
 
@@ -65,7 +68,7 @@ def test_crs_wkt_from_geokeys():
     import laspy
 
     with laspy.open(shared_data("lasR_bcts", "bcts_1.laz")) as reader:
-        wkt = report.crs_wkt(reader.header)
+        wkt = crs_wkt(reader.header)
     assert wkt is not None
     assert pyproj.CRS.from_wkt(wkt).to_epsg() == 3005  # NAD83 / BC Albers
 
@@ -74,19 +77,19 @@ def test_crs_wkt_from_wkt_vlr():
     import laspy
 
     with laspy.open(shared_data("spanner_4platforms", "UAS_Clip.laz")) as reader:
-        wkt = report.crs_wkt(reader.header)
+        wkt = crs_wkt(reader.header)
     crs = pyproj.CRS.from_wkt(wkt)
     assert "UTM zone 12N" in crs.name
     assert crs.sub_crs_list[0].to_epsg() == 6341
     with laspy.open(shared_data("spanner_4platforms", "UAS_Clip.laz")) as reader:
-        assert pyproj.CRS.from_wkt(report.crs_wkt(reader.header, horizontal=True)).to_epsg() == 6341
+        assert pyproj.CRS.from_wkt(crs_wkt(reader.header, horizontal=True)).to_epsg() == 6341
 
 
 def test_crs_wkt_none():
     import laspy
 
-    assert report.crs_wkt(None) is None
-    assert report.crs_wkt(laspy.LasHeader(point_format=6, version="1.4")) is None
+    assert crs_wkt(None) is None
+    assert crs_wkt(laspy.LasHeader(point_format=6, version="1.4")) is None
 
 
 def _headers(*crss):
@@ -135,11 +138,11 @@ def test_crs_mismatch_no_crs_joins_any_but_not_two():
 
 def test_one_crs_rule_for_run_tiles_and_evaluate(tmp_path, capsys):
     from forestseg import io
-    from forestseg.cli import main
-    from forestseg.cloud import PointCloud
-    from forestseg.errors import InputError
-    from forestseg.evaluation import evaluate_cloud
-    from forestseg.tiling import scan_inputs
+    from forestseg.cli.main import main
+    from forestseg.core.cloud import PointCloud
+    from forestseg.core.errors import InputError
+    from forestseg.evaluation.matching import evaluate_cloud
+    from forestseg.engine.tiling import scan_inputs
 
     xyz = np.column_stack([np.arange(20.0), np.zeros(20), np.arange(20.0) % 5])
     ids = {"treeID": np.repeat([1, 2], 10).astype(np.int32), "HeightAboveGround": xyz[:, 2].astype(np.float32)}
@@ -164,14 +167,14 @@ def test_one_crs_rule_for_run_tiles_and_evaluate(tmp_path, capsys):
 # ------------------------------------------------------------------------------------------------ grids
 def test_chm_grid_known_answer():
     xyz = np.array([[0.1, 0.1, 1.0], [0.2, 0.3, 5.0], [1.6, 0.2, 2.0], [1.6, 1.9, 7.0], [0.4, 1.8, 3.0]])
-    grid, xmin, ymax = report.chm_grid(xyz, cell=1.0, fill_holes=False)
+    grid, xmin, ymax = chm_grid(xyz, cell=1.0, fill_holes=False)
     assert (xmin, ymax) == (0.0, 2.0) and grid.shape == (2, 2) and grid.dtype == np.float32
     np.testing.assert_array_equal(grid, [[3.0, 7.0], [5.0, 2.0]])  # row 0 = north
     # explicit heights, a hole in the middle of a 3x3 block gets filled
     xy = np.array([[x + 0.5, y + 0.5] for x in range(3) for y in range(3) if (x, y) != (1, 1)])
-    grid, _, _ = report.chm_grid(xy, np.full(len(xy), 4.0), cell=1.0)
+    grid, _, _ = chm_grid(xy, np.full(len(xy), 4.0), cell=1.0)
     assert np.isfinite(grid).all() and grid[1, 1] == 4.0
-    grid, _, _ = report.chm_grid(xy, np.full(len(xy), 4.0), cell=1.0, fill_holes=False)
+    grid, _, _ = chm_grid(xy, np.full(len(xy), 4.0), cell=1.0, fill_holes=False)
     assert np.isnan(grid[1, 1]) and np.isfinite(grid).sum() == 8
 
 
@@ -181,7 +184,7 @@ def test_chm_grid_is_the_segmenters_chm(plot):
     from forestseg.trees import canopy_height_model
 
     cloud, hag = plot["cloud"], plot["hag"]
-    grid, xmin, ymax = report.chm_grid(cloud.xyz, hag, 0.5)
+    grid, xmin, ymax = chm_grid(cloud.xyz, hag, 0.5)
     chm, origin, _ = canopy_height_model(cloud.xyz[:, :2], hag, 0.5)
     row0 = int(round((origin[1] - (ymax - grid.shape[0] * 0.5)) / 0.5))
     col0 = int(round((origin[0] - xmin) / 0.5))
@@ -194,8 +197,8 @@ def test_dtm_grid_plane_and_shared_extent():
     rng = np.random.default_rng(1)
     xy = rng.uniform(0, 20, (2000, 2)) + [500000.0, 4000000.0]
     z = 0.1 * (xy[:, 0] - 500000) + 0.2 * (xy[:, 1] - 4000000) + 100
-    extent = report.grid_extent(xy, 1.0)
-    dtm, xmin, ymax = report.dtm_grid(np.column_stack([xy, z]), 1.0, extent=extent)
+    extent = grid_extent(xy, 1.0)
+    dtm, xmin, ymax = dtm_grid(np.column_stack([xy, z]), 1.0, extent=extent)
     assert dtm.shape == extent[2:] and (xmin, ymax) == extent[:2]
     cx = xmin + (np.arange(dtm.shape[1]) + 0.5)
     cy = ymax - (np.arange(dtm.shape[0]) + 0.5)
@@ -205,16 +208,16 @@ def test_dtm_grid_plane_and_shared_extent():
 
 
 def test_bad_input_one_line_errors(tmp_path):
-    from forestseg.errors import EmptyCloudError, InputError, InvalidParameterError
+    from forestseg.core.errors import EmptyCloudError, InputError, InvalidParameterError
 
     with pytest.raises(EmptyCloudError, match="chm: no points"):
-        report.chm_grid(np.zeros((0, 3)))
+        chm_grid(np.zeros((0, 3)))
     with pytest.raises(InvalidParameterError, match="cell must be a number > 0"):
-        report.chm_grid(np.zeros((3, 3)), cell=0)
+        chm_grid(np.zeros((3, 3)), cell=0)
     with pytest.raises(InputError, match="column 'a' has"):
-        report.write_gpkg(tmp_path / "x.gpkg", {"t": {"a": np.arange(3), "geometry": np.zeros((2, 2))}})
+        write_gpkg(tmp_path / "x.gpkg", {"t": {"a": np.arange(3), "geometry": np.zeros((2, 2))}})
     with pytest.raises(InputError, match="2D array"):
-        report.write_geotiff(tmp_path / "x.tif", np.zeros(4), 0, 0, 1.0)
+        write_geotiff(tmp_path / "x.tif", np.zeros(4), 0, 0, 1.0)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -223,7 +226,7 @@ def test_geotiff_round_trip(plot, tmp_path):
     rasterio = pytest.importorskip("rasterio")
     grid, xmin, ymax = plot["chm"]
     assert np.isnan(grid).any()  # some empty cells, written as nodata
-    path = report.write_geotiff(tmp_path / "chm.tif", grid, xmin, ymax, 0.5, UTM11)
+    path = write_geotiff(tmp_path / "chm.tif", grid, xmin, ymax, 0.5, UTM11)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["chm.tif"]  # no temporary or .aux.xml left
     with rasterio.open(path) as src:
         assert src.crs.to_epsg() == 32611
@@ -242,12 +245,12 @@ def test_geotiff_round_trip(plot, tmp_path):
 def test_geotiff_crs_without_epsg_code(tmp_path):
     rasterio = pytest.importorskip("rasterio")
     grid = np.arange(12, dtype=np.float32).reshape(3, 4)
-    path = report.write_geotiff(tmp_path / "g.tif", grid, 10.0, 20.0, 2.0, LOCAL_TM, nodata=-1.0)
+    path = write_geotiff(tmp_path / "g.tif", grid, 10.0, 20.0, 2.0, LOCAL_TM, nodata=-1.0)
     with rasterio.open(path) as src:
         assert pyproj.CRS.from_wkt(src.crs.to_wkt()).equals(pyproj.CRS.from_wkt(LOCAL_TM), ignore_axis_order=True)
         assert src.nodata == -1.0
         np.testing.assert_array_equal(src.read(1), grid)
-    path = report.write_geotiff(tmp_path / "nocrs.tif", grid, 10.0, 20.0, 2.0, None)
+    path = write_geotiff(tmp_path / "nocrs.tif", grid, 10.0, 20.0, 2.0, None)
     with rasterio.open(path) as src:
         assert src.crs is None
 
@@ -258,7 +261,7 @@ def test_crown_polygons_contain_points():
     xy = np.vstack([rng.normal([0, 0], 2.0, (300, 2)), rng.normal([10, 0], 1.0, (50, 2)),
                     [[5.0, 5.0]], [[6.0, 6.0], [6.0, 6.0]], [[7, 7], [8, 8], [9, 9]], [[20.0, 0.0]]])
     ids = np.concatenate([np.full(300, 1), np.full(50, 2), [3], [4, 4], [5, 5, 5], [0]])
-    crowns = report.crown_polygons(xy, ids)
+    crowns = crown_polygons(xy, ids)
     assert list(crowns) == [1, 2, 3, 4, 5]  # id 0 is not a tree
     for tree, ring in crowns.items():
         assert np.array_equal(ring[0], ring[-1]) and len(ring) >= 4
@@ -275,7 +278,7 @@ def _polygon_from_wkb(wkb: bytes) -> np.ndarray:
 
 
 def test_gpkg_structure(plot, tmp_path):
-    path = report.write_gpkg(tmp_path / "trees.gpkg", {"trees": plot["trees"], "crowns": plot["crowns"]}, UTM11)
+    path = write_gpkg(tmp_path / "trees.gpkg", {"trees": plot["trees"], "crowns": plot["crowns"]}, UTM11)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["trees.gpkg"]
     con = sqlite3.connect(path)
     try:
@@ -305,7 +308,7 @@ def test_gpkg_structure(plot, tmp_path):
 
 def test_gpkg_read_back_with_gdal(plot, tmp_path):
     pyogrio = pytest.importorskip("pyogrio", reason="pyogrio (GDAL) is the GeoPackage reader of this test")
-    path = report.write_gpkg(tmp_path / "trees.gpkg", {"trees": plot["trees"], "crowns": plot["crowns"]}, UTM11)
+    path = write_gpkg(tmp_path / "trees.gpkg", {"trees": plot["trees"], "crowns": plot["crowns"]}, UTM11)
     layers = dict(map(tuple, pyogrio.list_layers(path)))
     assert layers == {"trees": "Point", "crowns": "Polygon"}
     meta, _, geoms, values = pyogrio.raw.read(path, layer="trees")
@@ -327,7 +330,7 @@ def test_gpkg_private_srs_and_plain_tables(tmp_path):
     layers = {"plots": {"name": np.array(["a", "b"]), "area": np.array([1.5, np.nan]),
                         "geometry": np.array([[1.0, 2.0], [3.0, 4.0]])},
               "empty": {"treeID": np.zeros(0, dtype=int), "geometry": []}}
-    path = report.write_gpkg(tmp_path / "p.gpkg", layers, LOCAL_TM)
+    path = write_gpkg(tmp_path / "p.gpkg", layers, LOCAL_TM)
     con = sqlite3.connect(path)
     try:
         assert con.execute("SELECT srs_id FROM gpkg_contents WHERE table_name='plots'").fetchone()[0] == 100000
@@ -416,7 +419,7 @@ def test_report_sections(plot, tmp_path):
 
 
 def test_report_with_layers(plot, tmp_path):
-    from forestseg.layers import vegetation_layers
+    from forestseg.layers.vegetation import vegetation_layers
 
     cloud = plot["cloud"]
     small = cloud.subset(np.random.default_rng(0).choice(len(cloud), 8000, replace=False))

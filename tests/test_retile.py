@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 
 from forestseg import io
-from forestseg.cli import main
-from forestseg.retile import index_file, region_of, tiles_holding
-from forestseg.synth import make_plot
-from forestseg.tiling import FeaturesStage, read_region, read_tile, run_tiled, scan_inputs, tile_keys
+from forestseg.cli.main import main
+from forestseg.engine.retile import index_file, region_of, tiles_holding
+from forestseg.testing.synth import make_plot
+from forestseg.stages import FeaturesStage
+from forestseg.engine.tiling import read_region, read_tile, run_tiled, scan_inputs, tile_keys
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 import rasterio
 
-from forestseg import PointCloud, io, raster
-from forestseg._config import load_config
-from forestseg.cli import main
-from forestseg.evaluation import match_instances
-from forestseg.pipeline import run
-from forestseg.synth import make_plot
+from forestseg import PointCloud
+from forestseg import io
+from forestseg.grid import raster
+from forestseg.products.config import load_config
+from forestseg.cli.main import main
+from forestseg.evaluation.matching import match_instances
+from forestseg.products.run import run
+from forestseg.testing.synth import make_plot
 
 TILE = 40.0  # the plot spans x 23..57, y 3..37: tiles (0, 0) and (1, 0)
 

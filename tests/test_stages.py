@@ -4,7 +4,7 @@ import numpy as np
 from forestseg import PointCloud
 from forestseg.preprocessing import height_above_ground
 from forestseg.stages import Chain, ClassifyStage, HeightStage, TreesStage, run_whole
-from forestseg.synth import make_plot
+from forestseg.testing.synth import make_plot
 from forestseg.trees import segment_trees
 
 

@@ -4,9 +4,9 @@ import os
 import numpy as np
 import pytest
 
-from forestseg.cloud import PointCloud
-from forestseg.errors import InvalidParameterError
-from forestseg.synth import COMPONENTS, STEM_FIELDS, make_plot, make_terrain, write_stems_csv
+from forestseg.core.cloud import PointCloud
+from forestseg.core.errors import InvalidParameterError
+from forestseg.testing.synth import COMPONENTS, STEM_FIELDS, make_plot, make_terrain, write_stems_csv
 
 SMALL = dict(size=20.0, density=150.0)
 

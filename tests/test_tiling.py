@@ -10,12 +10,13 @@ import laspy
 import numpy as np
 import pytest
 
-from forestseg import compute_features, io
-from forestseg.cli import main
-from forestseg.errors import InputError
-from forestseg.synth import make_plot
+from forestseg import compute_features
+from forestseg import io
+from forestseg.cli.main import main
+from forestseg.core.errors import InputError
+from forestseg.testing.synth import make_plot
 from forestseg.stages import FeaturesStage
-from forestseg.tiling import TileError, expand_inputs, run_tiled, scan_inputs, tile_keys
+from forestseg.engine.tiling import TileError, expand_inputs, run_tiled, scan_inputs, tile_keys
 
 RADIUS = 0.6
 
@@ -246,7 +247,7 @@ def three_files_with_height(tmp_path_factory):
 
 
 def _merged_cloud(paths):
-    from forestseg.cloud import PointCloud
+    from forestseg.core.cloud import PointCloud
 
     clouds = [io.read(p) for p in paths]
     return PointCloud(np.vstack([c.xyz for c in clouds]),
@@ -273,8 +274,8 @@ def _table_differences(reference, tiled):
 
 
 def test_tiled_layers_equal_untiled_with_height_field(three_files_with_height, tmp_path):
-    from forestseg.layers import OUTPUT_FILES, vegetation_layers
-    from forestseg.tiling import tiled_layers
+    from forestseg.layers.vegetation import OUTPUT_FILES, vegetation_layers
+    from forestseg.engine.tiling import tiled_layers
 
     paths = three_files_with_height
     reference = vegetation_layers(_merged_cloud(paths), RADIUS, min_points=LAYERS_MIN_POINTS, asprs_classes=True)
@@ -308,8 +309,8 @@ def test_tiled_layers_heights_from_ground_class_agree_closely(four_files, tmp_pa
     """Without a height field each tile triangulates its own ground points (+ 5 m): the TIN differs from the
     one over all ground points near the regions' edges, so heights, and through them counts and means, agree
     only closely. Features depend on the classification only: they stay equal."""
-    from forestseg.layers import vegetation_layers
-    from forestseg.tiling import tiled_layers
+    from forestseg.layers.vegetation import vegetation_layers
+    from forestseg.engine.tiling import tiled_layers
 
     inputs = four_files[:2]
     reference = vegetation_layers(_merged_cloud(inputs), RADIUS, min_points=LAYERS_MIN_POINTS)
@@ -343,7 +344,7 @@ def test_tiled_layers_heights_from_ground_class_agree_closely(four_files, tmp_pa
 
 def test_tiled_trees_are_whole_unique_and_match_the_untiled_run(tmp_path):
     from forestseg import PointCloud
-    from forestseg.evaluation import match_instances
+    from forestseg.evaluation.matching import match_instances
     from forestseg.stages import TreesStage
     from forestseg.trees import CHMSegmenter, segment_trees
 

@@ -6,8 +6,8 @@ pytest.importorskip("torch")
 pytest.importorskip("torch_geometric")
 
 from forestseg import PointCloud, make_plot  # noqa: E402
-from forestseg.errors import EmptyCloudError, InvalidParameterError  # noqa: E402
-from forestseg.evaluation import match_instances, match_positions  # noqa: E402
+from forestseg.core.errors import EmptyCloudError, InvalidParameterError  # noqa: E402
+from forestseg.evaluation.matching import match_instances, match_positions  # noqa: E402
 from forestseg.trees import (TABLE_FIELDS, CHMSegmenter, GAESegmenter, canopy_height_model, locate_tops,  # noqa: E402
                              segment_trees, top_dynamics, tree_table)
 

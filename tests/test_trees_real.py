@@ -4,9 +4,9 @@ import pytest
 
 from _data import shared_data
 from forestseg import PointCloud, make_plot
-from forestseg.composite import compose_plot, normalise_tree
-from forestseg.errors import EmptyCloudError, InvalidParameterError
-from forestseg.evaluation import match_instances
+from forestseg.testing.composite import compose_plot, normalise_tree
+from forestseg.core.errors import EmptyCloudError, InvalidParameterError
+from forestseg.evaluation.matching import match_instances
 from forestseg.trees import (TREE_ONLY_SHARE, CHMSegmenter, GAESegmenter, find_stems, isolated_points,
                              lower_envelope, measure_cloud, segment_trees)
 

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from forestseg import io
-from forestseg.cloud import PointCloud
-from forestseg.errors import InputError
+from forestseg.core.cloud import PointCloud
+from forestseg.core.errors import InputError
 
 
 def _chunks(cloud, n):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-from ..errors import ForestsegError, InputError
+from ..core.errors import ForestsegError, InputError
 
 __all__ = ["crs_key", "crs_wkt", "header_crs", "pyproj_crs", "require_package", "same_crs", "crs_mismatch"]
 

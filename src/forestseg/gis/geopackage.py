@@ -10,8 +10,8 @@ from typing import Mapping
 
 import numpy as np
 
-from .._outputs import atomic_path
-from ..errors import InputError
+from ..core.outputs import atomic_path
+from ..core.errors import InputError
 from .crs import pyproj_crs
 
 __all__ = ["write_gpkg", "PRIVATE_SRS_ID"]

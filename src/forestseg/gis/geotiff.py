@@ -5,9 +5,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .._outputs import atomic_path
-from ..errors import InputError
-from ..raster import cell_size
+from ..core.outputs import atomic_path
+from ..core.errors import InputError
+from ..grid.raster import cell_size
 from .crs import require_package
 
 __all__ = ["write_geotiff", "NODATA"]

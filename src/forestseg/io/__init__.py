@@ -5,7 +5,7 @@ header against its file), :func:`read` and :func:`write` choose one by the exten
 :mod:`.tables` writes CSV tables. Every write goes to a temporary file beside the target and is renamed into
 place (:func:`atomic_path`), so an interrupted or failed write never leaves a partial output file.
 """
-from .._outputs import atomic_path  # the one atomic-write helper; re-exported for the writers
+from ..core.outputs import atomic_path  # the one atomic-write helper; re-exported for the writers
 from .filetypes import LAS_SUFFIXES, SUFFIXES, TEXT_SUFFIXES, file_type
 from .files import read, write
 from .las import iter_chunks, las_to_cloud, write_las_chunks

@@ -3,10 +3,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .._outputs import atomic_path
-from ..cloud import PointCloud
-from ..errors import InputError
-from . import las, npy, ply, text
+from ..core.outputs import atomic_path
+from ..core.cloud import PointCloud
+from ..core.errors import InputError
+from . import las
+from . import npy
+from . import ply
+from . import text
 from .filetypes import LAS_SUFFIXES, file_type
 
 

@@ -7,9 +7,9 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from .._outputs import atomic_path
-from ..cloud import PointCloud
-from ..errors import InputError
+from ..core.outputs import atomic_path
+from ..core.cloud import PointCloud
+from ..core.errors import InputError
 from .filetypes import LAS_SUFFIXES, file_type
 from .las_header import check_las_header, extra_no_data
 

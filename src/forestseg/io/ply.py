@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cloud import PointCloud
-from ..errors import InputError
+from ..core.cloud import PointCloud
+from ..core.errors import InputError
 
 
 _PLY_TYPES = {

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._outputs import atomic_path
+from ..core.outputs import atomic_path
 
 
 def table_csv(table: dict) -> str:

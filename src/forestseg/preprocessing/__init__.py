@@ -7,11 +7,11 @@ One job per file: :mod:`.classes` (ASPRS classes, the vegetation mask), :mod:`.o
 """
 from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes, vegetation_mask
 from .ground import CSF, classify_ground, lowest_per_cell
-from .height import HEIGHT_PARAMS, ensure_height, ground_model, height_above_ground, normalize_height
+from .height import HEIGHT_PARAMS, dtm_grid, ensure_height, ground_model, height_above_ground, normalize_height
 from .outliers import IsolatedOutliers, RadiusOutliers, StatisticalOutliers, classify_outliers
 from .voxels import VOXEL_PARAMS, voxel_downsample, voxelize
 
 __all__ = ["classify_outliers", "IsolatedOutliers", "StatisticalOutliers", "RadiusOutliers", "classify_ground", "CSF",
-           "height_above_ground", "normalize_height", "ensure_height", "ground_model", "lowest_per_cell",
+           "height_above_ground", "normalize_height", "ensure_height", "ground_model", "dtm_grid", "lowest_per_cell",
            "HEIGHT_PARAMS", "voxel_downsample", "voxelize", "VOXEL_PARAMS", "point_classes", "vegetation_mask",
            "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES"]

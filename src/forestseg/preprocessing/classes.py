@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..cloud import PointCloud
+from ..core.cloud import PointCloud
 
 
 NOISE = 7

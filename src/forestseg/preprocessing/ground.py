@@ -9,9 +9,9 @@ import sys
 
 import numpy as np
 
-from .._params import Configurable, Param, check_family
-from ..cloud import PointCloud
-from ..errors import EmptyCloudError, InvalidParameterError
+from ..core.params import Configurable, Param, check_family
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError, InvalidParameterError
 from .classes import GROUND, NOISE_CLASSES, UNCLASSIFIED, point_classes
 
 

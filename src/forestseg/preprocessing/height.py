@@ -5,9 +5,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
-from .._params import Param
-from ..cloud import PointCloud
-from ..errors import NoGroundError
+from ..core.params import Param
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError, InputError, NoGroundError
+from ..grid.raster import cell_size, grid_extent
 from .classes import GROUND, point_classes
 from .ground import classify_ground, lowest_per_cell
 
@@ -101,3 +102,24 @@ def ensure_height(cloud: PointCloud, cell: float = 0.5, ground=None) -> tuple[Po
     if not (point_classes(cloud) == GROUND).any():
         cloud, source = classify_ground(cloud, ground), "CSF"
     return normalize_height(cloud, cell), source
+
+
+def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None = None
+             ) -> tuple[np.ndarray, float, float]:
+    """Digital terrain model: the ground TIN (:func:`ground_model`, nearest ground point outside its
+    hull) sampled at every cell centre. Returns ``(grid float32, xmin, ymax)`` like
+    :func:`chm_grid`; `extent` defaults to the ground points' extent."""
+    cell = cell_size(cell)
+    ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
+    if ground_xyz.ndim != 2 or ground_xyz.shape[1] < 3:
+        raise InputError(f"dtm: ground coordinates must have shape (n, 3), got {ground_xyz.shape}")
+    if len(ground_xyz) == 0:
+        raise EmptyCloudError("dtm: no ground points")
+    xmin, ymax, rows, cols = grid_extent(ground_xyz[:, :2], cell) if extent is None else extent
+    rows, cols = int(rows), int(cols)
+    elevation = ground_model(ground_xyz, cell)
+    cx = xmin + (np.arange(cols) + 0.5) * cell
+    cy = ymax - (np.arange(rows) + 0.5) * cell
+    gx, gy = np.meshgrid(cx, cy)
+    z = elevation(np.column_stack([gx.ravel(), gy.ravel()]))
+    return np.asarray(z, dtype=np.float32).reshape(rows, cols), float(xmin), float(ymax)

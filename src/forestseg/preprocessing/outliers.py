@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .._params import Configurable, Param, check_family
-from ..cloud import PointCloud
-from ..errors import EmptyCloudError, InvalidParameterError
-from ..features import check_neighbor_work
+from ..core.params import Configurable, Param, check_family
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError, InvalidParameterError
+from ..features.geometric import check_neighbor_work
 from .classes import NOISE, point_classes
 
 

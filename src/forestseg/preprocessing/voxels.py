@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._params import REQUIRED, Param
-from ..cloud import PointCloud
-from ..errors import EmptyCloudError
+from ..core.params import REQUIRED, Param
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError
 
 
 #: Options of voxel downsampling (``forestseg voxelize``).

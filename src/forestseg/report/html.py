@@ -23,10 +23,11 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .._outputs import atomic_path
-from ..errors import InputError, InvalidParameterError, MissingDimensionError
+from ..core.outputs import atomic_path
+from ..core.errors import InputError, InvalidParameterError, MissingDimensionError
+from ..core.version import __version__
 from ..gis.geotiff import NODATA
-from ..layers import profile_figure
+from ..layers.vegetation import profile_figure
 
 __all__ = ["viewer_html", "write_viewer", "write_report", "viewer_payload", "category_rgb", "RAMP", "CSP"]
 
@@ -207,7 +208,7 @@ def write_viewer(cloud, path, color_by: str | None = None, *, title: str | None 
                  max_points: int = 200_000, seed: int = 0) -> Path:
     """Write :func:`viewer_html` for a PointCloud: its numeric fields plus ``z`` can colour the points.
 
-    An unknown `color_by` raises :class:`~forestseg.errors.MissingDimensionError` listing the fields.
+    An unknown `color_by` raises :class:`~forestseg.core.errors.MissingDimensionError` listing the fields.
     """
     fields = _cloud_fields(cloud)
     if color_by is not None and color_by not in fields:
@@ -483,7 +484,7 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
     crowns : dict of int -> ring, optional
         Crown polygons (:func:`crown_polygons`).
     layers_result : LayersResult, optional
-        Vegetation layers: height profiles with the layer borders (:func:`forestseg.layers.profile_figure`).
+        Vegetation layers: height profiles with the layer borders (:func:`forestseg.layers.vegetation.profile_figure`).
     loss_curve : list of float, optional
         The autoencoder's training loss per epoch.
     evaluation : dict, optional
@@ -497,8 +498,6 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
     Sections without data say "not computed". The page loads nothing from the network (CSP
     ``default-src 'none'``).
     """
-    from .. import __version__  # the package's, defined after its modules are imported
-
     created = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     parts = [f"<header><h1>{_esc(title)}</h1><p>forestseg {_esc(__version__)} · {created}</p></header><main>"]
 

@@ -31,7 +31,7 @@ Dalponte, M., Coomes, D. A. (2016). Tree-centric mapping of forest carbon densit
 scanning and hyperspectral data. Methods Ecol. Evol. 7, 1236-1245.
 Popescu, S. C., Wynne, R. H. (2004). Seeing the trees in the forest (variable window filter). PE&RS 70.
 """
-from ..raster import canopy_height_model
+from ..grid.raster import canopy_height_model
 from .chm import CHMSegmenter, locate_tops, locate_tops_points, top_dynamics
 from .gae import GAESegmenter
 from .measure import DENSE_POINTS_PER_M2, isolated_points, lower_envelope, measure_cloud

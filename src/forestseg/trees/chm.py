@@ -8,8 +8,8 @@ from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .._params import Configurable, Param
-from ..raster import canopy_height_model, grid_cells
+from ..core.params import Configurable, Param
+from ..grid.raster import canopy_height_model, grid_cells
 
 if TYPE_CHECKING:
     from .segment import SegmentContext

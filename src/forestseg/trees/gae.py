@@ -11,8 +11,8 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from .._params import Configurable, Param, check_values
-from ..errors import EmptyCloudError
+from ..core.params import Configurable, Param, check_values
+from ..core.errors import EmptyCloudError
 from ..preprocessing import RadiusOutliers, voxel_downsample
 from .cells import argmax_per_group, follow_to_root
 from .chm import CHMSegmenter
@@ -405,7 +405,7 @@ def _node_features(xyz, hag, kind, voxel_size):
     scale = centred.std() or 1.0
     cols = [centred / scale]
     if kind == "geometric":
-        from ..features import compute_features
+        from ..features.geometric import compute_features
 
         feats = compute_features(xyz, radius=max(3.0 * voxel_size, 0.5), features=("verticality", "linearity"))
         extra = np.column_stack([np.nan_to_num(feats["verticality"]), np.nan_to_num(feats["linearity"])])

@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
-from .._params import check_family
-from ..cloud import PointCloud
-from ..errors import EmptyCloudError, InvalidParameterError
+from ..core.params import check_family
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..preprocessing import CSF, GROUND, NOISE_CLASSES, ground_model, point_classes
 from ..preprocessing.ground import terrain_plane
 from .gae import GAESegmenter

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..raster import hull_areas
+from ..grid.raster import hull_areas
 from .cells import argmax_per_group
 from .circles import circle_fits
 from .stems import find_stems

@@ -9,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _outputs, io
-from ._params import add_arguments, given_arguments, params_of
-from .cloud import PointCloud
-from .errors import ForestsegError, InvalidParameterError
+from ..core import outputs as output_files
+from .. import io
+from ..core.params import add_arguments, given_arguments, params_of
+from ..core.cloud import PointCloud
+from ..core.errors import ForestsegError, InvalidParameterError
 
 log = logging.getLogger("forestseg")
 
@@ -63,8 +64,8 @@ def _writing(outputs, inputs, dirs=()):
     """Check the outputs against the inputs (before any work) and return the transaction in which the command
     writes them: all renamed into place at the end, or all removed."""
     outputs = [Path(p) for p in outputs if p is not None]
-    _outputs.check_outputs(outputs, inputs, dirs=dirs)
-    return _outputs.transaction(files=outputs, dirs=dirs)
+    output_files.check_outputs(outputs, inputs, dirs=dirs)
+    return output_files.transaction(files=outputs, dirs=dirs)
 
 
 def _read(path, min_points: int = 2):
@@ -73,7 +74,7 @@ def _read(path, min_points: int = 2):
 
 # ----------------------------------------------------------------------------------------------- commands
 def _ground_algorithm(args):
-    from .preprocessing import CSF
+    from ..preprocessing import CSF
 
     return CSF.preset(args.preset, **given_arguments(args, CSF.PARAMS, "ground"))
 
@@ -87,7 +88,7 @@ def cmd_ground(args):
 
 
 def _ground(args, out, algorithm, dtm_cell):
-    from .preprocessing import GROUND, classify_ground, normalize_height
+    from ..preprocessing import GROUND, classify_ground, normalize_height
 
     progress = Progress(["read", "ground filter", "height above ground", "write"], args.quiet)
     progress.step("read")
@@ -107,7 +108,7 @@ def _ground(args, out, algorithm, dtm_cell):
 
 
 def _height_cell(args) -> float:
-    from .preprocessing import HEIGHT_PARAMS
+    from ..preprocessing import HEIGHT_PARAMS
 
     return given_arguments(args, HEIGHT_PARAMS, args.command).get("dtm_cell", HEIGHT_PARAMS[0].default)
 
@@ -120,7 +121,7 @@ def cmd_height(args):
 
 
 def _height(args, out, dtm_cell):
-    from .preprocessing import normalize_height
+    from ..preprocessing import normalize_height
 
     progress = Progress(["read", "height above ground", "write"], args.quiet)
     progress.step("read")
@@ -151,7 +152,7 @@ def _done_tiles(args, summary: dict) -> None:
 
 
 def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
-    from .tiling import check_tiling, expand_inputs
+    from ..engine.tiling import check_tiling, expand_inputs
 
     check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler, args.worker_timeout)
     inputs = expand_inputs(args.input)
@@ -167,13 +168,13 @@ def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
 
 
 def cmd_features(args):
-    from .features import FEATURES_PARAMS, PAPER_FEATURES
+    from ..features.geometric import FEATURES_PARAMS, PAPER_FEATURES
 
     given = given_arguments(args, FEATURES_PARAMS, "features")
     names, args.radius = given.get("features", list(PAPER_FEATURES)), given["radius"]
     if _tiling_requested(args):
-        from .stages import FeaturesStage
-        from .tiling import run_tiled
+        from ..stages import FeaturesStage
+        from ..engine.tiling import run_tiled
 
         inputs, outputs = _tiled_outputs(args)
         settings = [_params_path(o) for o in outputs]
@@ -194,7 +195,7 @@ def cmd_features(args):
 
 
 def _features(args, out, names):
-    from .features import compute_features
+    from ..features.geometric import compute_features
 
     progress = Progress(["read", "features", "write"], args.quiet)
     progress.step("read")
@@ -213,16 +214,16 @@ def _features(args, out, names):
 
 
 def cmd_layers(args):
-    from ._params import check_values
-    from .features import FEATURES_PARAMS
-    from .layers import LAYERS_PARAMS, OUTPUT_FILES, vegetation_layers
+    from ..core.params import check_values
+    from ..features.geometric import FEATURES_PARAMS
+    from ..layers.vegetation import LAYERS_PARAMS, OUTPUT_FILES, vegetation_layers
 
     v = check_values("layers", LAYERS_PARAMS, given_arguments(args, LAYERS_PARAMS, "layers"))
     f = given_arguments(args, FEATURES_PARAMS, "layers")
     heights, names, args.radius = tuple(v["heights"]), f.get("features"), f["radius"]
     args.width, args.min_points, args.height_ref = v["width"], v["min_points"], v["height_ref"]
     if _tiling_requested(args):
-        from .tiling import tiled_layers
+        from ..engine.tiling import tiled_layers
 
         inputs, outputs = _tiled_outputs(args)
         tables = [Path(args.output) / n for n in OUTPUT_FILES if n != "layers.laz"]
@@ -254,8 +255,8 @@ def _report_layers(args, result):
 def cmd_trees(args):
     algorithm = _method_algorithm(args, "trees")
     if _tiling_requested(args):
-        from .stages import TreesStage
-        from .tiling import run_tiled
+        from ..stages import TreesStage
+        from ..engine.tiling import run_tiled
 
         inputs, outputs = _tiled_outputs(args)
         if args.trees_csv:
@@ -284,7 +285,7 @@ def cmd_trees(args):
 
 
 def _trees(args, out, trees_csv, algorithm):
-    from .trees import segment_trees
+    from ..trees import segment_trees
 
     progress = Progress(["read", "segment trees", "write"], args.quiet)
     progress.step("read")
@@ -305,7 +306,7 @@ def _trees(args, out, trees_csv, algorithm):
 def cmd_evaluate(args):
     import json
 
-    from .evaluation import evaluate_cloud
+    from ..evaluation.matching import evaluate_cloud
 
     positions = args.positions or (Path(args.reference).suffix.lower() == ".csv" and not args.reference_field)
     report = evaluate_cloud(io.read(args.prediction), args.reference, field=args.field,
@@ -335,9 +336,9 @@ def _json_ready(value):
 
 
 def cmd_run(args):
-    from ._config import load_config
-    from .pipeline import run
-    from .tiling import expand_inputs
+    from ..products.config import load_config
+    from ..products.run import run
+    from ..engine.tiling import expand_inputs
 
     sets = list(args.set or [])
     for name in ("platform", "write_classes"):  # shortcuts for [run] keys
@@ -353,13 +354,14 @@ def cmd_run(args):
 
 
 def cmd_config(args):
-    from ._config import default_config, markdown, to_toml
+    from ..io.settings import to_toml
+    from ..products.config import default_config, markdown
 
     print(markdown() if args.markdown else to_toml(default_config()), end="")
 
 
 def cmd_view(args):
-    from .report import write_viewer
+    from ..report import write_viewer
 
     out = _check_html(args.output)
     with _writing([out], [args.input]):
@@ -383,7 +385,7 @@ def cmd_outliers(args):
 
 
 def _outliers(args, out, algorithm):
-    from .preprocessing import NOISE, classify_outliers
+    from ..preprocessing import NOISE, classify_outliers
 
     progress = Progress(["read", "outliers", "write"], args.quiet)
     progress.step("read")
@@ -405,7 +407,7 @@ def _outliers(args, out, algorithm):
 
 
 def cmd_voxelize(args):
-    from .preprocessing import VOXEL_PARAMS
+    from ..preprocessing import VOXEL_PARAMS
 
     out = _check_output(args.output)
     args.voxel_size = given_arguments(args, VOXEL_PARAMS, "voxelize")["voxel_size"]
@@ -414,7 +416,7 @@ def cmd_voxelize(args):
 
 
 def _voxelize(args, out):
-    from .preprocessing import voxelize
+    from ..preprocessing import voxelize
 
     progress = Progress(["read", "voxelize", "write"], args.quiet)
     progress.step("read")
@@ -430,7 +432,7 @@ def _voxelize(args, out):
 
 
 def cmd_synth(args):
-    from .synth import make_plot, write_stems_csv
+    from ..testing.synth import make_plot, write_stems_csv
 
     out = _check_output(args.output)
     stems_csv = Path(args.stems_csv) if args.stems_csv else out.with_name(out.stem + "_stems.csv")
@@ -440,7 +442,7 @@ def cmd_synth(args):
                                  density=args.density)
         io.write(cloud, out)
         write_stems_csv(stems, stems_csv)
-        from ._config import write_config
+        from ..io.settings import write_config
 
         write_config(settings, "synth", {"output": str(out.resolve()), "stems_csv": str(stems_csv.resolve()),
                                          "synth": {"seed": args.seed, "kind": args.kind, "platform": args.platform,
@@ -470,7 +472,7 @@ def _crs_text(header) -> str:
 def cmd_info(args):
     """A summary like `pdal info --summary`: format, CRS, bounds at full precision, density, classes and
     the range of every field (no-data values of extra bytes count as missing)."""
-    from .pipeline import point_density
+    from ..products.run import point_density
 
     cloud = io.read(args.input)
     if args.field and args.field not in cloud.field_names():
@@ -511,9 +513,9 @@ def cmd_info(args):
 
 
 def cmd_demo(args):
-    from ._config import load_config
-    from .pipeline import check_out_dir, run
-    from .synth import make_plot, write_stems_csv
+    from ..products.config import load_config
+    from ..products.run import check_out_dir, run
+    from ..testing.synth import make_plot, write_stems_csv
 
     out_dir = Path(args.output)
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not args.overwrite:
@@ -538,7 +540,7 @@ def cmd_demo(args):
 def _method_algorithm(args, section: str):
     """The outliers or trees algorithm of `--method`, from the flags its class declares (a flag that
     belongs to another method is an error)."""
-    from ._config import OUTLIER_METHODS, TREE_METHODS, method_class
+    from ..products.config import OUTLIER_METHODS, TREE_METHODS, method_class
 
     registry = OUTLIER_METHODS if section == "outliers" else TREE_METHODS
     cls = method_class(registry, args.method)
@@ -553,7 +555,7 @@ def _method_algorithm(args, section: str):
 
 
 def _write_params(out: Path, args, config: dict, results: dict, progress: Progress) -> None:
-    from ._config import write_config
+    from ..io.settings import write_config
 
     def absolute(path):
         return [str(Path(p).resolve()) for p in path] if isinstance(path, list) else str(Path(path).resolve())
@@ -565,7 +567,7 @@ def _write_params(out: Path, args, config: dict, results: dict, progress: Progre
 
 def _write_tiled_params(args, inputs, outputs, config: dict, summary: dict) -> None:
     """One settings file per output of a tiled run: what was computed, from which input, over which tiles."""
-    from ._config import write_config
+    from ..io.settings import write_config
 
     tiling = {k: v for k, v in summary.items() if v is not None}
     for path, out in zip(inputs, outputs):
@@ -623,7 +625,7 @@ def _positive_float(text: str) -> float:
 
 
 def _tiling_options(p, title: str = "tiles (used with several inputs or any of these options)") -> None:
-    from .tiling import TILING_PARAMS
+    from ..engine.tiling import TILING_PARAMS
 
     group = p.add_argument_group(title)
     group.add_argument("--tile-size", type=_positive_float, help="tile side, m [from a 4 M points per tile budget]")
@@ -661,7 +663,7 @@ def _examples(*lines) -> str:
 
 def _method_flags(p, registry: dict, title: str) -> None:
     """The flags of every method's declared Params (a flag shared by two methods appears once)."""
-    from ._config import method_class
+    from ..products.config import method_class
 
     seen, params = set(), []
     for method, target in registry.items():
@@ -675,11 +677,11 @@ def _method_flags(p, registry: dict, title: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
-    from ._config import OUTLIER_METHODS, RUN_PARAMS, TREE_METHODS
-    from .features import FEATURES_PARAMS
-    from .layers import LAYERS_PARAMS
-    from .preprocessing import CSF, HEIGHT_PARAMS, VOXEL_PARAMS
+    from ..core.version import __version__
+    from ..products.config import OUTLIER_METHODS, RUN_PARAMS, TREE_METHODS
+    from ..features.geometric import FEATURES_PARAMS
+    from ..layers.vegetation import LAYERS_PARAMS
+    from ..preprocessing import CSF, HEIGHT_PARAMS, VOXEL_PARAMS
 
     parser = argparse.ArgumentParser(prog="forestseg", formatter_class=argparse.RawDescriptionHelpFormatter,
                                      description="Individual trees and vegetation layers from forest LiDAR.",
@@ -858,12 +860,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     _setup_logging(args)
     try:
-        with _outputs.signals_as_interrupts():
+        with output_files.signals_as_interrupts():
             args.func(args)
     except KeyboardInterrupt as error:  # Ctrl-C or SIGTERM: the temporaries are gone already
         if args.debug:
             raise
-        terminated = isinstance(error, _outputs.Terminated)
+        terminated = isinstance(error, output_files.Terminated)
         print(f"forestseg {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
         return 143 if terminated else 130
     except Exception as error:  # every error is one line and exit 2; --debug shows where it came from
@@ -878,6 +880,3 @@ def main(argv=None) -> int:
         return 2
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,95 +1,19 @@
-"""The stage protocol: one piece of per-point work that runs on a whole cloud or on a tile with its buffer.
-
-A stage is an object with
-
-* ``name``: a short word (tile task keys, work folders, messages);
-* ``fields``: the point fields it reads besides xyz (those the inputs have are read);
-* ``buffer``: the margin (m) around a tile whose points it needs so that the points the tile owns get the
-  values an untiled run gives them;
-* ``id_fields``: the output fields whose values are ids (> 0) to make unique across tiles;
-* ``run(cloud, owned, core) -> TileOutput``: ``cloud`` is a region (the tile and its buffer, or everything),
-  ``owned`` marks the points the region owns, ``core`` is the owned rectangle ``(x0, y0, x1, y1)``
-  (half-open; infinite for a single region); the result names the points it reports (by index into the
-  region, at least the owned ones), their values and a priority per reported point (lower wins when several
-  tiles report the same point; ties go to the first tile in key order);
-* ``params()``: the settings that make its results (recorded in the tiles' manifest).
-
-:func:`forestseg.tiling.run_tiled` runs a stage over tiles on Dask; :func:`run_whole` runs it on one cloud as a
-single region covering everything, so the in-memory run and the tiles share the code of each stage.
-:class:`Chain` runs several stages on one region (each sees the values of the ones before it, on every point of
-the region); its buffer is the sum of theirs. ``forestseg run`` is :class:`ClassifyStage`, :class:`HeightStage`
-and :class:`LayersStage` (chained), then :class:`TreesStage` (a second pass: its trees need whole crowns).
-"""
+"""The stages of the verbs and of ``forestseg run``: classes, height, features, layers, trees (the protocol:
+:mod:`.protocol`)."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .cloud import PointCloud
-from .errors import EmptyCloudError
-from .features import PAPER_FEATURES, compute_features, feature_names
-from .layers import MIN_NEIGHBORS, layer_codes
-from .preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers,
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError
+from ..features.geometric import PAPER_FEATURES, compute_features, feature_names
+from ..layers.vegetation import MIN_NEIGHBORS, layer_codes
+from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers,
                             height_above_ground, normalize_height, point_classes, vegetation_mask)
-from .trees import segment_trees
-
-WHOLE = (-np.inf, -np.inf, np.inf, np.inf)  # the core of a single region that covers everything
-
-
-@dataclass
-class TileOutput:
-    """What a stage reports of a region: the points (`index` into the region), their `values` (name ->
-    array), a `priority` per point (None: all 0) and the number of new ids it numbered (`n_ids`)."""
-
-    index: np.ndarray
-    values: dict
-    priority: np.ndarray | None = None
-    n_ids: int = 0
-
-
-def run_whole(stage, cloud: PointCloud) -> dict:
-    """`stage` on `cloud` as one region that owns every point: its values, one per point of `cloud`."""
-    owned = np.ones(len(cloud), dtype=bool)
-    result = stage.run(cloud, owned, WHOLE)
-    if not np.array_equal(result.index, np.arange(len(cloud))):
-        raise AssertionError(f"{stage.name}: a single region must report each of its points once")
-    return result.values
-
-
-@dataclass(frozen=True)
-class Chain:
-    """Stages run one after the other on the same region; the fields each one reports (on every point of the
-    region) are given to the next, the last one reports for the points the region owns.
-
-    ``rename`` maps the last stage's field names to the names written (e.g. forestseg's working classes
-    kept apart from the file's ``classification``)."""
-
-    stages: tuple
-    rename: tuple = ()  # (name, written name) pairs
-    name = "chain"
-    id_fields = ()
-
-    @property
-    def fields(self) -> tuple:
-        return tuple(dict.fromkeys(f for s in self.stages for f in s.fields))
-
-    @property
-    def buffer(self) -> float:
-        # a stage's values are exact on the points one buffer inside the region it saw; the next needs its own
-        return float(sum(s.buffer for s in self.stages))
-
-    def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        for stage in self.stages[:-1]:
-            cloud = cloud.with_fields(**run_whole(stage, cloud))
-        result = self.stages[-1].run(cloud, owned, core)
-        names = dict(self.rename)
-        result.values = {names.get(n, n): v for n, v in result.values.items()}
-        return result
-
-    def params(self) -> dict:
-        return {"stage": self.name, "stages": [s.params() for s in self.stages],
-                "rename": [list(r) for r in self.rename]}
+from ..trees import segment_trees
+from .protocol import TileOutput
 
 
 def _algorithm_params(algorithm):
@@ -257,7 +181,7 @@ class TreesStage:
 
 @dataclass(frozen=True)
 class LayersStage:
-    """The per-point part of :func:`forestseg.layers.vegetation_layers` as a tiled stage.
+    """The per-point part of :func:`forestseg.layers.vegetation.vegetation_layers` as a tiled stage.
 
     Per tile (and its buffer) it computes the height, the features on the vegetation points (neither ground,
     class 2, nor noise, 7 / 18), ``number_of_neighbors`` and the per-point ``layer``, and reports them for the

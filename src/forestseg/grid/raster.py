@@ -6,7 +6,7 @@ One definition of each, shared by the tree segmenters (:mod:`forestseg.trees`), 
 and a crown's area is the area of the polygon drawn.
 
 Conventions: cell ``(row, col)`` of :func:`canopy_height_model` covers ``[x0 + col·c, x0 + (col+1)·c) ×
-[y0 + row·c, y0 + (row+1)·c)``, row 0 in the south; the map grids (:func:`chm_grid`, :func:`dtm_grid`) are
+[y0 + row·c, y0 + (row+1)·c)``, row 0 in the south; the map grids (:func:`chm_grid`, :func:`forestseg.preprocessing.dtm_grid`) are
 the same cells with row 0 in the north, as GeoTIFF stores them.
 """
 from __future__ import annotations
@@ -16,10 +16,9 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from .errors import EmptyCloudError, InputError, InvalidParameterError
-from .preprocessing import ground_model
+from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 
-__all__ = ["cell_size", "grid_extent", "grid_cells", "canopy_height_model", "fill_gaps", "chm_grid", "dtm_grid",
+__all__ = ["cell_size", "grid_extent", "grid_cells", "canopy_height_model", "fill_gaps", "chm_grid",
            "hull_rings", "ring_area", "hull_areas", "crown_polygons"]
 
 
@@ -155,27 +154,6 @@ def chm_grid(xyz: np.ndarray, height: np.ndarray | None = None, cell: float = 0.
     else:
         chm = np.full((rows, cols), np.nan)
     return chm[::-1].astype(np.float32), float(xmin), float(ymax)
-
-
-def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None = None
-             ) -> tuple[np.ndarray, float, float]:
-    """Digital terrain model: the ground TIN (:func:`forestseg.preprocessing.ground_model`, nearest ground
-    point outside its hull) sampled at every cell centre. Returns ``(grid float32, xmin, ymax)`` like
-    :func:`chm_grid`; `extent` defaults to the ground points' extent."""
-    cell = cell_size(cell)
-    ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
-    if ground_xyz.ndim != 2 or ground_xyz.shape[1] < 3:
-        raise InputError(f"dtm: ground coordinates must have shape (n, 3), got {ground_xyz.shape}")
-    if len(ground_xyz) == 0:
-        raise EmptyCloudError("dtm: no ground points")
-    xmin, ymax, rows, cols = grid_extent(ground_xyz[:, :2], cell) if extent is None else extent
-    rows, cols = int(rows), int(cols)
-    elevation = ground_model(ground_xyz, cell)
-    cx = xmin + (np.arange(cols) + 0.5) * cell
-    cy = ymax - (np.arange(rows) + 0.5) * cell
-    gx, gy = np.meshgrid(cx, cy)
-    z = elevation(np.column_stack([gx.ravel(), gy.ravel()]))
-    return np.asarray(z, dtype=np.float32).reshape(rows, cols), float(xmin), float(ymax)
 
 
 # ============================================================================================== hulls

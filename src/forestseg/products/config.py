@@ -1,6 +1,6 @@
 """The configuration of ``forestseg run`` and the TOML settings written beside every result.
 
-Each section's keys are the declared Params of its stage (:mod:`forestseg._params`): ``[outliers]`` and
+Each section's keys are the declared Params of its stage (:mod:`forestseg.core.params`): ``[outliers]`` and
 ``[trees]`` take ``method`` plus the parameters of the class that :data:`OUTLIER_METHODS` /
 :data:`TREE_METHODS` map the method to, so a new algorithm is one class and one registry line. A config file
 is TOML; ``--set section.key=value`` overrides it; every error names the file and line (or the ``--set``).
@@ -8,20 +8,15 @@ is TOML; ``--set section.key=value`` overrides it; every error names the file an
 from __future__ import annotations
 
 import dataclasses
-import datetime
 import importlib
-import math
 import tomllib
 from pathlib import Path
 
-import numpy as np
-
-from ._outputs import atomic_path
-from ._params import AUTO, REQUIRED, Param, markdown_table, params_of, parse_text
-from .errors import InvalidParameterError
-from .features import FEATURES_PARAMS
-from .layers import LAYERS_PARAMS
-from .preprocessing import CSF, HEIGHT_PARAMS
+from ..core.params import AUTO, REQUIRED, Param, markdown_table, params_of, parse_text
+from ..core.errors import InvalidParameterError
+from ..features.geometric import FEATURES_PARAMS
+from ..layers.vegetation import LAYERS_PARAMS
+from ..preprocessing import CSF, HEIGHT_PARAMS
 
 #: run-wide options
 RUN_PARAMS = (
@@ -280,47 +275,6 @@ def build(config: dict, section: str):
     cls = method_class(registry, values.pop("method"))
     values.pop("action", None)
     return None if cls is None else cls(**{k: v for k, v in values.items() if v is not None})
-
-
-# ----------------------------------------------------------------------------------------------- writing
-def plain(value):
-    """`value` as TOML-writable Python: numpy scalars and arrays, tuples and paths converted; None left out
-    of dicts (TOML has no null: a missing key means the default)."""
-    if isinstance(value, dict):
-        return {str(k): plain(v) for k, v in value.items() if v is not None}
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return [plain(v) for v in value if v is not None]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, float) and not math.isfinite(value):
-        return value  # TOML has nan and inf
-    if isinstance(value, (bool, int, float, str, datetime.datetime, datetime.date)):
-        return value
-    return str(value)
-
-
-def to_toml(config: dict) -> str:
-    """TOML text of a dict of scalars, lists and sections (tomli-w)."""
-    import tomli_w
-
-    data = plain(config)
-    # scalars first, then the sections (TOML needs top-level keys before any table)
-    ordered = {k: v for k, v in data.items() if not isinstance(v, dict)}
-    ordered.update({k: v for k, v in data.items() if isinstance(v, dict)})
-    return tomli_w.dumps(ordered)
-
-
-def write_config(path, command: str, config: dict) -> Path:
-    """Write `config` with the forestseg version, the command and the time, atomically."""
-    from . import __version__  # the package's, defined after its modules are imported
-
-    head = {"forestseg_version": __version__, "command": command,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text(to_toml({**head, **config}))
-    return Path(path)
 
 
 def markdown() -> str:

@@ -7,7 +7,7 @@ The method of the paper, made reproducible:
    ``HeightAboveGround`` field, else a TIN over its ground points, class 2, else CSF ground filtering
    first) or above the lowest point of the cloud (``height_ref="lowest"``, the paper's choice; the lowest
    point that is not noise, classes 7 / 18).
-2. **Features** (default the paper's eight, :data:`forestseg.features.PAPER_FEATURES`) in a sphere of radius
+2. **Features** (default the paper's eight, :data:`forestseg.features.geometric.PAPER_FEATURES`) in a sphere of radius
    ``radius``, computed on the *vegetation points*: every point that is neither ground (class 2) nor noise
    (classes 7, 18). The paper excludes "points with fewer than two neighbours"; ``number_of_neighbors``
    counts the point itself, so a point is used only when ``number_of_neighbors >= 3`` (at least two
@@ -34,7 +34,7 @@ The method of the paper, made reproducible:
 Every table is summed from additive per-group accumulators (:class:`LayerStats`: per slice / layer / density
 class the point counts and, per feature, the sum and the number of its finite values; for vertical slices also
 the non-noise and the above-``h1`` vegetation counts), so that the points can be fed in any split: the
-untiled :func:`vegetation_layers` feeds the whole cloud at once, :func:`forestseg.tiling.tiled_layers` feeds
+untiled :func:`vegetation_layers` feeds the whole cloud at once, :func:`forestseg.engine.tiling.tiled_layers` feeds
 the per-input outputs of a tiled run chunk by chunk, and both give the same tables (means to rounding).
 """
 from __future__ import annotations
@@ -47,12 +47,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .cloud import PointCloud
-from .errors import EmptyCloudError, InvalidParameterError
-from ._params import Param, check_values
-from .features import FEATURES_PARAMS, compute_features, feature_names
-from .io import atomic_path, table_csv, write
-from .preprocessing import NOISE_CLASSES, ensure_height, point_classes, vegetation_mask
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError, InvalidParameterError
+from ..core.params import Param, check_values
+from ..features.geometric import FEATURES_PARAMS, compute_features, feature_names
+from ..io.settings import write_config
+from ..io import atomic_path, table_csv, write
+from ..preprocessing import NOISE_CLASSES, ensure_height, point_classes, vegetation_mask
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
 DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``density_class``
@@ -62,7 +63,7 @@ MIN_NEIGHBORS = 3  # number_of_neighbors (the point itself included) needed to b
 MAX_SLICES = 10_000_000
 
 #: Options of the layers stage (``forestseg layers``, ``[layers]`` of ``forestseg run``); the feature radius
-#: and names are :data:`forestseg.features.FEATURES_PARAMS`.
+#: and names are :data:`forestseg.features.geometric.FEATURES_PARAMS`.
 LAYERS_PARAMS = (
     Param("width", float, 0.5, "slice width, horizontal and vertical", unit="m", low=0, low_open=True),
     Param("min_points", int, 1000, "slices with fewer points are dropped (the paper's 1000)", low=1),
@@ -89,7 +90,7 @@ class LayersResult:
     density: dict[str, np.ndarray]
     borders_fixed: tuple[float, float]
     borders_detected: tuple[float, ...]
-    cloud: PointCloud | None  # None from the tiled run (forestseg.tiling.tiled_layers)
+    cloud: PointCloud | None  # None from the tiled run (forestseg.engine.tiling.tiled_layers)
     features: tuple[str, ...]
     params: dict = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
@@ -497,7 +498,7 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     valid_idx = veg_idx[ok]  # the points behind every mean
     values = {f: feats[f][ok] for f in names}
 
-    # --- every table from the additive accumulators (the code path of the tiled run, forestseg.tiling)
+    # --- every table from the additive accumulators (the code path of the tiled run, forestseg.engine.tiling)
     origin = (float(cloud.xyz[:, 0].min()), float(cloud.xyz[:, 1].min()))
     stats = LayerStats(names, width, heights, origin)
     stats.add(cloud.xyz, cls, height, valid_idx, values)
@@ -650,7 +651,6 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
     ``layers.laz`` only when ``result.cloud`` is set (the tiled run leaves it None: its per-point fields are
     in one output per input file instead).
     """
-    from ._config import write_config  # _config imports this module's declarations
 
     out_dir = Path(out_dir)
     # render everything before the first file is written
@@ -665,7 +665,7 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
         images[f"profile.{fmt}"] = buffer.getvalue()
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {}
-    if result.cloud is not None:  # the tiled run (forestseg.tiling.tiled_layers) writes its points per input
+    if result.cloud is not None:  # the tiled run (forestseg.engine.tiling.tiled_layers) writes its points per input
         files["layers.laz"] = write(result.cloud, out_dir / "layers.laz")  # the likeliest to fail: first
     for name, text in texts.items():
         with atomic_path(out_dir / name) as tmp:

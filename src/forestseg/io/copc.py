@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io
-from .errors import InputError
+from .. import io
+from ..core.errors import InputError
 
 SUFFIX = ".copc.laz"
 

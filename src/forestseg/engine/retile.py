@@ -6,11 +6,11 @@ records of x, y, z (float64), the point's index in its file (int64) and the fiel
 task then reads only its own pieces instead of decompressing every chunk that its region touches, so each
 point is decompressed once per run, whatever the tile size. A piece holds its points in file order, so a
 tile's region is the same cloud, in the same order, as a scan of the files would give
-(:func:`forestseg.tiling.read_region`).
+(:func:`forestseg.engine.tiling.read_region`).
 
 A file's folder is written under a temporary name and renamed when complete, with ``index.json`` (record
 type, points per tile, the run's digest): a killed pass leaves no half-written folder that looks finished.
-COPC inputs need no pass (:mod:`forestseg.copc` reads their regions by bounds).
+COPC inputs need no pass (:mod:`forestseg.io.copc` reads their regions by bounds).
 """
 from __future__ import annotations
 
@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io
-from .cloud import PointCloud
-from .errors import InputError
+from .. import io
+from ..core.cloud import PointCloud
+from ..core.errors import InputError
 
 INDEX = "index.json"
 

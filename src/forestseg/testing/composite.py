@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cloud import PointCloud
-from .errors import InvalidParameterError
+from ..core.cloud import PointCloud
+from ..core.errors import InvalidParameterError
 
 __all__ = ["compose_plot", "normalise_tree", "crown_radius"]
 

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .cloud import PointCloud
-from .errors import InvalidParameterError
-from .io import write_table_csv
+from ..core.cloud import PointCloud
+from ..core.errors import InvalidParameterError
+from ..io import write_table_csv
 
 __all__ = ["make_plot", "make_terrain", "write_stems_csv", "Terrain", "STEM_FIELDS", "COMPONENTS"]
 

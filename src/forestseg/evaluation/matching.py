@@ -24,11 +24,11 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
-from . import io
-from .errors import InputError, InvalidParameterError
-from .gis.crs import same_crs
-from .preprocessing import ensure_height
-from .trees import tree_table
+from .. import io
+from ..core.errors import InputError, InvalidParameterError
+from ..gis.crs import same_crs
+from ..preprocessing import ensure_height
+from ..trees import tree_table
 
 __all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "pair_points",
            "read_positions", "tree_ids"]
@@ -282,7 +282,7 @@ def pair_points(cloud, reference, name="reference") -> np.ndarray:
     other scales or offsets still pair. Points at identical coordinates pair in their file order. Raises
     :class:`InputError` when the two clouds are not the same points.
 
-    >>> from forestseg.cloud import PointCloud
+    >>> from forestseg.core.cloud import PointCloud
     >>> a = PointCloud(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]))
     >>> pair_points(a, a.subset([2, 0, 1])).tolist()
     [1, 2, 0]

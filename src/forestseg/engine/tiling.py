@@ -1,9 +1,9 @@
 """Whole forests: a grid of tiles with buffers, processed on Dask (a local cluster or any scheduler).
 
 Tiles are aligned to multiples of the tile size (stable keys ``"{ix}_{iy}"`` between runs) and own their
-points half-open (``x0 <= x < x1``, ``y0 <= y < y1``). A retiling task per input file (:mod:`forestseg.retile`)
+points half-open (``x0 <= x < x1``, ``y0 <= y < y1``). A retiling task per input file (:mod:`forestseg.engine.retile`)
 decompresses it once, in chunks, into per-tile pieces of the work folder; each tile task reads its tile plus
-a buffer from those pieces (COPC files directly, by bounds: :mod:`forestseg.copc`), so every point is
+a buffer from those pieces (COPC files directly, by bounds: :mod:`forestseg.io.copc`), so every point is
 decompressed once per run and point arrays never travel through the scheduler; it writes the values of the
 points it owns to ``tiles/{key}.npz`` atomically. The summary counts the points decompressed
 (``read_amplification``: that count over the points of the inputs; writing the outputs streams each input once
@@ -36,12 +36,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import copc, io, retile
-from .cloud import PointCloud
-from ._params import Param, check_values
-from .errors import ForestsegError, InputError, InvalidParameterError
-from .gis.crs import crs_key, crs_mismatch
-from .stages import FeaturesStage, LayersStage, TileOutput, TreesStage  # noqa: F401 (the stages' old home)
+from ..io import copc
+from .. import io
+from . import retile
+from ..core.cloud import PointCloud
+from ..core.params import Param, check_values
+from ..core.errors import ForestsegError, InputError, InvalidParameterError
+from ..gis.crs import crs_key, crs_mismatch
+from ..stages import LayersStage
 
 DEFAULT_POINTS_PER_TILE = 4_000_000
 CHUNK_POINTS = 1_000_000
@@ -474,7 +476,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                worker_timeout) -> dict:
     from tqdm import tqdm
 
-    from ._outputs import clean_stale
+    from ..core.outputs import clean_stale
 
     need = stage.buffer
     if buffer is None:
@@ -708,7 +710,7 @@ def _scan_extent(files, chunk_size: int = CHUNK_POINTS) -> dict:
     """One streaming pass over the inputs: the exact minimum x / y of all points (the vertical slices'
     origin), the lowest z of the non-noise points (of all points when every point is noise) and whether
     every file has ``HeightAboveGround``."""
-    from .preprocessing import NOISE_CLASSES
+    from ..preprocessing import NOISE_CLASSES
 
     xmin = ymin = zmin_clean = zmin_all = np.inf
     all_hag = True
@@ -732,7 +734,7 @@ def _scan_extent(files, chunk_size: int = CHUNK_POINTS) -> dict:
 
 def _layer_chunk(chunk: PointCloud, names, height_ref: str, lowest: float):
     """(classification, height as float64, valid point indices, feature values on them) of an output chunk."""
-    from .preprocessing import point_classes
+    from ..preprocessing import point_classes
 
     cls = point_classes(chunk)
     if height_ref == "lowest":
@@ -748,7 +750,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
                  height_ref="ground", features=None, asprs_classes=False, *, tile_size=None, buffer=None,
                  workers=None, scheduler=None, work_dir=None, dtm_margin=5.0, n_jobs=1, retries=2,
                  quiet=True, worker_timeout=None):
-    """:func:`forestseg.layers.vegetation_layers` over many files, tile by tile, in bounded memory.
+    """:func:`forestseg.layers.vegetation.vegetation_layers` over many files, tile by tile, in bounded memory.
 
     The tables equal those of an untiled run over the merged cloud (counts exactly, means to rounding) when
     the heights are tile-invariant: ``height_ref="lowest"`` or files with ``HeightAboveGround``; heights from
@@ -759,10 +761,10 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
     non-noise z; whether the files have ``HeightAboveGround``); :func:`run_tiled` with :class:`LayersStage`
     writes one output per input with ``layer``, the height, the features, ``number_of_neighbors`` and
     ``classification``; a streaming pass over the outputs sums the tables' accumulators
-    (:class:`forestseg.layers.LayerStats`, the code path of the untiled run); a last pass rewrites every
+    (:class:`forestseg.layers.vegetation.LayerStats`, the code path of the untiled run); a last pass rewrites every
     output (atomically) with ``density_class`` (and ASPRS classes 3 / 4 / 5 with ``asprs_classes``) while
     summing the density table. ``out_dir`` (optional) receives the tables, figures, summary and config of
-    :func:`forestseg.layers.write_outputs`, without ``layers.laz`` (the outputs replace it).
+    :func:`forestseg.layers.vegetation.write_outputs`, without ``layers.laz`` (the outputs replace it).
 
     Parameters
     ----------
@@ -770,7 +772,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
     out_dir : path or None
         Where the tables, figures, summary and config go (None: nothing but the per-input outputs).
     radius, width, min_points, heights, height_ref, features, asprs_classes
-        As :func:`forestseg.layers.vegetation_layers`.
+        As :func:`forestseg.layers.vegetation.vegetation_layers`.
     tile_size, buffer, workers, scheduler, work_dir, retries, quiet, worker_timeout
         As :func:`run_tiled`; the buffer is at least the stage's (``max(radius, dtm_margin)`` when heights
         come from ground points, else ``radius``).
@@ -785,9 +787,9 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
     LayersResult
         With ``cloud=None``; ``params["tiling"]`` holds run_tiled's summary and ``files`` the written tables.
     """
-    from .errors import EmptyCloudError
-    from .features import feature_names
-    from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
+    from ..core.errors import EmptyCloudError
+    from ..features.geometric import feature_names
+    from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
                          check_params, profile_borders, write_outputs)
 
     radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
@@ -806,7 +808,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
                         worker_timeout=worker_timeout)
 
     stats = LayerStats(names, width, heights, extent["origin"])
-    from ._outputs import staged
+    from ..core.outputs import staged
 
     for out in outputs:  # inside a CLI transaction the outputs are still temporaries: read those
         for chunk in io.iter_chunks(staged(out), CHUNK_POINTS):

@@ -28,18 +28,24 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, _outputs, io, report
-from ._config import AUTO, build, plain, to_toml
-from .cloud import PointCloud
-from .errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
-from .gis.crs import crs_mismatch
-from .layers import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
+from ..core.version import __version__
+from ..core import outputs as output_files
+from .. import io
+from .. import report
+from ..io.settings import plain, to_toml
+from .config import AUTO, build
+from ..core.cloud import PointCloud
+from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
+from ..gis import crs_wkt, write_geotiff, write_gpkg
+from ..gis.crs import crs_mismatch
+from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
                      profile_borders, write_outputs)
-from .preprocessing import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, lowest_per_cell, vegetation_mask
-from .raster import dtm_grid, fill_gaps
-from .stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
-from .tiling import check_tiling, run_tiled, scan_inputs
-from .trees import TABLE_FIELDS, segment_trees, tree_table
+from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, dtm_grid, lowest_per_cell,
+                             vegetation_mask)
+from ..grid.raster import chm_grid, crown_polygons, fill_gaps, grid_extent
+from ..stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
+from ..engine.tiling import check_tiling, run_tiled, scan_inputs
+from ..trees import TABLE_FIELDS, segment_trees, tree_table
 
 log = logging.getLogger(__name__)
 
@@ -92,8 +98,8 @@ def check_out_dir(out_dir, overwrite: bool, inputs=(), keep=()) -> None:
         if Path(os.path.realpath(out_dir)) in real.parents:
             raise InvalidParameterError(f"{path}: the input lies in the output folder {out_dir}, whose contents "
                                         "are replaced; choose another output folder")
-    _outputs.check_writable(out_dir.parent)
-    _outputs.clean_stale(out_dir.parent)
+    output_files.check_writable(out_dir.parent)
+    output_files.clean_stale(out_dir.parent)
     if not out_dir.is_dir():
         return
     present = [f for f in _files_in(out_dir) if f != RUN_MARKER and f.split(os.sep)[0] not in keep]
@@ -288,7 +294,7 @@ def layer_tables(stats, min_points: int, source: str) -> tuple:
 
 
 def layers_result(stats, tables, resolved: dict, source: str):
-    """The :class:`forestseg.layers.LayersResult` of the run (no cloud: its points are in the run's clouds),
+    """The :class:`forestseg.layers.vegetation.LayersResult` of the run (no cloud: its points are in the run's clouds),
     once the density classes are added to `stats`."""
     lc, fc = resolved["layers"], resolved["features"]
     height_slices, layers_table, vertical_slices = tables
@@ -307,11 +313,11 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         keep_work: bool = False, worker_timeout=None) -> dict:
     """Run the whole chain on `inputs` and write every product into `out_dir`. Returns a summary.
 
-    `config` is a resolved configuration (:func:`forestseg._config.load_config`); its "auto" values are
+    `config` is a resolved configuration (:func:`forestseg.products.config.load_config`); its "auto" values are
     derived from the data. `keep`: names of entries of `out_dir` that are part of the result set but written
     by the caller (the demo's ``input`` folder); they stay in the folder.
 
-    With any of `tile_size`, `buffer`, `workers`, `scheduler` (as :func:`forestseg.tiling.run_tiled`) the
+    With any of `tile_size`, `buffer`, `workers`, `scheduler` (as :func:`forestseg.engine.tiling.run_tiled`) the
     same stages run over tiles instead of on the merged inputs in memory: see :func:`run_tiles`.
     """
     if any(v is not None for v in (tile_size, buffer, workers, scheduler)):
@@ -399,7 +405,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
 
         evaluation = None
         if reference:
-            from .evaluation import evaluate_cloud
+            from ..evaluation.matching import evaluate_cloud
 
             try:
                 evaluation = evaluate_cloud(cloud, reference, positions=Path(reference).suffix.lower() == ".csv")
@@ -417,7 +423,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
                     **({"skipped": skipped} if skipped else {})}
         if reference:
             settings["reference"] = str(Path(reference).resolve())
-        work = _outputs.temp_dir(out_dir)  # beside the output folder: the final renames stay on one file system
+        work = output_files.temp_dir(out_dir)  # beside the output folder: the final renames stay on one file system
         try:
             _write_products(out_cloud, cloud, table, info, layers, evaluation, work, resolved, settings,
                             bar.timings, counts, inputs)
@@ -448,7 +454,7 @@ def _finish(work: Path, out_dir: Path, keep) -> None:
                                 [str(Path(k) / g) for g in _files_in(out_dir / k)]
                                 if (out_dir / k).is_dir() else [])]
     (work / RUN_MARKER).write_text(json.dumps({"files": sorted(files)}, indent=1))
-    _outputs.replace_dir(work, out_dir, keep)
+    output_files.replace_dir(work, out_dir, keep)
 
 
 def _output_cloud(cloud: PointCloud, original, layers, write_classes: bool) -> PointCloud:
@@ -476,25 +482,25 @@ def _rounded(table: dict) -> dict:
 
 def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Path, config, settings, timings,
                     counts, inputs):
-    crs = report.crs_wkt(cloud.header) if cloud.header is not None else None
+    crs = crs_wkt(cloud.header) if cloud.header is not None else None
     io.write(out_cloud, work / "cloud.laz")
     if table is None:
         table = {name: np.zeros(0, np.int32 if name in ("treeID", "n_points") else np.float64) for name in TABLE_FIELDS}
     table = _rounded(table)
     io.write_table_csv(table, work / "trees.csv")
-    crowns = report.crown_polygons(cloud.xyz[:, :2], np.asarray(out_cloud["treeID"]))
-    report.write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
+    crowns = crown_polygons(cloud.xyz[:, :2], np.asarray(out_cloud["treeID"]))
+    write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
     cell = config["raster"]["cell"]
-    extent = report.grid_extent(cloud.xyz[:, :2], cell)  # CHM and DTM on one grid
+    extent = grid_extent(cloud.xyz[:, :2], cell)  # CHM and DTM on one grid
     signal = ~np.isin(cloud["classification"], NOISE_CLASSES)
-    chm = report.chm_grid(cloud.xyz[signal], cloud["HeightAboveGround"][signal], cell, extent=extent,
+    chm = chm_grid(cloud.xyz[signal], cloud["HeightAboveGround"][signal], cell, extent=extent,
                           fill_passes=CHM_FILL_PASSES)
     chm = (np.where(np.isnan(chm[0]), np.nan, np.maximum(chm[0], 0.0)).astype(np.float32), chm[1], chm[2])
-    report.write_geotiff(work / "chm.tif", chm[0], chm[1], chm[2], cell, crs)
+    write_geotiff(work / "chm.tif", chm[0], chm[1], chm[2], cell, crs)
     ground = cloud["classification"] == GROUND
     if ground.any():
-        dtm = report.dtm_grid(cloud.xyz[ground], cell, extent=extent)
-        report.write_geotiff(work / "dtm.tif", dtm[0], dtm[1], dtm[2], cell, crs)
+        dtm = dtm_grid(cloud.xyz[ground], cell, extent=extent)
+        write_geotiff(work / "dtm.tif", dtm[0], dtm[1], dtm[2], cell, crs)
     if layers is not None:
         write_outputs(dataclasses.replace(layers, cloud=None), work)  # the points are in cloud.laz
         (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
@@ -514,7 +520,7 @@ TILED_CLOUDS = "clouds"  # a tiled run writes the cloud of each input as clouds/
 # TIN nodes taken around a tile for its DTM cells: the TIN's edge (and the nearest-node fill outside the
 # nodes' hull) stays that far from them (with 5 m, 2 of 5772 cells of the test's DTM differed, by 9 cm)
 DTM_MARGIN = 10.0
-CHM_FILL_PASSES = 2  # chm.tif's gap filling (forestseg.raster.chm_grid), in memory and over tiles
+CHM_FILL_PASSES = 2  # chm.tif's gap filling (forestseg.grid.raster.chm_grid), in memory and over tiles
 
 
 def _scan(files, chunk_points: int) -> dict:
@@ -600,14 +606,14 @@ class _Rasters:
 def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
               quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
               keep_work: bool = False, chunk_points: int = 1_000_000, worker_timeout=None) -> dict:
-    """:func:`run` over tiles (:func:`forestseg.tiling.run_tiled`), in memory bounded by the tile for the
+    """:func:`run` over tiles (:func:`forestseg.engine.tiling.run_tiled`), in memory bounded by the tile for the
     per-point work. Returns a summary like :func:`run`'s.
 
     Two tiled passes: :class:`~forestseg.stages.ClassifyStage`, :class:`~forestseg.stages.HeightStage` and
     :class:`~forestseg.stages.LayersStage` chained (classes, heights, features, layers), then
     :class:`~forestseg.stages.TreesStage` (trees anchored by their apex, ids unique over tiles and inputs).
     Then streaming passes over their outputs give the layer tables (the additive accumulators of
-    :class:`forestseg.layers.LayerStats`), the trees table and crowns (from the points of trees), the
+    :class:`forestseg.layers.vegetation.LayerStats`), the trees table and crowns (from the points of trees), the
     CHM and DTM (:class:`_Rasters`), the report and the cloud of each input (``clouds/NAME``: every
     input point and field, vendor classes kept unless ``run.write_classes``).
 
@@ -674,7 +680,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         counts = {"points": 0, "noise": 0, "ground": 0}
         trees_parts, flagged = [], []
         cell = resolved["raster"]["cell"]
-        extent = report.grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)  # CHM and DTM on one grid
+        extent = grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)  # CHM and DTM on one grid
         rasters = _Rasters(extent, cell)
 
         def layer_values(chunk):
@@ -713,7 +719,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         # the points of trees only: the table and the crown polygons need each tree's points together
         xyz_t, tree_t = np.concatenate([t[0] for t in trees_parts]), np.concatenate([t[2] for t in trees_parts])
         table = tree_table(xyz_t, np.concatenate([t[1] for t in trees_parts]), tree_t)
-        crowns = report.crown_polygons(xyz_t[:, :2], tree_t)
+        crowns = crown_polygons(xyz_t[:, :2], tree_t)
         counts["trees"] = len(table["treeID"])
         del trees_parts, xyz_t, tree_t
 
@@ -721,7 +727,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         chm, dtm = rasters.chm(), rasters.dtm(first["tile_size"])
 
         bar.stage("write")
-        work = _outputs.temp_dir(out_dir)
+        work = output_files.temp_dir(out_dir)
         try:
             (work / TILED_CLOUDS).mkdir()
             write_classes = resolved["run"]["write_classes"]
@@ -784,14 +790,14 @@ def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, lay
 
 
     with laspy.open(crs_of) as reader:
-        crs = report.crs_wkt(reader.header)
+        crs = crs_wkt(reader.header)
     table = _rounded(table)
     io.write_table_csv(table, work / "trees.csv")
-    report.write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
+    write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
     xmin, ymax = extent[0], extent[1]
-    report.write_geotiff(work / "chm.tif", chm, xmin, ymax, cell, crs)
+    write_geotiff(work / "chm.tif", chm, xmin, ymax, cell, crs)
     if np.isfinite(dtm).any():
-        report.write_geotiff(work / "dtm.tif", dtm, xmin, ymax, cell, crs)
+        write_geotiff(work / "dtm.tif", dtm, xmin, ymax, cell, crs)
     (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
     xyz = np.concatenate([p[0] for p in view_parts])
     view_fields = {n: np.concatenate([p[1][n] for p in view_parts]) for n in view_parts[0][1]}

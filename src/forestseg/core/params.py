@@ -8,7 +8,7 @@ tuple of Params and calls :func:`check_values` on its keyword arguments. A ``Par
 one-line ``help`` and an optional ``unit``; ``auto=True`` also accepts the string ``"auto"`` (a value derived
 from the data at run time), ``none_ok=True`` accepts None (no limit / the preset's value) and ``off_ok=True``
 accepts False (a step switched off). From that one
-declaration come the constructor's validation (one :class:`~forestseg.errors.InvalidParameterError` naming
+declaration come the constructor's validation (one :class:`~forestseg.core.errors.InvalidParameterError` naming
 the owner, the parameter, what is allowed and what was given; bools are never numbers), the argparse flags
 (:func:`add_arguments`), the TOML schema of ``forestseg run`` (``_config``), ``params()``, a ``repr`` that
 shows only the values that differ from the default, and the Markdown table of the docs

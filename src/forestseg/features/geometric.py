@@ -38,8 +38,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from ._params import REQUIRED, Param
-from .errors import EmptyCloudError, InputError, InvalidParameterError
+from ..core.params import REQUIRED, Param
+from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 
 FEATURE_NAMES = (
     "roughness",
