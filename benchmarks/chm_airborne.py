@@ -42,7 +42,7 @@ COMPOSITES = {
 def _synthetic(seed, kind):
     from forestseg import PointCloud, make_plot
 
-    cloud, _ = make_plot(density=400, size=30.0, seed=seed, kind=kind, platform="airborne")
+    cloud, _ = make_plot(density=400, size=30.0, seed=seed, kind=kind, platform="als")
     return PointCloud(cloud.xyz, {k: v for k, v in cloud.attrs.items() if k != "treeID"}), cloud["treeID"], None
 
 

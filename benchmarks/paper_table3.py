@@ -40,7 +40,7 @@ def main():
           f"{'F1 IoU':>7} {'s':>6} | paper: {'TP':>3} {'seg':>4} {'R %':>5} {'P %':>5} {'F1 %':>5}")
     for plot in map(int, args.plots.split(",")):
         species, dbh, height, density = TABLE1[plot]
-        cloud, stems = make_plot(seed=args.seed + plot, kind="plantation", platform="backpack", density=args.density,
+        cloud, stems = make_plot(seed=args.seed + plot, kind="plantation", platform="mls", density=args.density,
                                  species=HABIT[species], stems_per_ha=density, mean_height=height, mean_dbh=dbh)
         truth = cloud["treeID"]
         unlabelled = PointCloud(cloud.xyz, {"classification": cloud["classification"]})

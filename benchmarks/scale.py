@@ -103,8 +103,8 @@ def main():
     args = parser.parse_args()
     skip = set(filter(None, args.skip.split(",")))
     start = time.perf_counter()
-    als = build("als", args.als_files, args.als_file_size * args.scale, args.als_density, "airborne", 1)
-    mls = build("mls", args.mls_files, args.mls_file_size * args.scale, args.mls_density, "backpack", 2)
+    als = build("als", args.als_files, args.als_file_size * args.scale, args.als_density, "als", 1)
+    mls = build("mls", args.mls_files, args.mls_file_size * args.scale, args.mls_density, "mls", 2)
     from forestseg.engine.tiling import scan_inputs
 
     n_als = sum(f.n_points for f in scan_inputs(als))

@@ -52,10 +52,10 @@ METHODS = {
     "epochs-100": ("gae", {"preset": "learned", "epochs": 100}),
 }
 DATASETS = {  # name -> make_plot arguments (seed 7 plantation backpack is the target plot)
-    "plantation-backpack": dict(seed=7, kind="plantation", platform="backpack"),
-    "plantation-airborne": dict(seed=7, kind="plantation", platform="airborne"),
-    "natural-backpack": dict(seed=3, kind="natural", platform="backpack"),
-    "natural-airborne": dict(seed=3, kind="natural", platform="airborne"),
+    "plantation-backpack": dict(seed=7, kind="plantation", platform="mls"),
+    "plantation-airborne": dict(seed=7, kind="plantation", platform="als"),
+    "natural-backpack": dict(seed=3, kind="natural", platform="mls"),
+    "natural-airborne": dict(seed=3, kind="natural", platform="als"),
 }
 
 SINGLE_TREES = ROOT.parent / "shared" / "data" / "singletrees"

@@ -117,7 +117,7 @@ def test_run_refuses_an_input_inside_its_output_folder(user_file, tmp_path, caps
 
 def test_a_failing_later_write_leaves_no_output(user_file, tmp_path, capsys, monkeypatch):
     """The cloud is written, then the settings file fails (disk full): neither may stay behind."""
-    import forestseg.products.config as config
+    import forestseg.io.settings as config
 
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device", str(tmp_path / "o.config.toml"))
@@ -277,8 +277,8 @@ def test_csf_from_several_threads_gives_identical_classes():
 
 def test_sparse_tile_features_use_no_fake_points(monkeypatch):
     """A region where no point has 3 neighbours gets NaN features from the points it has, nothing added."""
-    import forestseg.stages as stages
-    from forestseg.stages import _features_or_none
+    import forestseg.stages.steps as stages
+    from forestseg.stages.steps import _features_or_none
 
     sizes = []
     real = stages.compute_features
@@ -571,7 +571,7 @@ def test_csf_cloth_it_cannot_allocate_is_refused_not_an_abort(tmp_path):
                                      ["outliers", "--method", "radius", "--radius", "1e6"],
                                      ["features", "--radius", "1000"]])
 def test_runaway_neighbourhoods_are_refused_with_the_estimate(command, user_file, tmp_path, capsys, monkeypatch):
-    import forestseg.features as features
+    import forestseg.features.geometric as features
 
     monkeypatch.setattr(features, "MAX_NEIGHBOR_PAIRS", 1e7)  # the small plot stands in for a large cloud
     assert main([command[0], str(user_file), "-o", str(tmp_path / "o.laz"), *command[1:], "-q"]) == 2
@@ -582,7 +582,7 @@ def test_runaway_neighbourhoods_are_refused_with_the_estimate(command, user_file
 
 def test_feature_kernel_runs_in_interruptible_blocks(monkeypatch):
     """Signals are handled between compiled calls only: a large cloud must take several calls."""
-    import forestseg.features as features
+    import forestseg.features.geometric as features
 
     calls = []
     real = features._kernel

@@ -176,3 +176,45 @@ def test_outputs_one_cloud_chm_not_negative_table_to_the_cm_and_reproducible(sma
     first, second = laspy.read(out / "cloud.laz"), laspy.read(again / "cloud.laz")
     for name in ("treeID", "layer", "forestseg_class"):
         assert np.array_equal(np.asarray(first[name]), np.asarray(second[name])), name
+
+
+def _tree_ids(path):
+    return np.asarray(io.read(path)["treeID"])
+
+
+def test_the_platform_decides_how_run_finds_trees(tmp_path):
+    """A dense plot: as tls its stems seed the trees, as als its crowns are taken from above."""
+    cloud, _ = make_plot(seed=2, size=15.0, density=400, n_trees=5)
+    plot = io.write(PointCloud(cloud.xyz, {"classification": cloud["classification"]}), tmp_path / "plot.laz")
+    ids = {}
+    for platform in ("tls", "als"):
+        out = tmp_path / platform
+        assert main(["run", str(plot), "-o", str(out), "--platform", platform, "-q"]) == 0
+        settings = tomllib.loads((out / "config.toml").read_text())
+        assert settings["derived"]["platform"] == platform and settings["run"]["platform"] == platform
+        ids[platform] = _tree_ids(out / "cloud.laz")
+        assert main(["trees", str(plot), "-o", str(tmp_path / f"{platform}.laz"), "--platform", platform,
+                     "-q"]) == 0
+        np.testing.assert_array_equal(_tree_ids(tmp_path / f"{platform}.laz"), ids[platform])  # the verb agrees
+    assert not np.array_equal(ids["tls"], ids["als"])
+
+
+def test_a_tiled_run_takes_one_platform_for_every_tile(tmp_path):
+    """A dense patch beside a sparse one, over tiles that alone would measure different platforms: the run
+    measures the platform once, on both, and each tile's trees are the trees of that platform."""
+    dense, _ = make_plot(seed=3, size=20.0, density=300, n_trees=4)
+    sparse, _ = make_plot(seed=4, size=20.0, density=20, n_trees=4, platform="als")
+    xyz = np.vstack([dense.xyz, sparse.xyz + [20.0, 0.0, 0.0]])
+    classes = np.concatenate([dense["classification"], sparse["classification"]])
+    plot = io.write(PointCloud(xyz, {"classification": classes}), tmp_path / "plot.laz")
+    runs = {}
+    for name, extra in (("auto", []), ("tls", ["--platform", "tls"]), ("als", ["--platform", "als"])):
+        out = tmp_path / name
+        assert main(["run", str(plot), "-o", str(out), "--set", "trees.method=gae", "--tile-size", "20",
+                     "--workers", "1", "-q", *extra]) == 0
+        runs[name] = (tomllib.loads((out / "config.toml").read_text())["derived"]["platform"],
+                      _tree_ids(out / "clouds" / "plot.laz"))
+    platform, ids = runs["auto"]
+    assert platform == "tls"  # 160 points/m2 over both patches; the sparse tile alone is airborne
+    np.testing.assert_array_equal(ids, runs["tls"][1])
+    assert not np.array_equal(ids, runs["als"][1])

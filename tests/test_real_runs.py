@@ -47,7 +47,7 @@ def _check_products(source, out, settings):
     if "classification" in original.attrs:  # vendor classes untouched, bit-exact
         assert np.array_equal(np.asarray(written.classification), original["classification"])
     derived = settings["derived"]
-    assert derived["platform"] in ("als", "dense") and derived["density_per_m2"] > 0
+    assert derived["platform"] in ("als", "tls") and derived["density_per_m2"] > 0
     radius = settings["features"]["radius"]
     assert radius == derived["features.radius"]
     if derived["spacing_m"] <= 0.5:  # the paper's radii, unless the points are sparser than 2 per radius
@@ -69,6 +69,29 @@ def test_run_with_no_options_finishes_on_real_files(parts, tmp_path):
     config, _ = load_config(out / "config.toml")
     for section in ("features", "layers", "raster", "trees", "ground"):
         assert {k: v for k, v in config[section].items() if v is not None} == settings[section], section
+    # `forestseg trees` takes the same decisions on the same file: the same trees, heights and classes
+    verb = tmp_path / "trees.laz"
+    assert main(["trees", str(source), "-o", str(verb), "--method", "chm", "-q"]) == 0
+    by_verb, by_run, original = io.read(verb), io.read(out / "cloud.laz"), io.read(source)
+    np.testing.assert_array_equal(by_verb["treeID"], by_run["treeID"])
+    np.testing.assert_array_equal(by_verb["HeightAboveGround"], by_run["HeightAboveGround"])
+    if "classification" in original.attrs:
+        np.testing.assert_array_equal(by_verb["classification"], original["classification"])
+    verb_results = tomllib.loads(verb.with_name("trees.config.toml").read_text())["results"]
+    assert verb_results["platform"] == settings["derived"]["platform"]
+    assert verb_results["ground"] == settings["derived"]["ground_source"]
+
+
+def test_trees_alone_are_measured_from_their_stem_bases_in_run_and_trees(tmp_path):
+    """LPine1_demo is a TLS plot with its ground removed: CSF's ground model floated 2-7 m above the stem bases."""
+    source = shared_data("treeiso", "LPine1_demo.laz")
+    out = tmp_path / "out"
+    settings = _run(source, out, "--set", "trees.method=chm")
+    assert settings["derived"]["ground_source"] == "trees alone"
+    hag = np.asarray(io.read(out / "cloud.laz")["HeightAboveGround"])
+    assert np.mean(hag < -0.5) < 0.001  # CSF left 6.9 % of the points more than 0.5 m below its ground
+    trees = np.genfromtxt(out / "trees.csv", delimiter=",", names=True)
+    assert np.median(trees["height"]) > 12.0  # the pines are 15-22 m tall; CSF's heights were 5 m too low
 
 
 @pytest.mark.parametrize("parts", [("lidR", "MixedConifer.laz"), ("spanner_4platforms", "ALS_Clip.laz")],

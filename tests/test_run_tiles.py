@@ -21,7 +21,7 @@ TILE = 40.0  # the plot spans x 23..57, y 3..37: tiles (0, 0) and (1, 0)
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("run_tiles")
-    cloud, _ = make_plot(seed=2, size=30.0, density=30, kind="natural", platform="airborne",
+    cloud, _ = make_plot(seed=2, size=30.0, density=30, kind="natural", platform="als",
                          origin=(25.0, 5.0, 100.0))
     cloud = PointCloud(cloud.xyz, {k: v for k, v in cloud.attrs.items() if k != "treeID"})
     west = cloud.xyz[:, 0] < 40.0

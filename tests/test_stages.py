@@ -24,7 +24,7 @@ class OneTree:
 
 
 def _plot():
-    cloud, _ = make_plot(seed=3, size=20.0, density=20, platform="airborne")
+    cloud, _ = make_plot(seed=3, size=20.0, density=20, platform="als")
     return PointCloud(cloud.xyz, {"classification": cloud["classification"]})
 
 
@@ -41,13 +41,13 @@ def test_an_algorithm_with_the_public_protocol_segments_through_the_verb_and_the
 
 def test_a_chain_gives_each_stage_the_fields_of_the_ones_before_and_adds_their_buffers():
     cloud = _plot()
-    chain = Chain((ClassifyStage(use_existing=True, margin=10.0), HeightStage(0.5, 5.0)),
+    chain = Chain((ClassifyStage(margin=10.0), HeightStage(dtm_cell=0.5, margin=5.0)),
                   rename=(("HeightAboveGround", "hag"),))
-    assert chain.buffer == 15.0 and chain.fields == ("classification",)
+    assert chain.buffer == 15.0 and chain.fields == ("classification", "HeightAboveGround")
     values = run_whole(chain, cloud)
-    # the file's ground is kept (use_existing), so the heights are the TIN over it
+    # the file's ground is kept (the survey's "class 2"), so the heights are the TIN over it
     assert np.array_equal(values["hag"], height_above_ground(cloud, 0.5))
-    ground = run_whole(ClassifyStage(use_existing=True), cloud)["classification"] == 2
+    ground = run_whole(ClassifyStage(), cloud)["classification"] == 2
     assert np.array_equal(ground, np.asarray(cloud["classification"]) == 2)
 
 

@@ -18,7 +18,7 @@ def backpack():
 
 @pytest.fixture(scope="module")
 def airborne():
-    return make_plot(seed=1, platform="airborne", **SMALL)
+    return make_plot(seed=1, platform="als", **SMALL)
 
 
 @pytest.fixture(scope="module")

@@ -348,7 +348,7 @@ def test_tiled_trees_are_whole_unique_and_match_the_untiled_run(tmp_path):
     from forestseg.stages import TreesStage
     from forestseg.trees import CHMSegmenter, segment_trees
 
-    cloud, _ = make_plot(seed=2, size=60.0, density=30, kind="natural", platform="airborne")
+    cloud, _ = make_plot(seed=2, size=60.0, density=30, kind="natural", platform="als")
     x = cloud.xyz[:, 0]
     halves = [x < np.median(x), x >= np.median(x)]
     paths = [io.write(cloud.subset(h), tmp_path / f"half_{i}.laz") for i, h in enumerate(halves)]

@@ -89,7 +89,7 @@ def test_paper_preset_runs_and_is_deterministic(small_plot):
 
 
 def test_chm_finds_tops_of_separated_trees():
-    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="airborne")
+    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="als")
     out, table = segment_trees(cloud, CHMSegmenter())
     assert len(table["treeID"]) == 9
     # the table's position (the crown's centroid when no stem is seen), not the apex: a flat broadleaf crown's
@@ -248,7 +248,7 @@ def test_tree_table_stands_a_tree_at_its_stem_not_among_its_saplings():
 
 
 def test_ground_by_csf_when_no_class_2():
-    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="airborne")
+    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="als")
     cls = cloud["classification"].copy()
     cls[cls == 2] = 1
     bare = cloud.with_fields(classification=cls)

@@ -7,8 +7,9 @@ from forestseg import PointCloud, make_plot
 from forestseg.testing.composite import compose_plot, normalise_tree
 from forestseg.core.errors import EmptyCloudError, InvalidParameterError
 from forestseg.evaluation.matching import match_instances
-from forestseg.trees import (TREE_ONLY_SHARE, CHMSegmenter, GAESegmenter, find_stems, isolated_points,
-                             lower_envelope, measure_cloud, segment_trees)
+from forestseg.preprocessing import survey
+from forestseg.preprocessing.survey import TREE_ONLY_SHARE
+from forestseg.trees import CHMSegmenter, GAESegmenter, find_stems, isolated_points, segment_trees
 
 REAL = ("TreeLS/pine.laz", "ITSMe/tree_2_pc.txt", "rTLS/pc_tree_derived.laz")
 
@@ -34,7 +35,7 @@ def test_composed_real_trees_with_noise_and_no_ground_class_are_found_whole():
     m = match_instances(out["treeID"], cloud["treeID"])
     assert (m["tp"], m["fp"], m["fn"]) == (3, 0, 0)
     assert m["coverage"] > 0.8
-    assert info["platform"] == "dense" and info["ground"] == "CSF" and info["n_stems"] == 3
+    assert info["platform"] == "tls" and info["ground"] == "CSF" and info["n_stems"] == 3
     # DBH where the stems are seen: the pine (TreeLS) has a clean stem at 1.3 m
     assert np.isfinite(table["dbh"]).sum() >= 2 and np.nanmax(table["dbh"]) < 1.0
 
@@ -83,12 +84,14 @@ def test_tree_only_cloud_is_measured_from_its_lowest_points():
                              grass_cover=0.0, noise_fraction=0.0)
     trees = cloud["treeID"] > 0
     only = PointCloud(cloud.xyz[trees], {"classification": np.ones(int(trees.sum()), np.uint8)})
-    surface, raised = lower_envelope(only.xyz)
-    assert raised > TREE_ONLY_SHARE  # most cells have a crown, not ground, as their lowest point
-    _, withground = lower_envelope(cloud.xyz)
-    assert withground < TREE_ONLY_SHARE  # real scans with ground: 0.00-0.08 (spanner MLS/TLS, bcts, flanders)
+    decided = survey([only])
+    assert decided.raised_cell_share > TREE_ONLY_SHARE  # most cells have a crown, not ground, as their lowest point
+    assert decided.ground == "trees alone"
+    withground = survey([PointCloud(cloud.xyz)])
+    # real scans with ground: 0.00-0.11 (spanner MLS, TLS plots, artemis ALS, flanders)
+    assert withground.raised_cell_share < TREE_ONLY_SHARE and withground.ground == "CSF"
     out, _, info = segment_trees(only, GAESegmenter(), return_info=True)
-    assert info["ground"].startswith("none")
+    assert info["ground"] == "trees alone"
     m = match_instances(out["treeID"], cloud["treeID"][trees])
     assert m["f1"] >= 0.9 and m["coverage"] > 0.75  # as on the same plot with its ground (0.80)
 
@@ -148,11 +151,11 @@ def test_a_thinly_sampled_stem_ring_is_a_stem_and_a_thin_bush_is_not():
 
 def test_platform_is_measured_and_can_be_overridden():
     dense, _ = make_plot(seed=1, size=15.0, density=800.0)
-    sparse, _ = make_plot(seed=1, size=15.0, density=12.0, platform="airborne")
-    assert measure_cloud(dense.xyz)["platform"] == "dense"
-    assert measure_cloud(sparse.xyz)["platform"] == "airborne"
+    sparse, _ = make_plot(seed=1, size=15.0, density=12.0, platform="als")
+    assert survey([dense]).platform == "tls" and not survey([dense]).airborne
+    assert survey([sparse]).platform == "als" and survey([sparse]).airborne
     _, _, info = segment_trees(_without_ids(dense), GAESegmenter(), return_info=True, platform="als")
-    assert info["platform"] == "airborne" and info["crowns"] == "CHM (airborne)"
+    assert info["platform"] == "als" and info["crowns"] == "CHM (airborne)"
     with pytest.raises(InvalidParameterError, match="platform must be one of als, uls, mls, tls"):
         segment_trees(dense, GAESegmenter(), platform="satellite")
 
@@ -169,7 +172,7 @@ def test_dense_scan_with_hidden_stems_takes_the_crowns_from_above():
     keep = (hag < 0.3) | (hag > 6.0)
     drone = PointCloud(seen.xyz[keep], {k: v[keep] for k, v in seen.attrs.items()})
     out, table, info = segment_trees(drone, GAESegmenter(), return_info=True)
-    assert info["platform"] == "dense" and info["stem_share"] == 0.0 and info["crowns"] == "CHM (stems hidden)"
+    assert info["platform"] == "tls" and info["stem_share"] == 0.0 and info["crowns"] == "CHM (stems hidden)"
     chm, _ = segment_trees(drone, CHMSegmenter())
     np.testing.assert_array_equal(out["treeID"], chm["treeID"])
     assert match_instances(out["treeID"], ref[keep])["f1"] >= 0.9

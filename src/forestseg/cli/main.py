@@ -255,17 +255,19 @@ def _report_layers(args, result):
 def cmd_trees(args):
     algorithm = _method_algorithm(args, "trees")
     if _tiling_requested(args):
-        from ..stages import TreesStage
         from ..engine.tiling import run_tiled
+        from ..products.run import survey_files
+        from ..stages import TreesStage
 
         inputs, outputs = _tiled_outputs(args)
         if args.trees_csv:
             raise InvalidParameterError("trees: --trees-csv is not available for tiled runs yet")
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
-            summary = run_tiled(TreesStage(algorithm), inputs, outputs, tile_size=args.tile_size, buffer=args.buffer,
-                                workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
-                                worker_timeout=args.worker_timeout)
+            decided = survey_files(inputs, args.platform or "auto")  # one platform for every tile
+            summary = run_tiled(TreesStage(algorithm, decided), inputs, outputs, tile_size=args.tile_size,
+                                buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
+                                quiet=args.quiet, worker_timeout=args.worker_timeout)
             _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},
                                 summary)
         _done_tiles(args, summary)
@@ -472,7 +474,7 @@ def _crs_text(header) -> str:
 def cmd_info(args):
     """A summary like `pdal info --summary`: format, CRS, bounds at full precision, density, classes and
     the range of every field (no-data values of extra bytes count as missing)."""
-    from ..products.run import point_density
+    from ..preprocessing import point_density
 
     cloud = io.read(args.input)
     if args.field and args.field not in cloud.field_names():
@@ -628,10 +630,6 @@ def _tiling_options(p, title: str = "tiles (used with several inputs or any of t
     from ..engine.tiling import TILING_PARAMS
 
     group = p.add_argument_group(title)
-    group.add_argument("--tile-size", type=_positive_float, help="tile side, m [from a 4 M points per tile budget]")
-    group.add_argument("--buffer", type=float, help="margin read around each tile, m [what the stage needs]")
-    group.add_argument("--workers", type=int, help="local worker processes [one per core]")
-    group.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
     add_arguments(group, TILING_PARAMS)
     group.add_argument("--keep-work", action="store_true",
                        help="keep the tiles' work folder (.forestseg-STAGE; run: .DIR.forestseg-work) after success, "
@@ -781,8 +779,8 @@ def build_parser() -> argparse.ArgumentParser:
     output(p, "output point cloud file; the stem table is written beside it")
     p.add_argument("--seed", type=int, default=0, help="random seed [0]")
     p.add_argument("--kind", choices=["plantation", "natural"], default="plantation", help="[plantation]")
-    p.add_argument("--platform", choices=["backpack", "tls", "mls", "airborne", "als", "uav"], default="backpack",
-                   help="scanner-like density profile [backpack]")
+    p.add_argument("--platform", choices=["mls", "tls", "als", "uls"], default="mls",
+                   help="scanner-like density profile [mls]")
     p.add_argument("--size", type=_positive_float, default=30.0, help="plot side, m [30]")
     p.add_argument("--density", type=_positive_float, default=400.0, help="points per m2 [400]")
     p.add_argument("--stems-csv", help="stem table path [OUTPUT stem + _stems.csv]")

@@ -330,9 +330,10 @@ def add_arguments(parser, params, defaults_shown: dict | None = None, skip=(), a
         if p.name in skip:
             continue
         default = shown.get(p.name, p.default)
-        tail = "" if default is REQUIRED else f" [{_show(default)}]"
+        unset = default is None and p.none_ok  # an option left out: its help says what happens then
+        tail = "" if default is REQUIRED or unset else f" [{_show(default)}]"
         unit = f", {p.unit}" if p.unit else ""
-        allowed = "" if p.type is object else f"; {p.allowed()}"
+        allowed = "" if p.type is object else f"; {p.allowed().removesuffix(' or none') if unset else p.allowed()}"
         text = f"{p.help.rstrip('.')}{unit}{allowed}{tail}".lstrip("; ").replace("%", "%%")
         flags = [p.flag, *(aliases or {}).get(p.name, ())]
         if p.type is bool:

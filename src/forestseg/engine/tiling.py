@@ -57,6 +57,13 @@ WORKER_POLL_S = 2.0  # how often a run checks that its cluster still has workers
 
 #: Tiling options declared once (the flags and the checks come from here).
 TILING_PARAMS = (
+    Param("tile_size", float, None, "tile side [from a 4 M points per tile budget]", unit="m", low=0, low_open=True,
+          none_ok=True),
+    Param("buffer", float, None, "margin read around each tile [what the stage needs]", unit="m", low=0,
+          none_ok=True),
+    Param("workers", int, None, "local worker processes [one per core]", low=1,
+          high=MAX_WORKERS_PER_CORE * (os.cpu_count() or 1), none_ok=True),
+    Param("scheduler", str, None, "address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786", none_ok=True),
     Param("worker_timeout", float, 120.0, low=0, low_open=True, unit="s",
           help="stop (exit 2) when the Dask cluster has had no worker this long, instead of waiting forever"),
 )
@@ -369,19 +376,10 @@ _SCHEDULER = re.compile(r"^(tcp|tls|ucx|ws|wss)://[^\s/]+:\d+/?$")
 
 
 def check_tiling(tile_size=None, buffer=None, workers=None, scheduler=None, worker_timeout=None) -> None:
-    """Refuse tiling options no run can use, before any file is read."""
-    if worker_timeout is not None:
-        check_values("tiling", TILING_PARAMS, {"worker_timeout": worker_timeout}, fill=False)
-    if tile_size is not None and not (isinstance(tile_size, (int, float)) and math.isfinite(tile_size)
-                                      and tile_size > 0):
-        raise InvalidParameterError(f"tiling: tile size must be a positive number, got {tile_size!r}")
-    if buffer is not None and not (isinstance(buffer, (int, float)) and math.isfinite(buffer) and buffer >= 0):
-        raise InvalidParameterError(f"tiling: buffer must be a number >= 0, got {buffer!r}")
-    limit = MAX_WORKERS_PER_CORE * (os.cpu_count() or 1)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
-                                or not 1 <= workers <= limit):
-        raise InvalidParameterError(f"tiling: workers must be an integer from 1 to {limit} "
-                                    f"({MAX_WORKERS_PER_CORE} per core), got {workers!r}")
+    """Refuse tiling options no run can use (:data:`TILING_PARAMS`), before any file is read."""
+    given = {k: v for k, v in dict(tile_size=tile_size, buffer=buffer, workers=workers, scheduler=scheduler,
+                                   worker_timeout=worker_timeout).items() if v is not None}
+    check_values("tiling", TILING_PARAMS, given, fill=False)
     if scheduler is not None and not _SCHEDULER.match(str(scheduler)):
         raise InvalidParameterError(f"tiling: scheduler must be an address like tcp://host:8786, got {scheduler!r}")
 
@@ -433,7 +431,7 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
 
     Parameters
     ----------
-    stage : a stage object with ``buffer``, ``run(xyz) -> dict of per-point arrays`` and ``params()``
+    stage : a stage object with ``buffer``, ``run(xyz) -> dict of per-point arrays`` and ``settings()``
     inputs : list of paths (LAS/LAZ)
     outputs : list of output paths, one per input
     tile_size : float, default=None
@@ -458,7 +456,7 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         raise InvalidParameterError("run_tiled: one output per input is needed")
     check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)
     if worker_timeout is None:
-        worker_timeout = TILING_PARAMS[0].default
+        worker_timeout = next(p.default for p in TILING_PARAMS if p.name == "worker_timeout")
     files = scan_inputs(paths)
     if tile_size is None:
         tile_size = default_tile_size(files)
@@ -486,7 +484,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                       f"using {need} m", stacklevel=2)
         buffer = need
     config = {"inputs": [asdict(f) for f in files], "tile_size": tile_size, "buffer": buffer,
-              "stage": stage.params()}
+              "stage": stage.settings()}
     manifest = _Manifest(work_dir, config)
     for folder in (work_dir, work_dir / "tiles"):  # a killed run's half-written manifest, its workers' tiles
         clean_stale(folder)

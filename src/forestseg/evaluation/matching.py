@@ -306,8 +306,8 @@ def pair_points(cloud, reference, name="reference") -> np.ndarray:
 
 
 def _tree_heights(cloud) -> np.ndarray:
-    """Heights above ground: the cloud's own field, else from its ground class or CSF, never absolute z."""
-    cloud, source = ensure_height(cloud)
+    """Heights above ground: the cloud's own field, else as ``forestseg run`` makes them, never absolute z."""
+    cloud, _, source = ensure_height(cloud)
     log.info("evaluate: %s: heights from %s", cloud.source, source)
     return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
 

@@ -116,15 +116,17 @@ def _log(quiet: bool, message: str) -> None:
 
 
 def _heights(cloud: PointCloud, height_ref: str, quiet: bool):
-    """(cloud, height, name of the height field); the cloud may have gained ground classes / HAG."""
+    """(cloud, height, name of the height field, working classes); the cloud may have gained
+    ``HeightAboveGround``, its Classification is left as it is."""
     if height_ref == "lowest":
         z = cloud.xyz[:, 2]
-        noise = np.isin(point_classes(cloud), NOISE_CLASSES)
+        cls = point_classes(cloud)
+        noise = np.isin(cls, NOISE_CLASSES)
         lowest = z[~noise].min() if (~noise).any() else z.min()  # a low noise point must not shift zero
-        return cloud, z - lowest, "HeightAboveLowest"
-    cloud, source = ensure_height(cloud)
+        return cloud, z - lowest, "HeightAboveLowest", cls
+    cloud, cls, source = ensure_height(cloud)
     _log(quiet, f"height above ground from: {source}")
-    return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround"
+    return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround", cls
 
 
 def _counted(cls, height) -> np.ndarray:
@@ -444,8 +446,8 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     heights : (float, float), default=(0.5, 2.0)
         Fixed layer borders: low ``h <= heights[0]``, medium in between, high ``h >= heights[1]``.
     height_ref : {"ground", "lowest"}
-        ``"ground"``: height above ground (the ``HeightAboveGround`` field if present, else from the ground
-        points, classifying them with CSF when the cloud has none). ``"lowest"``: ``z - min(z)``.
+        ``"ground"``: height above ground (the ``HeightAboveGround`` field if present, else as
+        ``forestseg run`` makes it: :func:`forestseg.preprocessing.ensure_height`). ``"lowest"``: ``z - min(z)``.
     features : sequence of str, optional
         Feature names (default the paper's eight).
     out_dir : path, optional
@@ -481,8 +483,7 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     cloud.check()
     n = len(cloud)
 
-    cloud, height, height_field = _heights(cloud, height_ref, quiet)
-    cls = point_classes(cloud)
+    cloud, height, height_field, cls = _heights(cloud, height_ref, quiet)
     veg = vegetation_mask(cls, height)
     n_veg = int(veg.sum())
     if n_veg == 0:

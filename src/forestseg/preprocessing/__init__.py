@@ -3,15 +3,20 @@
 Verbs take an algorithm object (lidR style): ``classify_outliers(cloud, StatisticalOutliers(k=8))``,
 ``classify_ground(cloud, CSF.preset("steep"))``. Verbs return a new cloud and never modify their input.
 One job per file: :mod:`.classes` (ASPRS classes, the vegetation mask), :mod:`.outliers`, :mod:`.ground`
-(CSF), :mod:`.height` (the ground TIN, ``HeightAboveGround``), :mod:`.voxels`.
+(CSF), :mod:`.height` (the ground TIN, ``HeightAboveGround``), :mod:`.voxels`, :mod:`.survey` (the
+decisions a run makes once: density, platform, ground source) and :mod:`.prepare` (working classes and heights
+as decided).
 """
 from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes, vegetation_mask
 from .ground import CSF, classify_ground, lowest_per_cell
-from .height import HEIGHT_PARAMS, dtm_grid, ensure_height, ground_model, height_above_ground, normalize_height
+from .height import HEIGHT_PARAMS, dtm_grid, ground_model, height_above_ground, normalize_height
 from .outliers import IsolatedOutliers, RadiusOutliers, StatisticalOutliers, classify_outliers
+from .prepare import add_ground, cloth_for, ensure_height, flag_outliers, heights, prepare, working_classes
+from .survey import GROUND_SOURCES, PLATFORMS, Survey, point_density, survey
 from .voxels import VOXEL_PARAMS, voxel_downsample, voxelize
 
 __all__ = ["classify_outliers", "IsolatedOutliers", "StatisticalOutliers", "RadiusOutliers", "classify_ground", "CSF",
            "height_above_ground", "normalize_height", "ensure_height", "ground_model", "dtm_grid", "lowest_per_cell",
            "HEIGHT_PARAMS", "voxel_downsample", "voxelize", "VOXEL_PARAMS", "point_classes", "vegetation_mask",
-           "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES"]
+           "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES", "Survey", "survey", "PLATFORMS", "GROUND_SOURCES",
+           "point_density", "prepare", "working_classes", "flag_outliers", "add_ground", "heights", "cloth_for"]

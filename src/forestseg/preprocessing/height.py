@@ -1,4 +1,4 @@
-"""Height above ground: the ground TIN, ``HeightAboveGround``, and the one rule of where heights come from."""
+"""Height above ground: the ground TIN, ``HeightAboveGround``, the DTM."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,7 +10,7 @@ from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InputError, NoGroundError
 from ..grid.raster import cell_size, grid_extent
 from .classes import GROUND, point_classes
-from .ground import classify_ground, lowest_per_cell
+from .ground import lowest_per_cell
 
 
 #: Options of the height-above-ground step (``forestseg height``, ``[ground]`` of ``forestseg run``).
@@ -80,28 +80,6 @@ def height_above_ground(cloud: PointCloud, cell: float = 0.5) -> np.ndarray:
 def normalize_height(cloud: PointCloud, cell: float = 0.5) -> PointCloud:
     """Add the ``HeightAboveGround`` field."""
     return cloud.with_fields(HeightAboveGround=height_above_ground(cloud, cell))
-
-
-def ensure_height(cloud: PointCloud, cell: float = 0.5, ground=None) -> tuple[PointCloud, str]:
-    """The cloud with a ``HeightAboveGround`` field, and where its heights came from.
-
-    The one rule "the cloud's own heights, else its ground points (class 2), else CSF ground, then a TIN":
-    a field already there is kept as it is; without ground points `ground` (default :class:`CSF`) classifies
-    them first, so the returned cloud may also have new ground classes. Never absolute z.
-
-    Returns
-    -------
-    cloud : PointCloud
-        A new cloud (the input is not modified) with ``HeightAboveGround``.
-    source : str
-        ``"HeightAboveGround field"``, ``"class 2"`` or ``"CSF"``.
-    """
-    if "HeightAboveGround" in cloud.attrs:
-        return cloud, "HeightAboveGround field"
-    source = "class 2"
-    if not (point_classes(cloud) == GROUND).any():
-        cloud, source = classify_ground(cloud, ground), "CSF"
-    return normalize_height(cloud, cell), source
 
 
 def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None = None

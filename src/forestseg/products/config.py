@@ -16,12 +16,12 @@ from ..core.params import AUTO, REQUIRED, Param, markdown_table, params_of, pars
 from ..core.errors import InvalidParameterError
 from ..features.geometric import FEATURES_PARAMS
 from ..layers.vegetation import LAYERS_PARAMS
-from ..preprocessing import CSF, HEIGHT_PARAMS
+from ..preprocessing import CSF, HEIGHT_PARAMS, PLATFORMS
 
 #: run-wide options
 RUN_PARAMS = (
-    Param("platform", str, AUTO, "scanner platform; auto: als below 100 points/m2, else dense (uls, mls, tls)",
-          choices=(AUTO, "als", "uls", "mls", "tls")),
+    Param("platform", str, AUTO, "scanner platform; uls, mls and tls are processed alike (stems are looked for); "
+          "auto: als below 100 points/m2, else tls", choices=(AUTO, *PLATFORMS)),
     Param("write_classes", bool, False, "also rewrite Classification (originals kept in original_classification)"),
 )
 

@@ -40,8 +40,10 @@ from ..gis import crs_wkt, write_geotiff, write_gpkg
 from ..gis.crs import crs_mismatch
 from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
                      profile_borders, write_outputs)
-from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, dtm_grid, lowest_per_cell,
-                             vegetation_mask)
+from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, Survey, cloth_for, dtm_grid, flag_outliers,
+                             lowest_per_cell, survey, vegetation_mask)
+from ..preprocessing import IsolatedOutliers
+from ..preprocessing.survey import SurveyScan
 from ..grid.raster import chm_grid, crown_polygons, fill_gaps, grid_extent
 from ..stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
 from ..engine.tiling import check_tiling, run_tiled, scan_inputs
@@ -51,23 +53,8 @@ log = logging.getLogger(__name__)
 
 OUTPUT_FILES = ("cloud.laz", "trees.csv", "trees.gpkg", "chm.tif", "dtm.tif", "report.html", "config.toml")
 RUN_MARKER = ".forestseg-run.json"  # the files an earlier run wrote in its folder
-SPARSE_DENSITY = 100.0  # points per m2: below it, a cloud is sparse airborne data (feature radius 1 m)
 RASTER_CELLS = (0.25, 0.5, 1.0, 2.0)
 SPARSE_RADII = (1.5, 2.0, 3.0, 5.0)  # feature radii for clouds sparser than the paper's ALS
-# CSF's time grows faster than its number of cloth nodes (on the 1.85 km2 Flanders SA1 area: 38 k nodes 6 s,
-# 116 k nodes 58 s, 205 k nodes 218 s); a cloud spread over a large area gets a coarser cloth
-CLOTH_NODES = 40_000
-
-
-def cloth_resolution(clouds, resolution: float) -> float:
-    """`resolution`, or the coarser multiple of 0.5 m that keeps the cloth of the largest input's bounding box
-    within :data:`CLOTH_NODES` nodes."""
-    area = max(float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds)
-    needed = math.ceil(2.0 * math.sqrt(area / CLOTH_NODES)) / 2.0
-    return max(resolution, needed)
-STAGES = ("read", "outliers, ground", "height", "features and layers", "trees", "write")
-
-
 def _merge(clouds: list[PointCloud]) -> PointCloud:
     if len(clouds) == 1:
         return clouds[0]
@@ -120,38 +107,10 @@ def check_out_dir(out_dir, overwrite: bool, inputs=(), keep=()) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- derived
-def point_density(xyz: np.ndarray) -> tuple[float, float]:
-    """(points per m2 of the occupied area, mean point spacing 1/sqrt(density) in m).
+def derive_defaults(decided: Survey, n_points: int, height: np.ndarray, vegetation: np.ndarray, config: dict) -> dict:
+    """The values of every "auto" key, from the run's survey and heights, and the measurements behind them.
 
-    The occupied area is the area of the grid cells holding a point (gaps and an irregular outline do not
-    count); the cells are 1 m, or larger where the points are sparser than about one per 4 m2, so that a
-    cell is not mistaken for empty between two points."""
-    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
-    cell = density_cell(hi - lo, len(xyz))
-    return _density(len(xyz), len(occupied_cells(xyz[:, :2], lo, hi, cell)) * cell * cell)
-
-
-def density_cell(span, n: int) -> float:
-    """The cell of :func:`point_density` for `n` points spread over a bounding box of sides `span`."""
-    return max(1.0, 2.0 * math.sqrt(max(float(span[0] * span[1]), 1e-12) / n))
-
-
-def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
-    """The keys (unique, sorted) of the `cell`-sized cells from `lo` that hold a point of `xy`; the keys of
-    any part of a cloud whose bounds are `lo`, `hi` can be united."""
-    cells = np.floor((xy - lo) / cell).astype(np.int64)
-    return np.unique(cells[:, 0] * (int(np.floor((hi[1] - lo[1]) / cell)) + 1) + cells[:, 1])
-
-
-def _density(n: int, area: float) -> tuple[float, float]:
-    density = n / area
-    return float(density), float(1.0 / math.sqrt(density))
-
-
-def derive_defaults(cloud: PointCloud, height: np.ndarray, vegetation: np.ndarray, config: dict) -> dict:
-    """The values of every "auto" key, measured from the cloud, and the measurements behind them.
-
-    * platform: "als" below :data:`SPARSE_DENSITY` points per m2, else "dense" (ULS, MLS, TLS);
+    * platform: the survey's (:mod:`forestseg.preprocessing.survey`: "als" below 100 points per m², else dense);
     * features.radius: 1 m for sparse airborne data, 0.5 m for dense data (the vegetation-layer paper's
       choice for ALS and for MLS / ULS), raised to the first of 1.5, 2, 3, 5 m that is at least twice the point
       spacing where the points are sparser still (a sphere must hold a few points for the eigen features);
@@ -160,22 +119,20 @@ def derive_defaults(cloud: PointCloud, height: np.ndarray, vegetation: np.ndarra
     * raster.cell: the smallest of 0.25, 0.5, 1, 2 m that is at least twice the point spacing (fewer
       empty cells: a pit-free CHM).
     """
-    derived = derive_from_density(*point_density(cloud.xyz), len(cloud), config)
+    derived = derive_from_survey(decided, n_points, config)
     h = height[vegetation & np.isfinite(height)]
     derived.update(derive_min_points(len(h), float(h.min()) if len(h) else 0.0, float(h.max()) if len(h) else 0.0,
                                      config))
     return derived
 
 
-def derive_from_density(density: float, spacing: float, n_points: int, config: dict) -> dict:
-    """The "auto" keys that the point density decides (all but layers.min_points), see :func:`derive_defaults`."""
-    platform = config["run"]["platform"]
-    if platform == AUTO:
-        platform = "als" if density < SPARSE_DENSITY else "dense"
-    derived = {"points": n_points, "density_per_m2": round(density, 2), "spacing_m": round(spacing, 3),
-               "platform": platform}
+def derive_from_survey(decided: Survey, n_points: int, config: dict) -> dict:
+    """The "auto" keys that the survey decides (all but layers.min_points), see :func:`derive_defaults`."""
+    spacing = decided.spacing_m
+    derived = {"points": n_points, "density_per_m2": decided.points_per_m2, "spacing_m": spacing,
+               "platform": decided.platform, "ground_source": decided.ground}
     if config["features"]["radius"] == AUTO:
-        radius = 1.0 if platform == "als" else 0.5
+        radius = 1.0 if decided.airborne else 0.5
         if radius < 2.0 * spacing:
             radius = next((r for r in SPARSE_RADII if r >= 2.0 * spacing), SPARSE_RADII[-1])
         derived["features.radius"] = radius
@@ -205,10 +162,10 @@ def _apply(config: dict, derived: dict) -> dict:
 class _Bar:
     """One bar over the run's stages, showing the current one (silent with quiet)."""
 
-    def __init__(self, quiet: bool):
+    def __init__(self, quiet: bool, total: int):
         from tqdm import tqdm
 
-        self.bar = tqdm(total=len(STAGES), disable=quiet or None, file=sys.stderr, leave=False,
+        self.bar = tqdm(total=total, disable=quiet or None, file=sys.stderr, leave=False,
                         bar_format="run: {desc:<20} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
         self.timings: dict[str, float] = {}
         self._current, self._start = None, time.perf_counter()
@@ -228,20 +185,21 @@ class _Bar:
 
 
 # ----------------------------------------------------------------------------------------------- run
-def _prepare_input(cloud: PointCloud, stage, action: str, bar: _Bar):
-    """One input: forestseg's classes (:class:`forestseg.stages.ClassifyStage` on the input as one region).
-    Ground is decided per input: one classified file does not make the others classified."""
+def _prepare_input(cloud: PointCloud, flagged_classes: np.ndarray, stage, action: str, bar: _Bar):
+    """One input, its outliers flagged (`flagged_classes`): forestseg's classes (the ground of
+    :class:`forestseg.stages.ClassifyStage` on the input as one region, as the run's survey decided)."""
     original = np.asarray(cloud.attrs["classification"]) if "classification" in cloud.attrs else None
     bar.stage("outliers, ground")
-    values = run_whole(stage, cloud)
+    values = run_whole(stage, cloud.with_fields(classification=flagged_classes))
     before = original if original is not None else np.full(len(cloud), UNCLASSIFIED, np.uint8)
     flagged = (values["classification"] == NOISE) & ~np.isin(before, NOISE_CLASSES)
     had_ground = bool(np.any(np.where(flagged, 0, before) == GROUND))
     cloud = cloud.with_fields(**values)
     if action == "drop":  # ground ignores noise, so dropping after it is dropping before
         cloud, original = cloud.subset(~flagged), (original[~flagged] if original is not None else None)
-    used = "file" if (stage.use_existing and had_ground) else "csf"
-    return cloud, original, {"outliers_flagged": int(flagged.sum()), "ground_from": used}
+    source = stage.survey.ground
+    used = {"class 2": "file", "CSF": "csf", "class 2 where present, else CSF": "file" if had_ground else "csf"}
+    return cloud, original, {"outliers_flagged": int(flagged.sum()), "ground_from": used.get(source, source)}
 
 
 MAX_RASTER_CELLS = 200_000_000  # CHM / DTM grids: 1.6 GB of float64 each
@@ -262,14 +220,21 @@ def _check_raster_bounds(lo, hi, cell) -> None:
                                     f"about {cells:.3g} cells (at most {MAX_RASTER_CELLS:.3g}); use a larger cell")
 
 
-def classify_stage(config: dict, outliers, ground):
-    """The run's first stage (:class:`forestseg.stages.ClassifyStage`) from the configuration."""
-    return ClassifyStage(outliers, ground, config["ground"]["use_existing"])
+def _coarse_cloth(ground, clouds) -> tuple:
+    """(the CSF of the run, the derived key when its cloth was made coarser for a large area)"""
+    coarse = cloth_for(ground, clouds)
+    changed = coarse.cloth_resolution != ground.cloth_resolution
+    return coarse, ({"ground.cloth_resolution": coarse.cloth_resolution} if changed else {})
 
 
-def height_stage(config: dict):
+def classify_stage(outliers, ground, decided: Survey):
+    """The run's first stage (:class:`forestseg.stages.ClassifyStage`)."""
+    return ClassifyStage(outliers, ground, decided)
+
+
+def height_stage(config: dict, decided: Survey):
     """The run's second stage (:class:`forestseg.stages.HeightStage`) from the configuration."""
-    return HeightStage(config["ground"]["dtm_cell"])
+    return HeightStage(decided, config["ground"]["dtm_cell"])
 
 
 def layers_stage(resolved: dict, lowest: float = 0.0):
@@ -333,34 +298,34 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
                                                   build(config, "trees"))
     inputs = [Path(p).resolve() for p in inputs]
     skipped: dict[str, str] = {}
-    bar = _Bar(quiet)
+    bar = _Bar(quiet, len(inputs) + 5)  # read, classes per input, height, layers, trees, write
     try:
-        bar.bar.total = len(inputs) + 5  # read, classes per input, height, layers, trees, write
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
         _check_raster(clouds, config["raster"]["cell"])
+        # outliers first: the survey's test of trees alone looks at the lowest points, which noise would be
+        flagged = [flag_outliers(c, outliers) for c in clouds]
+        decided = survey([c.with_fields(classification=f) for c, f in zip(clouds, flagged)],
+                         config["run"]["platform"], config["ground"]["use_existing"])
         coarse = {}
         if ("ground", "cloth_resolution") not in given:
-            resolution = cloth_resolution(clouds, ground_algorithm.cloth_resolution)
-            if resolution != ground_algorithm.cloth_resolution:
-                ground_algorithm = ground_algorithm.replace(cloth_resolution=resolution)
-                coarse["ground.cloth_resolution"] = resolution
-        classify = classify_stage(config, outliers, ground_algorithm)
+            ground_algorithm, coarse = _coarse_cloth(ground_algorithm, clouds)
+        classify = classify_stage(None, ground_algorithm, decided)  # the outliers are flagged already
         prepared, originals, per_input = [], [], []
-        for cloud in clouds:
-            work, original, facts = _prepare_input(cloud, classify, config["outliers"]["action"], bar)
+        for cloud, classes in zip(clouds, flagged):
+            work, original, facts = _prepare_input(cloud, classes, classify, config["outliers"]["action"], bar)
             prepared.append(work)
             originals.append(original)
             per_input.append({"input": str(cloud.source), **facts})
         bar.stage("height")
         cloud = _merge(prepared)
         # one TIN over the ground of every input: an input's own TIN would extrapolate at its seams
-        cloud = cloud.with_fields(**run_whole(height_stage(config), cloud))
+        cloud = cloud.with_fields(**run_whole(height_stage(config, decided), cloud))
         original = (np.concatenate(originals) if all(o is not None for o in originals) else None)
         cls = cloud["classification"]
         height = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
         vegetation = ~np.isin(cls, (*NOISE_CLASSES, GROUND))
-        derived = {**derive_defaults(cloud, height, vegetation, config), **coarse}
+        derived = {**derive_defaults(decided, len(cloud), height, vegetation, config), **coarse}
         resolved = _apply(config, derived)
         _check_raster(clouds, resolved["raster"]["cell"])
         counts = {"points": len(cloud), "noise": int(np.count_nonzero(np.isin(cls, NOISE_CLASSES))),
@@ -397,7 +362,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         bar.stage("trees")
         table, info = None, {}
         try:
-            cloud, table, info = segment_trees(cloud, tree_algorithm, return_info=True)
+            cloud, table, info = segment_trees(cloud, tree_algorithm, return_info=True, survey=decided)
         except ForestsegError as error:
             skipped["trees"] = str(error)
             log.warning("trees skipped: %s", error)
@@ -523,20 +488,30 @@ DTM_MARGIN = 10.0
 CHM_FILL_PASSES = 2  # chm.tif's gap filling (forestseg.grid.raster.chm_grid), in memory and over tiles
 
 
-def _scan(files, chunk_points: int) -> dict:
-    """One streaming pass over the inputs: the exact bounds and the occupied cells of :func:`point_density`."""
+def _scan(files, chunk_points: int, platform, use_existing: bool, outliers=None) -> dict:
+    """Two streaming passes over the inputs: their exact bounds, then the run's survey
+    (:class:`~forestseg.preprocessing.survey.SurveyScan`, as the in-memory run measures it, the outliers
+    flagged chunk by chunk where the test of trees alone needs the lowest points)."""
     lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
     for item in files:
         for chunk in io.iter_chunks(item.path, chunk_points):
             lo, hi = np.minimum(lo, chunk.xyz[:, :2].min(axis=0)), np.maximum(hi, chunk.xyz[:, :2].max(axis=0))
     n = sum(item.n_points for item in files)
-    cell = density_cell(hi - lo, n)
-    keys = np.zeros(0, np.int64)
-    for item in files:
+    scan = SurveyScan(lo, hi, n, len(files))
+    for i, item in enumerate(files):
         for chunk in io.iter_chunks(item.path, chunk_points):
-            keys = np.union1d(keys, occupied_cells(chunk.xyz[:, :2], lo, hi, cell))
-    density, spacing = _density(n, len(keys) * cell * cell)
-    return {"lo": lo, "hi": hi, "points": n, "density": density, "spacing": spacing}
+            classes = np.asarray(chunk.attrs.get("classification", np.zeros(len(chunk), np.uint8)))
+            has_height = "HeightAboveGround" in chunk.attrs
+            if not (has_height or np.any(classes == GROUND)):
+                classes = flag_outliers(chunk, outliers)
+            scan.add(i, chunk.xyz, classes, has_height)
+    return {"lo": lo, "hi": hi, "points": n, "survey": scan.survey(platform, use_existing)}
+
+
+def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: int = 1_000_000) -> Survey:
+    """The survey of LAS/LAZ files, streamed (as :func:`run_tiles` makes it before any tile runs)."""
+    return _scan(scan_inputs([Path(p) for p in paths]), chunk_points, platform, use_existing,
+                 IsolatedOutliers())["survey"]
 
 
 def _cells_of(a0: float, a1: float, origin: float, cell: float, n: int, down: bool = False) -> tuple[int, int]:
@@ -646,16 +621,16 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     if len(set(names)) != len(names):
         raise InvalidParameterError("run over tiles: inputs with the same file name would write the same "
                                     f"{TILED_CLOUDS}/NAME")
-    bar = _Bar(quiet)
+    bar = _Bar(quiet, 6)
     skipped: dict[str, str] = {}
     work_root = Path(os.path.abspath(out_dir.parent / f".{out_dir.name}.forestseg-work"))
     try:
-        bar.bar.total = 6
         bar.stage("scan")
         files = scan_inputs(inputs)
-        scan = _scan(files, chunk_points)
+        scan = _scan(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers)
+        decided = scan["survey"]
         _check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
-        derived = derive_from_density(scan["density"], scan["spacing"], scan["points"], config)
+        derived = derive_from_survey(decided, scan["points"], config)
         resolved = _apply(config, derived)
         _check_raster_bounds(scan["lo"], scan["hi"], resolved["raster"]["cell"])
         lc, fc = resolved["layers"], resolved["features"]
@@ -665,13 +640,13 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
         bar.stage("classes, heights, layers")
         prepared = [work_root / "prepared" / n for n in names]
-        heights = height_stage(config)
-        points = Chain((classify_stage(config, outliers, ground_algorithm), heights, layers_stage(resolved)),
+        points = Chain((classify_stage(outliers, ground_algorithm, decided), height_stage(config, decided),
+                        layers_stage(resolved)),
                        rename=(("classification", "forestseg_class"),))
         first = run_tiled(points, inputs, prepared, **tiling)
         bar.stage("trees")
         labelled = [work_root / "labelled" / n for n in names]
-        second = run_tiled(TreesStage(tree_algorithm, "forestseg_class"), prepared, labelled,
+        second = run_tiled(TreesStage(tree_algorithm, decided, "forestseg_class"), prepared, labelled,
                            **{**tiling, "tile_size": first["tile_size"]})
 
         bar.stage("tables")

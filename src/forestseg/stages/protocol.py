@@ -12,7 +12,7 @@ A stage is an object with
   (half-open; infinite for a single region); the result names the points it reports (by index into the
   region, at least the owned ones), their values and a priority per reported point (lower wins when several
   tiles report the same point; ties go to the first tile in key order);
-* ``params()``: the settings that make its results (recorded in the tiles' manifest).
+* ``settings()``: the settings that make its results, as JSON-able values (recorded in the tiles' manifest).
 
 :func:`forestseg.engine.tiling.run_tiled` runs a stage over tiles on Dask; :func:`run_whole` runs it on one cloud as a
 single region covering everything, so the in-memory run and the tiles share the code of each stage.
@@ -28,6 +28,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..core.cloud import PointCloud
+from ..core.params import Configurable
 
 
 @runtime_checkable
@@ -43,7 +44,31 @@ class Stage(Protocol):
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> "TileOutput": ...
 
-    def params(self) -> dict: ...
+    def settings(self) -> dict: ...
+
+
+class ConfigurableStage(Configurable):
+    """Base of the stages: parameters declared once (``PARAMS``: checked, frozen, picklable for Dask,
+    ``params()``, ``replace()``), and :meth:`settings` derived from them."""
+
+    name = ""
+    fields: tuple = ()
+    id_fields: tuple = ()
+
+    def settings(self) -> dict:
+        return {"stage": self.name, **{k: _record(v) for k, v in self.params().items()}}
+
+
+def _record(value):
+    """A parameter value as the manifest records it: algorithms by class and parameters, the survey by its
+    decisions."""
+    if isinstance(value, Configurable):
+        return {"algorithm": type(value).__name__, **{k: _record(v) for k, v in value.params().items()}}
+    if hasattr(value, "results"):
+        return value.results()
+    if isinstance(value, (list, tuple)):
+        return [_record(v) for v in value]
+    return value
 
 
 WHOLE = (-np.inf, -np.inf, np.inf, np.inf)  # the core of a single region that covers everything
@@ -99,6 +124,6 @@ class Chain:
         result.values = {names.get(n, n): v for n, v in result.values.items()}
         return result
 
-    def params(self) -> dict:
-        return {"stage": self.name, "stages": [s.params() for s in self.stages],
+    def settings(self) -> dict:
+        return {"stage": self.name, "stages": [s.settings() for s in self.stages],
                 "rename": [list(r) for r in self.rename]}

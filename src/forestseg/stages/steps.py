@@ -2,43 +2,53 @@
 :mod:`.protocol`)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import numpy as np
 
 from ..core.cloud import PointCloud
-from ..core.errors import EmptyCloudError
-from ..features.geometric import PAPER_FEATURES, compute_features, feature_names
-from ..layers.vegetation import MIN_NEIGHBORS, layer_codes
-from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers,
-                            height_above_ground, normalize_height, point_classes, vegetation_mask)
+from ..core.errors import EmptyCloudError, InvalidParameterError
+from ..core.params import Param, check_family
+from ..features.geometric import FEATURE_NAMES, FEATURES_PARAMS, PAPER_FEATURES, compute_features, feature_names
+from ..layers.vegetation import LAYERS_PARAMS, MIN_NEIGHBORS, layer_codes
+from ..preprocessing import (CSF, HEIGHT_PARAMS, Survey, heights, point_classes, prepare, survey, vegetation_mask,
+                             working_classes)
 from ..trees import segment_trees
-from .protocol import TileOutput
+from .protocol import ConfigurableStage, TileOutput
 
 
-def _algorithm_params(algorithm):
-    return None if algorithm is None else {"algorithm": type(algorithm).__name__, **algorithm.params()}
+_SURVEY = Param("survey", object, None, "the run's decisions (forestseg.preprocessing.survey); None: the region's own",
+                none_ok=True)
+_N_JOBS = Param("n_jobs", int, 1, "threads of the feature kernel", low=1)
 
 
-@dataclass(frozen=True)
-class ClassifyStage:
-    """forestseg's working classes of a region (the first stage of ``forestseg run``).
+def _check_algorithm(stage, name: str, family: str) -> None:
+    value = getattr(stage, name)
+    if value is not None:
+        check_family(value, family, type(stage).__name__)
 
-    The file's classes are the start (1 where there are none); outliers found by `outliers` become 7 (noise
-    already in the file stays); ground is the file's class 2 when `use_existing` and the region has some,
-    else CSF's ground (the other vendor classes are kept; a region of fewer than 3 points that are not noise
-    gets none). Reports ``classification`` (the working classes).
 
-    The in-memory run applies it to each input as a whole (:func:`run_whole`): ground is decided per input.
-    Over tiles it runs on each tile and its `margin`, so outliers are judged against the region's own median
-    spacing and ground is decided per region, and CSF's cloth is the region's: CSF is not tile-invariant, so
-    classes near a tile border can differ from the in-memory run.
+def _check_survey(stage) -> None:
+    if stage.survey is not None and not isinstance(stage.survey, Survey):
+        raise InvalidParameterError(f"{type(stage).__name__}: survey must be a Survey or None, "
+                                    f"got {type(stage.survey).__name__}")
+
+
+class ClassifyStage(ConfigurableStage):
+    """forestseg's working classes of a region (the first stage of ``forestseg run``):
+    :func:`forestseg.preprocessing.working_classes` with the run's `survey` (outliers become 7, ground is the
+    file's class 2 or CSF's as the survey decided). Reports ``classification`` (the working classes).
+
+    The in-memory run applies it to each input as a whole (:func:`run_whole`). Over tiles it runs on each
+    tile and its `margin`, so outliers are judged against the region's own median spacing and CSF's cloth is
+    the region's: CSF is not tile-invariant, so classes near a tile border can differ from the in-memory run.
     """
 
-    outliers: object = None
-    ground: object = None
-    use_existing: bool = True
-    margin: float = 10.0
+    PARAMS = (
+        Param("outliers", object, None, "the outlier filter (family outliers); None: no outliers", none_ok=True),
+        Param("ground", object, None, "the ground filter (family ground) where CSF finds the ground; None: CSF()",
+              none_ok=True),
+        _SURVEY,
+        Param("margin", float, 10.0, "margin around a tile for its outliers and cloth", unit="m", low=0),
+    )
     name = "classify"
     fields = ("classification",)
     id_fields = ()
@@ -48,35 +58,22 @@ class ClassifyStage:
         return float(self.margin)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
-        if "classification" in cloud.attrs:
-            work = np.asarray(cloud.attrs["classification"]).astype(np.uint8)
-        else:
-            work = np.full(len(cloud), UNCLASSIFIED, np.uint8)
-        cloud = cloud.with_fields(classification=work)
-        if self.outliers is not None and len(cloud) > getattr(self.outliers, "k", 0) + 1:
-            flagged = classify_outliers(cloud, self.outliers)["classification"] == NOISE
-            flagged &= ~np.isin(work, NOISE_CLASSES)
-            work = np.where(flagged, NOISE, work).astype(np.uint8)
-            cloud = cloud.with_fields(classification=work)
-        enough = np.count_nonzero(~np.isin(work, NOISE_CLASSES)) >= 3  # CSF's minimum
-        if not (self.use_existing and np.any(work == GROUND)) and enough:
-            classified = classify_ground(cloud, self.ground)
-            # the vendor's other classes stay; only ground / not ground comes from CSF
-            work = work.copy()
-            work[work == GROUND] = UNCLASSIFIED
-            work[classified["classification"] == GROUND] = GROUND
+        work = working_classes(cloud, self.outliers, CSF() if self.ground is None else self.ground,
+                               self.survey or survey([cloud]))
         index = np.flatnonzero(owned)
         return TileOutput(index, {"classification": work[index]})
 
-    def params(self) -> dict:
-        return {"stage": self.name, "outliers": _algorithm_params(self.outliers),
-                "ground": _algorithm_params(self.ground), "use_existing": self.use_existing, "margin": self.margin}
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _check_algorithm(self, "outliers", "outliers")
+        _check_algorithm(self, "ground", "ground")
+        _check_survey(self)
 
 
-@dataclass(frozen=True)
-class HeightStage:
-    """``HeightAboveGround`` of a region: a TIN over its ground points (class 2) thinned to `dtm_cell` cells
-    (:func:`forestseg.preprocessing.normalize_height`).
+class HeightStage(ConfigurableStage):
+    """``HeightAboveGround`` of a region: :func:`forestseg.preprocessing.heights` with the run's `survey` (the
+    file's own heights, heights above the stem bases of trees alone, or a TIN over the ground points thinned
+    to `dtm_cell` cells).
 
     On the merged inputs (the in-memory run) the TIN spans the ground of every input. Over tiles it is the TIN
     over the ground of the tile and its `margin`, which differs from the whole TIN only near the region's
@@ -85,10 +82,13 @@ class HeightStage:
     A region without any ground point gets NaN heights (no tree, no layer there) rather than failing the run.
     """
 
-    dtm_cell: float = 0.5
-    margin: float = 5.0
+    PARAMS = (
+        _SURVEY,
+        HEIGHT_PARAMS[0],
+        Param("margin", float, 5.0, "margin around a tile for its ground TIN", unit="m", low=0),
+    )
     name = "height"
-    fields = ("classification",)
+    fields = ("classification", "HeightAboveGround")
     id_fields = ()
 
     @property
@@ -97,21 +97,23 @@ class HeightStage:
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         index = np.flatnonzero(owned)
-        if not np.any(point_classes(cloud) == GROUND):  # a region of a few stray points: no height, no error
-            return TileOutput(index, {"HeightAboveGround": np.full(len(index), np.nan, np.float32)})
-        return TileOutput(index, {"HeightAboveGround": height_above_ground(cloud, self.dtm_cell)[index]})
+        decided = self.survey or survey([cloud])
+        return TileOutput(index, {"HeightAboveGround": heights(cloud, point_classes(cloud), decided,
+                                                               self.dtm_cell)[index]})
 
-    def params(self) -> dict:
-        return {"stage": self.name, "dtm_cell": self.dtm_cell, "margin": self.margin}
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _check_survey(self)
 
 
-@dataclass(frozen=True)
-class FeaturesStage:
+class FeaturesStage(ConfigurableStage):
     """Geometric features (forestseg.compute_features) as a tiled stage: needs a buffer of one radius."""
 
-    radius: float
-    features: tuple = ()
-    n_jobs: int = 1
+    PARAMS = (
+        FEATURES_PARAMS[0],
+        Param("features", list, [], "feature names; empty: the paper's eight", choices=FEATURE_NAMES),
+        _N_JOBS,
+    )
     name = "features"
     fields = ()
     id_fields = ()
@@ -127,12 +129,8 @@ class FeaturesStage:
         return TileOutput(index, {n: (v.astype(np.int32) if n == "number_of_neighbors" else v)[index]
                                   for n, v in values.items()})
 
-    def params(self) -> dict:
-        return {"stage": self.name, **asdict(self)}
 
-
-@dataclass(frozen=True)
-class TreesStage:
+class TreesStage(ConfigurableStage):
     """Tree segmentation (forestseg.segment_trees) as a tiled stage.
 
     A tree belongs to the tile whose core holds its apex; the tile reports all the points of its trees,
@@ -140,8 +138,11 @@ class TreesStage:
     by a tree wins over "no tree", and the tile that owns the point wins among trees.
     """
 
-    algorithm: object
-    class_field: str = "classification"  # the classes to read (ground 2, noise 7 / 18)
+    PARAMS = (
+        Param("algorithm", object, help="the tree segmenter (family its)"),
+        _SURVEY,
+        Param("class_field", str, "classification", "the field of the classes to read (ground 2, noise 7 / 18)"),
+    )
     name = "trees"
     id_fields = ("treeID",)
 
@@ -158,7 +159,7 @@ class TreesStage:
         if self.class_field != "classification" and self.class_field in cloud.attrs:
             cloud = cloud.with_fields(classification=cloud.attrs[self.class_field])
         try:
-            labelled, table = segment_trees(cloud, self.algorithm)
+            labelled, table = segment_trees(cloud, self.algorithm, survey=self.survey)
         except EmptyCloudError:  # a tile with no vegetation
             index = np.flatnonzero(owned)
             return TileOutput(index, {"treeID": np.zeros(len(index), np.int32)}, np.full(len(index), 2, np.uint8))
@@ -174,27 +175,28 @@ class TreesStage:
         priority = np.where(tree > 0, np.where(owned[index], 0, 1), 2).astype(np.uint8)
         return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()))
 
-    def params(self) -> dict:
-        return {"stage": self.name, "algorithm": type(self.algorithm).__name__, "class_field": self.class_field,
-                **self.algorithm.params()}
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _check_algorithm(self, "algorithm", "its")
+        _check_survey(self)
 
 
-@dataclass(frozen=True)
-class LayersStage:
+class LayersStage(ConfigurableStage):
     """The per-point part of :func:`forestseg.layers.vegetation.vegetation_layers` as a tiled stage.
 
     Per tile (and its buffer) it computes the height, the features on the vegetation points (neither ground,
     class 2, nor noise, 7 / 18), ``number_of_neighbors`` and the per-point ``layer``, and reports them for the
-    points the tile owns (with the classification, which only CSF changes). The tables are summed from the
-    assembled outputs by :func:`tiled_layers`.
+    points the tile owns (with the working classes). The tables are summed from the assembled outputs by
+    :func:`forestseg.engine.tiling.tiled_layers`.
 
     Height: ``height_ref="lowest"``: ``z - lowest`` (``lowest``: the lowest non-noise z of all inputs, found
-    before the run). ``"ground"``: the files' ``HeightAboveGround`` when they have it (exact); else a TIN over
-    the ground points (class 2) of the tile and its buffer (``dtm_margin`` metres around the tile: equal to
-    the TIN over all ground points except where the triangulation near the region's edge differs, i.e. very
-    nearly, not bit-for-bit); a region with no ground point at all is first ground-filtered with CSF, which
-    is *not* tile-invariant (CSF's cloth depends on the region), so such heights and classes depend on the
-    tiling.
+    before the run). ``"ground"``: the region's ``HeightAboveGround`` when it has it (``forestseg run`` chains
+    :class:`HeightStage` before this stage); else the region is prepared as the verbs prepare a cloud
+    (:func:`forestseg.preprocessing.prepare` with `survey`, or the region's own survey when None): a TIN over
+    the ground points of the tile and its buffer (``dtm_margin`` metres around the tile: equal to the TIN over
+    all ground points except where the triangulation near the region's edge differs, i.e. very nearly, not
+    bit-for-bit); CSF where the survey says so, which is *not* tile-invariant (CSF's cloth depends on the
+    region), so such heights and classes depend on the tiling.
 
     Features of an owned point are exact (equal to the untiled run) when the buffer is at least ``radius``,
     since its sphere then lies inside the region; the buffer is ``max(radius, dtm_margin)`` with
@@ -203,13 +205,17 @@ class LayersStage:
     tables summed from the outputs equal the untiled ones to rounding.
     """
 
-    radius: float
-    features: tuple = ()
-    heights: tuple = (0.5, 2.0)
-    height_ref: str = "ground"
-    lowest: float = 0.0
-    dtm_margin: float = 5.0
-    n_jobs: int = 1
+    PARAMS = (
+        FEATURES_PARAMS[0],
+        Param("features", list, [], "feature names; empty: the paper's eight", choices=FEATURE_NAMES),
+        *(p for p in LAYERS_PARAMS if p.name in ("heights", "height_ref")),
+        Param("lowest", float, 0.0, "zero of height_ref lowest: the lowest non-noise z of all inputs", unit="m"),
+        Param("dtm_margin", float, 5.0, "margin around a tile for its ground TIN (0: the inputs carry heights)",
+              unit="m", low=0),
+        _N_JOBS,
+        _SURVEY,
+        HEIGHT_PARAMS[0],
+    )
     name = "layers"
     fields = ("classification", "HeightAboveGround")
     id_fields = ()
@@ -225,16 +231,13 @@ class LayersStage:
         if self.height_ref == "lowest":
             h = cloud.xyz[:, 2] - float(self.lowest)
             return h, h.astype(np.float32), "HeightAboveLowest", point_classes(cloud)
-        if "HeightAboveGround" not in cloud.attrs:
-            if not (point_classes(cloud) == GROUND).any():
-                try:
-                    cloud = classify_ground(cloud)  # not tile-invariant: see the class docstring
-                except EmptyCloudError:  # fewer than 3 points that are not noise: no height
-                    nan = np.full(len(cloud), np.nan, np.float32)
-                    return nan.astype(np.float64), nan, "HeightAboveGround", point_classes(cloud)
-            cloud = normalize_height(cloud)
+        if "HeightAboveGround" in cloud.attrs:
+            cls = point_classes(cloud)
+        else:  # prepared as the verbs prepare a cloud: not tile-invariant, see the class docstring
+            cls, hag, _ = prepare(cloud, self.survey, dtm_cell=self.dtm_cell)
+            cloud = cloud.with_fields(HeightAboveGround=hag)
         hag = np.asarray(cloud.attrs["HeightAboveGround"])
-        return hag.astype(np.float64), hag, "HeightAboveGround", point_classes(cloud)
+        return hag.astype(np.float64), hag, "HeightAboveGround", cls
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         names = feature_names(list(self.features) or None)
@@ -261,8 +264,9 @@ class LayersStage:
                 values[f] = full[index]
         return TileOutput(index, values)
 
-    def params(self) -> dict:
-        return {"stage": self.name, **asdict(self)}
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _check_survey(self)
 
 
 def _features_or_none(xyz, radius, names, n_jobs):

@@ -33,9 +33,9 @@ COMPONENTS = {"ground": 1, "grass": 2, "shrub": 3, "stem": 4, "branch": 5, "crow
 DEFAULT_ORIGIN = (500000.0, 4000000.0, 100.0)
 
 # Ground-based platforms: keep probability exp(-h / decay), decay in metres above ground.
-_GROUND_BASED = {"backpack": 12.0, "mls": 12.0, "tls": 15.0}
+_GROUND_BASED = {"mls": 12.0, "tls": 15.0}
 # Aerial platforms: keep probability decays with depth below the local canopy top (metres).
-_AERIAL = {"airborne": 3.0, "als": 3.0, "uav": 5.0}
+_AERIAL = {"als": 3.0, "uls": 5.0}
 _AERIAL_FLOOR = 0.02  # some pulses always reach stems and ground
 _AERIAL_CELL = 1.0  # canopy-top raster cell (m)
 
@@ -546,7 +546,7 @@ def _origin(origin):
 # -------------------------------------------------------------------------------------------- make_plot
 
 
-def make_plot(seed=0, kind: str = "plantation", platform: str = "backpack", size: float = 30.0,
+def make_plot(seed=0, kind: str = "plantation", platform: str = "mls", size: float = 30.0,
               density: float = 400.0, n_trees: int | None = None, slope_deg: float = 8.0,
               noise_fraction: float = 0.002, species: str = "broadleaf", *,
               stems_per_ha: float | None = None, mean_height: float = 20.0, mean_dbh: float | None = None,
@@ -564,10 +564,10 @@ def make_plot(seed=0, kind: str = "plantation", platform: str = "backpack", size
         ``"plantation"``: stems on a regular grid with small jitter and similar sizes (heights within
         ±12 %). ``"natural"``: Poisson-disc spacing (minimum distance ~0.6 × mean spacing), varied sizes
         and ~20 % suppressed trees (35-65 % of the mean height, narrower crowns).
-    platform : {"backpack", "tls", "mls", "airborne", "als", "uav"}
+    platform : {"mls", "tls", "als", "uls"}
         Ground-based platforms keep a candidate point with probability ``exp(-h / 12 m)`` (15 m for
         ``"tls"``), h being its height above ground, and see stems densely. Aerial ones keep it with
-        probability ``0.02 + 0.98 * exp(-depth / 3 m)`` (5 m for ``"uav"``), depth being its distance below
+        probability ``0.02 + 0.98 * exp(-depth / 3 m)`` (5 m for ``"uls"``), depth being its distance below
         the highest candidate in its 1 m cell: points lie mainly on the upper crown surface, stems and
         ground under the canopy are sparse.
     size : float

@@ -16,11 +16,10 @@ Two families of methods behind one verb (lidR style, algorithm objects with ``fa
 * :class:`CHMSegmenter` -- the raster baseline: canopy height model, variable-window local maxima
   (lidR ``lmf``) and seeded region growing of crowns (lidR ``dalponte2016``).
 
-The verb owns the shared work: noise classes (7, 18) and isolated points (:func:`isolated_points`: raw
-scans arrive with their noise unclassified) are never trees; ground comes from class 2 when the cloud has
-it; a cloud of trees alone (:func:`lower_envelope`) is measured from its lowest points; else ground comes
-from :class:`~forestseg.preprocessing.CSF`; ``HeightAboveGround`` is taken from the cloud when present.
-What it measured (density, platform, ground source) is in the returned info. It returns a new cloud with ``treeID``
+The verb owns the shared work: a cloud without heights is prepared as ``forestseg run`` prepares it
+(:func:`forestseg.preprocessing.prepare`: the run's one decision of platform and ground source, outliers,
+ground, heights); noise classes (7, 18) and isolated points (:func:`isolated_points`: raw scans arrive with
+their noise unclassified) are never trees. The survey's decisions are in the returned info. It returns a new cloud with ``treeID``
 (int32, 0 = not a tree) and ``HeightAboveGround`` (float32) and a per-tree table (dict of columns).
 
 References
@@ -34,12 +33,11 @@ Popescu, S. C., Wynne, R. H. (2004). Seeing the trees in the forest (variable wi
 from ..grid.raster import canopy_height_model
 from .chm import CHMSegmenter, locate_tops, locate_tops_points, top_dynamics
 from .gae import GAESegmenter
-from .measure import DENSE_POINTS_PER_M2, isolated_points, lower_envelope, measure_cloud
-from .segment import GROUND_HEIGHT, PLATFORMS, TREE_ONLY_SHARE, SegmentContext, prepare, segment_trees
+from .measure import isolated_points
+from .segment import GROUND_HEIGHT, SegmentContext, context, segment_trees
 from .stems import STEM_BAND, find_stems
 from .table import TABLE_FIELDS, tree_table
 
 __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model", "locate_tops",
-           "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "find_stems", "measure_cloud", "isolated_points",
-           "lower_envelope", "prepare", "SegmentContext", "PLATFORMS", "DENSE_POINTS_PER_M2", "STEM_BAND",
-           "GROUND_HEIGHT", "TREE_ONLY_SHARE"]
+           "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "find_stems", "isolated_points",
+           "context", "SegmentContext", "STEM_BAND", "GROUND_HEIGHT"]

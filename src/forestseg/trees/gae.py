@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 from ..core.params import Configurable, Param, check_values
 from ..core.errors import EmptyCloudError
 from ..preprocessing import RadiusOutliers, voxel_downsample
-from .cells import argmax_per_group, follow_to_root
+from ..grid.cells import argmax_per_group, follow_to_root
 from .chm import CHMSegmenter
 from .stems import STEM_BAND, find_stems
 
@@ -185,13 +185,13 @@ class GAESegmenter(Configurable):
         if not (ctx.hag[veg] >= cfg["min_tree_height"]).any():
             raise EmptyCloudError(f"segment_trees: no vegetation point above min_tree_height="
                                   f"{cfg['min_tree_height']:g} m")
-        if cfg["partition"] == "seeded" and cfg["airborne_crowns"] and ctx.info.get("platform") == "airborne":
+        if cfg["partition"] == "seeded" and cfg["airborne_crowns"] and ctx.airborne:
             # airborne scans see crowns from above, not the stems and branches a graph would follow: the
             # CHM crowns are the trees (MixedConifer: graph 64 % of the canopy points in a tree, CHM 100 %)
             ctx.info.update(crowns="CHM (airborne)")
             return CHMSegmenter(min_height=cfg["min_tree_height"]).segment(ctx)
         stem_of = np.zeros(len(ctx.xyz), dtype=np.int64)
-        use_stems = cfg["stem_seeds"] and ctx.info.get("platform") == "dense"
+        use_stems = cfg["stem_seeds"] and not ctx.airborne
         share_rule = use_stems and cfg["airborne_crowns"] and cfg["min_stem_share"] > 0
         tall = ctx.vegetation(cfg["min_tree_height"])
         canopy = None  # the CHM tops of the points that can be trees: the stem share and the seeds use them

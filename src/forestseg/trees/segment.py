@@ -9,21 +9,24 @@ import numpy as np
 from ..core.params import check_family
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
-from ..preprocessing import CSF, GROUND, NOISE_CLASSES, ground_model, point_classes
-from ..preprocessing.ground import terrain_plane
+from ..preprocessing import GROUND, NOISE_CLASSES, Survey, point_classes, prepare
+from ..preprocessing import survey as measure
+from ..preprocessing.survey import check_platform
 from .gae import GAESegmenter
-from .measure import isolated_points, lower_envelope, measure_cloud
-from .cells import argmax_per_group
+from .measure import isolated_points
+from ..grid.cells import argmax_per_group
 from .table import tree_table
 
 
 class SegmentContext:
     """What the verb prepared for an algorithm: coordinates, noise/ground masks, height above ground, and
-    what was measured of the data (``info``: density, platform, ground source, isolated points)."""
+    what was measured of the data (``info``: density, platform, ground source, isolated points), and whether
+    the data is airborne."""
 
-    def __init__(self, xyz, noise, ground, hag, info=None):
+    def __init__(self, xyz, noise, ground, hag, info=None, airborne: bool = False):
         self.xyz, self.noise, self.ground, self.hag = xyz, noise, ground, hag
         self.info: dict = dict(info or {})
+        self.airborne = airborne  # crowns seen from above only: no stem is looked for
 
     def vegetation(self, min_height: float) -> np.ndarray:
         return ~self.noise & ~self.ground & (self.hag >= min_height)
@@ -31,64 +34,35 @@ class SegmentContext:
 
 #: Points of a height-normalised cloud without ground class that lie lower than this (m) are its ground.
 GROUND_HEIGHT = 0.1
+#: Isolation cells (m) of sparse airborne data: 2.5 point spacings, within these bounds; dense data: the lower.
+ISOLATION_CELL = (0.5, 2.0)
+ISOLATION_SPACINGS = 2.5
 
 
-#: Share of raised cells (see :func:`lower_envelope`) above which a cloud is taken as trees without ground.
-TREE_ONLY_SHARE = 0.45
+def context(cloud: PointCloud, decided: Survey) -> SegmentContext:
+    """What the segmenters see of a cloud that has its working classes and ``HeightAboveGround`` (the stages
+    of ``forestseg run``, or :func:`forestseg.preprocessing.prepare` inside the verb).
 
-
-def prepare(cloud: PointCloud, platform: str | None = None) -> SegmentContext:
-    """Noise, ground and heights for the segmenters, from what the cloud holds.
-
-    Noise: classes 7 and 18, and the isolated points of :func:`isolated_points` (raw scans arrive with
-    their noise unclassified; tree tops must not be found on it). Ground: class 2 when present; else a
-    cloud of trees alone (:func:`lower_envelope`) has no ground and its heights are measured from its
-    lowest points; else CSF. The cloud's own ``HeightAboveGround`` is used when present (without class 2,
-    its points under :data:`GROUND_HEIGHT` are the ground)."""
+    Noise: classes 7 and 18, and the isolated points of :func:`isolated_points` (raw scans arrive with their
+    noise unclassified; tree tops must not be found on it). Ground: class 2; a height-normalised cloud without
+    it has its points under :data:`GROUND_HEIGHT` as ground, a cloud of trees alone none."""
     classification = point_classes(cloud)
     xyz = cloud.xyz
-    noise = np.isin(classification, NOISE_CLASSES)
-    measured = measure_cloud(xyz[~noise]) if (~noise).any() else measure_cloud(xyz)
-    if platform is not None:
-        measured["platform"] = platform
-    ground = classification == GROUND
+    hag = np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
+    noise = np.isin(classification, NOISE_CLASSES) | ~np.isfinite(hag)
+    ground = (classification == GROUND) & ~noise
+    info = {"points_per_m2": decided.points_per_m2, "spacing_m": decided.spacing_m, "platform": decided.platform,
+            "ground": decided.ground}
     cand = np.flatnonzero(~noise & ~ground)
-    cell = 0.5 if measured["platform"] == "dense" else float(np.clip(2.5 * measured["spacing_m"], 0.5, 2.0))
+    cell = ISOLATION_CELL[0] if not decided.airborne else \
+        float(np.clip(ISOLATION_SPACINGS * decided.spacing_m, *ISOLATION_CELL))
     isolated = np.zeros(len(cloud), dtype=bool)
     isolated[cand] = isolated_points(xyz[cand], cell)
     noise = noise | isolated
-    measured.update(n_isolated=int(isolated.sum()), isolation_cell_m=cell)
-    hag = None
-    if "HeightAboveGround" in cloud.attrs:
-        hag = np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64)
-        measured["ground"] = "HeightAboveGround field"
-    if not ground.any() and hag is not None:
-        ground = ~noise & (hag < GROUND_HEIGHT)  # height-normalised: the ground is at 0, no need to find it
-        measured["ground"] = f"HeightAboveGround < {GROUND_HEIGHT:g} m"
-    if not ground.any():
-        cand = np.flatnonzero(~noise)
-        if len(cand) < 3:
-            raise EmptyCloudError(f"segment_trees: {cloud.source}: fewer than 3 points that are not noise")
-        surface, raised = lower_envelope(xyz[cand])
-        measured["raised_cell_share"] = round(raised, 3)
-        if raised > TREE_ONLY_SHARE:
-            measured.setdefault("ground", "none (trees alone): heights above the stem bases")
-            if hag is None:
-                hag = np.full(len(cloud), -1.0)  # noise: below every tree
-                hag[cand] = np.maximum(xyz[cand, 2] - surface, 0.0)
-        else:
-            ground = np.zeros(len(cloud), dtype=bool)
-            ground[cand] = CSF().ground_mask(xyz[cand])
-            measured.setdefault("ground", "CSF")
-            slope_x, slope_y, _ = terrain_plane(xyz[cand] - xyz[cand].min(axis=0))
-            measured["terrain_slope_percent"] = round(100.0 * float(np.hypot(slope_x, slope_y)), 1)
-    else:
-        measured.setdefault("ground", "class 2")
-    if hag is None:
-        if not ground.any():
-            raise EmptyCloudError(f"segment_trees: {cloud.source}: no ground point found")
-        hag = xyz[:, 2] - ground_model(xyz[ground])(xyz[:, :2])
-    return SegmentContext(xyz, noise, ground, hag, measured)
+    info.update(n_isolated=int(isolated.sum()), isolation_cell_m=cell)
+    if not ground.any() and decided.ground != "trees alone":
+        ground = ~noise & (hag < GROUND_HEIGHT)  # height-normalised: the ground is at 0
+    return SegmentContext(xyz, noise, ground, hag, info, decided.airborne)
 
 
 def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
@@ -111,28 +85,29 @@ def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarra
     return out
 
 
-#: ``platform`` choices of :func:`segment_trees`, and the data class each one means.
-PLATFORMS = {"als": "airborne", "uls": "dense", "mls": "dense", "tls": "dense"}
-
-
 def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", return_info: bool = False,
-                  platform: str | None = None):
+                  platform: str | None = None, survey: Survey | None = None):
     """Segment individual trees.
 
     Parameters
     ----------
     cloud : PointCloud
-        Any cloud; Classification 2 = ground is used when present (else CSF finds the ground), classes
-        7 and 18 (noise) are never trees, ``HeightAboveGround`` is used when present.
+        Any cloud. Without a ``HeightAboveGround`` field it is prepared as ``forestseg run`` prepares it
+        (:func:`forestseg.preprocessing.prepare`: isolated outliers, the file's ground class or CSF's, or
+        trees alone, then heights); with one, its Classification (2 ground, 7 / 18 noise) and heights are
+        used as they are. Its Classification is never changed.
     algorithm : GAESegmenter or CHMSegmenter, default=GAESegmenter()
     attribute : str, default="treeID"
         Name of the output field.
     return_info : bool, default=False
-        Also return a dict of diagnostics: what was measured of the data (``points_per_m2``,
-        ``spacing_m``, ``platform``, ``ground``, ``n_isolated``), number of stems and tops, graph size...
+        Also return a dict of diagnostics: the survey's decisions (``points_per_m2``, ``spacing_m``,
+        ``platform``, ``ground``), ``n_isolated``, number of stems and tops, graph size...
     platform : {"als", "uls", "mls", "tls"} or None, default=None
-        The scanner, when known; None measures it from the point density (airborne below
-        :data:`DENSE_POINTS_PER_M2` points per m², else ground-based or dense drone, whose stems are seen).
+        The scanner, when known; None: the survey's (airborne below
+        :data:`forestseg.preprocessing.survey.AIRBORNE_MAX_DENSITY` points per m², else dense: stems are seen).
+    survey : Survey, optional
+        The run's decisions (:func:`forestseg.preprocessing.survey`), when the caller made them on all its
+        inputs together; default: measured on `cloud`.
 
     Returns
     -------
@@ -147,7 +122,7 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     Raises
     ------
     InvalidParameterError
-        Not a tree-segmentation algorithm.
+        Not a tree-segmentation algorithm, or an unknown platform.
     EmptyCloudError
         No point, no vegetation above the minimum tree height, fewer voxels than the graph's K.
     """
@@ -155,12 +130,18 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     check_family(algorithm, "its", "segment_trees")
     if not isinstance(attribute, str) or not attribute:
         raise InvalidParameterError(f"segment_trees: attribute must be a non-empty string, got {attribute!r}")
-    if platform is not None and platform not in PLATFORMS:
-        raise InvalidParameterError(f"segment_trees: platform must be one of {', '.join(PLATFORMS)}, "
-                                    f"got {platform!r}")
+    if platform is not None:
+        check_platform(platform)
     cloud.check()
     t0 = time.perf_counter()
-    ctx = prepare(cloud, None if platform is None else PLATFORMS[platform])
+    work = cloud
+    if "HeightAboveGround" not in cloud.attrs:
+        classes, hag, decided = prepare(cloud, survey)
+        work = cloud.with_fields(classification=classes, HeightAboveGround=hag)
+    else:
+        decided = measure([cloud]) if survey is None else survey
+    decided = decided.with_platform(platform)
+    ctx = context(work, decided)
     min_h = algorithm.lowest_tree_height()
     if not ctx.vegetation(min_h).any():
         raise EmptyCloudError(f"segment_trees: {cloud.source}: no vegetation point above {min_h:g} m")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..grid.raster import hull_areas
-from .cells import argmax_per_group
+from ..grid.cells import argmax_per_group
 from .circles import circle_fits
 from .stems import find_stems
 

@@ -1,4 +1,4 @@
-"""Integer cells of points, the connected groups of occupied cells, and per-group picks (the tree steps' grids)."""
+"""Integer cells of points, the connected groups of occupied cells, and per-group picks."""
 from __future__ import annotations
 
 import numpy as np

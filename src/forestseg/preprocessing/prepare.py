@@ -1,0 +1,109 @@
+"""The one rule of forestseg's working classes and heights, given the run's :class:`~.survey.Survey`.
+
+:class:`forestseg.stages.ClassifyStage` and :class:`forestseg.stages.HeightStage` are these two functions on a
+region; the verbs (``segment_trees``, ``vegetation_layers``) call them on a whole cloud that has no heights
+yet, so that a verb and ``forestseg run`` give the same classes and heights on the same file.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..core.cloud import PointCloud
+from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes
+from .ground import CSF, lowest_per_cell
+from .height import ground_model, height_above_ground
+from .outliers import IsolatedOutliers
+from .survey import ENVELOPE_CELL, Survey, raised_cells, survey
+
+#: CSF's time grows faster than its number of cloth nodes (on the 1.85 km² Flanders SA1 area: 38 k nodes
+#: 6 s, 116 k nodes 58 s, 205 k nodes 218 s): a cloud spread over a large area gets a coarser cloth.
+CLOTH_NODES = 40_000
+#: CSF needs this many points that are not noise.
+CSF_MIN_POINTS = 3
+
+
+def cloth_for(ground: CSF, clouds) -> CSF:
+    """`ground`, or the same with the coarser multiple of 0.5 m that keeps the cloth of the largest input's
+    bounding box within :data:`CLOTH_NODES` nodes."""
+    area = max((float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds if len(c)), default=0.0)
+    needed = math.ceil(2.0 * math.sqrt(area / CLOTH_NODES)) / 2.0
+    return ground if needed <= ground.cloth_resolution else ground.replace(cloth_resolution=needed)
+
+
+def flag_outliers(cloud: PointCloud, outliers) -> np.ndarray:
+    """The file's classes (1 where there are none, uint8) with the outliers `outliers` finds as 7 (noise
+    already in the file stays)."""
+    work = point_classes(cloud).astype(np.uint8) if "classification" in cloud.attrs else \
+        np.full(len(cloud), UNCLASSIFIED, np.uint8)
+    if outliers is not None and len(cloud) > getattr(outliers, "k", 0) + 1:
+        flagged = outliers.mask(cloud.xyz) & ~np.isin(work, NOISE_CLASSES)
+        work = np.where(flagged, NOISE, work).astype(np.uint8)
+    return work
+
+
+def add_ground(cloud: PointCloud, classes: np.ndarray, ground, decided: Survey) -> np.ndarray:
+    """`classes` with the ground the survey decided: the file's class 2 as it is, or CSF's where it finds the
+    ground (the other vendor classes are kept; CSF only on a cloud of at least 3 points that are not noise)."""
+    use_csf = decided.ground == "CSF" or (decided.ground == "class 2 where present, else CSF"
+                                          and not np.any(classes == GROUND))
+    candidates = np.flatnonzero(~np.isin(classes, NOISE_CLASSES))
+    if not use_csf or len(candidates) < CSF_MIN_POINTS:
+        return classes
+    found = np.zeros(len(cloud), dtype=bool)
+    found[candidates] = ground.ground_mask(cloud.xyz[candidates])
+    work = classes.copy()
+    work[work == GROUND] = UNCLASSIFIED  # only ground / not ground comes from CSF
+    work[found] = GROUND
+    return work
+
+
+def working_classes(cloud: PointCloud, outliers, ground, decided: Survey) -> np.ndarray:
+    """forestseg's classes of `cloud` (uint8): :func:`flag_outliers`, then :func:`add_ground`."""
+    return add_ground(cloud, flag_outliers(cloud, outliers), ground, decided)
+
+
+def heights(cloud: PointCloud, classes: np.ndarray, decided: Survey, dtm_cell: float = 0.5) -> np.ndarray:
+    """``HeightAboveGround`` of every point (float32) as `decided`: the cloud's own field; above the stem
+    bases for trees alone (a TIN through the lowest points of the cells that are not raised, see
+    :func:`~.survey.raised_cells`; never below 0 for points that are not noise); else a TIN over the ground
+    points (`classes` 2). NaN everywhere where the cloud has no ground point: a region of a few stray points
+    gets no height rather than failing the run."""
+    if decided.ground == "HeightAboveGround field" and "HeightAboveGround" in cloud.attrs:
+        return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float32)
+    if decided.ground == "trees alone":
+        signal = ~np.isin(classes, NOISE_CLASSES)
+        if signal.sum() < CSF_MIN_POINTS:
+            return np.full(len(cloud), np.nan, np.float32)
+        lowest = lowest_per_cell(cloud.xyz[signal], ENVELOPE_CELL)
+        base = ground_model(lowest[~raised_cells(lowest)], ENVELOPE_CELL)
+        h = cloud.xyz[:, 2] - base(cloud.xyz[:, :2])
+        return np.where(signal, np.maximum(h, 0.0), h).astype(np.float32)
+    if not np.any(classes == GROUND):
+        return np.full(len(cloud), np.nan, np.float32)
+    return height_above_ground(cloud.with_fields(classification=classes), dtm_cell)
+
+
+def prepare(cloud: PointCloud, decided: Survey | None = None, outliers=None, ground=None,
+            dtm_cell: float = 0.5) -> tuple[np.ndarray, np.ndarray, Survey]:
+    """(working classes, heights, survey) of a cloud as ``forestseg run`` makes them with its defaults
+    (:class:`IsolatedOutliers`, :class:`CSF` with the cloth of :func:`cloth_for`), for the verbs. The survey,
+    when not given, is measured after the outliers are flagged, as in the run."""
+    outliers = IsolatedOutliers() if outliers is None else outliers
+    ground = cloth_for(CSF() if ground is None else ground, [cloud])
+    classes = flag_outliers(cloud, outliers)
+    if decided is None:
+        decided = survey([cloud.with_fields(classification=classes)])
+    classes = add_ground(cloud, classes, ground, decided)
+    return classes, heights(cloud, classes, decided, dtm_cell), decided
+
+
+def ensure_height(cloud: PointCloud, ground=None, dtm_cell: float = 0.5) -> tuple[PointCloud, np.ndarray, str]:
+    """(the cloud with ``HeightAboveGround``, its working classes, where the heights came from: one of
+    :data:`~.survey.GROUND_SOURCES`), by :func:`prepare`; a ``HeightAboveGround`` field already there is kept.
+    The input is not modified and its Classification is left as it is."""
+    classes, h, decided = prepare(cloud, ground=ground, dtm_cell=dtm_cell)
+    if "HeightAboveGround" not in cloud.attrs:
+        cloud = cloud.with_fields(HeightAboveGround=h)
+    return cloud, classes, decided.ground
