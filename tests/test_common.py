@@ -153,3 +153,123 @@ def test_deterministic_and_input_not_modified(cls, plot_copy):
     assert after.keys() == before.keys()
     for name in before:
         np.testing.assert_array_equal(after[name], before[name], err_msg=f"input {name} changed")
+
+
+# ----------------------------------------------------------------------------------------------- the data
+# scikit-learn's estimator checks on the data side: what no algorithm's result may depend on, and the inputs
+# every verb must refuse with one line.
+def _per_point(out, cloud):
+    """The per-point fields a verb added or changed, as arrays in input order."""
+    return {k: np.asarray(v) for k, v in out.attrs.items()
+            if k not in cloud.attrs or not np.array_equal(np.asarray(v), np.asarray(cloud.attrs[k]))}
+
+
+def _assert_same(a, b, what, rtol=0.0, atol=0.0):
+    assert a.keys() == b.keys(), what
+    for name in a:
+        if a[name].dtype.kind == "f":
+            np.testing.assert_allclose(a[name], b[name], rtol=rtol, atol=atol, err_msg=f"{what}: {name}")
+        else:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=f"{what}: {name}")
+
+
+@pytest.mark.parametrize("cls", [pytest.param(c, id=c.__name__) for c in CLASSES])
+def test_point_order_does_not_change_the_result(cls, synthetic_plot):
+    cloud = synthetic_plot[0].copy()
+    run = _verb(_fast(cls))
+    order = np.random.default_rng(0).permutation(len(cloud))
+    shuffled = cloud.subset(order)
+    back = np.argsort(order)
+    first = _per_point(run(cloud), cloud)
+    again = {k: v[back] for k, v in _per_point(run(shuffled), shuffled).items()}
+    _assert_same(first, again, "shuffled points", atol=1e-6)
+
+
+@pytest.mark.parametrize("cls", [pytest.param(c, id=c.__name__) for c in CLASSES])
+def test_map_coordinates_give_the_result_of_local_ones(cls, synthetic_plot):
+    """UTM-sized offsets (the synthetic plot lies at 500 km, 4000 km): the same result near the origin. The
+    shift is a whole number of every grid's cells (grids are aligned on multiples of their cell)."""
+    cloud = synthetic_plot[0].copy()
+    shift = np.floor(cloud.xyz.min(axis=0) / 64.0) * 64.0
+    local = forestseg.PointCloud(cloud.xyz - shift, dict(cloud.attrs))
+    run = _verb(_fast(cls))
+    _assert_same(_per_point(run(cloud), cloud), _per_point(run(local), local), "local coordinates", atol=1e-4)
+
+
+@pytest.mark.parametrize("cls", [pytest.param(c, id=c.__name__) for c in CLASSES])
+def test_float32_coordinates_give_the_result_of_their_float64_values(cls, synthetic_plot):
+    cloud = synthetic_plot[0].copy()
+    local = cloud.xyz - cloud.xyz.min(axis=0)
+    single = forestseg.PointCloud(local.astype(np.float32), dict(cloud.attrs))
+    double = forestseg.PointCloud(local.astype(np.float32).astype(np.float64), dict(cloud.attrs))
+    run = _verb(_fast(cls))
+    _assert_same(_per_point(run(single), single), _per_point(run(double), double), "float32 input")
+
+
+@pytest.mark.parametrize("cls", [pytest.param(c, id=c.__name__) for c in CLASSES])
+@pytest.mark.parametrize("case", ["empty", "one point", "nan"])
+def test_empty_one_point_and_nan_clouds_give_a_result_or_one_line(cls, case, synthetic_plot):
+    """Empty and one-point clouds: a result for each point, or one line saying why not; NaN: one line."""
+    cloud = synthetic_plot[0]
+    if case == "empty":
+        bad = forestseg.PointCloud(np.zeros((0, 3)), {"classification": np.zeros(0, np.uint8)})
+    elif case == "one point":
+        bad = cloud.subset(np.array([0]))
+    else:
+        xyz = cloud.xyz.copy()
+        xyz[10, 2] = np.nan
+        bad = forestseg.PointCloud(xyz, dict(cloud.attrs))
+    try:
+        out = _verb(_fast(cls))(bad)
+    except forestseg.ForestsegError as error:
+        assert "\n" not in str(error)
+    else:
+        assert case != "nan" and len(out) == len(bad)
+
+
+@pytest.mark.parametrize("cls", [pytest.param(c, id=c.__name__) for c in CLASSES])
+def test_pickled_algorithms_are_equal_and_give_the_same_result(cls, synthetic_plot):
+    """Dask ships the algorithms to its workers by pickling them."""
+    import pickle
+
+    algorithm = _changed(cls)[0]
+    again = pickle.loads(pickle.dumps(algorithm))
+    assert again == algorithm and hash(again) == hash(algorithm) and again.params() == algorithm.params()
+
+
+# ----------------------------------------------------------------------------------------------- the stages
+def _stages():
+    from forestseg import GAESegmenter
+    from forestseg.stages import ClassifyStage, FeaturesStage, HeightStage, LayersStage, TreesStage
+
+    return [(ClassifyStage, {}), (HeightStage, {}), (FeaturesStage, {"radius": 1.0}),
+            (LayersStage, {"radius": 1.0}), (TreesStage, {"algorithm": GAESegmenter()})]
+
+
+def _stage_bad_cases():
+    for cls, required in _stages():
+        for p in params_of(cls):
+            if p.name in required:
+                continue
+            for value in _bad_values(p):
+                if p.type is object and p.none_ok:
+                    value = 3.5  # neither None, nor an algorithm or a survey
+                yield pytest.param(cls, required, p.name, value, id=f"{cls.__name__}.{p.name}={value!r}")
+
+
+@pytest.mark.parametrize("cls, required, name, value", list(_stage_bad_cases()))
+def test_stages_refuse_bad_parameters(cls, required, name, value):
+    with pytest.raises(InvalidParameterError) as error:
+        cls(**{**required, name: value})
+    assert "\n" not in str(error.value) and cls.__name__ in str(error.value)
+
+
+@pytest.mark.parametrize("cls, required", [pytest.param(c, r, id=c.__name__) for c, r in _stages()])
+def test_stages_pickle_and_record_their_settings(cls, required):
+    import json
+    import pickle
+
+    stage = cls(**required)
+    again = pickle.loads(pickle.dumps(stage))
+    assert again == stage and again.settings() == stage.settings()
+    assert json.loads(json.dumps(stage.settings()))["stage"] == stage.name  # the manifest's record

@@ -233,12 +233,12 @@ def test_csf_runs_on_one_openmp_thread_in_any_thread(monkeypatch):
     from forestseg.preprocessing import CSF
     from forestseg.preprocessing import ground
 
-    module = ground._csf_single_threaded()
-    if not ground._OPENMP:
+    module = ground.csf_module()
+    if not ground.OPENMP_RUNTIMES:
         pytest.skip("no OpenMP runtime found for CSF")
     if os.cpu_count() == 1:
         pytest.skip("one core: OpenMP uses one thread anyway")
-    runtime = ground._OPENMP[0]
+    runtime = ground.OPENMP_RUNTIMES[0]
     seen = []
     real = module.CSF
 
@@ -278,7 +278,7 @@ def test_csf_from_several_threads_gives_identical_classes():
 def test_sparse_tile_features_use_no_fake_points(monkeypatch):
     """A region where no point has 3 neighbours gets NaN features from the points it has, nothing added."""
     import forestseg.stages.steps as stages
-    from forestseg.stages.steps import _features_or_none
+    from forestseg.stages.steps import region_features
 
     sizes = []
     real = stages.compute_features
@@ -289,7 +289,7 @@ def test_sparse_tile_features_use_no_fake_points(monkeypatch):
 
     monkeypatch.setattr(stages, "compute_features", spy)
     xyz = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [10, 10, 0]])
-    values = _features_or_none(xyz, 1.0, ("planarity", "number_of_neighbors"), 1)
+    values = region_features(xyz, 1.0, ("planarity", "number_of_neighbors"), 1)
     assert sizes == [4]
     assert np.isnan(values["planarity"]).all() and values["number_of_neighbors"].tolist() == [1, 1, 1, 1]
 
@@ -338,10 +338,10 @@ def test_tiled_rerun_after_the_input_changed_recomputes(user_file, tmp_path, cle
 
 def test_a_second_run_on_the_same_outputs_stops_at_once(small_plot, tmp_path, capsys):
     from forestseg.stages import FeaturesStage
-    from forestseg.engine.tiling import _locked, default_work_dir
+    from forestseg.engine.tiling import locked_work_dir, default_work_dir
 
     out = tmp_path / "a.laz"
-    with _locked(default_work_dir(FeaturesStage(0.5), [out])):  # a run in progress on these outputs
+    with locked_work_dir(default_work_dir(FeaturesStage(0.5), [out])):  # a run in progress on these outputs
         assert main(["features", str(small_plot), "-o", str(out), *TILED]) == 2
         assert "another forestseg run" in _one_error_line(capsys)
     assert not out.exists()
@@ -585,13 +585,13 @@ def test_feature_kernel_runs_in_interruptible_blocks(monkeypatch):
     import forestseg.features.geometric as features
 
     calls = []
-    real = features._kernel
+    real = features.feature_kernel
 
     def counting(*args):
         calls.append(len(args[7]) - 1)  # blocks in this call
         return real(*args)
 
-    monkeypatch.setattr(features, "_kernel", counting)
+    monkeypatch.setattr(features, "feature_kernel", counting)
     xyz = np.random.default_rng(0).uniform(0, 20, (400_000, 3))
     features.compute_features(xyz, 0.3, ["planarity"], n_jobs=1)
     assert len(calls) > 8
@@ -634,7 +634,7 @@ def test_local_dask_cluster_listens_on_loopback_only(monkeypatch):
 
     monkeypatch.setattr(distributed, "LocalCluster", Fake)
     with pytest.raises(RuntimeError, match="stop here"):
-        tiling._client(1, None, True)
+        tiling.dask_client(1, None)
     assert seen["host"] == "127.0.0.1" and str(seen["dashboard_address"]).startswith("127.0.0.1")
 
 

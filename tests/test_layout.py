@@ -33,6 +33,11 @@ def _private_imports(path: Path, package: Path = PACKAGE):
                 modules.add(alias.asname or alias.name)
             elif alias.name.startswith("_") and not alias.name.startswith("__"):
                 yield node.lineno, f"from {'.' * node.level}{node.module or ''} import {alias.name}"
+    for node in ast.walk(tree):  # import forestseg.x.y as name
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == package.name and alias.asname:
+                    modules.add(alias.asname)
     for node in ast.walk(tree):
         if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in modules \
                 and node.attr.startswith("_") and not node.attr.startswith("__"):
@@ -43,6 +48,12 @@ def test_no_private_name_is_imported_across_modules():
     found = [f"{path.relative_to(PACKAGE)}:{line}: {text}"
              for path in sorted(PACKAGE.rglob("*.py")) for line, text in _private_imports(path)]
     assert not found, "private names used across modules:\n" + "\n".join(found)
+
+
+def test_no_test_reaches_a_private_name():
+    tests = Path(__file__).parent
+    found = [f"{path.name}:{line}: {text}" for path in sorted(tests.glob("*.py")) for line, text in _private_imports(path)]
+    assert not found, "tests that use private names of forestseg:\n" + "\n".join(found)
 
 
 def test_the_check_finds_private_names(tmp_path):

@@ -293,7 +293,7 @@ def test_locate_tops_points():
 
 
 def test_a_stemless_tree_above_the_stem_band_joins_the_tree_it_touches_most():
-    from forestseg.trees.gae import _join_floating
+    from forestseg.trees.gae import join_floating
 
     # nodes: stem trees 1 and 2 (labels <= n_stems); tree 3 (no stem) floats at 4-6 m beside tree 1;
     # tree 4 (no stem) comes down to the ground and stays
@@ -303,6 +303,6 @@ def test_a_stemless_tree_above_the_stem_band_joins_the_tree_it_touches_most():
     dst = np.array([1, 2, 5, 6, 7, 6, 7, 9, 10, 4])
     info = {}
     ctx = type("Ctx", (), {"info": info})()
-    out = _join_floating(label, hag, src, dst, 2, ctx)
+    out = join_floating(label, hag, src, dst, 2, ctx)
     assert out.tolist() == [1, 1, 1, 2, 2, 1, 1, 1, 4, 4, 4]  # tree 3: two edges to tree 1, one to tree 2
     assert info["n_floating_crowns"] == 1

@@ -660,17 +660,31 @@ def _examples(*lines) -> str:
 
 
 def _method_flags(p, registry: dict, title: str) -> None:
-    """The flags of every method's declared Params (a flag shared by two methods appears once)."""
+    """The flags of every method's declared Params; a flag that several methods declare appears once, its
+    help saying what it means for each."""
+    import dataclasses
+
+    from ..core.params import REQUIRED, describe
     from ..products.config import method_class
 
-    seen, params = set(), []
+    by_name: dict[str, list] = {}
     for method, target in registry.items():
         if target is None:
             continue
         for param in params_of(method_class(registry, method)):
-            if param.name not in seen and param.name not in _GLOBAL_NAMES:
-                seen.add(param.name)
-                params.append(param)
+            if param.name not in _GLOBAL_NAMES:
+                by_name.setdefault(param.name, []).append((method, param))
+    params = []
+    for name, owners in by_name.items():
+        if len(owners) == 1:
+            params.append(owners[0][1])
+            continue
+        first = owners[0][1]
+        kind = first.type if all(q.type is first.type for _, q in owners) else object
+        text = "; ".join(f"{method}: {describe(q)}" for method, q in owners)
+        params.append(dataclasses.replace(first, type=kind, default=None, none_ok=True, help=text, unit="",
+                                          choices=None if kind is object else first.choices,
+                                          low=None, high=None) if first.default is not REQUIRED else first)
     add_arguments(p.add_argument_group(title), params)
 
 

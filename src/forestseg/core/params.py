@@ -329,12 +329,7 @@ def add_arguments(parser, params, defaults_shown: dict | None = None, skip=(), a
     for p in params:
         if p.name in skip:
             continue
-        default = shown.get(p.name, p.default)
-        unset = default is None and p.none_ok  # an option left out: its help says what happens then
-        tail = "" if default is REQUIRED or unset else f" [{_show(default)}]"
-        unit = f", {p.unit}" if p.unit else ""
-        allowed = "" if p.type is object else f"; {p.allowed().removesuffix(' or none') if unset else p.allowed()}"
-        text = f"{p.help.rstrip('.')}{unit}{allowed}{tail}".lstrip("; ").replace("%", "%%")
+        text = describe(p, shown.get(p.name, p.default)).replace("%", "%%")
         flags = [p.flag, *(aliases or {}).get(p.name, ())]
         if p.type is bool:
             parser.add_argument(*flags, dest=p.name, action=argparse.BooleanOptionalAction, default=None, help=text)
@@ -342,6 +337,17 @@ def add_arguments(parser, params, defaults_shown: dict | None = None, skip=(), a
         metavar = "{" + ",".join(map(str, p.choices)) + "}" if p.choices and p.type is not list else None
         parser.add_argument(*flags, dest=p.name, type=_argtype(p), default=None, help=text, metavar=metavar,
                             required=p.default is REQUIRED)
+
+
+def describe(p: Param, default=None) -> str:
+    """A flag's help: what it does, its unit, what it accepts and its default (`default`: the one shown,
+    default the declared one). An option left out (default None) says itself what happens then."""
+    default = p.default if default is None else default
+    unset = default is None and p.none_ok
+    tail = "" if default is REQUIRED or unset else f" [{_show(default)}]"
+    unit = f", {p.unit}" if p.unit else ""
+    allowed = "" if p.type is object else f"; {p.allowed().removesuffix(' or none') if unset else p.allowed()}"
+    return f"{p.help.rstrip('.')}{unit}{allowed}{tail}".lstrip("; ")
 
 
 def _argtype(p: Param):

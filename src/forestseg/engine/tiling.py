@@ -353,7 +353,7 @@ class _Manifest:
                                             indent=1))
 
 
-def _client(workers, scheduler, quiet):
+def dask_client(workers, scheduler):
     import logging
 
     from distributed import Client, LocalCluster
@@ -402,7 +402,7 @@ def default_work_dir(stage, outputs) -> Path:
 
 
 @contextlib.contextmanager
-def _locked(work_dir: Path):
+def locked_work_dir(work_dir: Path):
     """An exclusive lock on the work folder for the whole run: a second run on it stops at once (exit 2)."""
     import fcntl
 
@@ -465,7 +465,7 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         raise InvalidParameterError(f"tiling: tile size {tile_size:g} m makes about {n_tiles:.3g} tiles over these "
                                     f"inputs (at most {MAX_TILES}); use larger tiles")
     work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
-    with _locked(work_dir):
+    with locked_work_dir(work_dir):
         return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
                           float(worker_timeout))
 
@@ -505,7 +505,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                       "chunk_size": CHUNK_POINTS} for i in needed}
     errors, failed_files, decompressed, region_points = {}, {}, 0, 0
     if jobs or index_jobs:
-        client, cluster = _client(workers, scheduler, quiet)
+        client, cluster = dask_client(workers, scheduler)
         try:
             if not quiet and client.dashboard_link:
                 print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)

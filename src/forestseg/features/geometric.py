@@ -267,7 +267,7 @@ def _point_features(n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz, slot, out, dst,
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, r2, slot, out, counts,
+def feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, r2, slot, out, counts,
             vdens_coef, need_eig):
     nblocks = len(block_start) - 1
     shift_x = np.int64(2 * _BITS)
@@ -536,7 +536,7 @@ def _features(xyz, r, names, threads, n, strict):
     step = max(threads * 8, -(-nblocks // 64))
     with numba.parallel_chunksize(1):
         for first in range(0, nblocks, step):
-            _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
+            feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
                     block_start[first:first + step + 1], r * r, slot, out, counts, vdens_coef, need_eig)
 
     if strict and counts.max() < 3:

@@ -56,8 +56,8 @@ class CSF(Configurable):
             raise InvalidParameterError(
                 f"CSF: a cloth over {extent[0]:.6g} x {extent[1]:.6g} m at {self.cloth_resolution:g} m has about "
                 f"{cells:.3g} cells (at most {self.MAX_CLOTH_CELLS:.3g}); use a coarser cloth_resolution or tiles")
-        csf_module = _csf_single_threaded()
-        csf = csf_module.CSF()
+        library = csf_module()
+        csf = library.CSF()
         csf.params.bSloopSmooth = bool(self.slope_smooth)
         csf.params.cloth_resolution = float(self.cloth_resolution)
         csf.params.rigidness = int(self.rigidness)
@@ -70,7 +70,7 @@ class CSF(Configurable):
             slope_x, slope_y, offset = terrain_plane(local)
             local[:, 2] -= local[:, 0] * slope_x + local[:, 1] * slope_y + offset
         csf.setPointCloud(np.ascontiguousarray(local))
-        ground, other = csf_module.VecInt(), csf_module.VecInt()
+        ground, other = library.VecInt(), library.VecInt()
         with _silenced_stdout(), _one_openmp_thread():  # the C++ library prints its progress on stdout
             csf.do_filtering(ground, other, False)  # False: do not write cloth_nodes.txt
         mask = np.zeros(len(xyz), dtype=bool)
@@ -110,7 +110,7 @@ def terrain_plane(xyz: np.ndarray, cell: float = 5.0):
 
 
 _CSF_MODULE = None
-_OPENMP = []  # the OpenMP runtimes CSF may use (its bundled libgomp, else the system's)
+OPENMP_RUNTIMES = []  # the OpenMP runtimes CSF may use (its bundled libgomp, else the system's)
 
 
 @contextlib.contextmanager
@@ -126,7 +126,7 @@ def _silenced_stdout():
         os.close(saved)
 
 
-def _csf_single_threaded():
+def csf_module():
     """Import CSF and find its OpenMP runtime (see :func:`_one_openmp_thread`)."""
     global _CSF_MODULE
     if _CSF_MODULE is None:
@@ -138,7 +138,7 @@ def _csf_single_threaded():
                 runtime = ctypes.CDLL(lib)
                 runtime.omp_get_max_threads.restype = ctypes.c_int
                 runtime.omp_set_num_threads.argtypes = [ctypes.c_int]
-                _OPENMP.append(runtime)
+                OPENMP_RUNTIMES.append(runtime)
             except (OSError, AttributeError):
                 continue
         _CSF_MODULE = csf_module
@@ -149,7 +149,7 @@ def _openmp_runtimes() -> list:
     """CSF's bundled OpenMP runtime and the one the process's global scope resolves ``omp_*`` to. Once
     torch is imported its libgomp is global, and CSF's parallel loops bind to it, not to the bundled one:
     pinning only the bundled runtime left CSF on two threads (ground classes differed between calls)."""
-    runtimes = list(_OPENMP)
+    runtimes = list(OPENMP_RUNTIMES)
     try:
         process = ctypes.CDLL(None)
         process.omp_get_max_threads.restype = ctypes.c_int

@@ -230,10 +230,7 @@ def _checked(param: Param, values: dict, section: str, key: str, texts: dict, wh
     try:
         if (section, key) in texts:
             return parse_text(param, texts[(section, key)])
-        value = values[key]
-        if param.type is object or param.auto:
-            return param.check(value)
-        return param.check(value)
+        return param.check(values[key])
     except InvalidParameterError:
         shown = texts.get((section, key), values.get(key))
         raise InvalidParameterError(f"{where(section, key)} [{section}] {key} must be {param.allowed()}, "

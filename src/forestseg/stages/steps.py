@@ -245,7 +245,7 @@ class LayersStage(ConfigurableStage):
         veg = vegetation_mask(cls, height)
         veg_idx = np.flatnonzero(veg)
         wanted = tuple(names) if "number_of_neighbors" in names else (*names, "number_of_neighbors")
-        feats = _features_or_none(cloud.xyz[veg_idx], self.radius, wanted, self.n_jobs)
+        feats = region_features(cloud.xyz[veg_idx], self.radius, wanted, self.n_jobs)
         n = len(cloud)
         layer = np.zeros(n, dtype=np.uint8)
         nnb = np.zeros(n, dtype=np.int32)
@@ -269,7 +269,7 @@ class LayersStage(ConfigurableStage):
         _check_survey(self)
 
 
-def _features_or_none(xyz, radius, names, n_jobs):
+def region_features(xyz, radius, names, n_jobs):
     """compute_features, also where no point of a (small) region has 3 neighbours (not strict: a sparse
     region is no mistake) or there is no point at all."""
     if len(xyz) == 0:

@@ -98,6 +98,8 @@ class GAESegmenter(Configurable):
     uniform random node pairs (the paper).
     """
 
+    # the one preset mechanism (Configurable.preset): each named set is the preset parameter's value
+    PRESETS = {name: {"preset": name} for name in _GAE_PRESETS}
     PARAMS = (
         Param("preset", str, "default", "parameter set: paper (published), default (measured best on real scans), "
               "learned (default + autoencoder edge costs)", choices=tuple(_GAE_PRESETS)),
@@ -250,7 +252,7 @@ class GAESegmenter(Configurable):
             if len(seeds):
                 node_label = _multi_source(graph, seeds, seed_label, n)
                 node_label = _join_nearest(xyz, hag, node_label, cfg["min_tree_height"], cfg["join_distance"])
-                node_label = _join_floating(node_label, hag, src, dst, ctx.info.get("n_stems", 0), ctx)
+                node_label = join_floating(node_label, hag, src, dst, ctx.info.get("n_stems", 0), ctx)
         node_label = _filter_segments(node_label, hag, cfg["min_tree_height"], cfg["min_tree_voxels"],
                                       cfg["min_relative_height"])
 
@@ -337,7 +339,7 @@ def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
     return np.unique(np.asarray(nodes, dtype=np.int64))
 
 
-def _join_floating(label, hag, src, dst, n_stems, ctx, min_low_nodes=3):
+def join_floating(label, hag, src, dst, n_stems, ctx, min_low_nodes=3):
     """A tree grown from a top no stem explains whose nodes do not come down into the stem band (fewer than
     `min_low_nodes` nodes below the band's top, 2 m) is a part of a crown reaching out, a long branch, not a
     tree: it joins the tree it shares most graph edges with. Labels 1..n_stems are the stems' trees."""
