@@ -277,8 +277,8 @@ def test_csf_from_several_threads_gives_identical_classes():
 
 def test_sparse_tile_features_use_no_fake_points(monkeypatch):
     """A region where no point has 3 neighbours gets NaN features from the points it has, nothing added."""
-    import forestseg.stages.steps as stages
-    from forestseg.stages.steps import region_features
+    import forestseg.layers.vegetation as stages
+    from forestseg.layers.vegetation import region_features
 
     sizes = []
     real = stages.compute_features

@@ -250,7 +250,8 @@ def test_height_from_ground_points_and_from_csf():
     with_ground = vegetation_layers(PointCloud(xyz, {"classification": cls}), 0.5, min_points=10)
     np.testing.assert_allclose(with_ground.cloud["HeightAboveGround"][len(gx):], vh, atol=1e-5)
     csf = vegetation_layers(PointCloud(xyz), 0.5, min_points=10)  # no classification: CSF first
-    classes = csf.cloud["classification"]
+    assert "classification" not in csf.cloud.attrs  # the file's fields stay as they are
+    classes = csf.cloud["forestseg_class"]
     assert (classes[:len(gx)] == 2).mean() > 0.95 and (classes[len(gx):] == 2).mean() < 0.05
     np.testing.assert_allclose(csf.cloud["HeightAboveGround"][len(gx):], vh, atol=0.05)
 

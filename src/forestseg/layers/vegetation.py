@@ -428,6 +428,39 @@ class LayerStats:
         return density
 
 
+def region_features(xyz, radius, names, n_jobs=1):
+    """compute_features, also where no point of a (small) region has 3 neighbours (not strict: a sparse
+    region is no mistake) or there is no point at all."""
+    if len(xyz) == 0:
+        return {f: np.zeros(0, np.int64 if f == "number_of_neighbors" else np.float64) for f in names}
+    return compute_features(xyz, radius, names, n_jobs=n_jobs, strict=False)
+
+
+@dataclass
+class PointLayers:
+    """The per-point part of the method on a cloud (or a region): the vegetation points (`veg_idx`), their
+    features (`features`, with ``number_of_neighbors``), the points with enough neighbours that every table
+    averages (`valid_idx`) and the layer code of every point (`layer`, 0 off them)."""
+
+    veg_idx: np.ndarray
+    features: dict
+    valid_idx: np.ndarray
+    layer: np.ndarray
+
+
+def point_layers(xyz: np.ndarray, cls: np.ndarray, height: np.ndarray, radius: float, names, heights,
+                 n_jobs: int = 1) -> PointLayers:
+    """Features on the vegetation points (neither ground, 2, nor noise, 7 / 18, with a height) and the layer of
+    every point; the one code path of :func:`vegetation_layers` and of the tiled stage."""
+    veg_idx = np.flatnonzero(vegetation_mask(cls, height))
+    wanted = tuple(names) if "number_of_neighbors" in names else (*names, "number_of_neighbors")
+    feats = region_features(xyz[veg_idx], radius, wanted, n_jobs)
+    valid_idx = veg_idx[feats["number_of_neighbors"] >= MIN_NEIGHBORS]
+    layer = np.zeros(len(xyz), dtype=np.uint8)
+    layer[valid_idx] = layer_codes(height[valid_idx], heights)
+    return PointLayers(veg_idx, feats, valid_idx, layer)
+
+
 # ----------------------------------------------------------------------------------------------- main
 def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, heights=(0.5, 2.0),
                       height_ref="ground", features=None, out_dir=None, asprs_classes=False,
@@ -484,20 +517,16 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     n = len(cloud)
 
     cloud, height, height_field, cls = _heights(cloud, height_ref, quiet)
-    veg = vegetation_mask(cls, height)
-    n_veg = int(veg.sum())
+    n_veg = int(vegetation_mask(cls, height).sum())
     if n_veg == 0:
         raise EmptyCloudError(f"{cloud.source}: no vegetation points (every point is ground or noise)")
 
-    # --- features on the vegetation points
-    veg_idx = np.flatnonzero(veg)
+    # --- features on the vegetation points, layer codes
     _log(quiet, f"features {', '.join(names)} on {n_veg} vegetation points, r = {radius:g}")
-    wanted = tuple(names) if "number_of_neighbors" in names else (*names, "number_of_neighbors")
-    feats = compute_features(cloud.xyz[veg_idx], radius, wanted)
+    points = point_layers(cloud.xyz, cls, height, radius, names, heights)
+    veg_idx, feats, valid_idx, layer = points.veg_idx, points.features, points.valid_idx, points.layer
     nnb = feats["number_of_neighbors"]
-    ok = nnb >= MIN_NEIGHBORS
-    valid_idx = veg_idx[ok]  # the points behind every mean
-    values = {f: feats[f][ok] for f in names}
+    values = {f: feats[f][nnb >= MIN_NEIGHBORS] for f in names}
 
     # --- every table from the additive accumulators (the code path of the tiled run, forestseg.engine.tiling)
     origin = (float(cloud.xyz[:, 0].min()), float(cloud.xyz[:, 1].min()))
@@ -507,14 +536,14 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     density_class = stats.point_density(cloud.xyz, cls, height)
     stats.add_density(density_class, cls, height, valid_idx, values)
     density = stats.density_table()
-    layer = np.zeros(n, dtype=np.uint8)
-    layer[valid_idx] = layer_codes(height[valid_idx], heights)
 
     # --- detected borders
     borders_detected = profile_borders(height_slices, names)
 
     # --- the output cloud
-    new = {"layer": layer, "density_class": density_class, height_field: height.astype(np.float32)}
+    # forestseg's classes in a field of their own, as forestseg run writes them: the file's stay as they are
+    new = {"layer": layer, "density_class": density_class, height_field: height.astype(np.float32),
+           "forestseg_class": asprs_classification(cls, layer).astype(np.uint8)}
     for f in names:
         if f == "number_of_neighbors":
             full = np.zeros(n, dtype=np.int32)
@@ -524,7 +553,7 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
             full[veg_idx] = feats[f]
         new[f] = full
     if asprs_classes:
-        new["classification"] = asprs_classification(cls, layer)
+        new["classification"] = asprs_classification(point_classes(cloud), layer)  # the file's, not the working ones
     out_cloud = cloud.with_fields(**new)
 
     params = {"radius": radius, "width": width, "min_points": min_points, "heights": list(heights),

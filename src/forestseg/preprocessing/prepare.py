@@ -94,16 +94,17 @@ def prepare(cloud: PointCloud, decided: Survey | None = None, outliers=None, gro
     ground = cloth_for(CSF() if ground is None else ground, [cloud])
     classes = flag_outliers(cloud, outliers)
     if decided is None:
-        decided = survey([cloud.with_fields(classification=classes)])
+        decided = survey([cloud], outliers=[(classes == NOISE) & ~np.isin(point_classes(cloud), NOISE_CLASSES)])
     classes = add_ground(cloud, classes, ground, decided)
     return classes, heights(cloud, classes, decided, dtm_cell), decided
 
 
 def ensure_height(cloud: PointCloud, ground=None, dtm_cell: float = 0.5) -> tuple[PointCloud, np.ndarray, str]:
     """(the cloud with ``HeightAboveGround``, its working classes, where the heights came from: one of
-    :data:`~.survey.GROUND_SOURCES`), by :func:`prepare`; a ``HeightAboveGround`` field already there is kept.
-    The input is not modified and its Classification is left as it is."""
+    :data:`~.survey.GROUND_SOURCES`). A cloud with a ``HeightAboveGround`` field is used as it is (its
+    classes too, as ``forestseg run``'s stages after the height stage see it); else :func:`prepare`. The
+    input is not modified and its Classification is left as it is."""
+    if "HeightAboveGround" in cloud.attrs:
+        return cloud, point_classes(cloud), "HeightAboveGround field"
     classes, h, decided = prepare(cloud, ground=ground, dtm_cell=dtm_cell)
-    if "HeightAboveGround" not in cloud.attrs:
-        cloud = cloud.with_fields(HeightAboveGround=h)
-    return cloud, classes, decided.ground
+    return cloud.with_fields(HeightAboveGround=h), classes, decided.ground

@@ -158,16 +158,20 @@ class SurveyScan:
         self.has_height = [False] * n_inputs
         self.lowest = np.zeros((0, 3))
 
-    def add(self, index: int, xyz: np.ndarray, classes: np.ndarray, has_height: bool) -> None:
+    def add(self, index: int, xyz: np.ndarray, classes: np.ndarray, has_height: bool, outliers=None) -> None:
+        """A part of input `index`: its points, the file's `classes`, whether it carries heights and, for the
+        test of trees alone, the mask of its `outliers` (noise the file does not mark, which would be the
+        lowest points; the density counts every point the file does not call noise)."""
         signal = ~np.isin(classes, NOISE_CLASSES)
-        xyz = xyz[signal]
-        self.n_signal += len(xyz)
-        self.keys = np.union1d(self.keys, occupied_cells(xyz[:, :2], self.lo, self.hi, self.cell))
+        self.n_signal += int(signal.sum())
+        self.keys = np.union1d(self.keys, occupied_cells(xyz[signal, :2], self.lo, self.hi, self.cell))
         ground = bool(np.any(classes == GROUND))
         self.has_ground[index] |= ground
         self.has_height[index] = has_height
-        if len(xyz) and not ground and not has_height:  # the lowest points of the parts, thinned, are the whole's
-            self.lowest = lowest_per_cell(np.vstack([self.lowest, lowest_per_cell(xyz, ENVELOPE_CELL)]),
+        if outliers is not None:
+            signal &= ~outliers
+        if signal.any() and not ground and not has_height:  # the lowest points of the parts, thinned, are the whole's
+            self.lowest = lowest_per_cell(np.vstack([self.lowest, lowest_per_cell(xyz[signal], ENVELOPE_CELL)]),
                                           ENVELOPE_CELL)
 
     def survey(self, platform=AUTO, use_existing: bool = True) -> Survey:
@@ -185,9 +189,9 @@ class SurveyScan:
         return decided.with_platform(platform)
 
 
-def survey(clouds, platform=AUTO, use_existing: bool = True) -> Survey:
-    """The decisions of a run on `clouds` (all inputs together), measured on their points that are not noise
-    (the vendor's noise classes: the run's outliers are found after the decision)."""
+def survey(clouds, platform=AUTO, use_existing: bool = True, outliers=None) -> Survey:
+    """The decisions of a run on `clouds` (all inputs together): :class:`SurveyScan` fed with each whole
+    cloud (`outliers`: a mask per cloud of the noise that the run's outlier filter found, or None)."""
     clouds = list(clouds)
     if not any(len(c) for c in clouds):
         return Survey(platform_of(0.0), "CSF", 0.0, math.inf).with_platform(platform)
@@ -195,7 +199,7 @@ def survey(clouds, platform=AUTO, use_existing: bool = True) -> Survey:
     hi = np.max([c.xyz[:, :2].max(axis=0) for c in clouds if len(c)], axis=0)
     scan = SurveyScan(lo, hi, sum(len(c) for c in clouds), len(clouds))
     for i, c in enumerate(clouds):
-        scan.add(i, c.xyz, _classes(c), "HeightAboveGround" in c.attrs)
+        scan.add(i, c.xyz, _classes(c), "HeightAboveGround" in c.attrs, None if outliers is None else outliers[i])
     return scan.survey(platform, use_existing)
 
 

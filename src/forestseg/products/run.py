@@ -220,6 +220,12 @@ def _check_raster_bounds(lo, hi, cell) -> None:
                                     f"about {cells:.3g} cells (at most {MAX_RASTER_CELLS:.3g}); use a larger cell")
 
 
+def _found_noise(cloud: PointCloud, classes: np.ndarray) -> np.ndarray:
+    """The points `classes` call noise that the file does not."""
+    original = np.asarray(cloud.attrs["classification"]) if "classification" in cloud.attrs else 0
+    return (classes == NOISE) & ~np.isin(original, NOISE_CLASSES)
+
+
 def _coarse_cloth(ground, clouds) -> tuple:
     """(the CSF of the run, the derived key when its cloth was made coarser for a large area)"""
     coarse = cloth_for(ground, clouds)
@@ -305,8 +311,8 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         _check_raster(clouds, config["raster"]["cell"])
         # outliers first: the survey's test of trees alone looks at the lowest points, which noise would be
         flagged = [flag_outliers(c, outliers) for c in clouds]
-        decided = survey([c.with_fields(classification=f) for c, f in zip(clouds, flagged)],
-                         config["run"]["platform"], config["ground"]["use_existing"])
+        decided = survey(clouds, config["run"]["platform"], config["ground"]["use_existing"],
+                         [_found_noise(c, f) for c, f in zip(clouds, flagged)])
         coarse = {}
         if ("ground", "cloth_resolution") not in given:
             ground_algorithm, coarse = _coarse_cloth(ground_algorithm, clouds)
@@ -502,9 +508,10 @@ def _scan(files, chunk_points: int, platform, use_existing: bool, outliers=None)
         for chunk in io.iter_chunks(item.path, chunk_points):
             classes = np.asarray(chunk.attrs.get("classification", np.zeros(len(chunk), np.uint8)))
             has_height = "HeightAboveGround" in chunk.attrs
+            found = None  # the lowest points are looked at only where the chunk has no ground and no heights
             if not (has_height or np.any(classes == GROUND)):
-                classes = flag_outliers(chunk, outliers)
-            scan.add(i, chunk.xyz, classes, has_height)
+                found = _found_noise(chunk, flag_outliers(chunk, outliers))
+            scan.add(i, chunk.xyz, classes, has_height, found)
     return {"lo": lo, "hi": hi, "points": n, "survey": scan.survey(platform, use_existing)}
 
 

@@ -8,9 +8,8 @@ from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..core.params import Param, check_family
 from ..features.geometric import FEATURE_NAMES, FEATURES_PARAMS, PAPER_FEATURES, compute_features, feature_names
-from ..layers.vegetation import LAYERS_PARAMS, MIN_NEIGHBORS, layer_codes
-from ..preprocessing import (CSF, HEIGHT_PARAMS, Survey, heights, point_classes, prepare, survey, vegetation_mask,
-                             working_classes)
+from ..layers.vegetation import LAYERS_PARAMS, point_layers
+from ..preprocessing import CSF, HEIGHT_PARAMS, Survey, heights, point_classes, prepare, survey, working_classes
 from ..trees import segment_trees
 from .protocol import ConfigurableStage, TileOutput
 
@@ -242,38 +241,13 @@ class LayersStage(ConfigurableStage):
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         names = feature_names(list(self.features) or None)
         height, reported, height_field, cls = self._height(cloud)
-        veg = vegetation_mask(cls, height)
-        veg_idx = np.flatnonzero(veg)
-        wanted = tuple(names) if "number_of_neighbors" in names else (*names, "number_of_neighbors")
-        feats = region_features(cloud.xyz[veg_idx], self.radius, wanted, self.n_jobs)
+        points = point_layers(cloud.xyz, cls, height, self.radius, names, self.heights, self.n_jobs)
         n = len(cloud)
-        layer = np.zeros(n, dtype=np.uint8)
-        nnb = np.zeros(n, dtype=np.int32)
-        nnb[veg_idx] = feats["number_of_neighbors"]
-        valid = veg & (nnb >= MIN_NEIGHBORS)
-        layer[valid] = layer_codes(height[valid], self.heights)
         index = np.flatnonzero(owned)
-        values = {"layer": layer[index], height_field: reported[index],
+        values = {"layer": points.layer[index], height_field: reported[index],
                   "classification": np.asarray(cls)[index].astype(np.uint8)}
         for f in names:
-            if f == "number_of_neighbors":
-                values[f] = nnb[index]
-            else:
-                full = np.full(n, np.nan)
-                full[veg_idx] = feats[f]
-                values[f] = full[index]
+            full = np.zeros(n, np.int32) if f == "number_of_neighbors" else np.full(n, np.nan)
+            full[points.veg_idx] = points.features[f]
+            values[f] = full[index]
         return TileOutput(index, values)
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        _check_survey(self)
-
-
-def region_features(xyz, radius, names, n_jobs):
-    """compute_features, also where no point of a (small) region has 3 neighbours (not strict: a sparse
-    region is no mistake) or there is no point at all."""
-    if len(xyz) == 0:
-        return {f: np.zeros(0, np.int64 if f == "number_of_neighbors" else np.float64) for f in names}
-    return compute_features(xyz, radius, names, n_jobs=n_jobs, strict=False)
-
-
