@@ -18,7 +18,7 @@ from scipy import ndimage
 
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 
-__all__ = ["cell_size", "grid_extent", "grid_cells", "canopy_height_model", "fill_gaps", "chm_grid",
+__all__ = ["cell_size", "grid_extent", "grid_cells", "CanopyAccumulator", "canopy_height_model", "fill_gaps", "chm_grid",
            "hull_rings", "ring_area", "hull_areas", "crown_polygons"]
 
 
@@ -60,6 +60,32 @@ def grid_cells(xy: np.ndarray, origin, resolution: float) -> tuple[np.ndarray, n
     return rows, cols
 
 
+class CanopyAccumulator:
+    """The highest height per cell of the grid of `origin` (x, y), `shape` (rows, cols; row = y index) and
+    `resolution`, fed part by part (points outside the grid and NaN heights are left out): the binning of
+    :func:`canopy_height_model`, for clouds read in chunks."""
+
+    def __init__(self, origin, shape, resolution: float):
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.resolution = float(resolution)
+        self.top = np.full(self.shape[0] * self.shape[1], -np.inf)
+
+    def add(self, xy: np.ndarray, height: np.ndarray) -> np.ndarray:
+        """Bin the points; returns the (row, col) of every point."""
+        rows, cols = grid_cells(np.asarray(xy, dtype=np.float64), self.origin, self.resolution)
+        height = np.asarray(height, dtype=np.float64)
+        keep = (rows >= 0) & (rows < self.shape[0]) & (cols >= 0) & (cols < self.shape[1]) & np.isfinite(height)
+        np.maximum.at(self.top, rows[keep] * self.shape[1] + cols[keep], height[keep])
+        return np.column_stack([rows, cols])
+
+    def grid(self, fill_passes: int = 2) -> np.ndarray:
+        """The (rows, cols) float64 grid, NaN where empty, gaps filled (:func:`fill_gaps`)."""
+        chm = self.top.reshape(self.shape).copy()
+        chm[~np.isfinite(chm)] = np.nan
+        return fill_gaps(chm, fill_passes)
+
+
 def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 0.5, fill_passes: int = 2,
                         origin=None, shape=None):
     """Grid of the highest ``height`` per cell; empty cells with >= 3 filled 8-neighbours take their mean,
@@ -77,15 +103,12 @@ def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 
     if origin is None:  # cells on multiples of the resolution: the same grid in every tile
         origin = np.floor(xy.min(axis=0) / resolution) * resolution
     origin = np.asarray(origin, dtype=np.float64)
-    rows, cols = grid_cells(xy, origin, resolution)
     if shape is None:
+        rows, cols = grid_cells(xy, origin, resolution)
         shape = (int(rows.max()) + 1, int(cols.max()) + 1)
-    shape = (int(shape[0]), int(shape[1]))
-    chm = np.full(shape[0] * shape[1], -np.inf)
-    np.maximum.at(chm, rows * shape[1] + cols, np.asarray(height, dtype=np.float64))
-    chm = chm.reshape(shape)
-    chm[~np.isfinite(chm)] = np.nan
-    return fill_gaps(chm, fill_passes), origin, np.column_stack([rows, cols])
+    canopy = CanopyAccumulator(origin, shape, resolution)
+    rc = canopy.add(xy, height)
+    return canopy.grid(fill_passes), origin, rc
 
 
 def fill_gaps(chm: np.ndarray, passes: int = 2) -> np.ndarray:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import shutil
 import sys
@@ -28,26 +27,25 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.version import __version__
+from .. import io, report
 from ..core import outputs as output_files
-from .. import io
-from .. import report
-from ..io.settings import plain, to_toml
-from .config import AUTO, build
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
+from ..core.version import __version__
+from ..engine.tiling import check_tiling, run_tiled, scan_inputs
 from ..gis import crs_wkt, write_geotiff, write_gpkg
 from ..gis.crs import crs_mismatch
-from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
-                     profile_borders, write_outputs)
-from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, Survey, cloth_for, dtm_grid, flag_outliers,
-                             lowest_per_cell, survey, vegetation_mask)
-from ..preprocessing import IsolatedOutliers
+from ..grid.raster import CanopyAccumulator, chm_grid, crown_polygons, grid_extent
+from ..io.settings import plain, to_toml
+from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayersResult, LayerStats, asprs_classification,
+                                 profile_borders, write_outputs)
+from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for,
+                             dtm_grid, flag_outliers, survey, vegetation_mask)
+from ..preprocessing.height import GroundNodes
 from ..preprocessing.survey import SurveyScan
-from ..grid.raster import chm_grid, crown_polygons, fill_gaps, grid_extent
 from ..stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
-from ..engine.tiling import check_tiling, run_tiled, scan_inputs
 from ..trees import TABLE_FIELDS, segment_trees, tree_table
+from .config import AUTO, build
 
 log = logging.getLogger(__name__)
 
@@ -521,68 +519,29 @@ def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: 
                  IsolatedOutliers())["survey"]
 
 
-def _cells_of(a0: float, a1: float, origin: float, cell: float, n: int, down: bool = False) -> tuple[int, int]:
-    """The cells (first, past the last) of a grid axis whose centres lie in [a0, a1); `down`: the axis counts
-    from `origin` towards smaller coordinates (the rows of a north-up grid)."""
-    if down:
-        first, stop = math.floor((origin - a1) / cell - 0.5) + 1, math.floor((origin - a0) / cell - 0.5) + 1
-    else:
-        first, stop = math.ceil((a0 - origin) / cell - 0.5), math.ceil((a1 - origin) / cell - 0.5)
-    return min(max(first, 0), n), min(max(stop, 0), n)
-
-
 class _Rasters:
-    """The CHM and DTM of a tiled run, fed chunk by chunk on the grid `extent`.
-
-    CHM: the highest height of each cell, then the gap filling on the whole grid: the CHM of the whole cloud,
-    as :func:`_write_products` makes it. DTM: the TIN nodes (the lowest ground point of each cell, as
-    :func:`forestseg.preprocessing.ground_model` thins), a TIN per tile over the nodes of the tile and
-    :data:`DTM_MARGIN` around it, sampled at the cells whose centre the tile's core holds: the whole TIN's
-    values away from the nodes' edge; cells farther than the margin from any node stay empty."""
+    """The CHM and DTM of a tiled run, fed chunk by chunk on the grid `extent`: the highest height of each
+    cell (:class:`~forestseg.grid.raster.CanopyAccumulator`), then the gap filling on the whole grid (the
+    CHM of the whole cloud, as :func:`_write_products` makes it); the DTM tile by tile over the ground's TIN
+    nodes (:class:`~forestseg.preprocessing.height.GroundNodes`, :data:`DTM_MARGIN`)."""
 
     def __init__(self, extent, cell: float):
-        self.xmin, self.ymax, self.rows, self.cols = extent
-        self.cell = float(cell)
-        self.top = np.full(self.rows * self.cols, -np.inf)
-        self.nodes = []
+        self.extent = extent
+        xmin, ymax, rows, cols = extent
+        self.canopy = CanopyAccumulator((xmin, ymax - rows * cell), (rows, cols), cell)
+        self.ground = GroundNodes(cell)
 
     def add(self, xyz, cls, height) -> None:
-
-        signal = ~np.isin(cls, NOISE_CLASSES) & np.isfinite(height)
-        c = np.floor((xyz[signal, 0] - self.xmin) / self.cell).astype(np.int64)
-        r = np.floor((xyz[signal, 1] - (self.ymax - self.rows * self.cell)) / self.cell).astype(np.int64)
-        keep = (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
-        np.maximum.at(self.top, r[keep] * self.cols + c[keep], height[signal][keep])
-        ground = cls == GROUND
-        if ground.any():
-            self.nodes.append(lowest_per_cell(xyz[ground], self.cell))
+        signal = ~np.isin(cls, NOISE_CLASSES)
+        self.canopy.add(xyz[signal, :2], height[signal])
+        self.ground.add(xyz[cls == GROUND])
 
     def chm(self) -> np.ndarray:
-
-        chm = self.top.reshape(self.rows, self.cols).copy()
-        chm[~np.isfinite(chm)] = np.nan
-        chm = fill_gaps(chm, CHM_FILL_PASSES)[::-1]  # row 0 north, as GeoTIFF stores it
+        chm = self.canopy.grid(CHM_FILL_PASSES)[::-1]  # row 0 north, as GeoTIFF stores it
         return np.where(np.isnan(chm), np.nan, np.maximum(chm, 0.0)).astype(np.float32)
 
     def dtm(self, tile_size: float) -> np.ndarray:
-
-        dtm = np.full((self.rows, self.cols), np.nan, np.float32)
-        if not self.nodes:
-            return dtm
-        nodes = lowest_per_cell(np.vstack(self.nodes), self.cell)
-        cell, xmin, ymax, m = self.cell, self.xmin, self.ymax, DTM_MARGIN
-        for ix in range(math.floor(xmin / tile_size), math.floor((xmin + self.cols * cell) / tile_size) + 1):
-            x0, x1 = ix * tile_size, (ix + 1) * tile_size
-            c0, c1 = _cells_of(x0, x1, xmin, cell, self.cols)
-            near_x = (nodes[:, 0] >= x0 - m) & (nodes[:, 0] <= x1 + m)
-            for iy in range(math.floor((ymax - self.rows * cell) / tile_size), math.floor(ymax / tile_size) + 1):
-                y0, y1 = iy * tile_size, (iy + 1) * tile_size
-                r0, r1 = _cells_of(y0, y1, ymax, cell, self.rows, down=True)
-                near = near_x & (nodes[:, 1] >= y0 - m) & (nodes[:, 1] <= y1 + m)
-                if c0 < c1 and r0 < r1 and near.any():
-                    dtm[r0:r1, c0:c1] = dtm_grid(nodes[near], cell,
-                                                 extent=(xmin + c0 * cell, ymax - r0 * cell, r1 - r0, c1 - c0))[0]
-        return dtm
+        return self.ground.dtm(self.extent, tile_size, DTM_MARGIN)
 
 
 def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
