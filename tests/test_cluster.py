@@ -5,7 +5,6 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import laspy
@@ -14,6 +13,7 @@ import pytest
 
 from forestseg import io
 from forestseg.cli.main import main
+from forestseg.core.params import Param
 from forestseg.stages import FeaturesStage
 from forestseg.testing.synth import make_plot
 from forestseg.engine.tiling import TileError, run_tiled
@@ -78,12 +78,11 @@ def cluster():
         c.close()
 
 
-@dataclass(frozen=True)
 class KillOnce(FeaturesStage):
     """Kills its worker process by PID on the first tile it runs while the marker exists; logs every tile."""
 
-    marker: str = ""
-    log: str = ""
+    PARAMS = FeaturesStage.PARAMS + (Param("marker", str, "", "while this file exists, the first tile kills its worker"),
+                                     Param("log", str, "", "the file each tile's core is appended to"))
 
     def run(self, cloud, owned, core):
         with open(self.log, "a") as handle:

@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ import pytest
 import forestseg
 from forestseg import io
 from forestseg.cli.main import main
+from forestseg.core.params import Param
 from forestseg.stages import FeaturesStage
 from forestseg.testing.synth import make_plot
 
@@ -410,11 +410,10 @@ def test_killed_tiled_run_then_rerun_equals_a_clean_run(signum, small_plot, tmp_
     assert _temporaries(tmp_path) == []
 
 
-@dataclass(frozen=True)
 class KillWorkerOnce(FeaturesStage):
     """Kills its own worker process (SIGKILL by PID) on the first tile it runs while the marker exists."""
 
-    marker: str = ""
+    PARAMS = FeaturesStage.PARAMS + (Param("marker", str, "", "while this file exists, the first tile kills its worker"),)
 
     def run(self, cloud, owned, core):
         if os.path.exists(self.marker):

@@ -3,7 +3,6 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import laspy
@@ -15,6 +14,7 @@ from forestseg import io
 from forestseg.cli.main import main
 from forestseg.core.errors import InputError
 from forestseg.testing.synth import make_plot
+from forestseg.core.params import Param
 from forestseg.stages import FeaturesStage
 from forestseg.engine.tiling import TileError, expand_inputs, run_tiled, scan_inputs, tile_keys
 
@@ -75,12 +75,11 @@ def test_small_buffer_warns_and_is_raised_to_the_need(four_files, tmp_path):
     assert summary["buffer"] == RADIUS
 
 
-@dataclass(frozen=True)
 class FailWhileMarked(FeaturesStage):
     """Fails on the tiles that hold the marker's x while the marker file exists."""
 
-    marker: str = ""
-    fail_x: float = 0.0
+    PARAMS = FeaturesStage.PARAMS + (Param("marker", str, "", "the file whose presence makes tiles fail"),
+                                     Param("fail_x", float, 0.0, "the x of the failing tiles"))
 
     def run(self, cloud, owned, core):
         x = cloud.xyz[:, 0]
@@ -111,11 +110,10 @@ def test_failed_tile_is_reported_by_key_and_the_rerun_resumes(four_files, tmp_pa
     _assert_equal_to_untiled(inputs, outputs)
 
 
-@dataclass(frozen=True)
 class LogTiles(FeaturesStage):
     """Appends the core of every tile it runs to a log file."""
 
-    log: str = ""
+    PARAMS = FeaturesStage.PARAMS + (Param("log", str, "", "the file each tile's core is appended to"),)
 
     def run(self, cloud, owned, core):
         with open(self.log, "a") as handle:

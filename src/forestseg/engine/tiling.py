@@ -708,7 +708,7 @@ def _scan_extent(files, chunk_size: int = CHUNK_POINTS) -> dict:
     """One streaming pass over the inputs: the exact minimum x / y of all points (the vertical slices'
     origin), the lowest z of the non-noise points (of all points when every point is noise) and whether
     every file has ``HeightAboveGround``."""
-    from ..preprocessing import NOISE_CLASSES
+    from ..preprocessing import lowest_z, point_classes
 
     xmin = ymin = zmin_clean = zmin_all = np.inf
     all_hag = True
@@ -719,12 +719,7 @@ def _scan_extent(files, chunk_size: int = CHUNK_POINTS) -> dict:
             xyz = chunk.xyz
             xmin, ymin = min(xmin, float(xyz[:, 0].min())), min(ymin, float(xyz[:, 1].min()))
             zmin_all = min(zmin_all, float(xyz[:, 2].min()))
-            if "classification" in chunk.attrs:
-                clean = ~np.isin(chunk.attrs["classification"], NOISE_CLASSES)
-                if clean.any():
-                    zmin_clean = min(zmin_clean, float(xyz[clean, 2].min()))
-            else:
-                zmin_clean = min(zmin_clean, float(xyz[:, 2].min()))
+            zmin_clean = min(zmin_clean, lowest_z(xyz[:, 2], point_classes(chunk), everything_if_noise=False))
             all_hag = all_hag and "HeightAboveGround" in chunk.attrs
     lowest = zmin_clean if np.isfinite(zmin_clean) else zmin_all
     return {"origin": (xmin, ymin), "lowest": lowest, "all_hag": all_hag}

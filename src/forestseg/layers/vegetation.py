@@ -53,7 +53,7 @@ from ..core.params import Param, check_values
 from ..features.geometric import FEATURES_PARAMS, compute_features, feature_names
 from ..io.settings import write_config
 from ..io import atomic_path, table_csv, write
-from ..preprocessing import NOISE_CLASSES, ensure_height, point_classes, vegetation_mask
+from ..preprocessing import NOISE_CLASSES, ensure_height, lowest_z, point_classes, vegetation_mask
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
 DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``density_class``
@@ -119,11 +119,8 @@ def _heights(cloud: PointCloud, height_ref: str, quiet: bool):
     """(cloud, height, name of the height field, working classes); the cloud may have gained
     ``HeightAboveGround``, its Classification is left as it is."""
     if height_ref == "lowest":
-        z = cloud.xyz[:, 2]
         cls = point_classes(cloud)
-        noise = np.isin(cls, NOISE_CLASSES)
-        lowest = z[~noise].min() if (~noise).any() else z.min()  # a low noise point must not shift zero
-        return cloud, z - lowest, "HeightAboveLowest", cls
+        return cloud, cloud.xyz[:, 2] - lowest_z(cloud.xyz[:, 2], cls), "HeightAboveLowest", cls
     cloud, cls, source = ensure_height(cloud)
     _log(quiet, f"height above ground from: {source}")
     return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround", cls

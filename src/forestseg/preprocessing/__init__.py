@@ -7,7 +7,7 @@ One job per file: :mod:`.classes` (ASPRS classes, the vegetation mask), :mod:`.o
 decisions a run makes once: density, platform, ground source) and :mod:`.prepare` (working classes and heights
 as decided).
 """
-from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes, vegetation_mask
+from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, lowest_z, point_classes, vegetation_mask
 from .ground import CSF, classify_ground, lowest_per_cell
 from .height import HEIGHT_PARAMS, dtm_grid, ground_model, height_above_ground, normalize_height
 from .outliers import IsolatedOutliers, RadiusOutliers, StatisticalOutliers, classify_outliers
@@ -17,6 +17,6 @@ from .voxels import VOXEL_PARAMS, voxel_downsample, voxelize
 
 __all__ = ["classify_outliers", "IsolatedOutliers", "StatisticalOutliers", "RadiusOutliers", "classify_ground", "CSF",
            "height_above_ground", "normalize_height", "ensure_height", "ground_model", "dtm_grid", "lowest_per_cell",
-           "HEIGHT_PARAMS", "voxel_downsample", "voxelize", "VOXEL_PARAMS", "point_classes", "vegetation_mask",
+           "HEIGHT_PARAMS", "voxel_downsample", "voxelize", "VOXEL_PARAMS", "point_classes", "vegetation_mask", "lowest_z",
            "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES", "Survey", "survey", "PLATFORMS", "GROUND_SOURCES",
            "point_density", "prepare", "working_classes", "flag_outliers", "add_ground", "heights", "cloth_for"]

@@ -30,3 +30,13 @@ def vegetation_mask(classes: np.ndarray, height: np.ndarray, min_height: float =
     height = np.asarray(height, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         return ~np.isin(classes, NOISE_CLASSES) & (classes != GROUND) & np.isfinite(height) & (height >= min_height)
+
+
+def lowest_z(z: np.ndarray, classes: np.ndarray, everything_if_noise: bool = True) -> float:
+    """The lowest z of the points that are not noise (7, 18): the zero of heights above the lowest point,
+    which a low noise point must not shift. When every point is noise: the lowest of all points, or inf
+    without `everything_if_noise` (for the parts of a cloud: the whole's is the minimum of the parts')."""
+    clean = ~np.isin(classes, NOISE_CLASSES)
+    if clean.any():
+        return float(z[clean].min())
+    return float(z.min()) if everything_if_noise and len(z) else np.inf

@@ -40,7 +40,7 @@ from ..io.settings import plain, to_toml
 from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayersResult, LayerStats, asprs_classification,
                                  profile_borders, write_outputs)
 from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for,
-                             dtm_grid, flag_outliers, survey, vegetation_mask)
+                             dtm_grid, flag_outliers, lowest_z, survey, vegetation_mask)
 from ..preprocessing.height import GroundNodes
 from ..preprocessing.survey import SurveyScan
 from ..stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
@@ -339,10 +339,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         layers = None
         lc, fc = resolved["layers"], resolved["features"]
         # the layers stage on the whole cloud as one region, the tables from its accumulators (as over tiles)
-        lowest = 0.0
-        if lc["height_ref"] == "lowest":  # a low noise point must not shift zero
-            clean = ~np.isin(cls, NOISE_CLASSES)
-            lowest = float(cloud.xyz[clean, 2].min() if clean.any() else cloud.xyz[:, 2].min())
+        lowest = lowest_z(cloud.xyz[:, 2], cls) if lc["height_ref"] == "lowest" else 0.0
         values = run_whole(layers_stage(resolved, lowest), cloud)
         values.pop("classification")  # unchanged: the cloud has ground classes and heights
         cloud = cloud.with_fields(**values)
