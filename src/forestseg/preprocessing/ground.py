@@ -35,14 +35,13 @@ class CSF(Configurable):
               "plane through the lowest point of every 5 m cell): a cloth hangs above the upper side of a slope"),
     )
     PRESETS = {
-        # The defaults: a soft cloth with slope post-processing, falling on the detrended cloud. ISPRS
-        # filter-test total errors 4.7 % (samp12) and 7.6 % (samp54); 4.2 % and 10.3 % on the cloud as it
-        # lies, 7.7 % and 15.6 % without slope smoothing (benchmarks/ground.py).
+        # The defaults: a soft cloth with slope post-processing, falling on the detrended cloud (chosen on
+        # the ISPRS filter-test samples: README, benchmarks/ground.py).
         "default": {},
         # Flat forest floor: the CSF authors' stiff cloth for flat terrain, finer grid.
         "flat": dict(cloth_resolution=0.5, rigidness=3, slope_smooth=False),
-        # Steep terrain (lidR book settings): a larger time step lets the cloth follow slopes; 13 % on samp11
-        # against 33 % for the defaults, at the cost of more vegetation taken as ground on gentle terrain.
+        # Steep terrain (lidR book settings): a larger time step lets the cloth follow slopes, at the cost of
+        # more vegetation taken as ground on gentle terrain.
         "steep": dict(class_threshold=1.0, time_step=1.0),
     }
     family = "ground"
@@ -83,7 +82,7 @@ def lowest_per_cell(xyz: np.ndarray, cell: float) -> np.ndarray:
     :func:`ground_model`. The nodes of the parts of a cloud, thinned again, are the nodes of the cloud."""
     ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
     ij -= ij.min(axis=0) if len(ij) else 0
-    # one sort of one key (cells row-major in x, then y), not a three-key lexsort: 5 M points 4.2 s -> 1.3 s
+    # one sort of one key (cells row-major in x, then y): a three-key lexsort is about 3 times slower
     cells, cell_of = np.unique(ij[:, 0] * (int(ij[:, 1].max(initial=0)) + 1) + ij[:, 1], return_inverse=True)
     cell_of = cell_of.ravel()
     lowest_z = np.full(len(cells), np.inf)

@@ -24,8 +24,7 @@ HEIGHT_PARAMS = (
 
 def _one_blas_thread():
     # the TIN makes one tiny LAPACK call per triangle; OpenBLAS's threads cost more than each call, the more
-    # so on busy cores or beside Dask workers (20 k nodes, 200 k queries: 7.8 s -> 0.9 s; 40 s -> 2.9 s with
-    # both cores busy), for the same values
+    # so on busy cores or beside Dask workers, for the same values
     return threadpool_limits(limits=1, user_api="blas")
 
 
@@ -55,7 +54,7 @@ def ground_model(ground_xyz: np.ndarray, cell: float = 0.5):
         z = np.full(len(xy), np.nan)
         if tin is not None and len(xy):
             # Qhull walks from the last point's triangle to the next one's: queried in grid order, each walk is
-            # a step or two (a 5 M-point plot stored tree by tree: 18.8 s -> 2.0 s, the same values)
+            # a step or two, whatever the order the points are stored in
             local = xy - origin
             cells = np.floor(local / cell).astype(np.int64)
             order = np.lexsort((cells[:, 0], cells[:, 1]))

@@ -34,10 +34,9 @@ class IsolatedOutliers(Configurable):
     `min_distance` and `spacing_factor` times the median `k`-th neighbour distance of the cloud.
 
     Birds, multipath returns far below ground and specks in the air are alone; canopy points, even at sparse
-    crown tops, are not. The statistical filters of PDAL and lidR take the sparse tail of any cloud as noise:
-    on the spanner ALS clip PDAL's defaults (mean_k 8, multiplier 2) flag 4.9 % of the points, 1 442 of them
-    vendor vegetation, lidR's ``sor()`` (k 10, m 3) 2.3 %; this filter flags 0 there (3 of 391 k on the UAS
-    clip, 0 on MixedConifer). Parameters: :attr:`PARAMS`.
+    crown tops, are not. The statistical filters of PDAL and lidR take the sparse tail of any cloud as noise,
+    canopy included (README, "Pre-processing defaults", compares them on real clips). Parameters:
+    :attr:`PARAMS`.
     """
 
     PARAMS = (

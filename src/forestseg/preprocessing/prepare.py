@@ -17,8 +17,8 @@ from .height import ground_model, height_above_ground
 from .outliers import IsolatedOutliers
 from .survey import ENVELOPE_CELL, Survey, raised_cells, survey
 
-#: CSF's time grows faster than its number of cloth nodes (on the 1.85 km² Flanders SA1 area: 38 k nodes
-#: 6 s, 116 k nodes 58 s, 205 k nodes 218 s): a cloud spread over a large area gets a coarser cloth.
+#: CSF's time grows faster than its number of cloth nodes: a cloud spread over a large area gets a coarser
+#: cloth.
 CLOTH_NODES = 40_000
 #: CSF needs this many points that are not noise.
 CSF_MIN_POINTS = 3
