@@ -20,15 +20,17 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.sparse import coo_matrix
-from scipy.spatial import cKDTree
 
 from .. import io
 from ..core.errors import InputError, InvalidParameterError
 from ..gis.crs import same_crs
 from ..preprocessing import ensure_height
 from ..trees import tree_table
+from ..core.lazy import lazy_import
+
+linear_sum_assignment = lazy_import("scipy.optimize", "linear_sum_assignment")
+coo_matrix = lazy_import("scipy.sparse", "coo_matrix")
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 __all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "pair_points",
            "read_positions", "tree_ids"]

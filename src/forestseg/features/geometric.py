@@ -34,12 +34,13 @@ import math
 import numbers
 from collections.abc import Iterable
 
-import numba
 import numpy as np
-from numba import njit, prange
 
 from ..core.params import REQUIRED, Param
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
+from ..core.lazy import lazy_import, njit, prange
+
+numba = lazy_import("numba")
 
 FEATURE_NAMES = (
     "roughness",

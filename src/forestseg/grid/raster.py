@@ -14,9 +14,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage
 
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
+from ..core.lazy import lazy_import
+
+ndimage = lazy_import("scipy.ndimage")
 
 __all__ = ["cell_size", "grid_extent", "grid_cells", "canopy_height_model", "fill_gaps", "chm_grid",
            "hull_rings", "ring_area", "hull_areas", "crown_polygons"]

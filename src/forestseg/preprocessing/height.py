@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from ..core.params import Param
@@ -11,6 +10,9 @@ from ..core.errors import EmptyCloudError, InputError, NoGroundError
 from ..grid.raster import cell_size, grid_extent
 from .classes import GROUND, point_classes
 from .ground import classify_ground, lowest_per_cell
+from ..core.lazy import lazy_import
+
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 
 #: Options of the height-above-ground step (``forestseg height``, ``[ground]`` of ``forestseg run``).

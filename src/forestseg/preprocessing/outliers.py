@@ -2,13 +2,15 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..core.params import Configurable, Param, check_family
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..features.geometric import check_neighbor_work
 from .classes import NOISE, point_classes
+from ..core.lazy import lazy_import
+
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 
 def _chunks(n: int, size: int):

@@ -16,11 +16,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..core.cloud import PointCloud
 from ..core.errors import InvalidParameterError
 from ..io import write_table_csv
+from ..core.lazy import lazy_import
+
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 __all__ = ["make_plot", "make_terrain", "write_stems_csv", "Terrain", "STEM_FIELDS", "COMPONENTS"]
 

@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+
+from ..core.lazy import lazy_import
+
+coo_matrix = lazy_import("scipy.sparse", "coo_matrix")
+connected_components = lazy_import("scipy.sparse.csgraph", "connected_components")
 
 OFFSETS_3D = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)]
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numba import njit
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from ..core.params import Configurable, Param
 from ..grid.raster import canopy_height_model, grid_cells
+from ..core.lazy import lazy_import, njit
+
+ndimage = lazy_import("scipy.ndimage")
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 if TYPE_CHECKING:
     from .segment import SegmentContext

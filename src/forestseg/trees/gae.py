@@ -7,16 +7,20 @@ import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
-from scipy.spatial import cKDTree
 
 from ..core.params import Configurable, Param, check_values
-from ..core.errors import EmptyCloudError
+from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..preprocessing import RadiusOutliers, voxel_downsample
 from .cells import argmax_per_group, follow_to_root
 from .chm import CHMSegmenter
 from .stems import STEM_BAND, find_stems
+from ..core.lazy import lazy_import
+
+coo_matrix = lazy_import("scipy.sparse", "coo_matrix")
+csr_matrix = lazy_import("scipy.sparse", "csr_matrix")
+connected_components = lazy_import("scipy.sparse.csgraph", "connected_components")
+dijkstra = lazy_import("scipy.sparse.csgraph", "dijkstra")
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 if TYPE_CHECKING:
     from .segment import SegmentContext
@@ -171,6 +175,14 @@ class GAESegmenter(Configurable):
     def replace(self, **changes):
         raw = {p.name: getattr(self, p.name) for p in self.PARAMS}  # unresolved: a new preset still applies
         return type(self)(**{**raw, **changes})
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        cfg = self.config()
+        # torch is the optional extra "gae": the default preset never trains the autoencoder, the others do
+        if (cfg["partition"] == "components" or cfg["edge_cost"] == "gae") and not torch_available():
+            raise InvalidParameterError(f"GAESegmenter preset {self.preset!r} trains the graph autoencoder, which "
+                                        'needs PyTorch and PyTorch Geometric: pip install "forestseg[gae]"')
 
     # ------------------------------------------------------------------------------------------ work
     def lowest_tree_height(self) -> float:
@@ -413,6 +425,13 @@ def _node_features(xyz, hag, kind, voxel_size):
     return np.column_stack(cols).astype(np.float32)
 
 
+def torch_available() -> bool:
+    """Whether PyTorch and PyTorch Geometric can be imported (looked up, not imported: torch takes seconds)."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(name) is not None for name in ("torch", "torch_geometric"))
+
+
 def _train_and_decode(x, src, dst, n, cfg, seed, n_jobs, verbose, cross=None):
     """Train the GAE on the graph (src, dst) and decode the probability of every graph edge.
 
@@ -439,8 +458,7 @@ def _train_and_decode_impl(x, src, dst, n, cfg, seed, n_jobs, verbose, cross):
         import torch.nn.functional as F
         from torch_geometric.nn import GAE, GCNConv
     except ImportError as exc:  # pragma: no cover
-        raise ImportError("GAESegmenter needs PyTorch and PyTorch Geometric: "
-                          "pip install torch==2.13.0 torch_geometric") from exc
+        raise ImportError('GAESegmenter needs PyTorch and PyTorch Geometric: pip install "forestseg[gae]"') from exc
 
     if n_jobs is not None:
         torch.set_num_threads(int(n_jobs))

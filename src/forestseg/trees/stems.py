@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .cells import OFFSETS_2D, argmax_per_group, cell_components, cell_keys, follow_to_root
 from .circles import circle_fits
+from ..core.lazy import lazy_import
+
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 STEM_BAND = (0.5, 2.0)  # m above ground: below most crowns, above grass and most shrubs
 
