@@ -5,7 +5,8 @@ Verbs take an algorithm object (lidR style): ``classify_outliers(cloud, Statisti
 One job per file: :mod:`.classes` (ASPRS classes, the vegetation mask), :mod:`.outliers`, :mod:`.ground`
 (CSF), :mod:`.height` (the ground TIN, ``HeightAboveGround``), :mod:`.voxels`.
 """
-from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes, vegetation_mask
+from .classes import (GROUND, NOISE, NOISE_CLASSES, NOT_VEGETATION, UNCLASSIFIED, point_classes,
+                      vegetation_classes, vegetation_mask)
 from .ground import CSF, classify_ground, lowest_per_cell
 from .height import HEIGHT_PARAMS, dtm_grid, ensure_height, ground_model, height_above_ground, normalize_height
 from .outliers import IsolatedOutliers, RadiusOutliers, StatisticalOutliers, classify_outliers
@@ -14,4 +15,4 @@ from .voxels import VOXEL_PARAMS, voxel_downsample, voxelize
 __all__ = ["classify_outliers", "IsolatedOutliers", "StatisticalOutliers", "RadiusOutliers", "classify_ground", "CSF",
            "height_above_ground", "normalize_height", "ensure_height", "ground_model", "dtm_grid", "lowest_per_cell",
            "HEIGHT_PARAMS", "voxel_downsample", "voxelize", "VOXEL_PARAMS", "point_classes", "vegetation_mask",
-           "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES"]
+           "vegetation_classes", "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES", "NOT_VEGETATION"]

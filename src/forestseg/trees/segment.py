@@ -9,7 +9,7 @@ import numpy as np
 from ..core.params import check_family
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
-from ..preprocessing import CSF, GROUND, NOISE_CLASSES, ground_model, point_classes
+from ..preprocessing import CSF, GROUND, NOISE_CLASSES, NOT_VEGETATION, ground_model, point_classes
 from ..preprocessing.ground import terrain_plane
 from .gae import GAESegmenter
 from .measure import isolated_points, lower_envelope, measure_cloud
@@ -88,7 +88,8 @@ def prepare(cloud: PointCloud, platform: str | None = None) -> SegmentContext:
         if not ground.any():
             raise EmptyCloudError(f"segment_trees: {cloud.source}: no ground point found")
         hag = xyz[:, 2] - ground_model(xyz[ground])(xyz[:, :2])
-    return SegmentContext(xyz, noise, ground, hag, measured)
+    # a vendor's water, buildings, wires (NOT_VEGETATION) are never trees: the segmenters skip them as noise
+    return SegmentContext(xyz, noise | np.isin(classification, NOT_VEGETATION), ground, hag, measured)
 
 
 def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
