@@ -34,7 +34,7 @@ def test_write_read_round_trip(tmp_path, suffix):
         assert back["treeID"].dtype == np.int32 and back["HeightAboveGround"].dtype == np.float32
 
 
-def test_new_fields_upgrade_las_to_14_and_keep_everything(tmp_path):
+def test_new_fields_keep_the_las_version_and_format_and_everything(tmp_path):
     src = tmp_path / "old.laz"
     header = laspy.LasHeader(point_format=1, version="1.2")
     header.scales, header.offsets = [0.01] * 3, [500000, 4000000, 0]
@@ -50,10 +50,10 @@ def test_new_fields_upgrade_las_to_14_and_keep_everything(tmp_path):
     cloud = io.read(src)
     out = io.write(cloud.with_fields(treeID=np.arange(100, dtype=np.int32)), tmp_path / "new.laz")
     back = laspy.read(out)
-    assert str(back.header.version) == "1.4" and back.header.point_format.id == 6
-    for name in ("X", "Y", "Z", "intensity", "classification", "gps_time", "return_number"):
+    # extra bytes fit LAS 1.2 (lidR writes them so): the version and point format stay
+    assert str(back.header.version) == "1.2" and back.header.point_format.id == 1
+    for name in ("X", "Y", "Z", "intensity", "classification", "gps_time", "return_number", "scan_angle_rank"):
         assert np.array_equal(np.asarray(back[name]), np.asarray(las[name])), name
-    assert np.allclose(np.asarray(back["scan_angle"]) * 0.006, las.scan_angle_rank, atol=0.006)
     assert np.array_equal(back["treeID"], np.arange(100))
     assert any(v.user_id == "forestseg" and v.record_data == b"\x01\x02" for v in back.header.vlrs)
 

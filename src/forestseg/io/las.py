@@ -14,9 +14,11 @@ from .filetypes import LAS_SUFFIXES, file_type
 from .las_header import check_las_header, extra_no_data
 
 
-# When extra fields are added to a LAS file of an old point format, it moves to the LAS 1.4 format
-# that carries the same standard fields (and RGB / waveform where the old one had them).
+# New fields are extra bytes, which every LAS version carries (lidR writes them in 1.2): the input's version
+# and point format stay. A field the old formats cannot hold (classification above 31: 5 bits) moves the file to
+# the LAS 1.4 format that carries the same standard fields (and RGB / waveform where the old one had them).
 _FORMAT_FOR_EXTRA_FIELDS = {0: 6, 1: 6, 2: 7, 3: 7, 4: 9, 5: 10}
+_OLD_FORMAT_CLASSES = 31
 _XYZ_RAW = ("X", "Y", "Z")
 
 
@@ -97,10 +99,9 @@ def _las_header(cloud: PointCloud, new_fields: list[str]):
     else:
         fmt_id = source.point_format.id
         version = str(source.version)
-        if new_fields and fmt_id < 6:
+        classes = np.asarray(cloud.attrs.get("classification", np.zeros(0, np.uint8)))
+        if fmt_id < 6 and classes.size and int(classes.max()) > _OLD_FORMAT_CLASSES:
             fmt_id, version = _FORMAT_FOR_EXTRA_FIELDS[fmt_id], "1.4"
-        elif new_fields and version != "1.4":
-            version = "1.4"
         header = laspy.LasHeader(point_format=fmt_id, version=version)
         header.scales, header.offsets = source.scales.copy(), source.offsets.copy()
         for name in ("file_source_id", "system_identifier", "generating_software", "creation_date", "uuid"):
