@@ -176,11 +176,16 @@ def test_one_csv_format_for_every_table(tmp_path):
     table = {"treeID": np.array([1, 2], np.int32), "height": np.array([0.1 + 0.2, np.nan], np.float64),
              "area": np.array([np.inf, 2.5], np.float32)}
     text = io.table_csv(table)
-    assert text == "treeID,height,area\n1,0.30000000000000004,inf\n2,nan,2.5\n"  # "\n" ends, repr floats
+    assert text == "treeID,height,area\n1,0.30000000000000004,inf\n2,,2.5\n"  # "\n" ends, repr floats, NaN empty
     path = io.write_table_csv(table, tmp_path / "t.csv")
     assert path.read_bytes() == text.encode()
     rows = list(csv.DictReader(path.open()))
-    assert float(rows[0]["height"]) == 0.1 + 0.2 and rows[1]["height"] == "nan"
+    assert float(rows[0]["height"]) == 0.1 + 0.2 and rows[1]["height"] == ""
+    # the one rounding rule: lengths to the centimetre, other measures to 4 decimals, no -0.0
+    from forestseg.io.tables import rounded
+
+    assert io.table_csv(rounded({"z": np.array([-0.001, 2312.9700000000003]), "share": np.array([1 / 3, np.nan])},
+                                ["z"])) == "z,share\n0.0,0.3333\n2312.97,\n"
     stems = {"treeID": np.array([7]), **{k: np.array([1.23456789]) for k in
                                          ("x", "y", "z_ground", "height", "dbh", "crown_radius", "crown_base")}}
     assert write_stems_csv(stems, tmp_path / "s.csv").read_bytes() == (

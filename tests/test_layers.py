@@ -16,7 +16,7 @@ import forestseg
 from forestseg.core.cloud import PointCloud
 from forestseg.core.errors import EmptyCloudError, InvalidParameterError
 from forestseg.features.geometric import PAPER_FEATURES, compute_features
-from forestseg.layers.vegetation import OUTPUT_FILES, LayersResult, detect_borders, vegetation_layers
+from forestseg.layers.vegetation import OUTPUT_FILES, TABLE_LENGTHS, LayersResult, detect_borders, vegetation_layers
 
 try:
     from _data import shared_data
@@ -293,8 +293,10 @@ def test_files_written_and_parse_back(tmp_path):
         for key, column in table.items():
             for row, value in zip(rows, column):
                 if isinstance(value, (float, np.floating)):
-                    parsed = float(row[key])
-                    assert (math.isnan(parsed) and math.isnan(value)) or parsed == value  # round trip
+                    # the one rounding rule: lengths to the cm, other measures to 4 decimals; NaN an empty cell
+                    places = 2 if key in TABLE_LENGTHS else 4
+                    assert (row[key] == "" and math.isnan(value)) or float(row[key]) == round(float(value), places)
+                    assert len(row[key].partition(".")[2]) <= places
                 else:
                     assert row[key] == str(value)
     laz = forestseg.read(out / "layers.laz")

@@ -231,8 +231,8 @@ def match_instances(pred_ids, ref_ids, min_iou: float = 0.5, background: int = 0
 
 
 # ----------------------------------------------------------------------------------------------- files
-_POSITION_COLUMNS = {"x": ("x", "field_xpj", "easting"), "y": ("y", "field_ypj", "northing"),
-                     "height": ("height", "ht", "h", "th", "tree_height")}
+_POSITION_COLUMNS = {"x": ("x", "stem_x", "field_xpj", "easting"), "y": ("y", "stem_y", "field_ypj", "northing"),
+                     "height": ("height", "height_m", "ht", "h", "th", "tree_height")}  # stem_*, height_m: trees.csv
 
 
 def read_positions(path) -> dict:
@@ -256,7 +256,7 @@ def read_positions(path) -> dict:
             raise InputError(f"{path}: no {name} column (looked for {', '.join(aliases)})")
         if column is not None:
             try:
-                found[name] = np.array([float(r[column]) for r in rows])
+                found[name] = np.array([float(r[column]) if r[column].strip() else np.nan for r in rows])  # empty: missing
             except ValueError:
                 raise InputError(f"{path}: column {column!r} is not numeric") from None
     return found

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..core.outputs import atomic_path
 from ..core.version import __version__
+from .tables import VALUE_DECIMALS
 
 
 def plain(value):
@@ -29,11 +30,28 @@ def plain(value):
     return str(value)
 
 
+#: the sections of written settings that hold measurements, not options: their floats are rounded (as the
+#: tables, :data:`forestseg.io.tables.VALUE_DECIMALS`), where an option keeps every digit it was given
+MEASURED_SECTIONS = ("results", "timings_s", "derived", "tiling")
+
+
+def _rounded(value, decimals: int = VALUE_DECIMALS):
+    if isinstance(value, dict):
+        return {k: _rounded(v, decimals) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v, decimals) for v in value]
+    if isinstance(value, float) and math.isfinite(value):
+        return round(value, decimals) + 0.0  # + 0.0: no -0.0
+    return value
+
+
 def to_toml(config: dict) -> str:
-    """TOML text of a dict of scalars, lists and sections (tomli-w)."""
+    """TOML text of a dict of scalars, lists and sections (tomli-w); the floats of :data:`MEASURED_SECTIONS`
+    rounded (``time_s = 12.7042``, not ``12.704200477000086``)."""
     import tomli_w
 
     data = plain(config)
+    data = {k: (_rounded(v) if k in MEASURED_SECTIONS else v) for k, v in data.items()}
     # scalars first, then the sections (TOML needs top-level keys before any table)
     ordered = {k: v for k, v in data.items() if not isinstance(v, dict)}
     ordered.update({k: v for k, v in data.items() if isinstance(v, dict)})

@@ -53,6 +53,7 @@ from ..core.params import Param, check_values
 from ..features.geometric import FEATURES_PARAMS, compute_features, feature_names
 from ..io.settings import write_config
 from ..io import atomic_path, table_csv, write
+from ..io.tables import rounded
 from ..preprocessing import NOISE_CLASSES, ensure_height, point_classes, vegetation_mask
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
@@ -73,6 +74,8 @@ LAYERS_PARAMS = (
           choices=("ground", "lowest")),
 )
 
+#: the columns of the written tables that are lengths (m: to the centimetre, :func:`forestseg.io.tables.rounded`)
+TABLE_LENGTHS = ("z_min", "z_max", "h_min", "h_max", "start", "end", "roughness")
 OUTPUT_FILES = ("height_slices.csv", "vertical_slices.csv", "layers.csv", "layers.laz", "profile.png",
                 "profile.svg", "summary.md", "layers.config.toml")
 
@@ -654,9 +657,9 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
 
     out_dir = Path(out_dir)
     # render everything before the first file is written
-    texts = {"height_slices.csv": table_csv(result.height_slices),
-             "vertical_slices.csv": table_csv(result.vertical_slices),
-             "layers.csv": table_csv(result.layers), "summary.md": summary_markdown(result)}
+    texts = {"height_slices.csv": table_csv(rounded(result.height_slices, TABLE_LENGTHS)),
+             "vertical_slices.csv": table_csv(rounded(result.vertical_slices, TABLE_LENGTHS)),
+             "layers.csv": table_csv(rounded(result.layers, TABLE_LENGTHS)), "summary.md": summary_markdown(result)}
     fig = profile_figure(result)
     images = {}
     for fmt in ("png", "svg"):
