@@ -147,7 +147,10 @@ def test_trees_and_evaluate_commands(tmp_path, capsys):
     assert las["treeID"].dtype == np.int32 and las["HeightAboveGround"].dtype == np.float32
     assert np.array_equal(las["truth"], cloud["treeID"])  # every input field kept
     rows = table.read_text().splitlines()
-    assert rows[0].startswith("treeID,x,y,apex_x") and len(rows) - 1 == len(np.unique(las["treeID"])) - 1
+    assert rows[0] == ("treeID,stem_x,stem_y,apex_x,apex_y,apex_z,height_m,dbh_cm,crown_base_height_m,crown_area_m2,"
+                       "crown_diameter_m,n_points")  # units in the names, stem and apex positions
+    assert len(rows) - 1 == len(np.unique(las["treeID"])) - 1
+    assert "nan" not in table.read_text()  # no DBH from an airborne-like view is an empty cell
     capsys.readouterr()
     assert main(["evaluate", str(out), "--reference", str(out), "--reference-field", "treeID"]) == 0
     same = json.loads(capsys.readouterr().out)
@@ -162,6 +165,9 @@ def test_trees_and_evaluate_commands(tmp_path, capsys):
 def test_global_options_anywhere_and_python_dash_m(plot, tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "forestseg", *a], capture_output=True, text=True)
     log = tmp_path / "log.txt"
+    cloud = io.read(plot)  # without its true treeID, which trees would keep as treeID_input with a warning
+    plot = io.write(cloud.__class__(cloud.xyz, {k: v for k, v in cloud.attrs.items() if k != "treeID"}, cloud.header),
+                    tmp_path / "plot.laz")
     result = run("-q", "--log-file", str(log), "trees", str(plot), "-o", str(tmp_path / "t.laz"), "--method", "chm")
     assert result.returncode == 0, result.stderr
     assert result.stdout == "" and result.stderr == ""  # -q before the command is honoured

@@ -71,8 +71,8 @@ def test_tiled_run_equals_the_in_memory_run_where_the_maths_allows(two_runs):
     assert np.mean(cls != np.asarray(mem.forestseg_class)) < 1e-3
     # heights: a TIN over the ground of the tile and its buffer, the TIN over all ground in memory
     assert np.abs(hag - np.asarray(mem.HeightAboveGround)).max() < 1e-4
-    for name in ("roughness", "planarity", "linearity", "pca1"):  # float64 over tiles, float32 in memory
-        assert np.allclose(_cat(outs, name), np.asarray(mem[name]), rtol=1e-5, atol=1e-6, equal_nan=True), name
+    for name in ("roughness", "planarity", "linearity", "pca1"):  # float32 written both ways (features.dtype)
+        assert np.allclose(_cat(outs, name), np.asarray(mem[name]), rtol=2.0 ** -12, atol=1e-6, equal_nan=True), name
     # trees: anchored by apex, whole, ids dense over both files, the same trees as in memory
     tree = _cat(outs, "treeID")
     ids = np.unique(tree[tree > 0])

@@ -49,7 +49,9 @@ def _assert_equal_to_untiled(paths, outputs):
     for name, expected in reference.items():
         got = np.concatenate([np.asarray(o[name]) for o in outs])
         assert np.array_equal(np.isnan(got), np.isnan(expected)), name
-        assert np.nanmax(np.abs(got - expected)) <= 1e-9, name
+        # written as float32 to 13 significant bits (features.dtype): the untiled float64 values to that rounding
+        assert got.dtype == (np.int32 if name == "number_of_neighbors" else np.float32), name
+        assert np.allclose(got, expected, rtol=2.0 ** -13, atol=1e-9, equal_nan=True), name
 
 
 def test_grid_keys_are_aligned_multiples(four_files):
@@ -224,7 +226,9 @@ def test_bcts_features_in_100m_tiles_equal_untiled(tmp_path):
     for name, expected in reference.items():
         got = np.concatenate([np.asarray(o[name]) for o in outs])
         assert np.array_equal(np.isnan(got), np.isnan(expected)), name
-        assert np.nanmax(np.abs(got - expected)) <= 1e-9, name
+        # written as float32 to 13 significant bits (features.dtype): the untiled float64 values to that rounding
+        assert got.dtype == (np.int32 if name == "number_of_neighbors" else np.float32), name
+        assert np.allclose(got, expected, rtol=2.0 ** -13, atol=1e-9, equal_nan=True), name
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 import time
@@ -13,6 +14,7 @@ from ..core import outputs as output_files
 from .. import io
 from ..core.params import add_arguments, given_arguments, params_of
 from ..core.cloud import PointCloud
+from ..core.fields import settle_inputs, stash_inputs
 from ..core.errors import ForestsegError, InvalidParameterError
 
 log = logging.getLogger("forestseg")
@@ -92,14 +94,14 @@ def _ground(args, out, algorithm, dtm_cell):
 
     progress = Progress(["read", "ground filter", "height above ground", "write"], args.quiet)
     progress.step("read")
-    cloud = _read(args.input, min_points=3)
+    cloud, copies = stash_inputs(_read(args.input, min_points=3), ("HeightAboveGround",))
     progress.step("ground filter")
     cloud = classify_ground(cloud, algorithm)
     n_ground = int((cloud["classification"] == GROUND).sum())
     progress.step("height above ground")
     cloud = normalize_height(cloud, cell=dtm_cell)
     progress.step("write")
-    io.write(cloud, out)
+    io.write(settle_inputs(cloud, copies, "ground"), out)
     progress.close()
     _write_params(out, args, {"ground": {"use_existing": False, "preset": args.preset, **algorithm.params(),
                                          "dtm_cell": dtm_cell}},
@@ -125,11 +127,11 @@ def _height(args, out, dtm_cell):
 
     progress = Progress(["read", "height above ground", "write"], args.quiet)
     progress.step("read")
-    cloud = _read(args.input)
+    cloud, copies = stash_inputs(_read(args.input), ("HeightAboveGround",))
     progress.step("height above ground")
     cloud = normalize_height(cloud, cell=dtm_cell)
     progress.step("write")
-    io.write(cloud, out)
+    io.write(settle_inputs(cloud, copies, "height"), out)
     progress.close()
     _write_params(out, args, {"ground": {"dtm_cell": dtm_cell}}, {"points": len(cloud)}, progress)
     _say(args, f"{out}: HeightAboveGround added to {len(cloud)} points")
@@ -168,10 +170,11 @@ def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
 
 
 def cmd_features(args):
-    from ..features.geometric import FEATURES_PARAMS, PAPER_FEATURES
+    from ..features.geometric import FEATURE_DTYPE, FEATURES_PARAMS, PAPER_FEATURES
 
-    given = given_arguments(args, FEATURES_PARAMS, "features")
+    given = given_arguments(args, (*FEATURES_PARAMS, FEATURE_DTYPE), "features")
     names, args.radius = given.get("features", list(PAPER_FEATURES)), given["radius"]
+    args.dtype = given.get("dtype", FEATURE_DTYPE.default)
     if _tiling_requested(args):
         from ..stages import FeaturesStage
         from ..engine.tiling import run_tiled
@@ -179,11 +182,12 @@ def cmd_features(args):
         inputs, outputs = _tiled_outputs(args)
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
-            summary = run_tiled(FeaturesStage(args.radius, tuple(names)), inputs, outputs, tile_size=args.tile_size,
+            summary = run_tiled(FeaturesStage(args.radius, tuple(names), dtype=args.dtype), inputs, outputs,
+                                tile_size=args.tile_size,
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
                                 worker_timeout=args.worker_timeout)
-            _write_tiled_params(args, inputs, outputs, {"features": {"radius": args.radius, "features": names}},
-                                summary)
+            _write_tiled_params(args, inputs, outputs, {"features": {"radius": args.radius, "features": names,
+                                                                      "dtype": args.dtype}}, summary)
         _done_tiles(args, summary)
         _say(args, f"{len(outputs)} file(s), {summary['points']} points, {summary['tiles']} tiles of "
                    f"{summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
@@ -195,20 +199,19 @@ def cmd_features(args):
 
 
 def _features(args, out, names):
-    from ..features.geometric import compute_features
+    from ..features.geometric import compute_features, written_features
 
     progress = Progress(["read", "features", "write"], args.quiet)
     progress.step("read")
-    cloud = _read(args.input)
+    cloud, copies = stash_inputs(_read(args.input), names)
     progress.step("features")
-    values = compute_features(cloud.xyz, args.radius, names)
-    # float64 so that tiled and untiled runs agree to the last digit
-    fields = {name: (v.astype(np.int32) if name == "number_of_neighbors" else v) for name, v in values.items()}
+    # written as tiled runs write them (FeaturesStage): float32 unless --dtype float64
+    fields = written_features(compute_features(cloud.xyz, args.radius, names), args.dtype)
     progress.step("write")
-    io.write(cloud.with_fields(**fields), out)
+    io.write(settle_inputs(cloud.with_fields(**fields), copies, "features"), out)
     progress.close()
     undefined = {name: int(np.isnan(v).sum()) for name, v in fields.items() if v.dtype.kind == "f"}
-    _write_params(out, args, {"features": {"radius": args.radius, "features": names}},
+    _write_params(out, args, {"features": {"radius": args.radius, "features": names, "dtype": args.dtype}},
                   {"points": len(cloud), "undefined": undefined}, progress)
     _say(args, f"{out}: {len(names)} features on {len(cloud)} points (radius {args.radius} m)")
 
@@ -289,13 +292,15 @@ def _trees(args, out, trees_csv, algorithm):
 
     progress = Progress(["read", "segment trees", "write"], args.quiet)
     progress.step("read")
-    cloud = _read(args.input)
+    cloud, copies = stash_inputs(_read(args.input), ("treeID", "HeightAboveGround"))
     progress.step("segment trees")
     labelled, table, info = segment_trees(cloud, algorithm, return_info=True, platform=args.platform)
     progress.step("write")
-    io.write(labelled, out)
+    io.write(settle_inputs(labelled, copies, "trees"), out)
     if trees_csv:
-        io.write_table_csv(table, trees_csv)
+        from ..trees.columns import written_trees
+
+        io.write_table_csv(written_trees(table), trees_csv)
     progress.close()
     results = {"points": len(cloud), "trees": len(table["treeID"]),
                **{k: v for k, v in info.items() if isinstance(v, (int, float, str, bool))}}
@@ -469,46 +474,101 @@ def _crs_text(header) -> str:
     return f"{crs.name}" + (f" (EPSG:{code})" if code else "")
 
 
-def cmd_info(args):
-    """A summary like `pdal info --summary`: format, CRS, bounds at full precision, density, classes and
-    the range of every field (no-data values of extra bytes count as missing)."""
+def _decimals(scale) -> int:
+    """Decimals that show a coordinate at its LAS scale (0.01 -> 2); 3 (mm) without a header."""
+    return max(0, int(np.ceil(-np.log10(float(scale)) - 1e-9))) if scale else 3
+
+
+def _number(value, decimals: int | None = None):
+    """A printable number: ints as ints, floats to `decimals` places (or 6 significant digits), no -0.0."""
+    if isinstance(value, (np.integer, int)) and not isinstance(value, bool):
+        return int(value)
+    value = float(value)
+    if not np.isfinite(value):
+        return None
+    if decimals is not None:
+        return round(value, decimals) + 0.0
+    return float(f"{value:.6g}") + 0.0
+
+
+def info_summary(cloud, path) -> dict:
+    """What ``forestseg info`` prints, as a dict shaped like ``pdal info --summary``'s JSON (``summary``:
+    ``num_points``, ``bounds``, ``dimensions``, ``srs``), with the LAS header, density, classes and the range of
+    every field. Coordinates are rounded to the file's scale, other values to 6 significant digits."""
     from ..products.run import point_density
+
+    header = cloud.header
+    extra = set(header.point_format.extra_dimension_names) if header is not None else set()
+    places = [_decimals(s) for s in header.scales] if header is not None else [3, 3, 3]
+    lo, hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
+    bounds = {f"{end}{axis}": _number(v[i], places[i]) for end, v in (("min", lo), ("max", hi))
+              for i, axis in enumerate("xyz")}
+    density, spacing = point_density(cloud.xyz)
+    summary = {"num_points": len(cloud), "bounds": dict(sorted(bounds.items()))}  # pdal's order: maxx .. minz
+    summary["dimensions"] = ", ".join(["X", "Y", "Z", *[n for n in cloud.field_names() if n not in ("x", "y", "z")]])
+    if header is not None:
+        summary["srs"] = {"name": _crs_text(header)}
+        with contextlib.suppress(Exception):
+            crs = header.parse_crs()
+            if crs is not None:
+                summary["srs"]["wkt"] = crs.to_wkt()
+        summary["las"] = {"version": str(header.version), "point_format": int(header.point_format.id),
+                          "scale": [float(v) for v in header.scales], "offset": [_number(v, 6) for v in header.offsets]}
+    summary["density_per_m2"] = round(density, 2)
+    summary["spacing_m"] = round(spacing, 3)
+    if "classification" in cloud.attrs:
+        codes, counts = np.unique(np.asarray(cloud["classification"]), return_counts=True)
+        summary["classes"] = {str(int(c)): {"name": ASPRS_CLASSES.get(int(c), "user"), "count": int(n)}
+                              for c, n in zip(codes, counts)}
+    fields = {}
+    for name in cloud.field_names():
+        values = np.asarray(cloud[name])
+        missing = int(np.isnan(values).sum()) if values.dtype.kind == "f" else 0
+        finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
+        axis = "xyz".index(name) if name in ("x", "y", "z") else None
+        row = {"dtype": str(values.dtype), "extra_bytes": name in extra}
+        if len(finite):
+            row.update(min=_number(finite.min(), places[axis] if axis is not None else None),
+                       max=_number(finite.max(), places[axis] if axis is not None else None))
+        row["missing"] = missing
+        fields[name] = row
+    summary["fields"] = fields
+    return {"filename": str(path), "file_size": Path(path).stat().st_size, "reader": "forestseg", "summary": summary}
+
+
+def cmd_info(args):
+    """A summary like `pdal info --summary`: format, CRS, bounds at the file's precision, density, classes and
+    the range of every field (no-data values of extra bytes count as missing); --json prints it as JSON."""
+    import json
 
     cloud = io.read(args.input)
     if args.field and args.field not in cloud.field_names():
         cloud[args.field]  # one-line MissingDimensionError naming the known fields
+    info = info_summary(cloud, args.input)
+    summary = info["summary"]
+    if args.field:
+        summary["fields"] = {args.field: summary["fields"][args.field]}
+        summary.pop("classes", None)
+    if args.json:
+        print(json.dumps(_json_ready(info), indent=1, allow_nan=False))
+        return
     lines = [f"{args.input}: {len(cloud)} points"]
-    header = cloud.header
-    extra = set()
-    if header is not None:
-        extra = set(header.point_format.extra_dimension_names)
-        lines.append(f"  LAS {header.version}, point format {header.point_format.id}, "
-                     f"CRS {_crs_text(header)}")
-        lines.append(f"  scale {' '.join(repr(float(v)) for v in header.scales)}, "
-                     f"offset {' '.join(repr(float(v)) for v in header.offsets)}")
-    lo, hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
-    for axis, name in enumerate("xyz"):
-        lines.append(f"  {name}  {float(lo[axis])!r} .. {float(hi[axis])!r}")
-    density, spacing = point_density(cloud.xyz)
-    lines.append(f"  density {density:.2f} points/m2 of the occupied area, spacing {spacing:.3f} m")
-    if "classification" in cloud.attrs and not args.field:
-        codes, counts = np.unique(np.asarray(cloud["classification"]), return_counts=True)
-        lines.append("  classes: " + ", ".join(f"{int(c)} {ASPRS_CLASSES.get(int(c), 'user')} {n}"
-                                               for c, n in zip(codes, counts)))
-    fields = [args.field] if args.field else cloud.field_names()
-    for name in fields:
-        values = np.asarray(cloud[name])
-        missing = int(np.isnan(values).sum()) if values.dtype.kind == "f" else 0
-        finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
-        if len(finite):
-            low, high = finite.min(), finite.max()
-            shown = (f"min {float(low)!r}  max {float(high)!r}" if name in ("x", "y", "z")
-                     else f"min {low:.10g}  max {high:.10g}")
-        else:
-            shown = "no values"
-        kind = "extra bytes" if name in extra else ""
-        tail = f"  ({missing} missing)" if missing else ""
-        lines.append(f"  {name:<24} {str(values.dtype):<8} {kind:<11} {shown}{tail}")
+    if "las" in summary:
+        las = summary["las"]
+        lines.append(f"  LAS {las['version']}, point format {las['point_format']}, CRS {summary['srs']['name']}")
+        lines.append(f"  scale {' '.join(f'{v:g}' for v in las['scale'])}, "
+                     f"offset {' '.join(f'{v:.10g}' for v in las['offset'])}")
+    for axis in "xyz":
+        lines.append(f"  {axis}  {summary['bounds']['min' + axis]} .. {summary['bounds']['max' + axis]}")
+    lines.append(f"  density {summary['density_per_m2']:.2f} points/m2 of the occupied area, "
+                 f"spacing {summary['spacing_m']:.3f} m")
+    if "classes" in summary:
+        lines.append("  classes: " + ", ".join(f"{c} {v['name']} {v['count']}" for c, v in summary["classes"].items()))
+    for name, row in summary["fields"].items():
+        shown = f"min {row['min']}  max {row['max']}" if "min" in row else "no values"
+        kind = "extra bytes" if row["extra_bytes"] else ""
+        tail = f"  ({row['missing']} missing)" if row["missing"] else ""
+        lines.append(f"  {name:<24} {row['dtype']:<8} {kind:<11} {shown}{tail}")
     print("\n".join(lines))
 
 
@@ -679,7 +739,7 @@ def _method_flags(p, registry: dict, title: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from ..core.version import __version__
     from ..products.config import OUTLIER_METHODS, RUN_PARAMS, TREE_METHODS
-    from ..features.geometric import FEATURES_PARAMS
+    from ..features.geometric import FEATURE_DTYPE, FEATURES_PARAMS
     from ..layers.vegetation import LAYERS_PARAMS
     from ..preprocessing import CSF, HEIGHT_PARAMS, VOXEL_PARAMS
 
@@ -722,7 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "forestseg features plot.laz -o features.laz --radius 0.5 --features planarity,linearity")
     p.add_argument("input", nargs="+", help=_INPUTS_HELP)
     output(p, "output file (one input) or folder (several inputs)")
-    add_arguments(p, FEATURES_PARAMS)
+    add_arguments(p, (*FEATURES_PARAMS, FEATURE_DTYPE))
     _tiling_options(p)
 
     p = command("layers", cmd_layers, "Vegetation layers: mean features per height and vertical slice, "
@@ -792,6 +852,8 @@ def build_parser() -> argparse.ArgumentParser:
                 "forestseg info plot.laz", "forestseg info plot.laz --field treeID")
     p.add_argument("input", help=_INPUT_HELP)
     p.add_argument("--field", help="only this field")
+    p.add_argument("--json", action="store_true", help="JSON shaped like `pdal info --summary` (summary: num_points, "
+                                                         "bounds, dimensions, srs) with the LAS header and field ranges")
 
     p = command("run", cmd_run, "The whole chain: outliers, ground, height, features, layers, trees; GIS "
                                 "outputs and an HTML report in a directory. Defaults that depend on the data "

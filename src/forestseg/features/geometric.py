@@ -67,6 +67,36 @@ FEATURES_PARAMS = (
           choices=FEATURE_NAMES),
 )
 
+#: The type of the feature fields written to point files (``forestseg features``, ``[features]`` of ``forestseg
+#: run``). float32 keeps :data:`FEATURE_BITS` mantissa bits (relative error under 2^-13 = 1.2e-4: about 4
+#: significant digits, as the layer tables print), whose zero low bits LAZ compresses: LPine1's cloud.laz 89 MB
+#: (float64) -> 45 MB (plain float32) -> 28 MB. float64 writes every digit. The layer tables are summed from the
+#: float64 values in memory either way.
+FEATURE_DTYPE = Param("dtype", str, "float32", "type of the written feature fields: float32 (to about 4 significant "
+                      "digits, a third of the file size) or float64 (every digit); the layer tables are computed in "
+                      "float64 either way", choices=("float32", "float64"))
+FEATURE_BITS = 12  # of float32's 23 mantissa bits
+
+
+def _float32(values: np.ndarray) -> np.ndarray:
+    """float32 rounded to the nearest value with :data:`FEATURE_BITS` mantissa bits (NaN and inf kept)."""
+    a = np.asarray(values, dtype=np.float32)
+    drop = 23 - FEATURE_BITS
+    bits = (a.view(np.uint32) + np.uint32(1 << (drop - 1))) & np.uint32((0xFFFFFFFF << drop) & 0xFFFFFFFF)
+    return np.where(np.isfinite(a), bits.view(np.float32), a)
+
+
+def written_features(values: dict, dtype: str = "float32") -> dict:
+    """The feature fields as written: `number_of_neighbors` int32, the others `dtype` (see :data:`FEATURE_DTYPE`).
+
+    >>> written_features({"planarity": np.array([0.123456789, np.nan])})["planarity"].tolist()
+    [0.1234588623046875, nan]
+    """
+    return {name: (np.asarray(v).astype(np.int32) if name == "number_of_neighbors" else
+                   _float32(v) if dtype == "float32" else np.asarray(v, dtype=np.float64))
+            for name, v in values.items()}
+
+
 # feature indices inside the kernel
 (_ROUGH, _VDENS, _NCR, _PLAN, _LIN, _SPH, _SVAR, _PCA1, _PCA2, _ANI, _OMNI, _ENT, _VERT, _NNB) = range(14)
 _EIGEN_FEATURES = frozenset(range(_NCR, _VERT + 1))

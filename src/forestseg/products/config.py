@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..core.params import AUTO, REQUIRED, Param, markdown_table, params_of, parse_text
 from ..core.errors import InvalidParameterError
-from ..features.geometric import FEATURES_PARAMS
+from ..features.geometric import FEATURE_DTYPE, FEATURES_PARAMS
 from ..layers.vegetation import LAYERS_PARAMS
 from ..preprocessing import CSF, HEIGHT_PARAMS
 
@@ -76,7 +76,7 @@ def section_params(section: str, method: str | None = None) -> tuple:
     if section == "features":
         return (_with(FEATURES_PARAMS[0], default=AUTO, auto=True,
                       help="feature radius; auto: 1 m for sparse airborne data, 0.5 m for dense data"),
-                *FEATURES_PARAMS[1:])
+                *FEATURES_PARAMS[1:], FEATURE_DTYPE)
     if section == "layers":
         return tuple(_with(p, default=AUTO, auto=True, help=p.help + "; auto: scaled to the point density")
                      if p.name == "min_points" else p for p in LAYERS_PARAMS)

@@ -35,17 +35,20 @@ from .. import report
 from ..io.settings import plain, to_toml
 from .config import AUTO, build
 from ..core.cloud import PointCloud
+from ..core.fields import settle_inputs, stash_inputs
+from ..features.geometric import written_features
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from ..gis import crs_wkt, write_geotiff, write_gpkg
 from ..gis.crs import crs_mismatch
 from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
                      profile_borders, write_outputs)
 from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, dtm_grid, lowest_per_cell,
-                             vegetation_mask)
+                             vegetation_classes, vegetation_mask)
 from ..grid.raster import chm_grid, crown_polygons, fill_gaps, grid_extent
 from ..stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
 from ..engine.tiling import check_tiling, run_tiled, scan_inputs
 from ..trees import TABLE_FIELDS, segment_trees, tree_table
+from ..trees.columns import stem_positions, written_trees
 
 log = logging.getLogger(__name__)
 
@@ -338,6 +341,9 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         bar.bar.total = len(inputs) + 5  # read, classes per input, height, layers, trees, write
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
+        # an input field forestseg writes too (lidR's treeID) is kept as NAME_input where the run changes it
+        stashed = [stash_inputs(c, written_fields(config)) for c in clouds]
+        clouds, copies = [s[0] for s in stashed], stashed[0][1]
         _check_raster(clouds, config["raster"]["cell"])
         coarse = {}
         if ("ground", "cloth_resolution") not in given:
@@ -359,7 +365,7 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
         original = (np.concatenate(originals) if all(o is not None for o in originals) else None)
         cls = cloud["classification"]
         height = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
-        vegetation = ~np.isin(cls, (*NOISE_CLASSES, GROUND))
+        vegetation = vegetation_classes(cls)
         derived = {**derive_defaults(cloud, height, vegetation, config), **coarse}
         resolved = _apply(config, derived)
         _check_raster(clouds, resolved["raster"]["cell"])
@@ -418,6 +424,10 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
 
         bar.stage("write")
         out_cloud = _output_cloud(cloud, original, layers, resolved["run"]["write_classes"])
+        # the feature fields as written (float32 by default): the tables above were summed from the float64 values
+        features = {f: out_cloud[f] for f in resolved["features"]["features"] if f in out_cloud.attrs}
+        out_cloud = settle_inputs(out_cloud.with_fields(**written_features(features, resolved["features"]["dtype"])),
+                                  copies, "run")
         settings = {"inputs": [str(p) for p in inputs], **resolved,
                     "derived": {**derived, "inputs": per_input},
                     **({"skipped": skipped} if skipped else {})}
@@ -457,6 +467,12 @@ def _finish(work: Path, out_dir: Path, keep) -> None:
     output_files.replace_dir(work, out_dir, keep)
 
 
+def written_fields(config: dict) -> tuple:
+    """The point fields a run writes (an input's field of such a name is kept as NAME_input)."""
+    return ("treeID", "HeightAboveGround", "forestseg_class", "layer", "density_class", "original_classification",
+            *config["features"]["features"])
+
+
 def _output_cloud(cloud: PointCloud, original, layers, write_classes: bool) -> PointCloud:
     """The cloud as written: the input's fields and classes, forestseg's results in fields of their own."""
     layer = np.asarray(cloud.attrs.get("layer", np.zeros(len(cloud), np.uint8)))
@@ -480,6 +496,14 @@ def _rounded(table: dict) -> dict:
             for k, v in table.items()}
 
 
+def _write_trees(work: Path, table: dict, crowns, crs) -> None:
+    """trees.csv and trees.gpkg (points at the stems, with the apex columns; crown polygons) of the table."""
+    written = written_trees(table)
+    io.write_table_csv(written, work / "trees.csv")
+    write_gpkg(work / "trees.gpkg", {"trees": {"geometry": stem_positions(written), **written},
+                                     **({"crowns": crowns} if crowns else {})}, crs)
+
+
 def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Path, config, settings, timings,
                     counts, inputs):
     crs = crs_wkt(cloud.header) if cloud.header is not None else None
@@ -487,9 +511,8 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     if table is None:
         table = {name: np.zeros(0, np.int32 if name in ("treeID", "n_points") else np.float64) for name in TABLE_FIELDS}
     table = _rounded(table)
-    io.write_table_csv(table, work / "trees.csv")
     crowns = crown_polygons(cloud.xyz[:, :2], np.asarray(out_cloud["treeID"]))
-    write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
+    _write_trees(work, table, crowns, crs)
     cell = config["raster"]["cell"]
     extent = grid_extent(cloud.xyz[:, :2], cell)  # CHM and DTM on one grid
     signal = ~np.isin(cloud["classification"], NOISE_CLASSES)
@@ -683,6 +706,9 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         extent = grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)  # CHM and DTM on one grid
         rasters = _Rasters(extent, cell)
 
+        def values_all(chunk):  # every point's feature values (float64 in the work files: the tables' accuracy)
+            return {f: np.asarray(chunk[f]) for f in features if f in chunk.attrs}
+
         def layer_values(chunk):
             cls = np.asarray(chunk["forestseg_class"])
             return (cls, np.asarray(chunk["HeightAboveGround"], dtype=np.float64),
@@ -739,7 +765,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                     for chunk in io.iter_chunks(path, chunk_points):
                         cls, height, valid_idx, values = layer_values(chunk)
                         ours = asprs_classification(cls, np.asarray(chunk["layer"])).astype(np.uint8)
-                        new = {"forestseg_class": ours}
+                        new = {"forestseg_class": ours, **written_features(values_all(chunk), fc["dtype"])}
                         if "layers" not in skipped:
                             new["density_class"] = stats.point_density(chunk.xyz, cls, height)
                             stats.add_density(new["density_class"], cls, height, valid_idx, values)
@@ -792,8 +818,7 @@ def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, lay
     with laspy.open(crs_of) as reader:
         crs = crs_wkt(reader.header)
     table = _rounded(table)
-    io.write_table_csv(table, work / "trees.csv")
-    write_gpkg(work / "trees.gpkg", {"trees": table, **({"crowns": crowns} if crowns else {})}, crs)
+    _write_trees(work, table, crowns, crs)
     xmin, ymax = extent[0], extent[1]
     write_geotiff(work / "chm.tif", chm, xmin, ymax, cell, crs)
     if np.isfinite(dtm).any():

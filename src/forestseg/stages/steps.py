@@ -8,7 +8,7 @@ import numpy as np
 
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError
-from ..features.geometric import PAPER_FEATURES, compute_features, feature_names
+from ..features.geometric import PAPER_FEATURES, compute_features, feature_names, written_features
 from ..layers.vegetation import MIN_NEIGHBORS, layer_codes
 from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, classify_ground, classify_outliers,
                             height_above_ground, normalize_height, point_classes, vegetation_mask)
@@ -112,6 +112,7 @@ class FeaturesStage:
     radius: float
     features: tuple = ()
     n_jobs: int = 1
+    dtype: str = "float32"  # of the written fields (features.FEATURE_DTYPE)
     name = "features"
     fields = ()
     id_fields = ()
@@ -124,8 +125,7 @@ class FeaturesStage:
         names = list(self.features) or list(PAPER_FEATURES)
         values = compute_features(cloud.xyz, self.radius, names, n_jobs=self.n_jobs)
         index = np.flatnonzero(owned)
-        return TileOutput(index, {n: (v.astype(np.int32) if n == "number_of_neighbors" else v)[index]
-                                  for n, v in values.items()})
+        return TileOutput(index, {n: v[index] for n, v in written_features(values, self.dtype).items()})
 
     def params(self) -> dict:
         return {"stage": self.name, **asdict(self)}

@@ -1,0 +1,54 @@
+"""The user's fields kept beside forestseg's: an input field of the name a command writes (lidR's ``treeID``,
+another tool's ``HeightAboveGround``) is kept as ``NAME_input`` when the command changes its values, as
+``Classification`` is kept as ``original_classification``."""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .cloud import PointCloud
+
+log = logging.getLogger("forestseg")
+
+INPUT_SUFFIX = "_input"
+
+
+def _kept_name(cloud: PointCloud, name: str) -> str:
+    kept, n = name + INPUT_SUFFIX, 2
+    while kept in cloud.attrs:  # never over another field of the user's
+        kept, n = f"{name}{INPUT_SUFFIX}{n}", n + 1
+    return kept
+
+
+def stash_inputs(cloud: PointCloud, written) -> tuple[PointCloud, dict]:
+    """`cloud` with a copy of each of its fields named in `written` (the fields a command writes), and the map
+    field -> copy's name, for :func:`settle_inputs` after the work. The copies travel with the points (subsets,
+    merges)."""
+    copies = {name: _kept_name(cloud, name) for name in written if name in cloud.attrs}
+    if not copies:
+        return cloud, {}
+    return cloud.with_fields(**{kept: np.asarray(cloud.attrs[name]) for name, kept in copies.items()}), copies
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype.kind in "iub" and b.dtype.kind in "iub":
+        return np.array_equal(a, b)
+    # float fields compare at float32, the precision forestseg writes them in
+    return np.array_equal(a.astype(np.float32), b.astype(np.float32), equal_nan=True)
+
+
+def settle_inputs(cloud: PointCloud, copies: dict, command: str) -> PointCloud:
+    """Drop the copies of the fields the command left as they were (a height it reused); keep the others, with
+    one warning line each."""
+    attrs = dict(cloud.attrs)
+    for name, kept in copies.items():
+        if kept not in attrs:
+            continue
+        if name not in attrs or _same(attrs[name], attrs[kept]):
+            attrs[name] = attrs.pop(kept) if name not in attrs else attrs[name]
+            attrs.pop(kept, None)
+            continue
+        log.warning("%s: the input's field %s is kept as %s (forestseg writes its own %s)", command, name, kept, name)
+    return PointCloud(cloud.xyz, attrs, cloud.header, cloud.source)
