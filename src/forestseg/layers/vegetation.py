@@ -74,8 +74,9 @@ LAYERS_PARAMS = (
           choices=("ground", "lowest")),
 )
 
-#: the columns of the written tables that are lengths (m: to the centimetre, :func:`forestseg.io.tables.rounded`)
-TABLE_LENGTHS = ("z_min", "z_max", "h_min", "h_max", "start", "end", "roughness")
+#: the columns of the written tables that are lengths (m: to the centimetre, :func:`forestseg.io.tables.rounded`);
+#: the features, roughness (m) included, are measures: 4 decimals (a mean roughness of 0.0099 m is no 0.01)
+TABLE_LENGTHS = ("z_min", "z_max", "h_min", "h_max", "start", "end")
 OUTPUT_FILES = ("height_slices.csv", "vertical_slices.csv", "layers.csv", "layers.laz", "profile.png",
                 "profile.svg", "summary.md", "layers.config.toml")
 
