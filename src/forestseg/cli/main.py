@@ -258,17 +258,19 @@ def _report_layers(args, result):
 def cmd_trees(args):
     algorithm = _method_algorithm(args, "trees")
     if _tiling_requested(args):
-        from ..stages import TreesStage
         from ..engine.tiling import run_tiled
+        from ..products.run import survey_files
+        from ..stages import TreesStage
 
         inputs, outputs = _tiled_outputs(args)
         if args.trees_csv:
             raise InvalidParameterError("trees: --trees-csv is not available for tiled runs yet")
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
-            summary = run_tiled(TreesStage(algorithm), inputs, outputs, tile_size=args.tile_size, buffer=args.buffer,
-                                workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
-                                worker_timeout=args.worker_timeout)
+            decided = survey_files(inputs, args.platform or "auto")  # one platform for every tile
+            summary = run_tiled(TreesStage(algorithm, decided), inputs, outputs, tile_size=args.tile_size,
+                                buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
+                                quiet=args.quiet, worker_timeout=args.worker_timeout)
             _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},
                                 summary)
         _done_tiles(args, summary)
@@ -495,7 +497,7 @@ def info_summary(cloud, path) -> dict:
     """What ``forestseg info`` prints, as a dict shaped like ``pdal info --summary``'s JSON (``summary``:
     ``num_points``, ``bounds``, ``dimensions``, ``srs``), with the LAS header, density, classes and the range of
     every field. Coordinates are rounded to the file's scale, other values to 6 significant digits."""
-    from ..products.run import point_density
+    from ..preprocessing import point_density
 
     header = cloud.header
     extra = set(header.point_format.extra_dimension_names) if header is not None else set()
@@ -688,10 +690,6 @@ def _tiling_options(p, title: str = "tiles (used with several inputs or any of t
     from ..engine.tiling import TILING_PARAMS
 
     group = p.add_argument_group(title)
-    group.add_argument("--tile-size", type=_positive_float, help="tile side, m [from a 4 M points per tile budget]")
-    group.add_argument("--buffer", type=float, help="margin read around each tile, m [what the stage needs]")
-    group.add_argument("--workers", type=int, help="local worker processes [one per core]")
-    group.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
     add_arguments(group, TILING_PARAMS)
     group.add_argument("--keep-work", action="store_true",
                        help="keep the tiles' work folder (.forestseg-STAGE; run: .DIR.forestseg-work) after success, "
@@ -722,17 +720,31 @@ def _examples(*lines) -> str:
 
 
 def _method_flags(p, registry: dict, title: str) -> None:
-    """The flags of every method's declared Params (a flag shared by two methods appears once)."""
+    """The flags of every method's declared Params; a flag that several methods declare appears once, its
+    help saying what it means for each."""
+    import dataclasses
+
+    from ..core.params import REQUIRED, describe
     from ..products.config import method_class
 
-    seen, params = set(), []
+    by_name: dict[str, list] = {}
     for method, target in registry.items():
         if target is None:
             continue
         for param in params_of(method_class(registry, method)):
-            if param.name not in seen and param.name not in _GLOBAL_NAMES:
-                seen.add(param.name)
-                params.append(param)
+            if param.name not in _GLOBAL_NAMES:
+                by_name.setdefault(param.name, []).append((method, param))
+    params = []
+    for name, owners in by_name.items():
+        if len(owners) == 1:
+            params.append(owners[0][1])
+            continue
+        first = owners[0][1]
+        kind = first.type if all(q.type is first.type for _, q in owners) else object
+        text = "; ".join(f"{method}: {describe(q)}" for method, q in owners)
+        params.append(dataclasses.replace(first, type=kind, default=None, none_ok=True, help=text, unit="",
+                                          choices=None if kind is object else first.choices,
+                                          low=None, high=None) if first.default is not REQUIRED else first)
     add_arguments(p.add_argument_group(title), params)
 
 
@@ -841,8 +853,8 @@ def build_parser() -> argparse.ArgumentParser:
     output(p, "output point cloud file; the stem table is written beside it")
     p.add_argument("--seed", type=int, default=0, help="random seed [0]")
     p.add_argument("--kind", choices=["plantation", "natural"], default="plantation", help="[plantation]")
-    p.add_argument("--platform", choices=["backpack", "tls", "mls", "airborne", "als", "uav"], default="backpack",
-                   help="scanner-like density profile [backpack]")
+    p.add_argument("--platform", choices=["mls", "tls", "als", "uls"], default="mls",
+                   help="scanner-like density profile [mls]")
     p.add_argument("--size", type=_positive_float, default=30.0, help="plot side, m [30]")
     p.add_argument("--density", type=_positive_float, default=400.0, help="points per m2 [400]")
     p.add_argument("--stems-csv", help="stem table path [OUTPUT stem + _stems.csv]")

@@ -52,6 +52,10 @@ class _LazyKernel:
     def __call__(self, *args, **kwargs):
         if self.compiled is None:
             _compile_module(self.func.__globals__)
+        if self.compiled is None:  # no longer in its module's globals (a test replaced it there)
+            import numba
+
+            self.compiled = numba.njit(**self.options)(self.func)
         return self.compiled(*args, **kwargs)
 
 

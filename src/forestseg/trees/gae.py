@@ -11,7 +11,7 @@ import numpy as np
 from ..core.params import Configurable, Param, check_values
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..preprocessing import RadiusOutliers, voxel_downsample
-from .cells import argmax_per_group, follow_to_root
+from ..grid.cells import argmax_per_group, follow_to_root
 from .chm import CHMSegmenter
 from .stems import STEM_BAND, find_stems
 from ..core.lazy import lazy_import
@@ -102,6 +102,8 @@ class GAESegmenter(Configurable):
     uniform random node pairs (the paper).
     """
 
+    # the one preset mechanism (Configurable.preset): each named set is the preset parameter's value
+    PRESETS = {name: {"preset": name} for name in _GAE_PRESETS}
     PARAMS = (
         Param("preset", str, "default", "parameter set: paper (published), default (measured best on real scans), "
               "learned (default + autoencoder edge costs)", choices=tuple(_GAE_PRESETS)),
@@ -197,13 +199,13 @@ class GAESegmenter(Configurable):
         if not (ctx.hag[veg] >= cfg["min_tree_height"]).any():
             raise EmptyCloudError(f"segment_trees: no vegetation point above min_tree_height="
                                   f"{cfg['min_tree_height']:g} m")
-        if cfg["partition"] == "seeded" and cfg["airborne_crowns"] and ctx.info.get("platform") == "airborne":
+        if cfg["partition"] == "seeded" and cfg["airborne_crowns"] and ctx.airborne:
             # airborne scans see crowns from above, not the stems and branches a graph would follow: the
             # CHM crowns are the trees (MixedConifer: graph 64 % of the canopy points in a tree, CHM 100 %)
             ctx.info.update(crowns="CHM (airborne)")
             return CHMSegmenter(min_height=cfg["min_tree_height"]).segment(ctx)
         stem_of = np.zeros(len(ctx.xyz), dtype=np.int64)
-        use_stems = cfg["stem_seeds"] and ctx.info.get("platform") == "dense"
+        use_stems = cfg["stem_seeds"] and not ctx.airborne
         share_rule = use_stems and cfg["airborne_crowns"] and cfg["min_stem_share"] > 0
         tall = ctx.vegetation(cfg["min_tree_height"])
         canopy = None  # the CHM tops of the points that can be trees: the stem share and the seeds use them
@@ -262,7 +264,7 @@ class GAESegmenter(Configurable):
             if len(seeds):
                 node_label = _multi_source(graph, seeds, seed_label, n)
                 node_label = _join_nearest(xyz, hag, node_label, cfg["min_tree_height"], cfg["join_distance"])
-                node_label = _join_floating(node_label, hag, src, dst, ctx.info.get("n_stems", 0), ctx)
+                node_label = join_floating(node_label, hag, src, dst, ctx.info.get("n_stems", 0), ctx)
         node_label = _filter_segments(node_label, hag, cfg["min_tree_height"], cfg["min_tree_voxels"],
                                       cfg["min_relative_height"])
 
@@ -349,7 +351,7 @@ def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
     return np.unique(np.asarray(nodes, dtype=np.int64))
 
 
-def _join_floating(label, hag, src, dst, n_stems, ctx, min_low_nodes=3):
+def join_floating(label, hag, src, dst, n_stems, ctx, min_low_nodes=3):
     """A tree grown from a top no stem explains whose nodes do not come down into the stem band (fewer than
     `min_low_nodes` nodes below the band's top, 2 m) is a part of a crown reaching out, a long branch, not a
     tree: it joins the tree it shares most graph edges with. Labels 1..n_stems are the stems' trees."""

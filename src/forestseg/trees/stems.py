@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cells import OFFSETS_2D, argmax_per_group, cell_components, cell_keys, follow_to_root
+from ..grid.cells import OFFSETS_2D, argmax_per_group, cell_components, cell_keys, follow_to_root
 from .circles import circle_fits
 from ..core.lazy import lazy_import
 
