@@ -34,7 +34,7 @@ def test_write_read_round_trip(tmp_path, suffix):
         assert back["treeID"].dtype == np.int32 and back["HeightAboveGround"].dtype == np.float32
 
 
-def test_new_fields_upgrade_las_to_14_and_keep_everything(tmp_path):
+def test_new_fields_keep_the_las_version_and_format_and_everything(tmp_path):
     src = tmp_path / "old.laz"
     header = laspy.LasHeader(point_format=1, version="1.2")
     header.scales, header.offsets = [0.01] * 3, [500000, 4000000, 0]
@@ -50,10 +50,10 @@ def test_new_fields_upgrade_las_to_14_and_keep_everything(tmp_path):
     cloud = io.read(src)
     out = io.write(cloud.with_fields(treeID=np.arange(100, dtype=np.int32)), tmp_path / "new.laz")
     back = laspy.read(out)
-    assert str(back.header.version) == "1.4" and back.header.point_format.id == 6
-    for name in ("X", "Y", "Z", "intensity", "classification", "gps_time", "return_number"):
+    # extra bytes fit LAS 1.2 (lidR writes them so): the version and point format stay
+    assert str(back.header.version) == "1.2" and back.header.point_format.id == 1
+    for name in ("X", "Y", "Z", "intensity", "classification", "gps_time", "return_number", "scan_angle_rank"):
         assert np.array_equal(np.asarray(back[name]), np.asarray(las[name])), name
-    assert np.allclose(np.asarray(back["scan_angle"]) * 0.006, las.scan_angle_rank, atol=0.006)
     assert np.array_equal(back["treeID"], np.arange(100))
     assert any(v.user_id == "forestseg" and v.record_data == b"\x01\x02" for v in back.header.vlrs)
 
@@ -176,11 +176,16 @@ def test_one_csv_format_for_every_table(tmp_path):
     table = {"treeID": np.array([1, 2], np.int32), "height": np.array([0.1 + 0.2, np.nan], np.float64),
              "area": np.array([np.inf, 2.5], np.float32)}
     text = io.table_csv(table)
-    assert text == "treeID,height,area\n1,0.30000000000000004,inf\n2,nan,2.5\n"  # "\n" ends, repr floats
+    assert text == "treeID,height,area\n1,0.30000000000000004,inf\n2,,2.5\n"  # "\n" ends, repr floats, NaN empty
     path = io.write_table_csv(table, tmp_path / "t.csv")
     assert path.read_bytes() == text.encode()
     rows = list(csv.DictReader(path.open()))
-    assert float(rows[0]["height"]) == 0.1 + 0.2 and rows[1]["height"] == "nan"
+    assert float(rows[0]["height"]) == 0.1 + 0.2 and rows[1]["height"] == ""
+    # the one rounding rule: lengths to the centimetre, other measures to 4 decimals, no -0.0
+    from forestseg.io.tables import rounded
+
+    assert io.table_csv(rounded({"z": np.array([-0.001, 2312.9700000000003]), "share": np.array([1 / 3, np.nan])},
+                                ["z"])) == "z,share\n0.0,0.3333\n2312.97,\n"
     stems = {"treeID": np.array([7]), **{k: np.array([1.23456789]) for k in
                                          ("x", "y", "z_ground", "height", "dbh", "crown_radius", "crown_base")}}
     assert write_stems_csv(stems, tmp_path / "s.csv").read_bytes() == (

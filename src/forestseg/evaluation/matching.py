@@ -20,15 +20,17 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.sparse import coo_matrix
-from scipy.spatial import cKDTree
 
 from .. import io
 from ..core.errors import InputError, InvalidParameterError
 from ..gis.crs import same_crs
 from ..preprocessing import ensure_height
 from ..trees import tree_table
+from ..core.lazy import lazy_import
+
+linear_sum_assignment = lazy_import("scipy.optimize", "linear_sum_assignment")
+coo_matrix = lazy_import("scipy.sparse", "coo_matrix")
+cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 __all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "pair_points",
            "read_positions", "tree_ids"]
@@ -229,8 +231,8 @@ def match_instances(pred_ids, ref_ids, min_iou: float = 0.5, background: int = 0
 
 
 # ----------------------------------------------------------------------------------------------- files
-_POSITION_COLUMNS = {"x": ("x", "field_xpj", "easting"), "y": ("y", "field_ypj", "northing"),
-                     "height": ("height", "ht", "h", "th", "tree_height")}
+_POSITION_COLUMNS = {"x": ("x", "stem_x", "field_xpj", "easting"), "y": ("y", "stem_y", "field_ypj", "northing"),
+                     "height": ("height", "height_m", "ht", "h", "th", "tree_height")}  # stem_*, height_m: trees.csv
 
 
 def read_positions(path) -> dict:
@@ -254,7 +256,7 @@ def read_positions(path) -> dict:
             raise InputError(f"{path}: no {name} column (looked for {', '.join(aliases)})")
         if column is not None:
             try:
-                found[name] = np.array([float(r[column]) for r in rows])
+                found[name] = np.array([float(r[column]) if r[column].strip() else np.nan for r in rows])  # empty: missing
             except ValueError:
                 raise InputError(f"{path}: column {column!r} is not numeric") from None
     return found

@@ -7,7 +7,8 @@ import numpy as np
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..core.params import Param, check_family
-from ..features.geometric import FEATURE_NAMES, FEATURES_PARAMS, PAPER_FEATURES, compute_features, feature_names
+from ..features.geometric import (FEATURE_DTYPE, FEATURE_NAMES, FEATURES_PARAMS, PAPER_FEATURES, compute_features,
+                                  feature_names, written_features)
 from ..layers.vegetation import LAYERS_PARAMS, point_layers
 from ..preprocessing import CSF, HEIGHT_PARAMS, Survey, heights, point_classes, prepare, survey, working_classes
 from ..trees import segment_trees
@@ -112,6 +113,7 @@ class FeaturesStage(ConfigurableStage):
         FEATURES_PARAMS[0],
         Param("features", list, [], "feature names; empty: the paper's eight", choices=FEATURE_NAMES),
         _N_JOBS,
+        FEATURE_DTYPE,  # of the written fields
     )
     name = "features"
     fields = ()
@@ -125,8 +127,7 @@ class FeaturesStage(ConfigurableStage):
         names = list(self.features) or list(PAPER_FEATURES)
         values = compute_features(cloud.xyz, self.radius, names, n_jobs=self.n_jobs)
         index = np.flatnonzero(owned)
-        return TileOutput(index, {n: (v.astype(np.int32) if n == "number_of_neighbors" else v)[index]
-                                  for n, v in values.items()})
+        return TileOutput(index, {n: v[index] for n, v in written_features(values, self.dtype).items()})
 
 
 class TreesStage(ConfigurableStage):
@@ -218,6 +219,10 @@ class LayersStage(ConfigurableStage):
     name = "layers"
     fields = ("classification", "HeightAboveGround")
     id_fields = ()
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _check_survey(self)
 
     @property
     def buffer(self) -> float:

@@ -9,7 +9,7 @@ import numpy as np
 from ..core.params import check_family
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
-from ..preprocessing import GROUND, NOISE_CLASSES, Survey, point_classes, prepare
+from ..preprocessing import GROUND, NOISE_CLASSES, NOT_VEGETATION, Survey, point_classes, prepare
 from ..preprocessing import survey as measure
 from ..preprocessing.survey import check_platform
 from .gae import GAESegmenter
@@ -62,7 +62,8 @@ def context(cloud: PointCloud, decided: Survey) -> SegmentContext:
     info.update(n_isolated=int(isolated.sum()), isolation_cell_m=cell)
     if not ground.any() and decided.ground != "trees alone":
         ground = ~noise & (hag < GROUND_HEIGHT)  # height-normalised: the ground is at 0
-    return SegmentContext(xyz, noise, ground, hag, info, decided.airborne)
+    # a vendor's water, buildings, wires (NOT_VEGETATION) are never trees: the segmenters skip them as noise
+    return SegmentContext(xyz, noise | np.isin(classification, NOT_VEGETATION), ground, hag, info, decided.airborne)
 
 
 def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
