@@ -402,20 +402,102 @@ def _full_report(plot, path: Path) -> Path:
         loss_curve=list(np.exp(-np.arange(60) / 12.0) + 0.05),
         evaluation={"table": {"detection": {"precision": 0.92, "recall": 0.88, "f1": 0.9}},
                     "matched_xy": ref[:22], "missed_xy": ref[22:], "false_xy": np.array([[xmin + 3, ymax - 3]])},
-        cloud_view=(cloud.xyz, fields), max_points=60_000)
+        cloud_view=(cloud.xyz, fields), max_points=60_000, **_maps(plot))
+
+
+def _maps(plot) -> dict:
+    """The stand, crown cells, DTM and profile strip of the synthetic plot, as `forestseg run` passes them."""
+    from forestseg.grid.raster import crown_cells
+    from forestseg.products.stand import stand_row
+    from forestseg.report.maps import in_slice, profile_slice
+
+    cloud, (grid, xmin, ymax) = plot["cloud"], plot["chm"]
+    extent = (xmin, ymax, *grid.shape)
+    dtm = dtm_grid(plot["ground"], 0.5, extent=extent)
+    spec = profile_slice(cloud.xyz[:, :2].min(axis=0), cloud.xyz[:, :2].max(axis=0))
+    inside = in_slice(cloud.xyz, spec)
+    return {"stand": stand_row(plot["trees"], 900.0, grid), "facts": {"platform": "mls", "ground": "CSF"},
+            "dtm": (*dtm, 0.5), "crown_cells": crown_cells(cloud.xyz[:, :2], plot["hag"], cloud["treeID"], extent, 0.5),
+            "profile": {"slice": spec, "xyz": cloud.xyz[inside], "class": cloud["classification"][inside]}}
+
+
+def _section_ids(page: str) -> list[str]:
+    return re.findall(r'<section id="([^"]+)">', page)
 
 
 def test_report_sections(plot, tmp_path):
     page = _full_report(plot, tmp_path / "report.html").read_text()
     _assert_offline(page)
-    for sid in ("run", "viewer", "trees", "layers", "training", "evaluation"):
-        assert f'<section id="{sid}">' in page
+    # results first (the stand card), the run's settings last
+    assert _section_ids(page) == ["stand", "maps", "trees", "layers", "viewer", "evaluation", "training", "run"]
     assert page.count("not computed") == 1  # only the vegetation layers are missing
-    assert page.count("data:image/png;base64,") == 4  # top view, histograms, loss, evaluation map
-    assert "detection.precision" in page and "ground.csf.cloth_resolution" in page
+    # crown map, DTM hillshade, profile strip, histograms, evaluation map, loss
+    assert page.count("data:image/png;base64,") == 6
+    assert "detection.precision" in page
+    # the parameters: folded, as key = value text, not a table or a Python dict
+    folded = re.search(r"<details><summary>Parameters.*?</summary><pre class=\"params\">(.*?)</pre></details>", page,
+                       re.S)
+    assert folded and "ground.csf.cloth_resolution = 0.5" in folded.group(1) and "{" not in folded.group(1)
+    assert "stems" in page and "top height" in page
     bare = report.write_report(tmp_path / "bare.html", title="nothing").read_text()
     _assert_offline(bare)
-    assert bare.count("not computed") == 5 and "data:image/png" not in bare
+    # no loss curve, no evaluation: no such sections ("Autoencoder training: not computed" on default runs)
+    assert _section_ids(bare) == ["maps", "trees", "layers", "run"]
+    assert "Autoencoder" not in bare and "data:image/png" not in bare
+
+
+def test_crown_colours_differ_between_neighbours():
+    from forestseg.report.maps import crown_adjacency, crown_colours
+
+    rng = np.random.default_rng(3)
+    # a Voronoi-like crown map of 400 crowns on a 200 x 200 grid: each cell takes its nearest seed
+    seeds = rng.uniform(0, 200, (400, 2))
+    rr, cc = np.mgrid[0:200, 0:200]
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(seeds).query(np.column_stack([rr.ravel(), cc.ravel()]))
+    cells = (nearest + 1).reshape(200, 200)
+    cells[rng.random(cells.shape) < 0.05] = 0  # gaps
+    colours = crown_colours(cells)
+    pairs = crown_adjacency(cells)
+    assert len(pairs) > 800
+    assert all(colours[a] != colours[b] for a, b in pairs.tolist())
+    assert len(set(colours.values())) <= 7  # a near-planar map needs few colours
+    # id modulo a palette would give touching crowns the same colour: the check above can fail
+    assert any((a % 7) == (b % 7) for a, b in pairs.tolist())
+
+
+def test_crown_cells_take_the_highest_tree_point():
+    from forestseg.grid.raster import crown_cells
+
+    xy = np.array([[0.2, 0.2], [0.3, 0.3], [1.5, 0.5], [1.6, 0.4], [0.5, 1.5]])
+    h = np.array([5.0, 9.0, 3.0, 4.0, 2.0])
+    ids = np.array([1, 2, 3, 0, 4])  # the highest point of cell (0, 1) has no tree: the tree's point counts
+    cells = crown_cells(xy, h, ids, (0.0, 2.0, 2, 2), 1.0)
+    assert cells.tolist() == [[4, 0], [2, 3]]
+
+
+def test_profile_slice_is_along_the_long_axis():
+    from forestseg.report.maps import in_slice, profile_slice
+
+    spec = profile_slice((0, 0), (200, 1060))
+    assert spec["axis"] == 1 and spec["at"] == 100 and 1 <= spec["width"] <= 5
+    xyz = np.array([[100.0, 5, 0], [100 + spec["width"], 5, 0], [99.5, 1000, 3]])
+    assert in_slice(xyz, spec).tolist() == [True, False, True]
+
+
+def test_viewer_sample_is_bounded_in_bytes_and_legend_counts_every_point():
+    rng = np.random.default_rng(0)
+    n = 200_000
+    fields = {"treeID": rng.integers(0, 300, n), **{f"f{i}": rng.normal(size=n) for i in range(9)}}
+    payload = report.viewer_payload(rng.normal(size=(n, 3)), fields, 150_000, 0, None, max_bytes=2_000_000)
+    size = len(payload["xyz"]) + sum(len(f["data"]) for f in payload["fields"])
+    assert size <= 2_000_000 and payload["n"] > 20_000
+    tree = next(f for f in payload["fields"] if f["name"] == "treeID")
+    assert tree["nCategories"] == len(np.unique(fields["treeID"]))  # 300, not the sample's count
+    few = {"treeID": np.r_[np.zeros(n - 5, int), np.arange(1, 6)]}  # 5 rare trees the sample misses
+    payload = report.viewer_payload(rng.normal(size=(n, 3)), few, 1000, 0, None)
+    assert payload["fields"][0]["nCategories"] == 6
 
 
 def test_report_with_layers(plot, tmp_path):
@@ -474,13 +556,13 @@ _QUIET_BROWSER = ("--disable-features=NetworkTimeServiceQuerying,OptimizationHin
                   "--gaia-url=http://127.0.0.1:9", "--component-updater=url-source=http://127.0.0.1:9")
 
 
-def _screenshot(page: Path, png: Path, tmp_path: Path, port: int) -> None:
+def _screenshot(page: Path, png: Path, tmp_path: Path, port: int, height: int = 2400) -> None:
     profile = tmp_path / f"profile-{png.stem}"
     command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-default-apps",
                "--disable-extensions", "--disable-domain-reliability", "--no-pings", "--metrics-recording-only",
                *_QUIET_BROWSER, f"--user-data-dir={profile}", f"--proxy-server=http://127.0.0.1:{port}",
-               "--virtual-time-budget=5000", f"--screenshot={png}", "--window-size=1400,2400",
+               "--virtual-time-budget=5000", f"--screenshot={png}", f"--window-size=1400,{height}",
                page.resolve().as_uri()]
     result = subprocess.run(command, capture_output=True, text=True, timeout=180)
     assert png.is_file(), f"chromium wrote no screenshot (exit {result.returncode}): {result.stderr[-2000:]}"
@@ -510,7 +592,7 @@ def test_report_renders_offline_in_chromium(browser, plot, tmp_path):
     control.write_text('<!DOCTYPE html><html><body><img src="http://forestseg.invalid/x.png"></body></html>')
     listener = _Listener()
     try:
-        _screenshot(page, tmp_path / "report.png", tmp_path, listener.port)
+        _screenshot(page, tmp_path / "report.png", tmp_path, listener.port, height=6000)
         seen_by_report = list(listener.requests)
         _screenshot(control, tmp_path / "control.png", tmp_path, listener.port)
     finally:
@@ -540,8 +622,8 @@ def test_report_renders_offline_in_chromium(browser, plot, tmp_path):
     packed = _packed(rgb)
     page_bg = np.bincount(packed.ravel()).argmax()
     ink = packed != page_bg
-    bands = ink.reshape(24, 100, -1).mean(axis=(1, 2)) > 0.01
-    assert bands.sum() >= 18, bands
+    bands = ink.reshape(60, 100, -1).mean(axis=(1, 2)) > 0.01
+    assert bands.sum() >= 40, bands
 
 
 _HARNESS_HEAD = """<script>window.addEventListener("error", function (e) {

@@ -123,3 +123,14 @@ def test_tiled_run_refuses_what_it_cannot_do_before_reading(two_runs, tmp_path, 
     assert main(["run", *map(str, paths), "-o", str(tmp_path / "out"), "--workers", "0", "-q"]) == 2
     assert "workers must be" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_stand_table_over_tiles_equals_the_in_memory_one(two_runs):
+    import csv
+
+    root = two_runs[0]
+    memory, tiles = (next(csv.DictReader((root / d / "stand.csv").open())) for d in ("memory", "tiles"))
+    assert float(memory["area_ha"]) == float(tiles["area_ha"]) > 0.08  # the 30 x 30 m plot
+    assert abs(int(memory["trees"]) - int(tiles["trees"])) <= 2
+    assert abs(float(memory["canopy_cover_percent"]) - float(tiles["canopy_cover_percent"])) < 1.0
+    assert abs(float(memory["top_height_m"]) - float(tiles["top_height_m"])) < 0.5

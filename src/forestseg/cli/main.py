@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,40 +13,11 @@ from .. import io
 from ..core.params import add_arguments, given_arguments, params_of
 from ..core.cloud import PointCloud
 from ..core.errors import ForestsegError, InvalidParameterError
+from ..core.progress import Progress
 
 log = logging.getLogger("forestseg")
 
 _PARAMS_FILE = "{stem}.config.toml"
-
-
-class Progress:
-    """A tqdm bar over the named steps of a command (silent with --quiet)."""
-
-    def __init__(self, steps, quiet: bool):
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=len(steps), disable=quiet, file=sys.stderr, leave=False,
-                        bar_format="{desc:<28} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
-        self.timings: dict[str, float] = {}
-        self._current = None
-        self._start = time.perf_counter()
-
-    def step(self, name: str):
-        self._finish()
-        self._current = name
-        self.bar.set_description_str(name)
-
-    def _finish(self):
-        now = time.perf_counter()
-        if self._current is not None:
-            self.timings[self._current] = round(now - self._start, 3)
-            self.bar.update(1)
-        self._start = now
-
-    def close(self):
-        self._finish()
-        self._current = None
-        self.bar.close()
 
 
 def _check_output(path) -> Path:
@@ -346,11 +316,33 @@ def cmd_run(args):
         if value is not None and value is not False:
             sets.append(f"run.{name}={str(value).lower()}")
     config, given = load_config(args.config, sets)  # every option checked before any data is read
+    tiling = {name: getattr(args, name) for name in ("tile_size", "buffer", "workers", "scheduler")}
+    if not args.input:  # `run --config results/config.toml`: the run that file lists, again
+        listed, tiled = _listed_run(args.config)
+        args.input = listed
+        if all(v is None for v in tiling.values()):
+            tiling.update(tiled)
     inputs = expand_inputs(args.input)
     run(inputs, args.output, config, given, reference=args.reference, overwrite=args.overwrite, quiet=args.quiet,
-        tile_size=args.tile_size, buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
-        keep_work=args.keep_work, worker_timeout=args.worker_timeout)
+        keep_work=args.keep_work, worker_timeout=args.worker_timeout, **tiling)
     print(Path(args.output) / "report.html")
+
+
+def _listed_run(config) -> tuple[list[str], dict]:
+    """The inputs (and the tiling: tile size, workers, scheduler) of the run a written config.toml
+    describes, for ``forestseg run --config FILE`` without inputs."""
+    import tomllib
+
+    if config is None:
+        raise InvalidParameterError("run: no input; give point cloud files, or --config with a run's config.toml "
+                                    "(it lists its inputs)")
+    data = tomllib.loads(Path(config).read_text())  # load_config has read and checked it already
+    inputs = data.get("inputs")
+    if not inputs or not isinstance(inputs, list) or not all(isinstance(p, str) for p in inputs):
+        raise InvalidParameterError(f"{config}: lists no inputs (a run's config.toml has inputs = [...]); give "
+                                    "the point cloud files on the command line")
+    tiling = data.get("tiling") if isinstance(data.get("tiling"), dict) else {}
+    return inputs, {k: tiling[k] for k in ("tile_size", "workers", "scheduler") if k in tiling}
 
 
 def cmd_config(args):
@@ -798,9 +790,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 "(feature radius, slice minimum, raster cell) are derived from it and reported.",
                 "forestseg run plot.laz -o results",
                 "forestseg run tiles/ -o results --set trees.method=chm --set layers.min_points=100",
-                "forestseg run plot.laz -o again --config results/config.toml --overwrite",
+                "forestseg run --config results/config.toml -o again",
                 "forestseg run forest/*.laz -o results --tile-size 100 --workers 2")
-    p.add_argument("input", nargs="+", help=_INPUTS_HELP + "; several inputs are merged into one plot")
+    p.add_argument("input", nargs="*", help=_INPUTS_HELP + "; several inputs are merged into one plot; none "
+                                            "with --config FILE: the inputs FILE lists (a run's config.toml)")
     output(p, "output folder (cloud.laz, trees.csv, trees.gpkg, chm.tif, dtm.tif, report.html, config.toml, "
               "layer tables)")
     p.add_argument("--config", help="TOML configuration (see `forestseg config --default`; a run's config.toml "

@@ -41,6 +41,7 @@ from .. import io
 from . import retile
 from ..core.cloud import PointCloud
 from ..core.params import Param, check_values
+from ..core.progress import bar as progress_bar
 from ..core.errors import ForestsegError, InputError, InvalidParameterError
 from ..gis.crs import crs_key, crs_mismatch
 from ..stages import LayersStage
@@ -474,8 +475,6 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
 
 def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
                worker_timeout) -> dict:
-    from tqdm import tqdm
-
     from ..core.outputs import clean_stale
 
     need = stage.buffer
@@ -528,8 +527,8 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                     pending.add(future)
 
             submit_ready()
-            bar = tqdm(total=len(keys), initial=len(keys) - len(todo), disable=quiet, desc=f"{stage.name} tiles",
-                       file=sys.stderr, unit="tile")
+            bar = progress_bar(total=len(keys), initial=len(keys) - len(todo), quiet=quiet, desc=f"{stage.name} tiles",
+                               unit="tile")
             for future, result, error in _completed(client, pending, scheduler, worker_timeout):
                 if future.key in file_of:  # a retiling task
                     i = file_of[future.key]
@@ -629,8 +628,6 @@ class _BadTile(Exception):
 
 
 def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, done: dict, quiet):
-    from tqdm import tqdm
-
     names = [f"{k[0]}_{k[1]}" for k in keys]
     offsets = dict(zip(names, np.cumsum([0] + [done[n].get("n_ids", 0) for n in names])[:-1].tolist()))
     merged_dir = work_dir / "merged"
@@ -644,7 +641,7 @@ def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, do
         return array
 
     fields_of = []
-    for file_index, item in enumerate(tqdm(files, desc="merge tiles", disable=quiet, file=sys.stderr, unit="file")):
+    for file_index, item in enumerate(progress_bar(files, desc="merge tiles", quiet=quiet, unit="file")):
         values: dict[str, np.ndarray] = {}
         best = disk_array(f"{file_index}.priority", np.uint8, 255)  # priority of the record kept for each point
         for key, name in zip(keys, names):
@@ -685,8 +682,8 @@ def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, do
         del values, best
     # trees that lost every point to a neighbour tile leave no gap in the ids
     dense = {n: np.setdiff1d(np.concatenate(u), [0]) for n, u in used_ids.items()}
-    for file_index, (item, out) in enumerate(tqdm(list(zip(files, outputs)), desc="write", disable=quiet,
-                                                  file=sys.stderr, unit="file")):
+    for file_index, (item, out) in enumerate(progress_bar(list(zip(files, outputs)), desc="write", quiet=quiet,
+                                                          unit="file")):
         values = {n[len("value_"):]: np.load(merged_dir / f"{file_index}.{n}.npy", mmap_mode="r")
                   for n in fields_of[file_index]}
 

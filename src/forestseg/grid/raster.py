@@ -19,7 +19,7 @@ from scipy import ndimage
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 
 __all__ = ["cell_size", "grid_extent", "grid_cells", "canopy_height_model", "fill_gaps", "chm_grid",
-           "hull_rings", "ring_area", "hull_areas", "crown_polygons"]
+           "hull_rings", "ring_area", "hull_areas", "crown_polygons", "crown_cells"]
 
 
 def cell_size(cell) -> float:
@@ -240,3 +240,22 @@ def crown_polygons(xy: np.ndarray, tree_ids: np.ndarray, min_size: float = 0.2) 
         Closed ring (first vertex repeated last), counter-clockwise, per tree id, in increasing id order.
     """
     return hull_rings(xy, tree_ids, box=float(min_size))
+
+
+def crown_cells(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, extent, cell: float) -> np.ndarray:
+    """The tree id holding each cell of the map grid `extent` (:func:`grid_extent`, row 0 north): the id of
+    the highest tree point in the cell, 0 where no tree point falls: the crowns as the CHM segments they
+    are (the report's crown map). Points with an id of 0 are ignored."""
+    xmin, ymax, rows, cols = extent
+    ids = np.asarray(tree_ids)
+    mine = ids > 0
+    xy, h, ids = np.asarray(xy)[mine], np.asarray(height, dtype=np.float64)[mine], ids[mine]
+    r = np.floor((ymax - xy[:, 1]) / cell).astype(np.int64)
+    c = np.floor((xy[:, 0] - xmin) / cell).astype(np.int64)
+    keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    key = r[keep] * cols + c[keep]
+    order = np.lexsort((-h[keep], key))  # per cell, the highest point first
+    first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
+    out = np.zeros(rows * cols, np.int64)
+    out[key[first]] = ids[keep][first]
+    return out.reshape(rows, cols)

@@ -22,7 +22,6 @@ import logging
 import math
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from .. import report
 from ..io.settings import plain, to_toml
 from .config import AUTO, build
 from ..core.cloud import PointCloud
+from ..core.progress import Progress, bar as progress_bar
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from ..gis import crs_wkt, write_geotiff, write_gpkg
 from ..gis.crs import crs_mismatch
@@ -46,6 +46,10 @@ from ..grid.raster import chm_grid, crown_polygons, fill_gaps, grid_extent
 from ..stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
 from ..engine.tiling import check_tiling, run_tiled, scan_inputs
 from ..trees import TABLE_FIELDS, segment_trees, tree_table
+from ..grid.raster import crown_cells
+from ..report.maps import in_slice, profile_slice
+from .stand import write_stand
+from .summary import closing_summary, run_facts
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +177,7 @@ def derive_from_density(density: float, spacing: float, n_points: int, config: d
     if platform == AUTO:
         platform = "als" if density < SPARSE_DENSITY else "dense"
     derived = {"points": n_points, "density_per_m2": round(density, 2), "spacing_m": round(spacing, 3),
-               "platform": platform}
+               "area_m2": round(n_points / density, 1), "platform": platform}  # the stand's area
     if config["features"]["radius"] == AUTO:
         radius = 1.0 if platform == "als" else 0.5
         if radius < 2.0 * spacing:
@@ -201,34 +205,8 @@ def _apply(config: dict, derived: dict) -> dict:
     return resolved
 
 
-# ----------------------------------------------------------------------------------------------- progress
-class _Bar:
-    """One bar over the run's stages, showing the current one (silent with quiet)."""
-
-    def __init__(self, quiet: bool):
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=len(STAGES), disable=quiet or None, file=sys.stderr, leave=False,
-                        bar_format="run: {desc:<20} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
-        self.timings: dict[str, float] = {}
-        self._current, self._start = None, time.perf_counter()
-
-    def stage(self, name: str | None):
-        now = time.perf_counter()
-        if self._current is not None:
-            self.timings[self._current] = round(self.timings.get(self._current, 0.0) + now - self._start, 2)
-            self.bar.update(1)
-        self._current, self._start = name, now
-        if name is not None:
-            self.bar.set_description_str(name)
-
-    def close(self):
-        self.stage(None)
-        self.bar.close()
-
-
 # ----------------------------------------------------------------------------------------------- run
-def _prepare_input(cloud: PointCloud, stage, action: str, bar: _Bar):
+def _prepare_input(cloud: PointCloud, stage, action: str, bar: Progress):
     """One input: forestseg's classes (:class:`forestseg.stages.ClassifyStage` on the input as one region).
     Ground is decided per input: one classified file does not make the others classified."""
     original = np.asarray(cloud.attrs["classification"]) if "classification" in cloud.attrs else None
@@ -333,9 +311,9 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
                                                   build(config, "trees"))
     inputs = [Path(p).resolve() for p in inputs]
     skipped: dict[str, str] = {}
-    bar = _Bar(quiet)
+    bar = Progress(STAGES, quiet, "run")
     try:
-        bar.bar.total = len(inputs) + 5  # read, classes per input, height, layers, trees, write
+        bar.total = len(inputs) + 5  # read, classes per input, height, layers, trees, write
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
         _check_raster(clouds, config["raster"]["cell"])
@@ -433,16 +411,10 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     finally:
         bar.close()
     elapsed = round(time.perf_counter() - start, 1)
-    layer_text = ("skipped (" + skipped["layers"] + ")" if "layers" in skipped else
-                  f"{len(layers.height_slices['z_min'])} height slices, borders "
-                  f"{', '.join(f'{b:g}' for b in layers.borders_fixed)} m")
-    log.info("%d points, %d trees; layers: %s; %.1f s", len(cloud), counts["trees"], layer_text, elapsed)
-    log.info("derived: platform %s (%.1f points/m2), feature radius %g m, slice minimum %s points, cell %g m",
-             derived["platform"], derived["density_per_m2"], resolved["features"]["radius"],
-             resolved["layers"]["min_points"], resolved["raster"]["cell"])
+    for line in closing_summary(out_dir, counts, run_facts(settings["derived"], resolved, layers, skipped), elapsed):
+        log.info("%s", line)
     for stage, why in skipped.items():
         log.warning("skipped %s: %s", stage, why)
-    log.info("results in %s (report: %s)", out_dir, out_dir / "report.html")
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed}
 
@@ -498,9 +470,11 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     chm = (np.where(np.isnan(chm[0]), np.nan, np.maximum(chm[0], 0.0)).astype(np.float32), chm[1], chm[2])
     write_geotiff(work / "chm.tif", chm[0], chm[1], chm[2], cell, crs)
     ground = cloud["classification"] == GROUND
+    dtm = None
     if ground.any():
         dtm = dtm_grid(cloud.xyz[ground], cell, extent=extent)
         write_geotiff(work / "dtm.tif", dtm[0], dtm[1], dtm[2], cell, crs)
+    stand = write_stand(work, table, settings["derived"]["area_m2"], chm[0])
     if layers is not None:
         write_outputs(dataclasses.replace(layers, cloud=None), work)  # the points are in cloud.laz
         (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
@@ -509,10 +483,26 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     view_fields = {n: out_cloud[n] for n in ("treeID", "layer", "HeightAboveGround", "forestseg_class",
                                             "classification", *config["features"]["features"])
                    if n in out_cloud.attrs}
+    cells = crown_cells(cloud.xyz[:, :2], cloud["HeightAboveGround"], out_cloud["treeID"], extent, cell)
+    spec = profile_slice(cloud.xyz[:, :2].min(axis=0), cloud.xyz[:, :2].max(axis=0))
+    side = _profile_points(out_cloud.xyz, out_cloud["forestseg_class"], spec)
     report.write_report(work / "report.html", title="forestseg run", inputs=[str(p) for p in inputs],
                         params=plain(settings), timings=timings, counts=counts, chm=(*chm, cell), trees=table,
                         crowns=crowns, layers_result=layers, loss_curve=info.get("loss_history"),
-                        evaluation=evaluation, cloud_view=(out_cloud.xyz, view_fields))
+                        evaluation=evaluation, cloud_view=(out_cloud.xyz, view_fields), stand=stand,
+                        facts=run_facts(settings["derived"], config, layers, settings.get("skipped", {})),
+                        dtm=(*dtm, cell) if dtm is not None else None, crown_cells=cells,
+                        profile={"slice": spec, **side})
+
+
+PROFILE_POINTS = 80_000  # the report's side profile strip draws at most this many points
+
+
+def _profile_points(xyz, cls, spec, step: int = 1) -> dict:
+    """The points of the side profile's slice (every `step`-th, at most :data:`PROFILE_POINTS`)."""
+    inside = np.flatnonzero(in_slice(xyz, spec))[::step]
+    inside = inside[::max(1, -(-len(inside) // PROFILE_POINTS))]
+    return {"xyz": np.asarray(xyz)[inside], "class": np.asarray(cls)[inside]}
 
 
 # ----------------------------------------------------------------------------------------------- over tiles
@@ -625,8 +615,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     tile borders where the files have no ground class; the tree ids are numbered by tile, not by height. Needs LAS/LAZ inputs with ``outliers.action = "flag"`` and
     ``layers.height_ref = "ground"``; ``reference`` (evaluation) is not available over tiles.
     """
-    from tqdm import tqdm
-
     start = time.perf_counter()
     out_dir = Path(out_dir)
     check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)
@@ -646,11 +634,11 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     if len(set(names)) != len(names):
         raise InvalidParameterError("run over tiles: inputs with the same file name would write the same "
                                     f"{TILED_CLOUDS}/NAME")
-    bar = _Bar(quiet)
+    bar = Progress(STAGES, quiet, "run")
     skipped: dict[str, str] = {}
     work_root = Path(os.path.abspath(out_dir.parent / f".{out_dir.name}.forestseg-work"))
     try:
-        bar.bar.total = 6
+        bar.total = 6
         bar.stage("scan")
         files = scan_inputs(inputs)
         scan = _scan(files, chunk_points)
@@ -688,7 +676,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             return (cls, np.asarray(chunk["HeightAboveGround"], dtype=np.float64),
                     *_valid_values(chunk, features))
 
-        for path in tqdm(labelled, desc="tables", disable=quiet, file=sys.stderr, unit="file"):
+        for path in progress_bar(labelled, desc="tables", unit="file", quiet=quiet):
             flagged.append(0)
             for chunk in io.iter_chunks(path, chunk_points):
                 cls, height, valid_idx, values = layer_values(chunk)
@@ -720,6 +708,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         xyz_t, tree_t = np.concatenate([t[0] for t in trees_parts]), np.concatenate([t[2] for t in trees_parts])
         table = tree_table(xyz_t, np.concatenate([t[1] for t in trees_parts]), tree_t)
         crowns = crown_polygons(xyz_t[:, :2], tree_t)
+        cells = crown_cells(xyz_t[:, :2], np.concatenate([t[1] for t in trees_parts]), tree_t, extent, cell)
         counts["trees"] = len(table["treeID"])
         del trees_parts, xyz_t, tree_t
 
@@ -731,8 +720,9 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         try:
             (work / TILED_CLOUDS).mkdir()
             write_classes = resolved["run"]["write_classes"]
-            view = []
+            view, side = [], []
             step = max(1, scan["points"] // 150_000)  # the report's viewer shows at most 150 000 points
+            spec = profile_slice(scan["lo"], scan["hi"])
             shown = ("treeID", "layer", "HeightAboveGround", "forestseg_class", "classification", *features)
             for path, name in zip(labelled, names):
                 def chunks(path=path):
@@ -747,6 +737,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                             new.update(classification=ours, original_classification=np.asarray(chunk["classification"]))
                         chunk = chunk.with_fields(**new)
                         view.append((chunk.xyz[::step], {f: np.asarray(chunk[f])[::step] for f in shown}))
+                        side.append(_profile_points(chunk.xyz, ours, spec))
                         yield chunk
 
                 io.write_las_chunks(chunks(), work / TILED_CLOUDS / name)
@@ -762,8 +753,13 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                    "worker_peak_mb": max(first["worker_peak_mb"], second["worker_peak_mb"])},
                         **({"skipped": skipped} if skipped else {})}
             settings["tiling"] = {k: v for k, v in settings["tiling"].items() if v is not None}
+            side = {"slice": spec, "xyz": np.concatenate([p["xyz"] for p in side]),
+                    "class": np.concatenate([p["class"] for p in side])}
+            thin = max(1, -(-len(side["xyz"]) // PROFILE_POINTS))
+            side.update(xyz=side["xyz"][::thin], **{"class": side["class"][::thin]})
             _write_tiled_products(work, table, crowns, chm, dtm, extent, cell, layers, settings, bar.timings,
-                                  counts, inputs, view, crs_of=files[0].path)
+                                  counts, inputs, view, crs_of=files[0].path, crown_cells=cells, profile=side,
+                                  facts=run_facts(derived, resolved, layers, skipped))
             _finish(work, out_dir, keep)
         finally:
             shutil.rmtree(work, ignore_errors=True)
@@ -774,18 +770,18 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     else:
         shutil.rmtree(work_root, ignore_errors=True)
     elapsed = round(time.perf_counter() - start, 1)
-    log.info("%d points in %d tiles of %g m, %d trees; %.1f s", counts["points"], first["tiles"],
-             first["tile_size"], counts["trees"], elapsed)
+    tiles = f" in {first['tiles']} tiles of {first['tile_size']:g} m"
+    for line in closing_summary(out_dir, counts, run_facts(derived, resolved, layers, skipped), elapsed, tiles):
+        log.info("%s", line)
     for stage, why in skipped.items():
         log.warning("skipped %s: %s", stage, why)
-    log.info("results in %s (report: %s)", out_dir, out_dir / "report.html")
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed,
             "tiling": settings["tiling"]}
 
 
 def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, layers, settings, timings, counts,
-                          inputs, view_parts, crs_of):
+                          inputs, view_parts, crs_of, crown_cells=None, profile=None, facts=None):
     import laspy
 
 
@@ -798,9 +794,12 @@ def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, lay
     write_geotiff(work / "chm.tif", chm, xmin, ymax, cell, crs)
     if np.isfinite(dtm).any():
         write_geotiff(work / "dtm.tif", dtm, xmin, ymax, cell, crs)
+    stand = write_stand(work, table, settings["derived"]["area_m2"], chm)
     (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
     xyz = np.concatenate([p[0] for p in view_parts])
     view_fields = {n: np.concatenate([p[1][n] for p in view_parts]) for n in view_parts[0][1]}
     report.write_report(work / "report.html", title="forestseg run (tiles)", inputs=[str(p) for p in inputs],
                         params=plain(settings), timings=timings, counts=counts, chm=(chm, xmin, ymax, cell),
-                        trees=table, crowns=crowns, layers_result=layers, cloud_view=(xyz, view_fields))
+                        trees=table, crowns=crowns, layers_result=layers, cloud_view=(xyz, view_fields),
+                        stand=stand, facts=facts, dtm=(dtm, xmin, ymax, cell), crown_cells=crown_cells,
+                        profile=profile)

@@ -85,7 +85,11 @@ def _b64(values: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(values, dtype="<f4").tobytes()).decode("ascii")
 
 
-def viewer_payload(xyz, fields: Mapping[str, np.ndarray], max_points: int, seed: int, color_by: str | None):
+def viewer_payload(xyz, fields: Mapping[str, np.ndarray], max_points: int, seed: int, color_by: str | None,
+                   max_bytes: int | None = None):
+    """The viewer's data: at most `max_points` points drawn with `seed`, and at most `max_bytes` of embedded
+    point data (base64 float32 coordinates and fields) when given. A categorical field's legend counts the
+    values of all the points, not of the sample."""
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise InputError(f"viewer: coordinates must have shape (n, 3), got {xyz.shape}")
@@ -99,6 +103,10 @@ def viewer_payload(xyz, fields: Mapping[str, np.ndarray], max_points: int, seed:
     max_points = int(max_points)
     if max_points < 1:
         raise InvalidParameterError(f"viewer: max_points must be an integer >= 1, got {max_points!r}")
+    if max_bytes is not None:  # 4 bytes per value, 4/3 for base64
+        arrays = 1 + sum(v.dtype.kind in "biuf" for v in fields.values())
+        per_point = 4 * (arrays + 2) * 4 / 3
+        max_points = max(1, min(max_points, int((max_bytes - 4 * arrays) // per_point)))  # 4: base64 padding
     if n > max_points:
         index = np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
     else:
@@ -119,7 +127,7 @@ def viewer_payload(xyz, fields: Mapping[str, np.ndarray], max_points: int, seed:
         item = {"name": name, "kind": "category" if _is_categorical(name, sub) else "continuous",
                 "idLike": bool(_ID_LIKE.search(name)), "data": _b64(sub.astype(np.float64))}
         if item["kind"] == "category":
-            cats, counts = np.unique(sub, return_counts=True)
+            cats, counts = np.unique(values, return_counts=True)  # every point's, not the sample's
             item["categories"] = cats[np.argsort(-counts, kind="stable")][:24].astype(float).tolist()
             item["nCategories"] = int(len(cats))
             rgb = np.rint(category_rgb(cats, bool(_ID_LIKE.search(name))) * 255).astype(np.uint8)
@@ -342,54 +350,151 @@ def _chm_background(ax, chm, fig, alpha: float = 1.0):
     bar.ax.tick_params(labelsize=8)
 
 
-def _top_view(chm, trees, crowns) -> str:
-    fig = _figure(7.6, 6.4)
-    ax = fig.subplots()
-    if chm is not None:
-        _chm_background(ax, chm, fig)
-    if crowns:
-        from matplotlib.collections import PolyCollection
+def _map_size(extent_w: float, extent_h: float, long_side: float, bar: float = 1.3) -> tuple[float, float]:
+    """Figure inches of a map of `extent_w` x `extent_h` m whose long side is `long_side` inches: the true
+    aspect, so a 200 x 1060 m strip is a tall narrow map, not a square one squeezing it."""
+    ratio = extent_h / max(extent_w, 1e-9)
+    if ratio >= 1:
+        return float(np.clip(long_side / ratio, 2.2, long_side)) + bar, long_side
+    return long_side + bar, float(np.clip(long_side * ratio, 2.2, long_side)) + 0.6
 
-        ids = np.array(list(crowns.keys()))
-        colours = category_rgb(ids)
-        polys = PolyCollection([np.asarray(r) for r in crowns.values()], facecolors=np.column_stack(
-            [colours, np.full(len(ids), 0.35)]), edgecolors=colours, linewidths=1.0)
-        ax.add_collection(polys)
-        ax.autoscale_view()
-    if trees is not None and len(trees.get("treeID", [])):
-        ids = np.asarray(trees["treeID"])
-        colours = category_rgb(ids)
-        ax.scatter(trees["x"], trees["y"], s=22, c=colours, edgecolors="black", linewidths=0.6, zorder=3)
-        if "apex_x" in trees and "apex_y" in trees:
-            ax.scatter(trees["apex_x"], trees["apex_y"], s=14, marker="+", c="white", linewidths=0.9, zorder=4)
-        if len(ids) <= 80:
-            for t, x, y in zip(ids.tolist(), np.asarray(trees["x"]).tolist(), np.asarray(trees["y"]).tolist()):
+
+def _map_layout(chm) -> str:
+    """"side" (maps side by side: a square plot or a north-south strip) or "stacked" (an east-west strip)."""
+    grid = np.asarray(chm[0])
+    return "stacked" if grid.shape[1] >= 1.6 * grid.shape[0] else "side"
+
+
+def _marker_size(n: int) -> float:
+    return 16.0 if n <= 200 else 5.0 if n <= 2000 else 1.5
+
+
+def _crown_map(chm, cells, trees, crowns, long_side: float) -> str:
+    """The crowns as the CHM cells each tree holds, neighbouring crowns in different colours, over the grey
+    CHM; stem positions (dots) and apexes (+)."""
+    from .maps import crown_image
+
+    grid, xmin, ymax, cell = chm
+    rows, cols = np.shape(grid)
+    extent = (xmin, xmin + cols * cell, ymax - rows * cell, ymax)
+    fig = _figure(*_map_size(cols * cell, rows * cell, long_side))
+    ax = fig.subplots()
+    chm_values = np.where(np.asarray(grid, np.float64) > NODATA + 1, grid, np.nan)
+    if cells is not None:
+        ax.imshow(crown_image(np.asarray(cells), chm_values), extent=extent, interpolation="nearest",
+                  origin="upper")
+        caption = ("Crowns: each CHM cell coloured by the tree that holds it (neighbouring crowns in different "
+                   "colours, darker edges), over the CHM in grey (darker: taller); stem positions (dots), "
+                   "apexes (+).")
+    else:
+        _chm_background(ax, chm, fig)
+        caption = "Canopy height model (darker: taller)."
+        if crowns:
+            from matplotlib.collections import PolyCollection
+
+            ax.add_collection(PolyCollection([np.asarray(r) for r in crowns.values()], facecolors="none",
+                                             edgecolors="#2f6f4f", linewidths=0.8))
+            caption = "Crown outlines (convex hulls) over the canopy height model (darker: taller)."
+    n = len(np.asarray(trees.get("treeID", []))) if trees is not None else 0
+    if n:
+        size = _marker_size(n)
+        ax.scatter(trees["x"], trees["y"], s=size, c="black", edgecolors="white", linewidths=0.4, zorder=3)
+        if "apex_x" in trees and "apex_y" in trees and n <= 2000:
+            ax.scatter(trees["apex_x"], trees["apex_y"], s=size, marker="+", c="white", linewidths=0.7, zorder=4)
+        if n <= 80:
+            for t, x, y in zip(np.asarray(trees["treeID"]).tolist(), np.asarray(trees["x"]).tolist(),
+                               np.asarray(trees["y"]).tolist()):
                 ax.annotate(str(t), (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6.5, zorder=5,
                             color="#102030")
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
     _plain_axes(ax)
-    ax.set_title("Trees over the canopy height model", fontsize=10)
-    return _img(fig, "Crowns (convex hulls, filled) and stem positions (dots) coloured by tree id, apexes (+), "
-                "over the CHM (darker: taller).")
+    ax.set_title(f"{n:,} tree crowns" if cells is not None else "Canopy height model", fontsize=10)
+    return _img(fig, caption)
+
+
+def _dtm_map(dtm, long_side: float) -> str:
+    """The DTM as a hillshade with its elevations tinted: pits, spikes and terraces of a wrong ground show."""
+    from .maps import hillshade
+
+    grid, xmin, ymax, cell = dtm
+    grid = np.where(np.asarray(grid, np.float64) > NODATA + 1, grid, np.nan)
+    rows, cols = grid.shape
+    extent = (xmin, xmin + cols * cell, ymax - rows * cell, ymax)
+    fig = _figure(*_map_size(cols * cell, rows * cell, long_side))
+    ax = fig.subplots()
+    ax.imshow(hillshade(grid, cell), extent=extent, cmap="gray", vmin=0, vmax=1, interpolation="nearest",
+              origin="upper")
+    image = ax.imshow(grid, extent=extent, cmap="terrain", alpha=0.35, interpolation="nearest", origin="upper")
+    bar = fig.colorbar(image, ax=ax, shrink=0.75, pad=0.01)
+    bar.set_label("ground elevation [m]", fontsize=8)
+    bar.ax.tick_params(labelsize=8)
+    _plain_axes(ax)
+    finite = grid[np.isfinite(grid)]
+    relief = f" (relief {np.ptp(finite):.1f} m)" if len(finite) else ""
+    ax.set_title(f"Ground model{relief}", fontsize=10)
+    return _img(fig, "DTM hillshade (light from the north-west), tinted by elevation: the ground should look "
+                     "like terrain, without pits, spikes or steps.")
+
+
+def _profile_strip(profile, dtm) -> str:
+    """A thin slice through the plot's middle along its long axis, points coloured by class, with the ground
+    model's line: points under the line or a line through the canopy show a wrong ground."""
+    from .maps import CLASS_COLOURS, ground_line
+
+    spec = profile["slice"]
+    xyz, cls = np.asarray(profile["xyz"], np.float64), np.asarray(profile["class"])
+    along = xyz[:, spec["axis"]]
+    fig = _figure(11.5, 3.4)
+    ax = fig.subplots()
+    for code, (label, colour) in CLASS_COLOURS.items():
+        mine = cls == code
+        if mine.any():
+            ax.scatter(along[mine], xyz[mine, 2], s=2.5 if code == 2 else 1.2, c=colour, linewidths=0,
+                       label=f"{label}: {mine.sum():,}", rasterized=True)
+    other = ~np.isin(cls, list(CLASS_COLOURS))
+    if other.any():
+        ax.scatter(along[other], xyz[other, 2], s=1.2, c="#c0c4ca", linewidths=0, label=f"other: {other.sum():,}")
+    if dtm is not None:
+        s, z = ground_line(dtm, spec)
+        ax.plot(s, z, color="black", lw=1.0, label="ground model (DTM)")
+    names = "xy"
+    ax.set_xlabel(f"{names[spec['axis']]} [m]", fontsize=9)
+    ax.set_ylabel("z [m]", fontsize=9)
+    ax.ticklabel_format(useOffset=False, style="plain")
+    ax.tick_params(labelsize=8)
+    ax.grid(alpha=0.25)
+    ax.legend(fontsize=7, markerscale=5, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
+    ax.set_title(f"Side profile: the {spec['width']:.3g} m slice at {names[1 - spec['axis']]} = {spec['at']:.1f} m, "
+                 f"along {names[spec['axis']]} (vertical scale exaggerated)", fontsize=10)
+    return _img(fig)
 
 
 def _histograms(trees) -> str:
-    fig = _figure(4.8, 5.4)
-    axes = fig.subplots(2, 1)
-    for ax, key, label in zip(axes, ("height", "crown_area"), ("tree height [m]", "crown area [m²]")):
-        values = np.asarray(trees.get(key, []), dtype=np.float64)
+    dbh = np.asarray(trees.get("dbh", []), dtype=np.float64)
+    panels = [p for p in (("dbh", "DBH [cm]", 100.0, 5.0), ("height", "tree height [m]", 1.0, 2.0))
+              if p[0] != "dbh" or np.isfinite(dbh).any()]  # no DBH (airborne): the note below says so
+    fig = _figure(4.8, 2.7 * len(panels))
+    axes = np.atleast_1d(fig.subplots(len(panels), 1))
+    for ax, (key, label, scale, width) in zip(axes, panels):
+        values = np.asarray(trees.get(key, []), dtype=np.float64) * scale
         values = values[np.isfinite(values)]
         if len(values):
-            ax.hist(values, bins=min(30, max(5, int(np.sqrt(len(values))) * 2)), color="#3d8a5f",
-                    edgecolor="white")
+            bins = np.arange(0.0, np.floor(values.max() / width) * width + 2 * width, width)
+            ax.hist(values, bins=bins, color="#3d8a5f", edgecolor="white")
             ax.axvline(np.median(values), color="#b5462f", lw=1.2, ls="--", label=f"median {np.median(values):.1f}")
             ax.legend(fontsize=8)
+            ax.set_title(f"{len(values):,} trees", fontsize=9)
         else:
-            ax.text(0.5, 0.5, "not computed", ha="center", va="center", transform=ax.transAxes, color="grey")
+            why = "no DBH measured (no stem ring seen at 1.3 m:\nairborne data)" if key == "dbh" else "no trees"
+            ax.text(0.5, 0.5, why, ha="center", va="center", transform=ax.transAxes, color="grey", fontsize=9)
         ax.set_xlabel(label, fontsize=9)
         ax.set_ylabel("trees", fontsize=9)
         ax.tick_params(labelsize=8)
         ax.grid(alpha=0.3)
-    return _img(fig, "Distributions of tree height and crown area.")
+    if len(panels) == 2:
+        return _img(fig, "DBH in 5 cm classes and height in 2 m classes.")
+    return _img(fig, "Height in 2 m classes. No DBH was measured: no stem ring is seen at 1.3 m (airborne data).")
 
 
 def _loss_figure(loss) -> str:
@@ -447,25 +552,82 @@ def _inputs_html(inputs) -> str:
     return "<table>" + "".join(f"<tr><td>{_esc(p)}</td></tr>" for p in inputs) + "</table>"
 
 
-def _trees_summary(trees) -> str:
+#: The stand card's figures: stand.csv's column -> (label, unit, digits).
+STAND_CARD = {"area_ha": ("area", "ha", 2), "trees": ("trees", "", 0), "stems_per_ha": ("stems", "/ha", 0),
+              "basal_area_m2_per_ha": ("basal area", "m²/ha", 1), "mean_height_m": ("mean height", "m", 1),
+              "top_height_m": ("top height", "m", 1), "max_height_m": ("tallest tree", "m", 1),
+              "mean_dbh_cm": ("mean DBH", "cm", 1), "canopy_cover_percent": ("canopy cover", "%", 0)}
+
+
+def _stand_card(stand: Mapping, facts: Mapping | None) -> str:
+    cards = []
+    for key, (label, unit, digits) in STAND_CARD.items():
+        if key not in stand:
+            continue
+        value = stand[key]
+        finite = isinstance(value, (int, float, np.number)) and math.isfinite(float(value))
+        text = f"{float(value):,.{digits}f}" if finite else "–"
+        note = ""
+        if key == "basal_area_m2_per_ha":
+            with_dbh = int(stand.get("trees_with_dbh", 0))
+            note = f"from the {with_dbh:,} trees with a DBH" if with_dbh else "no DBH measured"
+        if key == "top_height_m":
+            note = "100 tallest trees per ha"
+        if key == "canopy_cover_percent":
+            note = "CHM cells above 2 m"
+        cards.append(f'<div class="stat"><div class="v">{_esc(text)}<small> {_esc(unit)}</small></div>'
+                     f'<div class="k">{_esc(label)}</div>' + (f'<div class="n">{_esc(note)}</div>' if note else "")
+                     + "</div>")
+    pills = "".join(f'<span class="pill">{_esc(k)}: {_esc(v)}</span>' for k, v in (facts or {}).items())
+    return (f'<div class="stats">{"".join(cards)}</div>' + (f"<p>{pills}</p>" if pills else "") +
+            '<p class="muted">stand.csv holds these values, stand_classes.csv the DBH and height classes.</p>')
+
+
+#: The tree table's columns in the report: table key -> (heading, scale).
+TREE_COLUMNS = {"treeID": ("tree", 1), "x": ("x [m]", 1), "y": ("y [m]", 1), "height": ("height [m]", 1),
+                "dbh": ("DBH [cm]", 100), "crown_base_height": ("crown base [m]", 1),
+                "crown_area": ("crown area [m²]", 1), "n_points": ("points", 1)}
+
+
+def _tree_rows(trees, rows: int = 25) -> str:
+    """The first `rows` trees, tallest first, with units in the headings (all of them are in trees.csv)."""
     n = len(np.asarray(trees.get("treeID", [])))
-    pills = [f"{n:,} trees"]
-    for key, label, unit in (("height", "height", "m"), ("crown_area", "crown area", "m²"),
-                             ("crown_diameter", "crown diameter", "m")):
-        if key in trees and n:
-            v = np.asarray(trees[key], dtype=np.float64)
-            v = v[np.isfinite(v)]
-            if len(v):
-                pills.append(f"{label}: median {np.median(v):.1f} {unit} (range {v.min():.1f}–{v.max():.1f})")
-    return "".join(f'<span class="pill">{_esc(p)}</span>' for p in pills)
+    order = np.argsort(-np.nan_to_num(np.asarray(trees.get("height", np.zeros(n)), np.float64), nan=-1.0),
+                       kind="stable")[:rows]
+    shown = {}
+    for key, (heading, scale) in TREE_COLUMNS.items():
+        if key in trees:
+            values = np.asarray(trees[key])[order]
+            shown[heading] = values * scale if values.dtype.kind == "f" else values
+    more = f'<p class="muted">the {len(order)} tallest of {n:,} trees; every tree is in trees.csv and trees.gpkg</p>'
+    return _columns_table(shown) + more
+
+
+def _params_text(params: Mapping) -> str:
+    """The parameters as ``section.key = value`` lines, folded (they are in config.toml too)."""
+    lines = []
+    for key, value in _flatten(params):
+        text, _ = _cell_value(value)
+        lines.append(f"{key} = {text}")
+    return (f"<details><summary>Parameters ({len(lines)}, as in config.toml)</summary>"
+            f'<pre class="params">{_esc(chr(10).join(lines))}</pre></details>')
+
+
+VIEW_BYTES = 8_000_000  # the report's 3D sample: at most this many bytes of embedded point data
 
 
 def write_report(path, *, title: str = "forestseg report", inputs=None, params: Mapping | None = None,
                  timings: Mapping | None = None, counts: Mapping | None = None, chm=None, trees=None,
                  crowns=None, layers_result=None, loss_curve: Sequence[float] | None = None,
                  evaluation: Mapping | None = None, cloud_view=None, max_points: int = 150_000,
-                 seed: int = 0) -> Path:
-    """Write the one-page, self-contained HTML report of a run.
+                 seed: int = 0, stand: Mapping | None = None, facts: Mapping | None = None, dtm=None,
+                 crown_cells=None, profile: Mapping | None = None, max_bytes: int = VIEW_BYTES) -> Path:
+    """Write the one-page, self-contained HTML report of a run: results first, settings last.
+
+    Sections, in order: the stand (`stand`: stand.csv's row, with `facts`: where the ground came from, the
+    platform, the detected layer borders...), the maps (crowns, ground), the trees (table, histograms), the
+    vegetation layers, the 3D points, the evaluation and training (only when given), the run (inputs,
+    counts, timings, the parameters folded).
 
     Parameters
     ----------
@@ -476,30 +638,86 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
     params, timings, counts : dict
         Resolved parameters (nested dicts become dotted names), step durations in seconds, counts (points,
         ground points, trees...).
-    chm : (grid, xmin, ymax, cell), optional
-        Canopy height model (:func:`chm_grid`), the background of the tree and evaluation maps.
+    chm, dtm : (grid, xmin, ymax, cell), optional
+        Canopy height and terrain models (north-up maps, :func:`chm_grid`, :func:`dtm_grid`).
     trees : dict of str -> array, optional
-        Per-tree table (:func:`forestseg.trees.tree_table`: treeID, x, y, apex_x, apex_y, height,
-        crown_area...).
-    crowns : dict of int -> ring, optional
-        Crown polygons (:func:`crown_polygons`).
+        Per-tree table (:func:`forestseg.trees.tree_table`: treeID, x, y, apex_x, apex_y, height, dbh...).
+    crown_cells : (rows, cols) int array, optional
+        The tree id holding each CHM cell (:func:`forestseg.grid.raster.crown_cells`), the crown map;
+        without it, `crowns` (polygons) are outlined over the CHM.
+    profile : dict, optional
+        The side profile strip: ``slice`` (:func:`forestseg.report.maps.profile_slice`), ``xyz`` and
+        ``class`` of the points in it.
     layers_result : LayersResult, optional
         Vegetation layers: height profiles with the layer borders (:func:`forestseg.layers.vegetation.profile_figure`).
     loss_curve : list of float, optional
-        The autoencoder's training loss per epoch.
+        The autoencoder's training loss per epoch (its section only when given).
     evaluation : dict, optional
         ``table`` (dict of metrics, may be nested) and optional ``matched_xy``, ``missed_xy``, ``false_xy``
         (n, 2) arrays of tree positions.
     cloud_view : (xyz, fields), optional
         Points and fields of the interactive 3D viewer (as :func:`viewer_html`).
-    max_points, seed : int
-        Subsampling of the viewer's points.
+    max_points, max_bytes, seed : int
+        Subsampling of the viewer's points: at most `max_points` and at most `max_bytes` of point data.
 
-    Sections without data say "not computed". The page loads nothing from the network (CSP
-    ``default-src 'none'``).
+    The page loads nothing from the network (CSP ``default-src 'none'``).
     """
     created = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     parts = [f"<header><h1>{_esc(title)}</h1><p>forestseg {_esc(__version__)} · {created}</p></header><main>"]
+
+    if stand is not None:
+        parts.append(_section("stand", "Stand", _stand_card(stand, facts)))
+
+    maps = []
+    if chm is not None:
+        layout = _map_layout(chm)
+        long_side = 11.0 if layout == "stacked" else 7.0
+        rows, cols = np.shape(chm[0])
+        if max(rows, cols) >= 4 * min(rows, cols):
+            long_side = 12.0
+        figures = [_crown_map(chm, crown_cells, trees, crowns, long_side)]
+        if dtm is not None and np.isfinite(np.asarray(dtm[0], np.float64)).any():
+            figures.append(_dtm_map(dtm, long_side))
+        cls = "two" if layout == "side" and len(figures) == 2 else "stack"
+        maps.append(f'<div class="{cls}">' + "".join(f"<div>{f}</div>" for f in figures) + "</div>")
+    if profile is not None and len(np.asarray(profile.get("xyz", []))):
+        maps.append(_profile_strip(profile, dtm))
+    parts.append(_section("maps", "Crowns and ground", "".join(maps) or None))
+
+    n_trees = len(np.asarray(trees.get("treeID", []))) if trees is not None else 0
+    if n_trees:
+        content = f'<div class="two"><div>{_tree_rows(trees)}</div><div>{_histograms(trees)}</div></div>'
+        parts.append(_section("trees", "Trees", content))
+    else:
+        parts.append(_section("trees", "Trees", '<p class="muted">no trees found</p>' if trees is not None else None))
+
+    if layers_result is not None:
+        content = _img(profile_figure(layers_result), "Height profiles of the metrics; solid: fixed borders, "
+                       "dashed: detected borders.", dpi=90)
+        fixed = ", ".join(f"{b:g} m" for b in layers_result.borders_fixed)
+        found = ", ".join(f"{b:.2f} m" for b in layers_result.borders_detected) or "none"
+        content = f'<p><span class="pill">detected borders: {_esc(found)}</span><span class="pill">' \
+                  f"fixed borders: {_esc(fixed)}</span></p>" + content
+        if layers_result.layers:
+            content += f"<h3>Layers</h3>{_columns_table(layers_result.layers)}"
+        parts.append(_section("layers", "Vegetation layers", content))
+    else:
+        parts.append(_section("layers", "Vegetation layers", None))
+
+    if cloud_view is not None:
+        xyz, fields = cloud_view
+        payload = viewer_payload(xyz, fields, max_points, seed, None, max_bytes=max_bytes)
+        parts.append(_section("viewer", "3D point cloud", _viewer_block(payload, "620px")))
+
+    if evaluation:
+        table = evaluation.get("table") or {}
+        figure = _evaluation_map(evaluation, chm)
+        content = f'<div class="two"><div>{figure}</div><div>{_kv_table(table)}</div></div>' if figure \
+            else _kv_table(table)
+        parts.append(_section("evaluation", "Evaluation", content))
+
+    if loss_curve is not None and len(loss_curve):
+        parts.append(_section("training", "Autoencoder training", _loss_figure(loss_curve)))
 
     total = sum(float(v) for v in (timings or {}).values() if isinstance(v, (int, float, np.number)))
     timings_rows = dict(timings or {})
@@ -509,56 +727,7 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
                  f"<div><h3>Inputs</h3>{_inputs_html(inputs)}</div>"
                  f"<div><h3>Counts</h3>{_kv_table(counts)}</div>"
                  f"<div><h3>Timings</h3>{_kv_table(timings_rows, 's')}</div></div>"
-                 f"<h3>Parameters</h3>{_kv_table(params)}</section>")
-
-    if cloud_view is not None:
-        xyz, fields = cloud_view
-        payload = viewer_payload(xyz, fields, max_points, seed, None)
-        parts.append(_section("viewer", "3D point cloud", _viewer_block(payload, "620px")))
-    else:
-        parts.append(_section("viewer", "3D point cloud", None))
-
-    if trees is not None or crowns or chm is not None:
-        content = ""
-        if trees is not None:
-            content += f"<p>{_trees_summary(trees)}</p>"
-        top = _top_view(chm, trees, crowns)
-        if trees is not None and len(np.asarray(trees.get("treeID", []))):
-            content += f'<div class="two"><div>{top}</div><div>{_histograms(trees)}'
-            content += f"<details><summary>Tree table</summary>{_columns_table(trees)}</details></div></div>"
-        else:
-            content += top
-        parts.append(_section("trees", "Trees", content))
-    else:
-        parts.append(_section("trees", "Trees", None))
-
-    if layers_result is not None:
-    
-        content = _img(profile_figure(layers_result), "Height profiles of the metrics; solid: fixed borders, "
-                       "dashed: detected borders.", dpi=90)
-        fixed = ", ".join(f"{b:g} m" for b in layers_result.borders_fixed)
-        found = ", ".join(f"{b:.2f} m" for b in layers_result.borders_detected) or "none"
-        content = f'<p><span class="pill">fixed borders: {_esc(fixed)}</span><span class="pill">' \
-                  f"detected borders: {_esc(found)}</span></p>" + content
-        if layers_result.layers:
-            content += f"<h3>Layers</h3>{_columns_table(layers_result.layers)}"
-        parts.append(_section("layers", "Vegetation layers", content))
-    else:
-        parts.append(_section("layers", "Vegetation layers", None))
-
-    if loss_curve is not None and len(loss_curve):
-        parts.append(_section("training", "Autoencoder training", _loss_figure(loss_curve)))
-    else:
-        parts.append(_section("training", "Autoencoder training", None))
-
-    if evaluation:
-        table = evaluation.get("table") or {}
-        figure = _evaluation_map(evaluation, chm)
-        content = f'<div class="two"><div>{figure}</div><div>{_kv_table(table)}</div></div>' if figure \
-            else _kv_table(table)
-        parts.append(_section("evaluation", "Evaluation", content))
-    else:
-        parts.append(_section("evaluation", "Evaluation", None))
+                 f"{_params_text(params) if params else ''}</section>")
 
     parts.append("<footer>Self-contained report: no external resources are loaded.</footer></main>")
     page = _page(title, "".join(parts), _asset("report.css"))

@@ -1,0 +1,56 @@
+"""What a run found, in words: the report's stand card facts and the closing summary of ``forestseg run``."""
+from __future__ import annotations
+
+
+def ground_source(derived: dict, use_existing: bool) -> str:
+    """Where the ground came from: the files' class 2, CSF, or which input got which."""
+    if derived.get("ground_from"):  # one decision for the run
+        used = {str(derived["ground_from"])}
+        per_input = []
+    else:
+        per_input = [(i.get("input", ""), i.get("ground_from")) for i in derived.get("inputs", [])
+                     if i.get("ground_from")]
+        used = {u for _, u in per_input}
+    words = {"file": "the files' ground class (2)", "csf": "CSF (cloth simulation)"}
+    if len(used) == 1:
+        return words.get(next(iter(used)), next(iter(used)))
+    if per_input:
+        n_file = sum(u == "file" for _, u in per_input)
+        return f"the files' ground class for {n_file} of {len(per_input)} inputs, CSF for the others"
+    # over tiles the ground is decided per tile
+    return ("the files' ground class (2) where a tile has one, else CSF" if use_existing
+            else "CSF (cloth simulation)")
+
+
+def layer_borders(layers, skipped: dict) -> str:
+    """The layer borders detected from the profiles (not the fixed ones the user set)."""
+    if layers is None:
+        return "skipped" + (f" ({skipped['layers']})" if skipped.get("layers") else "")
+    found = ", ".join(f"{b:.2f}" for b in layers.borders_detected)
+    return f"{found} m" if found else "none detected"
+
+
+def run_facts(derived: dict, resolved: dict, layers, skipped: dict) -> dict[str, str]:
+    """The facts that say how to read a run's results: platform, ground, detected layer borders, cell."""
+    facts = {"platform": f"{derived.get('platform', '?')} ({float(derived.get('density_per_m2', 0.0)):,.1f} points/m²)",
+             "ground": ground_source(derived, bool(resolved["ground"]["use_existing"])),
+             "layer borders from the profiles": layer_borders(layers, skipped),
+             "raster cell": f"{resolved['raster']['cell']:g} m"}
+    for stage, why in skipped.items():
+        if stage != "layers":
+            facts[f"{stage} skipped"] = why
+    return facts
+
+
+def closing_summary(out_dir, counts: dict, facts: dict, elapsed: float, tiles: str = "") -> list[str]:
+    """The lines ``forestseg run`` ends with: what was found, how to read it, and every file written."""
+    from pathlib import Path
+
+    out_dir = Path(out_dir)
+    written = sorted((p.name + "/" if p.is_dir() else p.name) for p in out_dir.iterdir()
+                     if not p.name.startswith(".")) if out_dir.is_dir() else []
+    lines = [f"{counts.get('points', 0):,} points, {counts.get('trees', 0):,} trees{tiles}; {elapsed:.1f} s"]
+    lines += [f"{key}: {value}" for key, value in facts.items() if not key.endswith(" skipped")]  # warned apart
+    lines.append(f"wrote {len(written)} files in {out_dir}: {', '.join(written)}")
+    lines.append(f"report: {out_dir / 'report.html'}")
+    return lines
