@@ -729,3 +729,57 @@ def test_viewer_colours_come_from_the_python_palette(tmp_path):
     expect = np.rint(report.category_rgb(np.unique(ids)) * 255).astype(int)
     assert [c for _, c in swatches] == [f"rgb({r},{g},{b})" for r, g, b in expect]
     assert expect[0].tolist() == [158, 163, 173]  # id 0 (no tree) is grey
+
+
+# ------------------------------------------------------------------------------- real runs in a real browser
+_SECTIONS_HARNESS = """<script>window.addEventListener("load", function () {
+  var out = document.createElement("pre"); out.id = "harness";
+  out.textContent = JSON.stringify(Array.prototype.map.call(document.querySelectorAll("main > section"),
+    function (s) { var r = s.getBoundingClientRect();
+      return {id: s.id, top: r.top + window.scrollY, height: r.height,
+              images: s.querySelectorAll("img").length, title: s.querySelector("h2").textContent}; }));
+  document.body.appendChild(out);
+});</script>"""
+
+
+@pytest.mark.parametrize("parts", [("spanner_4platforms", "ALS_Clip.laz"), ("lidR", "MixedConifer.laz"),
+                                   ("TreeLS", "pine_plot.laz")], ids=["spanner-ALS", "MixedConifer", "TreeLS-TLS"])
+def test_real_run_reports_lead_with_the_stand_in_chromium(browser, parts, tmp_path):
+    import csv
+
+    from forestseg.products.config import load_config
+    from forestseg.products.run import run
+
+    source = shared_data(*parts)
+    config, given = load_config(None, ["trees.method=chm"])
+    run([source], tmp_path / "out", config, given, quiet=True)
+    stand = next(csv.DictReader((tmp_path / "out" / "stand.csv").open()))
+    assert float(stand["area_ha"]) > 0 and int(stand["trees"]) > 0 and float(stand["top_height_m"]) > 2
+    page = (tmp_path / "out" / "report.html").read_text()
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.replace("</body>", _SECTIONS_HARNESS + "</body>", 1))
+    command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+               "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-extensions",
+               *_QUIET_BROWSER, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000",
+               "--window-size=1400,1000", "--dump-dom", probe.as_uri()]
+    dom = subprocess.run(command, capture_output=True, text=True, timeout=180).stdout
+    match = re.search(r'<pre id="harness">(.*?)</pre>', dom, re.S)
+    assert match, dom[-2000:]
+    sections = json.loads(html_unescape(match.group(1)))
+    ids = [s["id"] for s in sections]
+    # as laid out in the browser: the stand card first and in the first screen, the run's settings last
+    assert ids[0] == "stand" and sections[0]["top"] < 200 and sections[0]["height"] > 80, sections[:2]
+    assert ids[-1] == "run" and {"maps", "trees", "layers", "viewer"} <= set(ids), ids
+    assert "training" not in ids and "evaluation" not in ids  # a default run has neither
+    assert [s["top"] for s in sections] == sorted(s["top"] for s in sections)
+    maps = next(s for s in sections if s["id"] == "maps")
+    assert maps["images"] == 3  # crowns, DTM hillshade, side profile
+    # what a user sees: the stand card's tiles in the top of the screenshot
+    listener = _Listener()
+    try:
+        _screenshot(tmp_path / "out" / "report.html", tmp_path / "report.png", tmp_path, listener.port)
+    finally:
+        listener.close()
+    assert listener.requests == []
+    top = _rgb(tmp_path / "report.png")[:400]
+    assert (top == (244, 248, 245)).all(axis=2).sum() > 20_000  # the stat tiles' background

@@ -566,6 +566,8 @@ def _stand_card(stand: Mapping, facts: Mapping | None) -> str:
             continue
         value = stand[key]
         finite = isinstance(value, (int, float, np.number)) and math.isfinite(float(value))
+        if key == "area_ha" and finite and float(value) < 1:
+            digits = 3  # a small plot: 0.010 ha, not 0.01
         text = f"{float(value):,.{digits}f}" if finite else "–"
         note = ""
         if key == "basal_area_m2_per_ha":
