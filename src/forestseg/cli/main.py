@@ -591,6 +591,9 @@ def _setup_logging(args) -> None:
         if getattr(handler, "_forestseg", False):
             log.removeHandler(handler)
             handler.close()
+    from ..core.progress import set_quiet
+
+    set_quiet(args.quiet)  # the bars inside the stages (features over millions of points)
     level = logging.WARNING if args.quiet else logging.DEBUG if (args.verbose or args.debug) else logging.INFO
     console = _TqdmHandler(level)
     console.setFormatter(logging.Formatter("forestseg: %(levelname)s: %(message)s" if level <= logging.DEBUG

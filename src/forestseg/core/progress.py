@@ -14,6 +14,12 @@ import time
 log = logging.getLogger("forestseg.progress")
 
 LOG_EVERY = 30.0  # seconds between two progress lines in a log
+_QUIET = [False]  # the command line's --quiet, for the bars of functions that take no quiet argument
+
+
+def set_quiet(quiet: bool) -> None:
+    """Silence (or not) the bars whose caller passes no `quiet` (the command line's ``-q``)."""
+    _QUIET[0] = bool(quiet)
 
 
 def on_terminal(stream=None) -> bool:
@@ -122,10 +128,12 @@ class _LogBar:
         self.close()
 
 
-def bar(iterable=None, *, total: int | None = None, desc: str = "", unit: str = "it", quiet: bool = False,
+def bar(iterable=None, *, total: int | None = None, desc: str = "", unit: str = "it", quiet: bool | None = None,
         initial: int = 0):
     """A bar over the items of a long step: tqdm (rate and ETA) on a terminal, else :class:`_LogBar` (a log
-    line at most every 30 s). Iterate over it, or call ``update(n)`` and ``close()``."""
+    line at most every 30 s). Iterate over it, or call ``update(n)`` and ``close()``. `quiet` None: as
+    :func:`set_quiet` said."""
+    quiet = _QUIET[0] if quiet is None else quiet
     if on_terminal() and not quiet:
         from tqdm import tqdm
 

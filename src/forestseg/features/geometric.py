@@ -40,6 +40,9 @@ from numba import njit, prange
 
 from ..core.params import REQUIRED, Param
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
+from ..core.progress import bar as progress_bar
+
+PROGRESS_POINTS = 1_000_000  # compute_features shows a bar over the points from this many
 
 FEATURE_NAMES = (
     "roughness",
@@ -534,10 +537,17 @@ def _features(xyz, r, names, threads, n, strict):
     # groups of blocks, one compiled call each: Ctrl-C / SIGTERM (handled between calls) stop a long run
     nblocks = len(block_start) - 1
     step = max(threads * 8, -(-nblocks // 64))
+    # a bar over the points for the long calls only (a run's millions of points; not the many small calls)
+    shown = progress_bar(total=n, desc="features", unit="point") if n >= PROGRESS_POINTS else None
     with numba.parallel_chunksize(1):
         for first in range(0, nblocks, step):
             _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
                     block_start[first:first + step + 1], r * r, slot, out, counts, vdens_coef, need_eig)
+            if shown is not None:
+                last = block_start[min(first + step, nblocks)]
+                shown.update(int(cell_start[last] - cell_start[block_start[first]]))
+    if shown is not None:
+        shown.close()
 
     if strict and counts.max() < 3:
         raise InvalidParameterError(

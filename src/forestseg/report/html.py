@@ -398,7 +398,8 @@ def _crown_map(chm, cells, trees, crowns, long_side: float) -> str:
     n = len(np.asarray(trees.get("treeID", []))) if trees is not None else 0
     if n:
         size = _marker_size(n)
-        ax.scatter(trees["x"], trees["y"], s=size, c="black", edgecolors="white", linewidths=0.4, zorder=3)
+        ax.scatter(trees["x"], trees["y"], s=size, c="black", edgecolors="white" if n <= 2000 else "none",
+                   linewidths=0.4, zorder=3)  # thousands of trees: the crowns, not white rings, fill the map
         if "apex_x" in trees and "apex_y" in trees and n <= 2000:
             ax.scatter(trees["apex_x"], trees["apex_y"], s=size, marker="+", c="white", linewidths=0.7, zorder=4)
         if n <= 80:
@@ -615,7 +616,7 @@ def _params_text(params: Mapping) -> str:
             f'<pre class="params">{_esc(chr(10).join(lines))}</pre></details>')
 
 
-VIEW_BYTES = 8_000_000  # the report's 3D sample: at most this many bytes of embedded point data
+VIEW_BYTES = 6_000_000  # the report's 3D sample: at most this many bytes of embedded point data
 
 
 def write_report(path, *, title: str = "forestseg report", inputs=None, params: Mapping | None = None,
