@@ -455,7 +455,9 @@ def _profile_strip(profile, dtm) -> str:
                        label=f"{label}: {mine.sum():,}", rasterized=True)
     other = ~np.isin(cls, list(CLASS_COLOURS))
     if other.any():
-        ax.scatter(along[other], xyz[other, 2], s=1.2, c="#c0c4ca", linewidths=0, label=f"other: {other.sum():,}")
+        codes = ", ".join(str(int(c)) for c in np.unique(cls[other])[:6])
+        ax.scatter(along[other], xyz[other, 2], s=1.2, c="#c0c4ca", linewidths=0,
+                   label=f"classes {codes}: {other.sum():,}", rasterized=True)
     if dtm is not None:
         s, z = ground_line(dtm, spec)
         ax.plot(s, z, color="black", lw=1.0, label="ground model (DTM)")

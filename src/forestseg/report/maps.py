@@ -13,7 +13,7 @@ import numpy as np
 CROWN_PALETTE = np.array([(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178),
                           (213, 94, 0), (204, 121, 167), (140, 86, 75), (148, 103, 189), (188, 189, 34)]) / 255.0
 #: Point colours of the profile strip by forestseg class (ASPRS codes).
-CLASS_COLOURS = {1: ("other", "#9aa0a6"), 2: ("ground", "#8c5a2b"), 3: ("low vegetation", "#b8e186"),
+CLASS_COLOURS = {1: ("unclassified", "#9aa0a6"), 2: ("ground", "#8c5a2b"), 3: ("low vegetation", "#b8e186"),
                  4: ("medium vegetation", "#4dac26"), 5: ("high vegetation", "#1b6b2f"), 7: ("noise", "#d7301f")}
 
 
