@@ -83,3 +83,33 @@ def test_run_config_alone_reruns_the_listed_inputs(small_run):
     none = subprocess.run([sys.executable, "-m", "forestseg", "run", "-o", str(root / "none")], capture_output=True,
                           text=True, env=env, timeout=120)
     assert none.returncode == 2 and len(none.stderr.strip().splitlines()) == 1 and "no input" in none.stderr
+
+
+def test_on_a_terminal_a_long_loop_is_a_bar_with_an_eta(tmp_path):
+    pty = pytest.importorskip("pty")
+    import fcntl
+    import struct
+    import termios
+
+    main_fd, child_fd = pty.openpty()
+    fcntl.ioctl(child_fd, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))  # a 120-column terminal
+    script = ("import time\nfrom forestseg.core.progress import Progress, bar\n"
+              "steps = Progress(['tiles'], label='run')\nsteps.step('tiles')\n"
+              "for _ in bar(range(4), desc='trees tiles', unit='tile'): time.sleep(0.05)\nsteps.close()\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=child_fd, stderr=child_fd, env=env,
+                             close_fds=True)
+    os.close(child_fd)
+    out = b""
+    while True:
+        try:
+            data = os.read(main_fd, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not data:
+            break
+        out += data
+    assert child.wait(timeout=60) == 0
+    text = out.decode(errors="replace")
+    assert "trees tiles: 100%" in text and "4/4 [00:00<00:00" in text, text  # rate and ETA
+    assert "run: tiles" in text and "(step " not in text  # a bar, not log lines
