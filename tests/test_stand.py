@@ -53,3 +53,10 @@ def test_write_stand_writes_one_row_with_units_in_the_names(tmp_path):
             "top_height_m", "canopy_cover_percent"} <= set(rows[0])
     classes = list(csv.DictReader((tmp_path / "stand_classes.csv").open()))
     assert {r["quantity"] for r in classes} == {"dbh_cm", "height_m"}
+
+
+def test_area_from_the_derived_values():
+    from forestseg.products.stand import area_of
+
+    assert area_of({"area_m2": 812.5, "points": 1, "density_per_m2": 1.0}) == 812.5
+    assert area_of({"points": 4000, "density_per_m2": 5.0}) == 800.0

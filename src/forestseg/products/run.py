@@ -48,7 +48,7 @@ from ..engine.tiling import check_tiling, run_tiled, scan_inputs
 from ..trees import TABLE_FIELDS, segment_trees, tree_table
 from ..grid.raster import crown_cells
 from ..report.maps import in_slice, profile_slice
-from .stand import write_stand
+from .stand import area_of, write_stand
 from .summary import closing_summary, run_facts
 
 log = logging.getLogger(__name__)
@@ -474,7 +474,7 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     if ground.any():
         dtm = dtm_grid(cloud.xyz[ground], cell, extent=extent)
         write_geotiff(work / "dtm.tif", dtm[0], dtm[1], dtm[2], cell, crs)
-    stand = write_stand(work, table, settings["derived"]["area_m2"], chm[0])
+    stand = write_stand(work, table, area_of(settings["derived"]), chm[0])
     if layers is not None:
         write_outputs(dataclasses.replace(layers, cloud=None), work)  # the points are in cloud.laz
         (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
@@ -794,7 +794,7 @@ def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, lay
     write_geotiff(work / "chm.tif", chm, xmin, ymax, cell, crs)
     if np.isfinite(dtm).any():
         write_geotiff(work / "dtm.tif", dtm, xmin, ymax, cell, crs)
-    stand = write_stand(work, table, settings["derived"]["area_m2"], chm)
+    stand = write_stand(work, table, area_of(settings["derived"]), chm)
     (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
     xyz = np.concatenate([p[0] for p in view_parts])
     view_fields = {n: np.concatenate([p[1][n] for p in view_parts]) for n in view_parts[0][1]}

@@ -93,6 +93,14 @@ def stand_classes(trees: dict, area_m2: float) -> dict:
     return {k: np.asarray(v, dtype=object if k == "quantity" else None) for k, v in rows.items()}
 
 
+def area_of(derived: dict) -> float:
+    """The occupied area (m2) of a run's inputs, from its derived values (points / density when an older
+    settings file has no ``area_m2``)."""
+    if derived.get("area_m2"):
+        return float(derived["area_m2"])
+    return float(derived["points"]) / float(derived["density_per_m2"])
+
+
 def write_stand(folder, trees: dict, area_m2: float, chm: np.ndarray | None) -> dict:
     """Write stand.csv (one row) and stand_classes.csv into `folder`; returns the row."""
     folder = Path(folder)
