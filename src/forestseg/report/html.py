@@ -384,8 +384,8 @@ def _crown_map(chm, cells, trees, crowns, long_side: float) -> str:
         ax.imshow(crown_image(np.asarray(cells), chm_values), extent=extent, interpolation="nearest",
                   origin="upper")
         caption = ("Crowns: each CHM cell coloured by the tree that holds it (neighbouring crowns in different "
-                   "colours, darker edges), over the CHM in grey (darker: taller); stem positions (dots), "
-                   "apexes (+).")
+                   "colours, shaded by height: tops lighter, darker edges); cells of no tree show the CHM in grey "
+                   "(darker: taller); stem positions (dots), apexes (+).")
     else:
         _chm_background(ax, chm, fig)
         caption = "Canopy height model (darker: taller)."
@@ -426,7 +426,7 @@ def _dtm_map(dtm, long_side: float) -> str:
     ax = fig.subplots()
     ax.imshow(hillshade(grid, cell), extent=extent, cmap="gray", vmin=0, vmax=1, interpolation="nearest",
               origin="upper")
-    image = ax.imshow(grid, extent=extent, cmap="terrain", alpha=0.35, interpolation="nearest", origin="upper")
+    image = ax.imshow(grid, extent=extent, cmap="terrain", alpha=0.25, interpolation="nearest", origin="upper")
     bar = fig.colorbar(image, ax=ax, shrink=0.75, pad=0.01)
     bar.set_label("ground elevation [m]", fontsize=8)
     bar.ax.tick_params(labelsize=8)

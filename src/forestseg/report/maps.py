@@ -10,8 +10,9 @@ import numpy as np
 
 #: Crown colours: qualitative and distinct side by side (neighbouring crowns never share one, see
 #: :func:`crown_colours`); Okabe-Ito and Tableau hues, no grey (grey is the CHM).
-CROWN_PALETTE = np.array([(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178),
-                          (213, 94, 0), (204, 121, 167), (140, 86, 75), (148, 103, 189), (188, 189, 34)]) / 255.0
+CROWN_PALETTE = np.array([(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (148, 103, 189),
+                          (213, 94, 0), (204, 121, 167), (0, 114, 178), (140, 86, 75), (188, 189, 34)]) / 255.0
+# (the greedy colouring takes the first free colour, so the first five, the most distinct, do most crowns)
 #: Point colours of the profile strip by forestseg class (ASPRS codes).
 CLASS_COLOURS = {1: ("unclassified", "#9aa0a6"), 2: ("ground", "#8c5a2b"), 3: ("low vegetation", "#b8e186"),
                  4: ("medium vegetation", "#4dac26"), 5: ("high vegetation", "#1b6b2f"), 7: ("noise", "#d7301f")}
@@ -53,9 +54,9 @@ def crown_colours(cells: np.ndarray, n_colours: int = len(CROWN_PALETTE)) -> dic
 
 
 def crown_image(cells: np.ndarray, chm: np.ndarray | None) -> np.ndarray:
-    """(rows, cols, 4) RGBA: the CHM in grey (darker: taller), each tree's cells tinted with its colour
-    (:func:`crown_colours`) so the canopy's texture shows through, crown borders darkened; empty cells
-    transparent."""
+    """(rows, cols, 4) RGBA: the CHM in grey (darker: taller), each tree's cells in its colour
+    (:func:`crown_colours`) shaded by the CHM (tops lighter) so the canopy's texture shows, crown borders darkened;
+    empty cells transparent."""
     rows, cols = cells.shape
     grey = np.full((rows, cols), np.nan)
     if chm is not None and np.shape(chm) == cells.shape:
@@ -72,7 +73,8 @@ def crown_image(cells: np.ndarray, chm: np.ndarray | None) -> np.ndarray:
         lut[lut_ids] = np.fromiter(colours.values(), np.int64)
         tree = cells > 0
         tint = CROWN_PALETTE[lut[cells[tree]]]
-        rgb[tree] = 0.35 * rgb[tree] + 0.65 * tint
+        height = np.clip((0.95 - rgb[tree, 0]) / 0.65, 0.0, 1.0)  # the CHM, 0..1
+        rgb[tree] = np.clip(tint * (0.45 + 0.65 * height[:, None]), 0.0, 1.0)  # shaded by the CHM: tops lighter
         edge = np.zeros_like(tree)
         edge[:, 1:] |= cells[:, 1:] != cells[:, :-1]
         edge[1:, :] |= cells[1:, :] != cells[:-1, :]
