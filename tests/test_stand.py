@@ -2,6 +2,7 @@
 import csv
 
 import numpy as np
+import pytest
 
 from forestseg.products.stand import stand_classes, stand_row, write_stand
 
@@ -60,3 +61,9 @@ def test_area_from_the_derived_values():
 
     assert area_of({"area_m2": 812.5, "points": 1, "density_per_m2": 1.0}) == 812.5
     assert area_of({"points": 4000, "density_per_m2": 5.0}) == 800.0
+
+
+def test_the_written_column_names_give_the_same_stand():
+    trees = _trees()
+    written = {"treeID": trees["treeID"], "height_m": trees["height"], "dbh_cm": trees["dbh"] * 100.0}
+    assert stand_row(written, 400.0, None) == pytest.approx(stand_row(trees, 400.0, None), nan_ok=True)

@@ -48,7 +48,7 @@ from ..engine.tiling import check_tiling, run_tiled, scan_inputs
 from ..trees import TABLE_FIELDS, segment_trees, tree_table
 from ..grid.raster import crown_cells
 from ..report.maps import in_slice, profile_slice
-from .stand import area_of, write_stand
+from .stand import area_of, internal_columns, write_stand
 from .summary import closing_summary, run_facts
 
 log = logging.getLogger(__name__)
@@ -487,7 +487,8 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     spec = profile_slice(cloud.xyz[:, :2].min(axis=0), cloud.xyz[:, :2].max(axis=0))
     side = _profile_points(out_cloud.xyz, out_cloud["forestseg_class"], spec)
     report.write_report(work / "report.html", title="forestseg run", inputs=[str(p) for p in inputs],
-                        params=plain(settings), timings=timings, counts=counts, chm=(*chm, cell), trees=table,
+                        params=plain(settings), timings=timings, counts=counts, chm=(*chm, cell),
+                        trees=internal_columns(table),
                         crowns=crowns, layers_result=layers, loss_curve=info.get("loss_history"),
                         evaluation=evaluation, cloud_view=(out_cloud.xyz, view_fields), stand=stand,
                         facts=run_facts(settings["derived"], config, layers, settings.get("skipped", {})),
@@ -800,6 +801,7 @@ def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, lay
     view_fields = {n: np.concatenate([p[1][n] for p in view_parts]) for n in view_parts[0][1]}
     report.write_report(work / "report.html", title="forestseg run (tiles)", inputs=[str(p) for p in inputs],
                         params=plain(settings), timings=timings, counts=counts, chm=(chm, xmin, ymax, cell),
-                        trees=table, crowns=crowns, layers_result=layers, cloud_view=(xyz, view_fields),
+                        trees=internal_columns(table), crowns=crowns, layers_result=layers,
+                        cloud_view=(xyz, view_fields),
                         stand=stand, facts=facts, dtm=(dtm, xmin, ymax, cell), crown_cells=crown_cells,
                         profile=profile)

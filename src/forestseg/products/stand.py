@@ -31,6 +31,22 @@ STAND_FIELDS = {
 }
 
 
+#: The tree table's keys, from the written column names with their units too (trees.csv's ``height_m``,
+#: ``dbh_cm``): internal key -> (written name, factor to the internal unit).
+WRITTEN_NAMES = {"height": ("height_m", 1.0), "dbh": ("dbh_cm", 0.01), "crown_area": ("crown_area_m2", 1.0),
+                 "x": ("stem_x", 1.0), "y": ("stem_y", 1.0)}
+
+
+def internal_columns(trees: dict) -> dict:
+    """`trees` with the internal keys (``height``, ``dbh`` in metres...), whether it holds them or the
+    written names of trees.csv."""
+    out = dict(trees)
+    for key, (name, factor) in WRITTEN_NAMES.items():
+        if key not in out and name in out:
+            out[key] = np.asarray(out[name], dtype=np.float64) * factor
+    return out
+
+
 def _finite(values) -> np.ndarray:
     v = np.asarray(values if values is not None else [], dtype=np.float64)
     return v[np.isfinite(v)]
@@ -40,6 +56,7 @@ def stand_row(trees: dict, area_m2: float, chm: np.ndarray | None) -> dict:
     """The stand's values (:data:`STAND_FIELDS`), lengths to the centimetre; NaN where there is nothing to
     average (no tree, no DBH)."""
     area_ha = float(area_m2) / 1e4
+    trees = internal_columns(trees)
     heights = _finite(trees.get("height"))
     dbh = _finite(trees.get("dbh"))  # metres in the tree table
     n = len(np.asarray(trees.get("treeID", [])))
@@ -76,6 +93,7 @@ def stand_classes(trees: dict, area_m2: float) -> dict:
     ``height_m``), the class ``from`` (inclusive) ``to`` (exclusive) in that unit, ``trees``, ``stems_per_ha``
     and ``basal_area_m2_per_ha`` (DBH classes only, NaN for height classes)."""
     area_ha = float(area_m2) / 1e4
+    trees = internal_columns(trees)
     rows = {"quantity": [], "from": [], "to": [], "trees": [], "stems_per_ha": [], "basal_area_m2_per_ha": []}
     for name, values, width in (("dbh_cm", 100.0 * _finite(trees.get("dbh")), DBH_CLASS_CM),
                                 ("height_m", _finite(trees.get("height")), HEIGHT_CLASS_M)):
