@@ -35,7 +35,7 @@ def _run(source, out, *extra):
 
 
 def _check_products(source, out, settings):
-    for name in ("cloud.laz", "trees.csv", "trees.gpkg", "chm.tif", "report.html", "config.toml"):
+    for name in ("cloud.laz", "trees.csv", "trees.gpkg", "chm.tif", "report.html", "config.toml", "stand.csv"):
         assert (out / name).exists(), name
     assert "layers" in settings.get("skipped", {}) or (out / "layers.csv").exists()
     assert not (out / "layers.laz").exists()  # one cloud per run
