@@ -50,7 +50,7 @@ def test_quiet_says_nothing(caplog, monkeypatch):
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("progress")
-    cloud, _ = make_plot(seed=4, size=20.0, density=30, platform="airborne")
+    cloud, _ = make_plot(seed=4, size=20.0, density=30, platform="als")
     path = io.write(cloud, root / "plot.laz")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     result = subprocess.run([sys.executable, "-m", "forestseg", "run", str(path), "-o", str(root / "out"),

@@ -89,7 +89,7 @@ def test_paper_preset_runs_and_is_deterministic(small_plot):
 
 
 def test_chm_finds_tops_of_separated_trees():
-    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="airborne")
+    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="als")
     out, table = segment_trees(cloud, CHMSegmenter())
     assert len(table["treeID"]) == 9
     # the table's position (the crown's centroid when no stem is seen), not the apex: a flat broadleaf crown's
@@ -248,7 +248,7 @@ def test_tree_table_stands_a_tree_at_its_stem_not_among_its_saplings():
 
 
 def test_ground_by_csf_when_no_class_2():
-    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="airborne")
+    cloud, stems = make_plot(seed=5, size=24.0, density=120.0, n_trees=9, kind="plantation", platform="als")
     cls = cloud["classification"].copy()
     cls[cls == 2] = 1
     bare = cloud.with_fields(classification=cls)
@@ -293,7 +293,7 @@ def test_locate_tops_points():
 
 
 def test_a_stemless_tree_above_the_stem_band_joins_the_tree_it_touches_most():
-    from forestseg.trees.gae import _join_floating
+    from forestseg.trees.gae import join_floating
 
     # nodes: stem trees 1 and 2 (labels <= n_stems); tree 3 (no stem) floats at 4-6 m beside tree 1;
     # tree 4 (no stem) comes down to the ground and stays
@@ -303,6 +303,6 @@ def test_a_stemless_tree_above_the_stem_band_joins_the_tree_it_touches_most():
     dst = np.array([1, 2, 5, 6, 7, 6, 7, 9, 10, 4])
     info = {}
     ctx = type("Ctx", (), {"info": info})()
-    out = _join_floating(label, hag, src, dst, 2, ctx)
+    out = join_floating(label, hag, src, dst, 2, ctx)
     assert out.tolist() == [1, 1, 1, 2, 2, 1, 1, 1, 4, 4, 4]  # tree 3: two edges to tree 1, one to tree 2
     assert info["n_floating_crowns"] == 1

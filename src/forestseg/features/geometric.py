@@ -270,7 +270,7 @@ def _point_features(n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz, slot, out, dst,
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, r2, slot, out, counts,
+def feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, r2, slot, out, counts,
             vdens_coef, need_eig):
     nblocks = len(block_start) - 1
     shift_x = np.int64(2 * _BITS)
@@ -541,7 +541,7 @@ def _features(xyz, r, names, threads, n, strict):
     shown = progress_bar(total=n, desc="features", unit="point") if n >= PROGRESS_POINTS else None
     with numba.parallel_chunksize(1):
         for first in range(0, nblocks, step):
-            _kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
+            feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
                     block_start[first:first + step + 1], r * r, slot, out, counts, vdens_coef, need_eig)
             if shown is not None:
                 last = block_start[min(first + step, nblocks)]

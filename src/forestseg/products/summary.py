@@ -2,24 +2,26 @@
 from __future__ import annotations
 
 
-def ground_source(derived: dict, use_existing: bool) -> str:
-    """Where the ground came from: the files' class 2, CSF, or which input got which."""
-    if derived.get("ground_from"):  # one decision for the run
-        used = {str(derived["ground_from"])}
-        per_input = []
-    else:
-        per_input = [(i.get("input", ""), i.get("ground_from")) for i in derived.get("inputs", [])
-                     if i.get("ground_from")]
-        used = {u for _, u in per_input}
-    words = {"file": "the files' ground class (2)", "csf": "CSF (cloth simulation)"}
-    if len(used) == 1:
-        return words.get(next(iter(used)), next(iter(used)))
+#: The survey's ground sources (forestseg.preprocessing.survey.GROUND_SOURCES) in a forester's words.
+GROUND_WORDS = {"class 2": "the files' ground class (2)",
+                "CSF": "CSF (cloth simulation), the files have no ground class",
+                "class 2 where present, else CSF": "the files' ground class (2) where they have one, else CSF",
+                "HeightAboveGround field": "the files' HeightAboveGround (already height-normalised)",
+                "trees alone": "none: trees alone (no ground scanned), heights above the stem bases"}
+
+
+def ground_source(derived: dict, use_existing: bool = True) -> str:
+    """Where the ground came from, in words: the run's one decision (``ground_source``), else what the
+    inputs got one by one (``ground_from`` of each, older settings)."""
+    if derived.get("ground_source"):
+        return GROUND_WORDS.get(str(derived["ground_source"]), str(derived["ground_source"]))
+    per_input = [i.get("ground_from") for i in derived.get("inputs", []) if i.get("ground_from")]
+    if per_input and len(set(per_input)) == 1:
+        return {"file": GROUND_WORDS["class 2"], "csf": "CSF (cloth simulation)"}.get(per_input[0], per_input[0])
     if per_input:
-        n_file = sum(u == "file" for _, u in per_input)
-        return f"the files' ground class for {n_file} of {len(per_input)} inputs, CSF for the others"
-    # over tiles the ground is decided per tile
-    return ("the files' ground class (2) where a tile has one, else CSF" if use_existing
-            else "CSF (cloth simulation)")
+        return (f"the files' ground class for {per_input.count('file')} of {len(per_input)} inputs, "
+                "CSF for the others")
+    return "class 2 where present, else CSF" if use_existing else "CSF (cloth simulation)"
 
 
 def layer_borders(layers, skipped: dict) -> str:
