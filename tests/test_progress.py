@@ -70,6 +70,10 @@ def test_a_logged_run_has_no_carriage_returns_and_a_summary(small_run):
                  "trees.csv", "report.html"):
         assert what in summary, (what, summary)
     assert "borders 0.5, 2 m" not in log  # the detected borders, not the defaults
+    import csv
+
+    stand = next(csv.DictReader((root / "out" / "stand.csv").open()))
+    assert 0.04 <= float(stand["area_ha"]) <= 0.053  # the occupied cells of the 20 m plot (crowns reach out)
 
 
 def test_run_config_alone_reruns_the_listed_inputs(small_run):
