@@ -580,7 +580,8 @@ def _stand_card(stand: Mapping, facts: Mapping | None) -> str:
             note = "100 tallest trees per ha"
         if key == "canopy_cover_percent":
             note = "CHM cells above 2 m"
-        cards.append(f'<div class="stat"><div class="v">{_esc(text)}<small> {_esc(unit)}</small></div>'
+        shown_unit = f"<small> {_esc(unit)}</small>" if finite and unit else ""
+        cards.append(f'<div class="stat"><div class="v">{_esc(text)}{shown_unit}</div>'
                      f'<div class="k">{_esc(label)}</div>' + (f'<div class="n">{_esc(note)}</div>' if note else "")
                      + "</div>")
     pills = "".join(f'<span class="pill">{_esc(k)}: {_esc(v)}</span>' for k, v in (facts or {}).items())
