@@ -284,20 +284,22 @@ def _kv_table(d: Mapping | None, unit: str = "") -> str:
     return f'<table class="kv">{"".join(rows)}</table>'
 
 
-def _columns_table(table: Mapping[str, np.ndarray], max_rows: int = 2000) -> str:
+def _columns_table(table: Mapping[str, np.ndarray], max_rows: int = 2000, digits: Mapping | None = None) -> str:
+    """An HTML table of columns; floats with 2 decimals, or `digits` [column] of them."""
     names = list(table)
     if not names:
         return ""
     n = len(np.asarray(table[names[0]]))
     head = "".join(f"<th>{_esc(k)}</th>" for k in names)
     cols = [np.asarray(table[k]) for k in names]
+    places = [int((digits or {}).get(k, 2)) for k in names]
     body = []
     for i in range(min(n, max_rows)):
         cells = []
-        for c in cols:
+        for c, d in zip(cols, places):
             v = c[i]
             if c.dtype.kind == "f":
-                cells.append(f'<td class="num">{float(v):.2f}</td>' if math.isfinite(float(v)) else "<td></td>")
+                cells.append(f'<td class="num">{float(v):.{d}f}</td>' if math.isfinite(float(v)) else "<td></td>")
             elif c.dtype.kind in "iub":
                 cells.append(f'<td class="num">{int(v)}</td>')
             else:
@@ -589,10 +591,10 @@ def _stand_card(stand: Mapping, facts: Mapping | None) -> str:
             '<p class="muted">stand.csv holds these values, stand_classes.csv the DBH and height classes.</p>')
 
 
-#: The tree table's columns in the report: table key -> (heading, scale).
-TREE_COLUMNS = {"treeID": ("tree", 1), "x": ("x [m]", 1), "y": ("y [m]", 1), "height": ("height [m]", 1),
-                "dbh": ("DBH [cm]", 100), "crown_base_height": ("crown base [m]", 1),
-                "crown_area": ("crown area [m²]", 1), "n_points": ("points", 1)}
+#: The tree table's columns in the report: table key -> (heading, scale, decimals: lengths to the cm).
+TREE_COLUMNS = {"treeID": ("tree", 1, 0), "x": ("x [m]", 1, 2), "y": ("y [m]", 1, 2), "height": ("height [m]", 1, 2),
+                "dbh": ("DBH [cm]", 100, 0), "crown_base_height": ("crown base [m]", 1, 2),
+                "crown_area": ("crown area [m²]", 1, 1), "n_points": ("points", 1, 0)}
 
 
 def _tree_rows(trees, rows: int = 25) -> str:
@@ -600,13 +602,14 @@ def _tree_rows(trees, rows: int = 25) -> str:
     n = len(np.asarray(trees.get("treeID", [])))
     order = np.argsort(-np.nan_to_num(np.asarray(trees.get("height", np.zeros(n)), np.float64), nan=-1.0),
                        kind="stable")[:rows]
-    shown = {}
-    for key, (heading, scale) in TREE_COLUMNS.items():
+    shown, digits = {}, {}
+    for key, (heading, scale, places) in TREE_COLUMNS.items():
         if key in trees:
             values = np.asarray(trees[key])[order]
             shown[heading] = values * scale if values.dtype.kind == "f" else values
+            digits[heading] = places
     more = f'<p class="muted">the {len(order)} tallest of {n:,} trees; every tree is in trees.csv and trees.gpkg</p>'
-    return _columns_table(shown) + more
+    return _columns_table(shown, digits=digits) + more
 
 
 def _params_text(params: Mapping) -> str:
