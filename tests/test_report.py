@@ -783,3 +783,25 @@ def test_real_run_reports_lead_with_the_stand_in_chromium(browser, parts, tmp_pa
     assert listener.requests == []
     top = _rgb(tmp_path / "report.png")[:400]
     assert (top == (244, 248, 245)).all(axis=2).sum() > 20_000  # the stat tiles' background
+
+
+def test_maps_keep_a_long_strip_readable(tmp_path):
+    from forestseg.report.html import _map_layout, _map_size
+
+    # a north-south strip of 200 x 1060 m (the four bcts files): a tall narrow map, maps side by side
+    width, height = _map_size(200, 1060, 12.0, bar=0.0)
+    assert height == 12.0 and abs(width - 12.0 * 200 / 1060) < 0.1
+    assert _map_layout((np.zeros((1060, 200)), 0, 0, 1)) == "side"
+    # an east-west strip: a wide map, the maps stacked
+    width, height = _map_size(1060, 200, 12.0, bar=0.0)
+    assert width == 12.0 and height < 3.5
+    assert _map_layout((np.zeros((200, 1060)), 0, 0, 1)) == "stacked"
+    rng = np.random.default_rng(1)
+    chm = rng.uniform(0, 30, (100, 530))
+    cells = np.repeat(np.repeat(np.arange(1, 2651).reshape(50, 53), 2, axis=0), 10, axis=1)  # 2650 crowns
+    trees = {"treeID": np.arange(1, 2651), "x": rng.uniform(0, 1060, 2650), "y": rng.uniform(0, 200, 2650),
+             "height": rng.uniform(5, 30, 2650)}
+    page = report.write_report(tmp_path / "strip.html", chm=(chm, 0.0, 200.0, 2.0), dtm=(chm, 0.0, 200.0, 2.0),
+                               crown_cells=cells, trees=trees).read_text()
+    maps = page[page.index('<section id="maps">'):page.index('<section id="trees">')]
+    assert '<div class="stack">' in maps and maps.count("data:image/png;base64,") == 2
