@@ -402,20 +402,102 @@ def _full_report(plot, path: Path) -> Path:
         loss_curve=list(np.exp(-np.arange(60) / 12.0) + 0.05),
         evaluation={"table": {"detection": {"precision": 0.92, "recall": 0.88, "f1": 0.9}},
                     "matched_xy": ref[:22], "missed_xy": ref[22:], "false_xy": np.array([[xmin + 3, ymax - 3]])},
-        cloud_view=(cloud.xyz, fields), max_points=60_000)
+        cloud_view=(cloud.xyz, fields), max_points=60_000, **_maps(plot))
+
+
+def _maps(plot) -> dict:
+    """The stand, crown cells, DTM and profile strip of the synthetic plot, as `forestseg run` passes them."""
+    from forestseg.grid.raster import crown_cells
+    from forestseg.products.stand import stand_row
+    from forestseg.report.maps import in_slice, profile_slice
+
+    cloud, (grid, xmin, ymax) = plot["cloud"], plot["chm"]
+    extent = (xmin, ymax, *grid.shape)
+    dtm = dtm_grid(plot["ground"], 0.5, extent=extent)
+    spec = profile_slice(cloud.xyz[:, :2].min(axis=0), cloud.xyz[:, :2].max(axis=0))
+    inside = in_slice(cloud.xyz, spec)
+    return {"stand": stand_row(plot["trees"], 900.0, grid), "facts": {"platform": "mls", "ground": "CSF"},
+            "dtm": (*dtm, 0.5), "crown_cells": crown_cells(cloud.xyz[:, :2], plot["hag"], cloud["treeID"], extent, 0.5),
+            "profile": {"slice": spec, "xyz": cloud.xyz[inside], "class": cloud["classification"][inside]}}
+
+
+def _section_ids(page: str) -> list[str]:
+    return re.findall(r'<section id="([^"]+)">', page)
 
 
 def test_report_sections(plot, tmp_path):
     page = _full_report(plot, tmp_path / "report.html").read_text()
     _assert_offline(page)
-    for sid in ("run", "viewer", "trees", "layers", "training", "evaluation"):
-        assert f'<section id="{sid}">' in page
+    # results first (the stand card), the run's settings last
+    assert _section_ids(page) == ["stand", "maps", "trees", "layers", "viewer", "evaluation", "training", "run"]
     assert page.count("not computed") == 1  # only the vegetation layers are missing
-    assert page.count("data:image/png;base64,") == 4  # top view, histograms, loss, evaluation map
-    assert "detection.precision" in page and "ground.csf.cloth_resolution" in page
+    # crown map, DTM hillshade, profile strip, histograms, evaluation map, loss
+    assert page.count("data:image/png;base64,") == 6
+    assert "detection.precision" in page
+    # the parameters: folded, as key = value text, not a table or a Python dict
+    folded = re.search(r"<details><summary>Parameters.*?</summary><pre class=\"params\">(.*?)</pre></details>", page,
+                       re.S)
+    assert folded and "ground.csf.cloth_resolution = 0.5" in folded.group(1) and "{" not in folded.group(1)
+    assert "stems" in page and "top height" in page
     bare = report.write_report(tmp_path / "bare.html", title="nothing").read_text()
     _assert_offline(bare)
-    assert bare.count("not computed") == 5 and "data:image/png" not in bare
+    # no loss curve, no evaluation: no such sections ("Autoencoder training: not computed" on default runs)
+    assert _section_ids(bare) == ["maps", "trees", "layers", "run"]
+    assert "Autoencoder" not in bare and "data:image/png" not in bare
+
+
+def test_crown_colours_differ_between_neighbours():
+    from forestseg.report.maps import crown_adjacency, crown_colours
+
+    rng = np.random.default_rng(3)
+    # a Voronoi-like crown map of 400 crowns on a 200 x 200 grid: each cell takes its nearest seed
+    seeds = rng.uniform(0, 200, (400, 2))
+    rr, cc = np.mgrid[0:200, 0:200]
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(seeds).query(np.column_stack([rr.ravel(), cc.ravel()]))
+    cells = (nearest + 1).reshape(200, 200)
+    cells[rng.random(cells.shape) < 0.05] = 0  # gaps
+    colours = crown_colours(cells)
+    pairs = crown_adjacency(cells)
+    assert len(pairs) > 800
+    assert all(colours[a] != colours[b] for a, b in pairs.tolist())
+    assert len(set(colours.values())) <= 7  # a near-planar map needs few colours
+    # id modulo a palette would give touching crowns the same colour: the check above can fail
+    assert any((a % 7) == (b % 7) for a, b in pairs.tolist())
+
+
+def test_crown_cells_take_the_highest_tree_point():
+    from forestseg.grid.raster import crown_cells
+
+    xy = np.array([[0.2, 0.2], [0.3, 0.3], [1.5, 0.5], [1.6, 0.4], [0.5, 1.5]])
+    h = np.array([5.0, 9.0, 3.0, 4.0, 2.0])
+    ids = np.array([1, 2, 3, 0, 4])  # the highest point of cell (0, 1) has no tree: the tree's point counts
+    cells = crown_cells(xy, h, ids, (0.0, 2.0, 2, 2), 1.0)
+    assert cells.tolist() == [[4, 0], [2, 3]]
+
+
+def test_profile_slice_is_along_the_long_axis():
+    from forestseg.report.maps import in_slice, profile_slice
+
+    spec = profile_slice((0, 0), (200, 1060))
+    assert spec["axis"] == 1 and spec["at"] == 100 and 1 <= spec["width"] <= 5
+    xyz = np.array([[100.0, 5, 0], [100 + spec["width"], 5, 0], [99.5, 1000, 3]])
+    assert in_slice(xyz, spec).tolist() == [True, False, True]
+
+
+def test_viewer_sample_is_bounded_in_bytes_and_legend_counts_every_point():
+    rng = np.random.default_rng(0)
+    n = 200_000
+    fields = {"treeID": rng.integers(0, 300, n), **{f"f{i}": rng.normal(size=n) for i in range(9)}}
+    payload = report.viewer_payload(rng.normal(size=(n, 3)), fields, 150_000, 0, None, max_bytes=2_000_000)
+    size = len(payload["xyz"]) + sum(len(f["data"]) for f in payload["fields"])
+    assert size <= 2_000_000 and payload["n"] > 20_000
+    tree = next(f for f in payload["fields"] if f["name"] == "treeID")
+    assert tree["nCategories"] == len(np.unique(fields["treeID"]))  # 300, not the sample's count
+    few = {"treeID": np.r_[np.zeros(n - 5, int), np.arange(1, 6)]}  # 5 rare trees the sample misses
+    payload = report.viewer_payload(rng.normal(size=(n, 3)), few, 1000, 0, None)
+    assert payload["fields"][0]["nCategories"] == 6
 
 
 def test_report_with_layers(plot, tmp_path):
@@ -474,13 +556,13 @@ _QUIET_BROWSER = ("--disable-features=NetworkTimeServiceQuerying,OptimizationHin
                   "--gaia-url=http://127.0.0.1:9", "--component-updater=url-source=http://127.0.0.1:9")
 
 
-def _screenshot(page: Path, png: Path, tmp_path: Path, port: int) -> None:
+def _screenshot(page: Path, png: Path, tmp_path: Path, port: int, height: int = 2400) -> None:
     profile = tmp_path / f"profile-{png.stem}"
     command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-default-apps",
                "--disable-extensions", "--disable-domain-reliability", "--no-pings", "--metrics-recording-only",
                *_QUIET_BROWSER, f"--user-data-dir={profile}", f"--proxy-server=http://127.0.0.1:{port}",
-               "--virtual-time-budget=5000", f"--screenshot={png}", "--window-size=1400,2400",
+               "--virtual-time-budget=5000", f"--screenshot={png}", f"--window-size=1400,{height}",
                page.resolve().as_uri()]
     result = subprocess.run(command, capture_output=True, text=True, timeout=180)
     assert png.is_file(), f"chromium wrote no screenshot (exit {result.returncode}): {result.stderr[-2000:]}"
@@ -510,7 +592,7 @@ def test_report_renders_offline_in_chromium(browser, plot, tmp_path):
     control.write_text('<!DOCTYPE html><html><body><img src="http://forestseg.invalid/x.png"></body></html>')
     listener = _Listener()
     try:
-        _screenshot(page, tmp_path / "report.png", tmp_path, listener.port)
+        _screenshot(page, tmp_path / "report.png", tmp_path, listener.port, height=6000)
         seen_by_report = list(listener.requests)
         _screenshot(control, tmp_path / "control.png", tmp_path, listener.port)
     finally:
@@ -540,8 +622,8 @@ def test_report_renders_offline_in_chromium(browser, plot, tmp_path):
     packed = _packed(rgb)
     page_bg = np.bincount(packed.ravel()).argmax()
     ink = packed != page_bg
-    bands = ink.reshape(24, 100, -1).mean(axis=(1, 2)) > 0.01
-    assert bands.sum() >= 18, bands
+    bands = ink.reshape(60, 100, -1).mean(axis=(1, 2)) > 0.01
+    assert bands.sum() >= 40, bands
 
 
 _HARNESS_HEAD = """<script>window.addEventListener("error", function (e) {
@@ -647,3 +729,79 @@ def test_viewer_colours_come_from_the_python_palette(tmp_path):
     expect = np.rint(report.category_rgb(np.unique(ids)) * 255).astype(int)
     assert [c for _, c in swatches] == [f"rgb({r},{g},{b})" for r, g, b in expect]
     assert expect[0].tolist() == [158, 163, 173]  # id 0 (no tree) is grey
+
+
+# ------------------------------------------------------------------------------- real runs in a real browser
+_SECTIONS_HARNESS = """<script>window.addEventListener("load", function () {
+  var out = document.createElement("pre"); out.id = "harness";
+  out.textContent = JSON.stringify(Array.prototype.map.call(document.querySelectorAll("main > section"),
+    function (s) { var r = s.getBoundingClientRect();
+      return {id: s.id, top: r.top + window.scrollY, height: r.height,
+              images: s.querySelectorAll("img").length, title: s.querySelector("h2").textContent}; }));
+  document.body.appendChild(out);
+});</script>"""
+
+
+@pytest.mark.parametrize("parts", [("spanner_4platforms", "ALS_Clip.laz"), ("lidR", "MixedConifer.laz"),
+                                   ("TreeLS", "pine_plot.laz")], ids=["spanner-ALS", "MixedConifer", "TreeLS-TLS"])
+def test_real_run_reports_lead_with_the_stand_in_chromium(browser, parts, tmp_path):
+    import csv
+
+    from forestseg.products.config import load_config
+    from forestseg.products.run import run
+
+    source = shared_data(*parts)
+    config, given = load_config(None, ["trees.method=chm"])
+    run([source], tmp_path / "out", config, given, quiet=True)
+    stand = next(csv.DictReader((tmp_path / "out" / "stand.csv").open()))
+    assert float(stand["area_ha"]) > 0 and int(stand["trees"]) > 0 and float(stand["top_height_m"]) > 2
+    page = (tmp_path / "out" / "report.html").read_text()
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.replace("</body>", _SECTIONS_HARNESS + "</body>", 1))
+    command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+               "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-extensions",
+               *_QUIET_BROWSER, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000",
+               "--window-size=1400,1000", "--dump-dom", probe.as_uri()]
+    dom = subprocess.run(command, capture_output=True, text=True, timeout=180).stdout
+    match = re.search(r'<pre id="harness">(.*?)</pre>', dom, re.S)
+    assert match, dom[-2000:]
+    sections = json.loads(html_unescape(match.group(1)))
+    ids = [s["id"] for s in sections]
+    # as laid out in the browser: the stand card first and in the first screen, the run's settings last
+    assert ids[0] == "stand" and sections[0]["top"] < 200 and sections[0]["height"] > 80, sections[:2]
+    assert ids[-1] == "run" and {"maps", "trees", "layers", "viewer"} <= set(ids), ids
+    assert "training" not in ids and "evaluation" not in ids  # a default run has neither
+    assert [s["top"] for s in sections] == sorted(s["top"] for s in sections)
+    maps = next(s for s in sections if s["id"] == "maps")
+    assert maps["images"] == 3  # crowns, DTM hillshade, side profile
+    # what a user sees: the stand card's tiles in the top of the screenshot
+    listener = _Listener()
+    try:
+        _screenshot(tmp_path / "out" / "report.html", tmp_path / "report.png", tmp_path, listener.port)
+    finally:
+        listener.close()
+    assert listener.requests == []
+    top = _rgb(tmp_path / "report.png")[:400]
+    assert (top == (244, 248, 245)).all(axis=2).sum() > 20_000  # the stat tiles' background
+
+
+def test_maps_keep_a_long_strip_readable(tmp_path):
+    from forestseg.report.html import map_layout, map_size
+
+    # a north-south strip of 200 x 1060 m (the four bcts files): a tall narrow map, maps side by side
+    width, height = map_size(200, 1060, 12.0, bar=0.0)
+    assert height == 12.0 and abs(width - 12.0 * 200 / 1060) < 0.1
+    assert map_layout((np.zeros((1060, 200)), 0, 0, 1)) == "side"
+    # an east-west strip: a wide map, the maps stacked
+    width, height = map_size(1060, 200, 12.0, bar=0.0)
+    assert width == 12.0 and height < 3.5
+    assert map_layout((np.zeros((200, 1060)), 0, 0, 1)) == "stacked"
+    rng = np.random.default_rng(1)
+    chm = rng.uniform(0, 30, (100, 530))
+    cells = np.repeat(np.repeat(np.arange(1, 2651).reshape(50, 53), 2, axis=0), 10, axis=1)  # 2650 crowns
+    trees = {"treeID": np.arange(1, 2651), "x": rng.uniform(0, 1060, 2650), "y": rng.uniform(0, 200, 2650),
+             "height": rng.uniform(5, 30, 2650)}
+    page = report.write_report(tmp_path / "strip.html", chm=(chm, 0.0, 200.0, 2.0), dtm=(chm, 0.0, 200.0, 2.0),
+                               crown_cells=cells, trees=trees).read_text()
+    maps = page[page.index('<section id="maps">'):page.index('<section id="trees">')]
+    assert '<div class="stack">' in maps and maps.count("data:image/png;base64,") == 2

@@ -47,6 +47,7 @@ class Survey:
     raised_cell_share: float | None = None
     terrain_slope_percent: float | None = None
     platform_given: bool = False
+    area_m2: float | None = None  # the occupied area (cells holding a point): the stand table's area
 
     @property
     def airborne(self) -> bool:
@@ -185,7 +186,8 @@ class SurveyScan:
             slope_x, slope_y, _ = terrain_plane(self.lowest - self.lowest.min(axis=0))
             slope = round(100.0 * math.hypot(slope_x, slope_y), 1)
         decided = Survey(platform_of(density), source, round(density, 2), round(spacing, 3),
-                         None if share is None else round(share, 3), slope)
+                         None if share is None else round(share, 3), slope,
+                         area_m2=round(len(self.keys) * self.cell * self.cell, 1))
         return decided.with_platform(platform)
 
 
