@@ -25,13 +25,18 @@ HERE = Path(__file__).resolve().parent
 PEERS_DIR = HERE / "peers"
 VENVS_DIR = HERE / ".peers"
 
-# name -> (venv, runner script, pass --retuned)
+# name -> (venv, runner script, pass --retuned[, extra runner arguments])
 PEERS = {
     "pointtree-treex": ("pointtree", "run_pointtree_treex.py", False),
     "pointtree-coarsetofine": ("pointtree", "run_pointtree_coarsetofine.py", False),
     "3dfin": ("3dfin", "run_3dfin.py", False),
     "3dfin-retuned": ("3dfin", "run_3dfin.py", True),
     "skimage-watershed": ("skimage-watershed", "run_skimage_watershed.py", False),
+    # the same watershed with the local-maximum windows a user tries first: lidR's variable window
+    # 0.07 h + 2 m, and a fixed 3 m disc
+    "skimage-watershed-vwin": ("skimage-watershed", "run_skimage_watershed.py", False,
+                               ["--window", "variable", "--ws-slope", "0.07", "--ws-intercept", "2"]),
+    "skimage-watershed-3m": ("skimage-watershed", "run_skimage_watershed.py", False, ["--window", "3"]),
 }
 
 
@@ -50,7 +55,7 @@ def _installed(venv: str) -> bool:
 
 def available_peers() -> list[str]:
     """The peer names whose venv is installed."""
-    return [name for name, (venv, _, _) in PEERS.items() if _installed(venv)]
+    return [name for name, (venv, *_) in PEERS.items() if _installed(venv)]
 
 
 def run_peer(name, xyz, classification=None, hag=None, retuned=False, timeout=900):
@@ -61,7 +66,7 @@ def run_peer(name, xyz, classification=None, hag=None, retuned=False, timeout=90
     """
     if name not in PEERS:
         raise PeerError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
-    venv, script, always_retuned = PEERS[name]
+    venv, script, always_retuned, *extra = PEERS[name]
     if not _installed(venv):
         raise PeerError(f"peer {name!r}: venv {VENVS_DIR / venv} is missing; run `bash benchmarks/peers/setup.sh` first")
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
@@ -79,6 +84,7 @@ def run_peer(name, xyz, classification=None, hag=None, retuned=False, timeout=90
         cmd = [python, str(PEERS_DIR / script), str(tmp / "in.npz"), str(tmp / "out.npz")]
         if retuned or always_retuned:
             cmd.append("--retuned")
+        cmd += extra[0] if extra else []
         env = dict(os.environ, PYTHONHASHSEED="0", MPLBACKEND="Agg", QT_QPA_PLATFORM="offscreen")
         env.pop("PYTHONPATH", None)  # the peer venvs must not see forestseg's sources
         log_path = tmp / "log.txt"

@@ -14,11 +14,14 @@ import tempfile
 import numpy as np
 
 
-def parse_args(description: str) -> argparse.Namespace:
+def parse_args(description: str, extra=None) -> argparse.Namespace:
+    """IN OUT [--retuned]; `extra(parser)` adds a runner's own options."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("input", help="IN.npz with xyz and optional classification, hag")
     parser.add_argument("output", help="OUT.npz to write (labels, info)")
     parser.add_argument("--retuned", action="store_true", help="use the documented retune instead of the shipped defaults")
+    if extra is not None:
+        extra(parser)
     return parser.parse_args()
 
 
