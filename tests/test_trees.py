@@ -146,10 +146,12 @@ def test_min_dynamic_joins_the_second_top_of_a_crown_and_keeps_its_neighbour():
     height = np.maximum(np.maximum(broad, dome([10.0, 0.0], 14.0)), 0.0)  # a neighbour behind a 3 m saddle
     cloud = PointCloud(np.column_stack([xy, height]), {"classification": np.where(height > 0, 1, 2).astype(np.uint8)})
     truth = np.where(height < 2.0, 0, np.where(broad >= dome([10.0, 0.0], 14.0), 1, 2))
-    assert len(segment_trees(cloud, CHMSegmenter(min_dynamic=0))[1]["treeID"]) == 3
-    out, table = segment_trees(cloud, CHMSegmenter())
-    assert len(table["treeID"]) == 2
-    assert match_instances(out["treeID"], truth)["f1"] == 1.0
+    assert len(segment_trees(cloud, CHMSegmenter(min_dynamic=0, relative_dynamic=0))[1]["treeID"]) == 3
+    for algo in (CHMSegmenter(), CHMSegmenter(min_dynamic=0.75, relative_dynamic=0),
+                 CHMSegmenter(crowns="dalponte")):
+        out, table = segment_trees(cloud, algo)
+        assert len(table["treeID"]) == 2
+        assert match_instances(out["treeID"], truth)["f1"] == 1.0
 
 
 

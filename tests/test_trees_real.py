@@ -170,7 +170,9 @@ def test_dense_scan_with_hidden_stems_takes_the_crowns_from_above():
     drone = PointCloud(seen.xyz[keep], {k: v[keep] for k, v in seen.attrs.items()})
     out, table, info = segment_trees(drone, GAESegmenter(), return_info=True)
     assert info["platform"] == "dense" and info["stem_share"] == 0.0 and info["crowns"] == "CHM (stems hidden)"
-    chm, _ = segment_trees(drone, CHMSegmenter())
+    from forestseg.trees.chm import DENSE_SETTINGS
+
+    chm, _ = segment_trees(drone, CHMSegmenter(**DENSE_SETTINGS))  # the dense data's CHM settings
     np.testing.assert_array_equal(out["treeID"], chm["treeID"])
     assert match_instances(out["treeID"], ref[keep])["f1"] >= 0.9
 

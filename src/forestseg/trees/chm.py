@@ -1,6 +1,7 @@
 """The raster method: CHM tree tops (lidR ``lmf``) and seeded crown growing (lidR ``dalponte2016``)."""
 from __future__ import annotations
 
+import heapq
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -177,55 +178,131 @@ def _grow_crowns(chm: np.ndarray, tops: np.ndarray, resolution: float, min_heigh
     return labels
 
 
-class CHMSegmenter(Configurable):
-    """Raster tree segmentation: CHM, variable-window local maxima, dalponte2016-like region growing.
+@njit(cache=True)
+def _flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) -> np.ndarray:
+    """Marker-controlled watershed of the CHM `h` (-inf = no data): from the (row, col) `tops`, the highest
+    unclaimed 8-neighbour above `floor` of any crown is claimed next (priority flood; ties by order of
+    reaching); a crown does not claim cells higher than `climb` x its top. Label grid, 0 = no crown; top i
+    gets label i + 1."""
+    rows, cols = h.shape
+    flat = h.ravel()
+    labels = np.zeros(flat.size, np.int64)
+    heap = [(0.0, 0, 0)]
+    heap.pop()
+    count = 0
+    ceiling = np.zeros(len(tops) + 1)
+    for k in range(len(tops)):
+        i = tops[k, 0] * cols + tops[k, 1]
+        ceiling[k + 1] = climb * flat[i]
+        if labels[i] == 0:
+            labels[i] = k + 1
+            heapq.heappush(heap, (-flat[i], count, i))
+            count += 1
+    while len(heap):
+        _, _, i = heapq.heappop(heap)
+        r, c = i // cols, i % cols
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                rr, cc = r + dr, c + dc
+                if (dr == 0 and dc == 0) or rr < 0 or rr >= rows or cc < 0 or cc >= cols:
+                    continue
+                j = rr * cols + cc
+                if labels[j] != 0 or not flat[j] > floor or flat[j] > ceiling[labels[i]]:
+                    continue
+                labels[j] = labels[i]
+                heapq.heappush(heap, (-flat[j], count, j))
+                count += 1
+    return labels.reshape(rows, cols)
 
-    Parameters: :attr:`PARAMS`. The variable window is lidR's example ``f(h) = 0.07 h + 3``; a crown cell
-    must be higher than ``th_seed`` x its tree-top height and ``th_crown`` x the mean height of the crown
-    grown so far (dalponte2016). A local maximum whose saddle towards a higher one is less than
-    ``min_dynamic`` below it is a second top of that crown, not a tree (the "dynamic" of watershed
-    segmentation): broad crowns with several bumps stay one tree, neighbours parted by a deeper saddle stay two.
-    The defaults were chosen on the real ALS references (README, "Trees on real data").
+
+def crown_base_gaps(labels: np.ndarray, height: np.ndarray, gap: float) -> np.ndarray:
+    """Per label (index = label; 0 and labels without such a gap: -inf) the height of the lowest point above
+    the highest vertical gap of more than `gap` m between a tree's points sorted by height: below such a gap
+    lie understorey or ground returns in the crown's cells, not the crown."""
+    n = int(labels.max()) + 1 if len(labels) else 1
+    base = np.full(n, -np.inf)
+    idx = np.flatnonzero(labels > 0)
+    if len(idx) < 2:
+        return base
+    order = idx[np.lexsort((height[idx], labels[idx]))]
+    lab, h = labels[order], height[order]
+    big = (lab[1:] == lab[:-1]) & (np.diff(h) > gap)
+    np.maximum.at(base, lab[1:][big], h[1:][big])
+    return base
+
+
+#: A watershed crown claims no cell higher than this times its top: a higher cell is another tree's (its
+#: top hidden by the window or the dynamic), and climbing into it would move the crown's apex off its stem.
+CLIMB = 1.05
+
+#: The CHM tops that seed the graph, and the crowns of dense scans that show no stems, on ground-based and
+#: dense drone data (:class:`GAESegmenter`): the settings the ground-based benchmark was measured with.
+DENSE_SETTINGS = dict(window=None, smoothing=0.0, fill_passes=2, min_dynamic=0.75, relative_dynamic=0.0,
+                      crowns="dalponte", crown_gap=False)
+
+
+class CHMSegmenter(Configurable):
+    """Raster tree segmentation: CHM, local maxima (lidR ``lmf``), crowns grown from them.
+
+    Parameters: :attr:`PARAMS`. The tops are the cells highest within a disc of ``window`` m (or the
+    variable window ``ws_slope * h + ws_intercept``) on the CHM smoothed by a gaussian of ``smoothing`` m.
+    A local maximum whose saddle towards a higher one is less than ``min_dynamic`` m, or less than
+    ``relative_dynamic`` x its height, below it is a second top of that crown, not a tree (the "dynamic" of
+    watershed segmentation). ``crowns="watershed"``: each crown floods the CHM from its top (marker-controlled
+    watershed), down to ``min_height`` and to ``th_seed`` x its top's height; ``"dalponte"``: the seeded
+    region growing of lidR's ``dalponte2016`` (``th_seed``, ``th_crown``, ``max_crown_diameter``,
+    ``join_distance``). A crown's points below a vertical gap of more than ``crown_gap`` m are the
+    understorey under it, not the tree. The defaults were chosen on the mean over the real airborne references
+    (benchmarks/airborne_trees.py, README "Trees on real data").
     """
 
     PARAMS = (
-        Param("resolution", float, 0.5, "CHM cell size; the CHM is the highest HeightAboveGround per cell, small "
-              "gaps filled", unit="m", low=0, low_open=True),
+        Param("resolution", float, 0.5, "CHM cell size; the CHM is the highest HeightAboveGround per cell", unit="m",
+              low=0, low_open=True),
         Param("min_height", float, 2.0, "lowest tree top and lowest crown cell; points below it are not trees "
               "(lidR hmin, th_tree)", unit="m", low=0),
-        Param("window", float, None, "fixed local-maximum window diameter; none: variable window "
+        Param("window", float, 3.0, "fixed local-maximum window diameter; none: variable window "
               "ws_slope * h + ws_intercept", unit="m", low=0, low_open=True, none_ok=True),
         Param("ws_slope", float, 0.07, "slope of the variable window's diameter over the height", low=0),
         Param("ws_intercept", float, 3.0, "the variable window's diameter at height 0", unit="m", low=0),
+        Param("crowns", str, "watershed", "how crowns claim their cells: watershed (flooding the CHM from the "
+              "tops) or dalponte (lidR dalponte2016 region growing)", choices=("watershed", "dalponte")),
         Param("th_seed", float, 0.45, "a crown cell is higher than th_seed x its tree-top height", low=0, high=1),
-        Param("th_crown", float, 0.55, "... and higher than th_crown x the mean height of the crown so far",
-              low=0, high=1),
-        Param("max_crown_diameter", float, 14.0, "largest crown diameter: cells farther than half of it from the "
-              "top are not added", unit="m", low=0, low_open=True),
-        Param("fill_passes", int, 2, "gap-filling passes on the CHM", low=0),
-        Param("smoothing", float, 0.0, "sigma of the gaussian that smooths the CHM before tops and crowns; 0: "
-              "none (0.5 m: fewer tops on broad crowns, fewer trees found in dense stands, README)", unit="m",
-              low=0),
-        Param("min_dynamic", float, 0.75, "a top behind a saddle shallower than this towards a higher top is a "
-              "second top of that crown, not a tree (its crown grows from the first); 0: every local maximum "
-              "is a tree", unit="m", low=0),
-        Param("join_distance", float, 6.0, "CHM cells of min_height or more that no crown grew into join the "
-              "nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
+        Param("th_crown", float, 0.55, "dalponte: ... and higher than th_crown x the mean height of the crown so "
+              "far", low=0, high=1),
+        Param("max_crown_diameter", float, 14.0, "dalponte: largest crown diameter: cells farther than half of it "
+              "from the top are not added", unit="m", low=0, low_open=True),
+        Param("fill_passes", int, 0, "gap-filling passes on the CHM (an empty cell with >= 3 filled neighbours "
+              "takes their mean); 0: the pits of empty cells stay, and part neighbouring crowns", low=0),
+        Param("smoothing", float, 0.25, "sigma of the gaussian that smooths the CHM before tops and crowns; 0: "
+              "none", unit="m", low=0),
+        Param("min_dynamic", float, 0.0, "a top behind a saddle shallower than this towards a higher top is a "
+              "second top of that crown, not a tree (its crown grows from the first); 0: no absolute minimum",
+              unit="m", low=0),
+        Param("relative_dynamic", float, 0.02, "... or shallower than this share of the top's height (the bumps "
+              "of a tall crown are deeper than those of a small one)", low=0, high=1),
+        Param("join_distance", float, 6.0, "dalponte: CHM cells of min_height or more that no crown grew into "
+              "join the nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
         Param("low_points_from", float, 0.5, "vegetation points from this height up to min_height (not ground, "
               "not noise) belong to the crown above them: its stem and low branches (grass below it does not); "
               "false: they stay no tree", unit="m", low=0, off_ok=True),
+        Param("crown_gap", float, 2.5, "a crown's points below a vertical gap of more than this are the "
+              "understorey under it, not the tree; false: every point of its cells", unit="m", low=0,
+              low_open=True, off_ok=True),
     )
     family = "its"
 
-    def tops(self, xy, height):
-        """(row, col) tops, the CHM, its origin and each point's cell, for points (xy, height)."""
+    def tops(self, xy, height, raw: bool = False):
+        """(row, col) tops, the (smoothed) CHM, its origin and each point's cell, for points (xy, height);
+        with `raw`, also the CHM before smoothing."""
         chm, origin, cell = canopy_height_model(xy, height, self.resolution, self.fill_passes)
+        unsmoothed = chm
         if self.smoothing > 0:
             empty = np.isnan(chm)
             chm = np.where(empty, np.nan, ndimage.gaussian_filter(np.where(empty, 0.0, chm),
                                                                   self.smoothing / self.resolution))
         tops = locate_tops(chm, self.resolution, self.min_height, self.window, self.ws_slope, self.ws_intercept)
-        return tops, chm, origin, cell
+        return (tops, chm, origin, cell, unsmoothed) if raw else (tops, chm, origin, cell)
 
     def lowest_tree_height(self) -> float:
         """Points lower than this (m) are no tree: :func:`segment_trees` refuses a cloud with none higher."""
@@ -235,13 +312,24 @@ class CHMSegmenter(Configurable):
         """Tree label per point of the cloud :func:`segment_trees` prepared (0: no tree; any numbering)."""
         veg = ctx.vegetation(self.min_height)
         xy, hag = ctx.xyz[veg, :2], ctx.hag[veg]
-        tops, chm, origin, cell = self.tops(xy, hag)
+        tops, chm, origin, cell, raw = self.tops(xy, hag, raw=True)
         n_maxima = len(tops)
-        if self.min_dynamic > 0 and n_maxima:  # second tops of one crown: the crown grows from its first
-            tops = tops[top_dynamics(chm, tops) >= self.min_dynamic]
-        crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
-                              self.max_crown_diameter)
-        if self.join_distance > 0 and crowns.any():
+        if (self.min_dynamic > 0 or self.relative_dynamic > 0) and n_maxima:
+            # second tops of one crown: the crown grows from its first
+            top_h = chm[tops[:, 0], tops[:, 1]]
+            tops = tops[top_dynamics(chm, tops) >= np.maximum(self.min_dynamic, self.relative_dynamic * top_h)]
+        if self.crowns == "watershed":
+            h = np.where(np.isnan(chm), -np.inf, chm)
+            crowns = _flood_crowns(h, tops.astype(np.int64), float(self.min_height), CLIMB)
+            if self.th_seed > 0 and len(tops):
+                # a crown's low cells are its neighbours' or the understorey's (measured on the CHM before
+                # smoothing, which lowers a crown's edge towards the empty cells beside it)
+                top_h = np.concatenate([[0.0], np.nan_to_num(raw, nan=0.0)[tops[:, 0], tops[:, 1]]])
+                crowns[np.nan_to_num(raw, nan=-np.inf) < self.th_seed * top_h[crowns]] = 0
+        else:
+            crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
+                                  self.max_crown_diameter)
+        if self.crowns == "dalponte" and self.join_distance > 0 and crowns.any():
             # vegetation cells the growing rules left out take the nearest crown's label
             lost = (crowns == 0) & (np.nan_to_num(chm, nan=-np.inf) >= self.min_height)
             dist, (rr, cc) = ndimage.distance_transform_edt(crowns == 0, return_indices=True)
@@ -257,5 +345,11 @@ class CHMSegmenter(Configurable):
             rows, cols = grid_cells(ctx.xyz[low], origin, self.resolution)
             inside = (rows >= 0) & (rows < crowns.shape[0]) & (cols >= 0) & (cols < crowns.shape[1])
             labels[low[inside]] = crowns[rows[inside], cols[inside]]
-        ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops))
+        n_under = 0
+        if self.crown_gap is not False:
+            below = labels > 0
+            below[below] = ctx.hag[below] < crown_base_gaps(labels, ctx.hag, self.crown_gap)[labels[below]]
+            labels[below] = 0
+            n_under = int(below.sum())
+        ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops), n_understorey_points=n_under)
         return labels

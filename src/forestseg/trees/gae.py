@@ -15,7 +15,7 @@ from .._params import Configurable, Param, check_values
 from ..errors import EmptyCloudError
 from ..preprocessing import RadiusOutliers, voxel_downsample
 from .cells import argmax_per_group, follow_to_root
-from .chm import CHMSegmenter
+from .chm import DENSE_SETTINGS, CHMSegmenter
 from .stems import STEM_BAND, find_stems
 
 if TYPE_CHECKING:
@@ -196,7 +196,8 @@ class GAESegmenter(Configurable):
         tall = ctx.vegetation(cfg["min_tree_height"])
         canopy = None  # the CHM tops of the points that can be trees: the stem share and the seeds use them
         if cfg["partition"] == "seeded" or share_rule:
-            canopy = CHMSegmenter(min_height=cfg["min_tree_height"]).tops(ctx.xyz[tall, :2], ctx.hag[tall])
+            canopy = CHMSegmenter(min_height=cfg["min_tree_height"], **DENSE_SETTINGS).tops(ctx.xyz[tall, :2],
+                                                                                           ctx.hag[tall])
         if use_stems:
             # stems are searched low, where even small trees with low crowns show them; their points join
             # the graph below the understorey cut, so each stem reaches up into its crown
@@ -207,7 +208,7 @@ class GAESegmenter(Configurable):
                 if share < cfg["min_stem_share"]:
                     # the scan sees the crowns but (almost) none of their stems: crowns from above, as airborne
                     ctx.info.update(crowns="CHM (stems hidden)")
-                    return CHMSegmenter(min_height=cfg["min_tree_height"]).segment(ctx)
+                    return CHMSegmenter(min_height=cfg["min_tree_height"], **DENSE_SETTINGS).segment(ctx)
             veg = veg | (stem_of > 0)
         idx = np.flatnonzero(veg)
         centroids, vox, counts = voxel_downsample(ctx.xyz[idx], cfg["voxel_size"])
