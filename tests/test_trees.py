@@ -308,3 +308,47 @@ def test_a_stemless_tree_above_the_stem_band_joins_the_tree_it_touches_most():
     out = _join_floating(label, hag, src, dst, 2, ctx)
     assert out.tolist() == [1, 1, 1, 2, 2, 1, 1, 1, 4, 4, 4]  # tree 3: two edges to tree 1, one to tree 2
     assert info["n_floating_crowns"] == 1
+
+
+def test_airborne_tree_table_measures_no_dbh_and_only_a_seen_crown_base():
+    crown = np.array([[0, 0, 10], [2, 0, 10], [2, 2, 10], [0, 2, 12.0]])
+    ring = np.column_stack([0.5 + 0.3 * np.cos(np.arange(8)), 0.5 + 0.3 * np.sin(np.arange(8)), np.full(8, 1.3)])
+    high = np.array([[10, 10, 8.0], [11, 10, 7.0], [10, 11, 6.5]])  # a crown above a gap: base seen at 6.5 m
+    xyz = np.vstack([crown, ring, high]).astype(float)
+    tree = np.repeat([1, 2], [12, 3])
+    dense = tree_table(xyz, xyz[:, 2].copy(), tree)
+    assert np.isfinite(dense["dbh"][0])  # a ring of points at 1.3 m: a stem, from the ground
+    t = tree_table(xyz, xyz[:, 2].copy(), tree, airborne=True)
+    assert np.isnan(t["dbh"]).all()  # from above, points at 1.3 m are no stem section
+    assert np.isnan(t["crown_base_height"][0]) and t["crown_base_height"][1] == 6.5
+
+
+def test_chm_crowns_of_a_handful_of_points_are_no_trees():
+    g = np.arange(-6.0, 6.0, 0.25)
+    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
+    height = 15.0 - 0.2 * (xy ** 2).sum(axis=1)
+    keep = height > 2.5
+    # a dozen returns of something small apart from the crown (too many for isolated noise)
+    stray = np.column_stack([8.0 + 0.1 * (np.arange(12) % 4), 8.0 + 0.1 * (np.arange(12) // 4), np.full(12, 6.0)])
+    ground = np.column_stack([xy, np.zeros(len(xy))])
+    xyz = np.vstack([np.column_stack([xy[keep], height[keep]]), stray, ground])
+    cls = np.r_[np.ones(keep.sum() + 12, np.uint8), np.full(len(ground), 2, np.uint8)]
+    cloud = PointCloud(xyz, {"classification": cls})
+    out, table, info = segment_trees(cloud, CHMSegmenter(), return_info=True)
+    assert len(table["treeID"]) == 1 and info["min_tree_points"] > 12
+    assert (np.asarray(out["treeID"])[keep.sum():keep.sum() + 12] == 0).all()
+    assert info["n_small_crowns"] == 1
+    assert len(segment_trees(cloud, CHMSegmenter(min_crown_area=0))[1]["treeID"]) == 2
+
+
+def test_sparse_cloud_gets_chm_cells_of_its_point_spacing(caplog):
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 60, (3000, 2))  # under one point per m²
+    height = np.maximum(12.0 - 0.5 * np.hypot(*(xy - 30.0).T), 0.0)
+    cls = np.where(height > 0, 1, 2).astype(np.uint8)
+    cloud = PointCloud(np.column_stack([xy, height]), {"classification": cls})
+    with caplog.at_level("WARNING"):
+        _, table, info = segment_trees(cloud, CHMSegmenter(), return_info=True)
+    assert info["chm_cell_m"] > 0.5 and len(table["treeID"]) >= 1
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1 and "points per m²" in warned[0] and "CHM cells of" in warned[0]

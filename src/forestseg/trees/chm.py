@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import heapq
+import logging
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -14,6 +15,8 @@ from ..raster import canopy_height_model, grid_cells
 
 if TYPE_CHECKING:
     from .segment import SegmentContext
+
+log = logging.getLogger(__name__)
 
 
 def _disk(radius_cells: float) -> np.ndarray:
@@ -257,7 +260,8 @@ class CHMSegmenter(Configurable):
     """
 
     PARAMS = (
-        Param("resolution", float, 0.5, "CHM cell size; the CHM is the highest HeightAboveGround per cell", unit="m",
+        Param("resolution", float, 0.5, "CHM cell size; the CHM is the highest HeightAboveGround per cell; a "
+              "cloud whose mean point spacing is larger gets cells of its spacing (with a warning)", unit="m",
               low=0, low_open=True),
         Param("min_height", float, 2.0, "lowest tree top and lowest crown cell; points below it are not trees "
               "(lidR hmin, th_tree)", unit="m", low=0),
@@ -286,6 +290,8 @@ class CHMSegmenter(Configurable):
         Param("low_points_from", float, 0.5, "vegetation points from this height up to min_height (not ground, "
               "not noise) belong to the crown above them: its stem and low branches (grass below it does not); "
               "false: they stay no tree", unit="m", low=0, off_ok=True),
+        Param("min_crown_area", float, 1.0, "a tree holding fewer points than the cloud's points per m² times "
+              "this area is no tree (its points stay no tree); 0: every crown", unit="m²", low=0),
         Param("crown_gap", float, 2.5, "a crown's points below a vertical gap of more than this are the "
               "understorey under it, not the tree; false: every point of its cells", unit="m", low=0,
               low_open=True, off_ok=True),
@@ -310,6 +316,15 @@ class CHMSegmenter(Configurable):
 
     def segment(self, ctx: "SegmentContext") -> np.ndarray:
         """Tree label per point of the cloud :func:`segment_trees` prepared (0: no tree; any numbering)."""
+        spacing = float(ctx.info.get("spacing_m", 0.0))
+        if spacing > self.resolution:
+            # most cells of a CHM finer than the point spacing would be empty, and every empty cell a pit
+            cell = round(spacing, 2)
+            log.warning("trees: %.2g points per m² (mean spacing %.2f m) is sparse for a %g m CHM: CHM cells of "
+                        "%.2f m", ctx.info.get("points_per_m2", 0.0), spacing, self.resolution, cell)
+            ctx.info.update(chm_cell_m=cell)
+            return type(self)(**{**self.params(), "resolution": cell}).segment(ctx)
+        ctx.info.setdefault("chm_cell_m", self.resolution)
         veg = ctx.vegetation(self.min_height)
         xy, hag = ctx.xyz[veg, :2], ctx.hag[veg]
         tops, chm, origin, cell, raw = self.tops(xy, hag, raw=True)
@@ -318,6 +333,25 @@ class CHMSegmenter(Configurable):
             # second tops of one crown: the crown grows from its first
             top_h = chm[tops[:, 0], tops[:, 1]]
             tops = tops[top_dynamics(chm, tops) >= np.maximum(self.min_dynamic, self.relative_dynamic * top_h)]
+        labels, n_under = self._labels(ctx, veg, tops, chm, raw, origin, cell)
+        min_points = max(int(np.ceil(self.min_crown_area * ctx.info.get("points_per_m2", 0.0))), 1)
+        small = np.bincount(labels, minlength=len(tops) + 1)[1:] < min_points  # per top
+        n_small = int(small.sum())
+        if n_small:
+            # a crown of a handful of points is a bump of its neighbour's or a stray return: without its top
+            # its cells go to the crowns around it
+            tops = tops[~small]
+            labels, n_under = self._labels(ctx, veg, tops, chm, raw, origin, cell)
+        sizes = np.bincount(labels)
+        left = sizes[labels] < min_points  # crowns still too small once their neighbours are grown again
+        n_dropped = int(left.sum())
+        labels[left] = 0
+        ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops) - n_small, n_understorey_points=n_under,
+                        min_tree_points=min_points, n_small_crowns=n_small, n_small_crown_points_dropped=n_dropped)
+        return labels
+
+    def _crowns(self, tops, chm, raw):
+        """The crown label grid of the (row, col) `tops` (label = index + 1) on the CHM."""
         if self.crowns == "watershed":
             h = np.where(np.isnan(chm), -np.inf, chm)
             crowns = _flood_crowns(h, tops.astype(np.int64), float(self.min_height), CLIMB)
@@ -326,16 +360,21 @@ class CHMSegmenter(Configurable):
                 # smoothing, which lowers a crown's edge towards the empty cells beside it)
                 top_h = np.concatenate([[0.0], np.nan_to_num(raw, nan=0.0)[tops[:, 0], tops[:, 1]]])
                 crowns[np.nan_to_num(raw, nan=-np.inf) < self.th_seed * top_h[crowns]] = 0
-        else:
-            crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
-                                  self.max_crown_diameter)
-        if self.crowns == "dalponte" and self.join_distance > 0 and crowns.any():
+            return crowns
+        crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
+                              self.max_crown_diameter)
+        if self.join_distance > 0 and crowns.any():
             # vegetation cells the growing rules left out take the nearest crown's label
             lost = (crowns == 0) & (np.nan_to_num(chm, nan=-np.inf) >= self.min_height)
             dist, (rr, cc) = ndimage.distance_transform_edt(crowns == 0, return_indices=True)
             near = lost & (dist * self.resolution <= self.join_distance)
-            crowns = crowns.copy()
             crowns[near] = crowns[rr[near], cc[near]]
+        return crowns
+
+    def _labels(self, ctx, veg, tops, chm, raw, origin, cell):
+        """Per point of the cloud its crown (label = top index + 1, 0 none), and how many points fell below
+        a crown gap."""
+        crowns = self._crowns(tops, chm, raw)
         labels = np.zeros(len(ctx.xyz), dtype=np.int64)
         labels[veg] = crowns[cell[:, 0], cell[:, 1]]
         if self.low_points_from is not False and self.low_points_from < self.min_height:
@@ -351,5 +390,4 @@ class CHMSegmenter(Configurable):
             below[below] = ctx.hag[below] < crown_base_gaps(labels, ctx.hag, self.crown_gap)[labels[below]]
             labels[below] = 0
             n_under = int(below.sum())
-        ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops), n_understorey_points=n_under)
-        return labels
+        return labels, n_under

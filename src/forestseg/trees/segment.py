@@ -167,7 +167,7 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     labels = algorithm.segment(ctx)
     tree_id = _renumber(labels, ctx.xyz, ctx.hag)
     out = cloud.with_fields(**{attribute: tree_id, "HeightAboveGround": ctx.hag.astype(np.float32)})
-    table = tree_table(ctx.xyz, ctx.hag, tree_id)
+    table = tree_table(ctx.xyz, ctx.hag, tree_id, airborne=ctx.info.get("platform") == "airborne")
     if return_info:
         ctx.info.update(n_trees=len(table["treeID"]), time_s=time.perf_counter() - t0)
         return out, table, ctx.info

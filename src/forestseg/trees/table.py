@@ -14,6 +14,10 @@ TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh
 #: Largest RMS distance (m) of a DBH section's points to their circle: a stem seen from the ground lies within
 #: a few cm of it, a whorl of branch stubs around a hidden stem does not.
 MAX_RING_RMS = 0.04
+#: On airborne data a tree's points below this height (m) come only from the low band under its crown cells
+#: (stem foot, shrubs, low branches: CHMSegmenter's low_points_from), so a lowest point there measures no crown
+#: base; a crown whose lowest point is higher hangs above a gap the scan saw.
+AIRBORNE_CROWN_BASE_FROM = 2.0
 
 
 def _main_stem_points(pts: np.ndarray, h: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
@@ -30,7 +34,7 @@ def _main_stem_points(pts: np.ndarray, h: np.ndarray, group: np.ndarray, n: int)
 
 def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=(0.3, 2.0),
                min_stem_points: int = 3, max_stem_spread: float = 1.5, dbh_band=(1.2, 1.4),
-               crown_offset: float = 1.0) -> dict[str, np.ndarray]:
+               crown_offset: float = 1.0, airborne: bool = False) -> dict[str, np.ndarray]:
     """Per-tree attributes, as a dict of columns (:data:`TABLE_FIELDS`), one row per tree id > 0, lengths
     in metres rounded to the centimetre.
 
@@ -99,6 +103,11 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     np.minimum.at(crown_base, group[in_crown], h[in_crown])
     crown_base[~np.isfinite(crown_base)] = np.nan
     area = hull_areas(pts[:, :2], group, n)  # the area of the crown polygon of trees.gpkg
+    if airborne:
+        dbh = np.full(n, np.nan)
+        lowest = np.full(n, np.inf)
+        np.minimum.at(lowest, group, h)
+        crown_base = np.where(lowest >= AIRBORNE_CROWN_BASE_FROM, lowest, np.nan)
     cm = lambda v: np.round(v, 2)  # noqa: E731 -- centimetres: the precision of a field measurement
     return {
         "treeID": ids.astype(np.int32), "x": cm(x), "y": cm(y),
