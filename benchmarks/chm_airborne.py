@@ -113,7 +113,7 @@ def main(argv=None):
             print("| settings | " + " | ".join(header) + " |")
             print("|---" * (len(header) + 1) + "|")
         cells = [f"{row[k]:.2f}" if isinstance(row[k], float) else str(row[k]) for k in header]
-        name = ", ".join(f"{k}={v}" if isinstance(v, bool) else f"{k}={v:g}" for k, v in s.items())
+        name = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items())
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
 
 

@@ -272,11 +272,10 @@ def test_bad_inputs(small_plot):
     with pytest.raises(InvalidParameterError, match="segment_trees"):
         from forestseg import CSF
         segment_trees(cloud, CSF())
-    flat = cloud.subset(cloud["classification"] == 2)  # ground only: nothing above 2 m
-    with pytest.raises(EmptyCloudError, match="no vegetation"):
-        segment_trees(flat, GAESegmenter(**FAST))
-    with pytest.raises(EmptyCloudError, match="no vegetation"):
-        segment_trees(flat, CHMSegmenter())
+    flat = cloud.subset(cloud["classification"] == 2)  # ground only: nothing above 2 m, no trees is a result
+    for algo in (GAESegmenter(**FAST), CHMSegmenter()):
+        out, table = segment_trees(flat, algo)
+        assert len(table["treeID"]) == 0 and not np.asarray(out["treeID"]).any() and len(out) == len(flat)
     tiny = cloud.subset(np.r_[np.flatnonzero(cloud["classification"] == 2)[:200],
                               np.flatnonzero(cloud["z"] > np.median(cloud["z"]) + 8)[:60]])
     with pytest.raises(EmptyCloudError, match="k="):
@@ -352,3 +351,15 @@ def test_sparse_cloud_gets_chm_cells_of_its_point_spacing(caplog):
     assert info["chm_cell_m"] > 0.5 and len(table["treeID"]) >= 1
     warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert len(warned) == 1 and "points per m²" in warned[0] and "CHM cells of" in warned[0]
+
+
+def test_airborne_crown_settings_are_reachable_under_the_default_method():
+    from forestseg._config import load_config
+
+    algo = GAESegmenter(min_dynamic=1.0, window=4.0, min_tree_height=3.0)
+    chm = algo.airborne_segmenter()
+    assert (chm.min_dynamic, chm.window, chm.min_height) == (1.0, 4.0, 3.0)
+    assert GAESegmenter().airborne_segmenter().params() == CHMSegmenter().params()
+    config, given = load_config(sets=["trees.min_dynamic=1", "trees.crown_gap=false"])
+    assert config["trees"]["method"] == "gae" and config["trees"]["min_dynamic"] == 1.0
+    assert config["trees"]["crown_gap"] is False

@@ -1,4 +1,7 @@
 """Trees as real files arrive: composed real trees, unclassified noise, no ground, the measured platform."""
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -185,11 +188,41 @@ def test_same_seed_same_trees_other_seed_runs_too():
 
 
 @pytest.mark.parametrize("what", ["ground only", "noise only"])
-def test_clouds_without_trees_are_refused(what):
+def test_clouds_without_trees(what):
     rng = np.random.default_rng(0)
     xyz = np.column_stack([rng.uniform(0, 20, (5000, 2)), rng.normal(0, 0.02, 5000)])
     cls = np.full(len(xyz), 2 if what == "ground only" else 7, dtype=np.uint8)
+    cloud = PointCloud(xyz, {"classification": cls})
     if what == "noise only":
         xyz[:, 2] += rng.uniform(0, 30, len(xyz))
-    with pytest.raises(EmptyCloudError):
-        segment_trees(PointCloud(xyz, {"classification": cls}), GAESegmenter())
+        with pytest.raises(EmptyCloudError, match="noise"):
+            segment_trees(cloud, GAESegmenter())
+    else:  # bare ground: no tree is a result
+        out, table = segment_trees(cloud, GAESegmenter())
+        assert len(table["treeID"]) == 0 and len(out) == len(cloud)
+
+
+@pytest.mark.parametrize("what", ["ground only", "noise only"])
+def test_cli_on_clouds_without_trees(what, tmp_path):
+    import subprocess
+    import sys
+
+    from forestseg import io
+
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(0, 20, (5000, 2)), rng.normal(0, 0.02, 5000)])
+    if what == "noise only":
+        xyz[:, 2] += rng.uniform(0, 30, len(xyz))
+    cls = np.full(len(xyz), 2 if what == "ground only" else 7, dtype=np.uint8)
+    path = io.write(PointCloud(xyz, {"classification": cls}), tmp_path / "in.laz")
+    out = tmp_path / "out.laz"
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    result = subprocess.run([sys.executable, "-m", "forestseg.cli", "trees", str(path), "-o", str(out), "-q"],
+                            env={**os.environ, "PYTHONPATH": src}, capture_output=True, text=True, timeout=300)
+    err = result.stderr.strip().splitlines()
+    assert len(err) == 1, err
+    if what == "ground only":  # a result: zero trees, one warning, the outputs written
+        assert result.returncode == 0 and "no trees" in err[0] and out.exists()
+        assert not np.asarray(io.read(out)["treeID"]).any()
+    else:
+        assert result.returncode == 2 and "noise" in err[0] and not out.exists()

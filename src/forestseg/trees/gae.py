@@ -1,6 +1,7 @@
 """The graph autoencoder of Fekry et al. (2023) and the seeded geodesic cut of the default preset."""
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import warnings
@@ -16,6 +17,12 @@ from ..errors import EmptyCloudError
 from ..preprocessing import RadiusOutliers, voxel_downsample
 from .cells import argmax_per_group, follow_to_root
 from .chm import DENSE_SETTINGS, CHMSegmenter
+
+#: The CHMSegmenter settings of the airborne crowns (airborne_crowns), under the same names: what shapes
+#: airborne trees is set the same way under either method. Its min_height is min_tree_height here; its
+#: join_distance (dalponte's) keeps its default, the name being the graph's own.
+AIRBORNE_PARAMS = tuple(dataclasses.replace(p, help="airborne crowns (CHMSegmenter): " + p.help)
+                        for p in CHMSegmenter.PARAMS if p.name not in ("min_height", "join_distance"))
 from .stems import STEM_BAND, find_stems
 
 if TYPE_CHECKING:
@@ -150,7 +157,7 @@ class GAESegmenter(Configurable):
                                              "(stems) join that tree", bool)),
         Param("n_jobs", int, None, "torch threads; none: torch's default", low=1, none_ok=True),
         Param("verbose", bool, False, "log the training loss every 25 epochs (logger forestseg.trees, INFO)"),
-    )
+    ) + AIRBORNE_PARAMS
     family = "its"
 
     def config(self) -> dict:
@@ -172,6 +179,11 @@ class GAESegmenter(Configurable):
         raw = {p.name: getattr(self, p.name) for p in self.PARAMS}  # unresolved: a new preset still applies
         return type(self)(**{**raw, **changes})
 
+    def airborne_segmenter(self) -> CHMSegmenter:
+        """The CHMSegmenter of the airborne crowns: this object's AIRBORNE_PARAMS and min_tree_height."""
+        return CHMSegmenter(min_height=self.config()["min_tree_height"],
+                            **{p.name: getattr(self, p.name) for p in AIRBORNE_PARAMS})
+
     # ------------------------------------------------------------------------------------------ work
     def lowest_tree_height(self) -> float:
         """Points lower than this (m) are no tree: :func:`segment_trees` refuses a cloud with none higher."""
@@ -189,7 +201,7 @@ class GAESegmenter(Configurable):
             # airborne scans see crowns from above, not the stems and branches a graph would follow: the
             # CHM crowns are the trees (MixedConifer: graph 64 % of the canopy points in a tree, CHM 100 %)
             ctx.info.update(crowns="CHM (airborne)")
-            return CHMSegmenter(min_height=cfg["min_tree_height"]).segment(ctx)
+            return self.airborne_segmenter().segment(ctx)
         stem_of = np.zeros(len(ctx.xyz), dtype=np.int64)
         use_stems = cfg["stem_seeds"] and ctx.info.get("platform") == "dense"
         share_rule = use_stems and cfg["airborne_crowns"] and cfg["min_stem_share"] > 0

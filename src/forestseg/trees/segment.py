@@ -2,6 +2,7 @@
 and their table."""
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -15,6 +16,9 @@ from .gae import GAESegmenter
 from .measure import isolated_points, lower_envelope, measure_cloud
 from .cells import argmax_per_group
 from .table import tree_table
+
+
+log = logging.getLogger(__name__)
 
 
 class SegmentContext:
@@ -149,7 +153,8 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     InvalidParameterError
         Not a tree-segmentation algorithm.
     EmptyCloudError
-        No point, no vegetation above the minimum tree height, fewer voxels than the graph's K.
+        No point, only noise, fewer voxels than the graph's K. A cloud with no vegetation above the
+        minimum tree height gives no trees and one warning (logger ``forestseg.trees.segment``).
     """
     algorithm = GAESegmenter() if algorithm is None else algorithm
     check_family(algorithm, "its", "segment_trees")
@@ -162,9 +167,14 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     t0 = time.perf_counter()
     ctx = prepare(cloud, None if platform is None else PLATFORMS[platform])
     min_h = algorithm.lowest_tree_height()
-    if not ctx.vegetation(min_h).any():
-        raise EmptyCloudError(f"segment_trees: {cloud.source}: no vegetation point above {min_h:g} m")
-    labels = algorithm.segment(ctx)
+    if ctx.noise.all():
+        raise EmptyCloudError(f"segment_trees: {cloud.source}: every point is noise")
+    if ctx.vegetation(min_h).any():
+        labels = algorithm.segment(ctx)
+    else:  # a clearing, a field, bare ground: no tree is a result
+        log.warning("trees: %s: no vegetation point above %g m: no trees", cloud.source, min_h)
+        labels = np.zeros(len(ctx.xyz), dtype=np.int64)
+        ctx.info.update(no_canopy=True)
     tree_id = _renumber(labels, ctx.xyz, ctx.hag)
     out = cloud.with_fields(**{attribute: tree_id, "HeightAboveGround": ctx.hag.astype(np.float32)})
     table = tree_table(ctx.xyz, ctx.hag, tree_id, airborne=ctx.info.get("platform") == "airborne")
