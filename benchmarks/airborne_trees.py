@@ -8,12 +8,16 @@
 Data (../shared/data, or $FORESTSEG_SHARED_DATA):
   artemis-{LPine1,LPine3,LPine5,RPine,SMaple}  airborne lidar of five Canadian plots with a per-point tree
         reference (`itc_ref`, from terrestrial scans): FOR-instance IoU >= 0.5, one to one. Summary: mean F1.
+  flanders-SA{1,2,3}  ALS of Flanders farmland, manual per-point element_id: its single trees (element_type 1)
+        are the reference; a segment counts against precision only when most of its points are on them (the
+        other woody elements are hedges, groups, lines). IoU >= 0.5. Summary: mean F1.
   neon-TEAK_043..052  NEON airborne clips of ten 40 x 40 m plots with the NEON field stem map: live stems in
         the two mapped 20 x 20 m quadrants; a tree is its apex (highest point), scored when >= 5 m above the
         ground and inside a mapped quadrant; one to one (Hungarian) within 3 m. Summary: micro F1 (TP, trees
         and stems summed over the plots).
 Every method gets the cloud without its reference fields; the heights of the scoring (apex heights) are
-forestseg's (`prepare`) for every method, and the peers get them as their heights above ground.
+forestseg's (`prepare`) for every method, and the peers get them as their heights above ground. The defaults are chosen on the mean of the three
+summaries (artemis mean, flanders mean, NEON micro F1).
 
 Methods: forestseg (`segment_trees(cloud)`, the default a user runs), forestseg-chm (`CHMSegmenter()`), and
 the scikit-image CHM watershed (benchmarks/peers): `skimage-watershed` (peak_local_max 2.5 m),
@@ -45,7 +49,8 @@ import _realdata as R  # noqa: E402
 
 ARTEMIS = ("LPine1", "LPine3", "LPine5", "RPine", "SMaple")
 NEON = tuple(f"TEAK_{i:03d}" for i in range(43, 53))
-DATASETS = [f"artemis-{p}" for p in ARTEMIS] + [f"neon-{p}" for p in NEON]
+FLANDERS = ("SA1", "SA2", "SA3")
+DATASETS = [f"artemis-{p}" for p in ARTEMIS] + [f"flanders-{p}" for p in FLANDERS] + [f"neon-{p}" for p in NEON]
 METHODS = ["forestseg", "forestseg-chm", "skimage-watershed", "skimage-watershed-vwin", "skimage-watershed-3m"]
 
 NEON_MIN_HEIGHT = 5.0  # stems of the map are >= 15 cm DBH: trees of 5 m and more are scored
@@ -64,6 +69,11 @@ def load(dataset: str):
         ref[ref < 0] = 0
         attrs = {k: v for k, v in cloud.attrs.items() if k not in ("itc_ref", "VegCls")}
         return PointCloud(cloud.xyz, attrs, header=cloud.header, source=cloud.source), ref
+    if kind == "flanders":  # vegetation points only, heights above their lowest points (real_trees.py)
+        import real_trees
+
+        cloud, ref, _ = real_trees._flanders(int(plot[2:]))
+        return cloud, {"single_trees": ref}
     cloud = read(str(R.SHARED / "neon_teak" / f"{plot}.laz"))
     return cloud, neon_stems(plot)
 
@@ -96,6 +106,12 @@ def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
 
     ids, inv = np.unique(pred, return_inverse=True)
     row = {"trees": int((ids > 0).sum())}
+    if isinstance(ref, dict) and "single_trees" in ref:
+        # the reference holds the single trees of the farmland only (hedges, groups and woody edges are other
+        # elements): a segment counts against precision only when most of its points are on single trees
+        ref = ref["single_trees"]
+        on = np.bincount(inv.ravel(), weights=(ref > 0).astype(float)) / np.bincount(inv.ravel())
+        pred = np.where(on[inv.ravel()] >= 0.5, pred, 0)
     if isinstance(ref, np.ndarray):
         m = match_instances(pred, ref)
         row.update(ref=int(m["n_ref"]), tp=int(m["tp"]), n_pred=int(m["n_pred"]), precision=m["precision"],
@@ -149,16 +165,22 @@ def run_case(method: str, dataset: str, write: Path | None = None) -> dict:
 
 
 def summary(rows) -> dict:
-    """method -> (artemis mean F1, NEON micro F1, NEON TP/trees/stems)."""
+    """method -> (artemis mean F1, flanders mean F1, NEON micro F1, NEON TP/trees/stems, and the mean of the
+    three: the objective the defaults are chosen on)."""
     out = {}
     for m in dict.fromkeys(r["method"] for r in rows):
         art = [r["f1"] for r in rows if r["method"] == m and r["dataset"].startswith("artemis")]
+        fla = [r["f1"] for r in rows if r["method"] == m and r["dataset"].startswith("flanders")]
         neon = [r for r in rows if r["method"] == m and r["dataset"].startswith("neon")]
         tp, npred, nref = (sum(r[k] for r in neon) for k in ("tp", "n_pred", "ref"))
         p, rc = tp / max(npred, 1), tp / max(nref, 1)
         out[m] = dict(artemis_mean_f1=float(np.mean(art)) if art else None,
-                      neon_micro_f1=2 * p * rc / (p + rc) if p + rc else 0.0, neon_tp=tp, neon_pred=npred,
-                      neon_ref=nref)
+                      flanders_mean_f1=float(np.mean(fla)) if fla else None,
+                      neon_micro_f1=(2 * p * rc / (p + rc) if p + rc else 0.0) if neon else None, neon_tp=tp,
+                      neon_pred=npred, neon_ref=nref)
+        parts = [v for v in (out[m]["artemis_mean_f1"], out[m]["flanders_mean_f1"], out[m]["neon_micro_f1"])
+                 if v is not None]
+        out[m]["objective"] = float(np.mean(parts)) if parts else None
     return out
 
 
@@ -177,9 +199,12 @@ def table(rows) -> str:
     s = summary(rows)
     out.append("| **artemis mean F1** | " + " | ".join(
         "-" if s[m]["artemis_mean_f1"] is None else f"**{s[m]['artemis_mean_f1']:.3f}**" for m in methods) + " |")
+    out.append("| **flanders mean F1** | " + " | ".join(
+        "-" if s[m]["flanders_mean_f1"] is None else f"**{s[m]['flanders_mean_f1']:.3f}**" for m in methods) + " |")
     out.append("| **NEON micro F1** (TP/trees/stems) | " + " | ".join(
         f"**{s[m]['neon_micro_f1']:.3f}** ({s[m]['neon_tp']}/{s[m]['neon_pred']}/{s[m]['neon_ref']})"
         for m in methods) + " |")
+    out.append("| **mean of the three** | " + " | ".join(f"**{s[m]['objective']:.3f}**" for m in methods) + " |")
     return "\n".join(out)
 
 
@@ -192,7 +217,7 @@ def sweep(settings_list, datasets) -> None:
         cloud, ref = load(d)
         data[d] = (cloud, ref, prepare(cloud))
     short = [d.split("-", 1)[1] for d in datasets]
-    print("| settings | " + " | ".join(short) + " | artemis mean | NEON micro | s |")
+    print("| settings | " + " | ".join(short) + " | artemis mean | flanders mean | NEON micro | mean of 3 | s |")
     for settings in settings_list:
         rows, t0 = [], time.perf_counter()
         for d, (cloud, ref, ctx) in data.items():
@@ -200,9 +225,10 @@ def sweep(settings_list, datasets) -> None:
             rows.append({"method": "x", "dataset": d, "time_s": 0.0, **score(pred, ref, cloud.xyz, ctx.hag)})
         s = summary(rows)["x"]
         name = ", ".join(f"{k}={v}" for k, v in settings.items()) or "defaults"
-        mean = "-" if s["artemis_mean_f1"] is None else f"{s['artemis_mean_f1']:.3f}"
+        f3 = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         print(f"| {name} | " + " | ".join(f"{r['f1']:.2f}" for r in rows) +
-              f" | {mean} | {s['neon_micro_f1']:.3f} | {time.perf_counter() - t0:.1f} |", flush=True)
+              f" | {f3(s['artemis_mean_f1'])} | {f3(s['flanders_mean_f1'])} | {f3(s['neon_micro_f1'])} | "
+              f"{f3(s['objective'])} | {time.perf_counter() - t0:.1f} |", flush=True)
 
 
 def main(argv=None):

@@ -280,11 +280,11 @@ class CHMSegmenter(Configurable):
               "takes their mean); 0: the pits of empty cells stay, and part neighbouring crowns", low=0),
         Param("smoothing", float, 0.25, "sigma of the gaussian that smooths the CHM before tops and crowns; 0: "
               "none", unit="m", low=0),
-        Param("min_dynamic", float, 0.0, "a top behind a saddle shallower than this towards a higher top is a "
+        Param("min_dynamic", float, 0.75, "a top behind a saddle shallower than this towards a higher top is a "
               "second top of that crown, not a tree (its crown grows from the first); 0: no absolute minimum",
               unit="m", low=0),
-        Param("relative_dynamic", float, 0.02, "... or shallower than this share of the top's height (the bumps "
-              "of a tall crown are deeper than those of a small one)", low=0, high=1),
+        Param("relative_dynamic", float, 0.0, "... or shallower than this share of the top's height (the bumps "
+              "of a tall crown are deeper than those of a small one); 0: none", low=0, high=1),
         Param("join_distance", float, 6.0, "dalponte: CHM cells of min_height or more that no crown grew into "
               "join the nearest crown within this distance; 0: they stay no tree", unit="m", low=0),
         Param("low_points_from", float, 0.5, "vegetation points from this height up to min_height (not ground, "
@@ -305,8 +305,9 @@ class CHMSegmenter(Configurable):
         unsmoothed = chm
         if self.smoothing > 0:
             empty = np.isnan(chm)
-            chm = np.where(empty, np.nan, ndimage.gaussian_filter(np.where(empty, 0.0, chm),
-                                                                  self.smoothing / self.resolution))
+            sigma = self.smoothing / self.resolution
+            # empty cells count as 0 m: they lower the cells beside them, and the pits part neighbouring crowns
+            chm = np.where(empty, np.nan, ndimage.gaussian_filter(np.where(empty, 0.0, chm), sigma))
         tops = locate_tops(chm, self.resolution, self.min_height, self.window, self.ws_slope, self.ws_intercept)
         return (tops, chm, origin, cell, unsmoothed) if raw else (tops, chm, origin, cell)
 
@@ -333,17 +334,17 @@ class CHMSegmenter(Configurable):
             # second tops of one crown: the crown grows from its first
             top_h = chm[tops[:, 0], tops[:, 1]]
             tops = tops[top_dynamics(chm, tops) >= np.maximum(self.min_dynamic, self.relative_dynamic * top_h)]
-        labels, n_under = self._labels(ctx, veg, tops, chm, raw, origin, cell)
+        labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell)
         min_points = max(int(np.ceil(self.min_crown_area * ctx.info.get("points_per_m2", 0.0))), 1)
-        small = np.bincount(labels, minlength=len(tops) + 1)[1:] < min_points  # per top
+        small = np.bincount(whole, minlength=len(tops) + 1)[1:] < min_points  # per top, understorey included
         n_small = int(small.sum())
         if n_small:
             # a crown of a handful of points is a bump of its neighbour's or a stray return: without its top
             # its cells go to the crowns around it
             tops = tops[~small]
-            labels, n_under = self._labels(ctx, veg, tops, chm, raw, origin, cell)
-        sizes = np.bincount(labels)
-        left = sizes[labels] < min_points  # crowns still too small once their neighbours are grown again
+            labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell)
+        left = np.bincount(whole)[whole] < min_points  # crowns still too small once their neighbours grew again
+        left &= labels > 0
         n_dropped = int(left.sum())
         labels[left] = 0
         ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops) - n_small, n_understorey_points=n_under,
@@ -372,8 +373,8 @@ class CHMSegmenter(Configurable):
         return crowns
 
     def _labels(self, ctx, veg, tops, chm, raw, origin, cell):
-        """Per point of the cloud its crown (label = top index + 1, 0 none), and how many points fell below
-        a crown gap."""
+        """Per point of the cloud its crown (label = top index + 1, 0 none), how many points fell below a crown
+        gap, and the labels before that cut."""
         crowns = self._crowns(tops, chm, raw)
         labels = np.zeros(len(ctx.xyz), dtype=np.int64)
         labels[veg] = crowns[cell[:, 0], cell[:, 1]]
@@ -384,10 +385,10 @@ class CHMSegmenter(Configurable):
             rows, cols = grid_cells(ctx.xyz[low], origin, self.resolution)
             inside = (rows >= 0) & (rows < crowns.shape[0]) & (cols >= 0) & (cols < crowns.shape[1])
             labels[low[inside]] = crowns[rows[inside], cols[inside]]
-        n_under = 0
+        n_under, whole = 0, labels.copy()
         if self.crown_gap is not False:
             below = labels > 0
             below[below] = ctx.hag[below] < crown_base_gaps(labels, ctx.hag, self.crown_gap)[labels[below]]
             labels[below] = 0
             n_under = int(below.sum())
-        return labels, n_under
+        return labels, n_under, whole
