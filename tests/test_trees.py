@@ -363,3 +363,16 @@ def test_airborne_crown_settings_are_reachable_under_the_default_method():
     config, given = load_config(sets=["trees.min_dynamic=1", "trees.crown_gap=false"])
     assert config["trees"]["method"] == "gae" and config["trees"]["min_dynamic"] == 1.0
     assert config["trees"]["crown_gap"] is False
+
+
+def test_crown_base_gaps_is_the_top_of_each_trees_highest_gap():
+    from forestseg.trees.chm import crown_base_gaps
+
+    rng = np.random.default_rng(2)
+    labels = np.where(rng.uniform(size=3000) < 0.3, 0, rng.integers(1, 40, 3000))
+    height = rng.uniform(0, 30, 3000) ** 2 / 30.0
+    base = crown_base_gaps(labels, height, 1.5)
+    for lab in range(1, 40):
+        h = np.sort(height[labels == lab])
+        upper = h[1:][np.diff(h) > 1.5]
+        assert base[lab] == (upper.max() if len(upper) else -np.inf)

@@ -218,20 +218,33 @@ def _flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) -
     return labels.reshape(rows, cols)
 
 
-def crown_base_gaps(labels: np.ndarray, height: np.ndarray, gap: float) -> np.ndarray:
+@njit(cache=True)
+def _highest_gaps(labels, height, descending, gap, n):
+    base = np.full(n, -np.inf)
+    last = np.full(n, np.nan)  # per label, the lowest of its points seen so far, going down
+    done = np.zeros(n, np.bool_)
+    for i in descending:
+        lab = labels[i]
+        if lab <= 0 or done[lab]:
+            continue
+        if last[lab] - height[i] > gap:  # the first gap met going down is the highest
+            base[lab] = last[lab]
+            done[lab] = True
+        else:
+            last[lab] = height[i]
+    return base
+
+
+def crown_base_gaps(labels: np.ndarray, height: np.ndarray, gap: float, by_height=None) -> np.ndarray:
     """Per label (index = label; 0 and labels without such a gap: -inf) the height of the lowest point above
     the highest vertical gap of more than `gap` m between a tree's points sorted by height: below such a gap
-    lie understorey or ground returns in the crown's cells, not the crown."""
+    lie understorey or ground returns in the crown's cells, not the crown. `by_height`: the points' order by
+    height, when known (``np.argsort(height)``); one pass over the points."""
     n = int(labels.max()) + 1 if len(labels) else 1
-    base = np.full(n, -np.inf)
-    idx = np.flatnonzero(labels > 0)
-    if len(idx) < 2:
-        return base
-    order = idx[np.lexsort((height[idx], labels[idx]))]
-    lab, h = labels[order], height[order]
-    big = (lab[1:] == lab[:-1]) & (np.diff(h) > gap)
-    np.maximum.at(base, lab[1:][big], h[1:][big])
-    return base
+    if by_height is None:
+        by_height = np.argsort(height)
+    return _highest_gaps(np.asarray(labels, dtype=np.int64), np.asarray(height, dtype=np.float64),
+                         by_height[::-1].astype(np.int64), float(gap), n)
 
 
 #: A watershed crown claims no cell higher than this times its top: a higher cell is another tree's (its
@@ -334,7 +347,9 @@ class CHMSegmenter(Configurable):
             # second tops of one crown: the crown grows from its first
             top_h = chm[tops[:, 0], tops[:, 1]]
             tops = tops[top_dynamics(chm, tops) >= np.maximum(self.min_dynamic, self.relative_dynamic * top_h)]
-        labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell)
+        # the points by height, for the understorey cut of both passes
+        by_height = np.argsort(ctx.hag) if self.crown_gap is not False else None
+        labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell, by_height)
         min_points = max(int(np.ceil(self.min_crown_area * ctx.info.get("points_per_m2", 0.0))), 1)
         small = np.bincount(whole, minlength=len(tops) + 1)[1:] < min_points  # per top, understorey included
         n_small = int(small.sum())
@@ -342,7 +357,7 @@ class CHMSegmenter(Configurable):
             # a crown of a handful of points is a bump of its neighbour's or a stray return: without its top
             # its cells go to the crowns around it
             tops = tops[~small]
-            labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell)
+            labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell, by_height)
         left = np.bincount(whole)[whole] < min_points  # crowns still too small once their neighbours grew again
         left &= labels > 0
         n_dropped = int(left.sum())
@@ -372,7 +387,7 @@ class CHMSegmenter(Configurable):
             crowns[near] = crowns[rr[near], cc[near]]
         return crowns
 
-    def _labels(self, ctx, veg, tops, chm, raw, origin, cell):
+    def _labels(self, ctx, veg, tops, chm, raw, origin, cell, by_height=None):
         """Per point of the cloud its crown (label = top index + 1, 0 none), how many points fell below a crown
         gap, and the labels before that cut."""
         crowns = self._crowns(tops, chm, raw)
@@ -388,7 +403,8 @@ class CHMSegmenter(Configurable):
         n_under, whole = 0, labels.copy()
         if self.crown_gap is not False:
             below = labels > 0
-            below[below] = ctx.hag[below] < crown_base_gaps(labels, ctx.hag, self.crown_gap)[labels[below]]
+            base = crown_base_gaps(labels, ctx.hag, self.crown_gap, by_height)
+            below[below] = ctx.hag[below] < base[labels[below]]
             labels[below] = 0
             n_under = int(below.sum())
         return labels, n_under, whole

@@ -80,7 +80,8 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     y = np.where(has_stem, stem_mean[:, 1], cy)
     # a tree holding a stem the stem finder sees stands at it, and its DBH is that stem's: saplings, shrubs and
     # branches of the same tree spread its low points (a backpack plot's tree held a ring 5 m from their mean)
-    main = _main_stem_points(pts, h, group, n)
+    # an airborne scan sees no stems to find (and the stem finder would cost more than the crowns)
+    main = np.zeros(len(pts), dtype=bool) if airborne else _main_stem_points(pts, h, group, n)
     n_main = np.bincount(group[main], minlength=n)
     has_main = n_main > 0
     mx, my = (np.bincount(group[main], weights=pts[main, a], minlength=n) / np.maximum(n_main, 1) for a in (0, 1))
