@@ -16,10 +16,11 @@ Data (../shared/data, or $FORESTSEG_SHARED_DATA):
         ground and inside a mapped quadrant; one to one (Hungarian) within 3 m. Summary: micro F1 (TP, trees
         and stems summed over the plots).
 Every method gets the cloud without its reference fields; the heights of the scoring (apex heights) are
-forestseg's (`prepare`) for every method, and the peers get them as their heights above ground. The defaults are chosen on the mean of the three
-summaries (artemis mean, flanders mean, NEON micro F1).
+forestseg's (`prepare`) for every method, and the peers get them as their heights above ground. The defaults
+are chosen on the mean of the three summaries (artemis mean, flanders mean, NEON micro F1).
 
-Methods: forestseg (`segment_trees(cloud)`, the default a user runs), forestseg-chm (`CHMSegmenter()`), and
+Methods: forestseg (`segment_trees(cloud)`, the default a user runs), forestseg-chm (`CHMSegmenter()`),
+lmf-dalponte (lidR's `lmf(0.07 h + 3)` + `dalponte2016` as forestseg's CHM method runs them: LMF_DALPONTE), and
 the scikit-image CHM watershed (benchmarks/peers): `skimage-watershed` (peak_local_max 2.5 m),
 `skimage-watershed-vwin` (maxima in a disc of 0.07 h + 2 m), `skimage-watershed-3m` (a fixed 3 m disc).
 Each row runs in a child process: wall time of the segmentation (forestseg: `segment_trees`, heights
@@ -51,7 +52,12 @@ ARTEMIS = ("LPine1", "LPine3", "LPine5", "RPine", "SMaple")
 NEON = tuple(f"TEAK_{i:03d}" for i in range(43, 53))
 FLANDERS = ("SA1", "SA2", "SA3")
 DATASETS = [f"artemis-{p}" for p in ARTEMIS] + [f"flanders-{p}" for p in FLANDERS] + [f"neon-{p}" for p in NEON]
-METHODS = ["forestseg", "forestseg-chm", "skimage-watershed", "skimage-watershed-vwin", "skimage-watershed-3m"]
+METHODS = ["forestseg", "forestseg-chm", "lmf-dalponte", "skimage-watershed", "skimage-watershed-vwin",
+           "skimage-watershed-3m"]
+# lidR's locate_trees(lmf(ws = 0.07 h + 3)) and dalponte2016 (th_seed 0.45, th_cr 0.55, max_cr 14 m): forestseg's
+# CHM method with its lidR-style settings, no saddle rule, no understorey cut, no minimum crown
+LMF_DALPONTE = dict(window=None, smoothing=0.0, fill_passes=2, min_dynamic=0.0, relative_dynamic=0.0,
+                    crowns="dalponte", crown_gap=False, min_crown_area=0.0, join_distance=0.0)
 
 NEON_MIN_HEIGHT = 5.0  # stems of the map are >= 15 cm DBH: trees of 5 m and more are scored
 NEON_MAX_DISTANCE = 3.0  # apex to mapped stem: a leaning crown's apex lies metres from its stem
@@ -134,8 +140,9 @@ def segment(method: str, cloud, ctx, settings=None):
     if method == "forestseg":
         out, _ = segment_trees(cloud)
         pred = np.asarray(out["treeID"], dtype=np.int64)
-    elif method == "forestseg-chm":
-        out, _ = segment_trees(cloud, CHMSegmenter(**(settings or {})))
+    elif method in ("forestseg-chm", "lmf-dalponte"):
+        algo = CHMSegmenter(**(LMF_DALPONTE if method == "lmf-dalponte" else settings or {}))
+        out, _ = segment_trees(cloud, algo)
         pred = np.asarray(out["treeID"], dtype=np.int64)
     else:
         from _peers import run_peer
@@ -261,7 +268,7 @@ def main(argv=None):
     if args.methods is None:
         from _peers import available_peers
 
-        args.methods = ["forestseg", "forestseg-chm"] + [m for m in METHODS[2:] if m in available_peers()]
+        args.methods = METHODS[:3] + [m for m in METHODS[3:] if m in available_peers()]
     if args.write:
         args.write.mkdir(parents=True, exist_ok=True)
     rows = []

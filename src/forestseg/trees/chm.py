@@ -351,7 +351,8 @@ class CHMSegmenter(Configurable):
         by_height = np.argsort(ctx.hag) if self.crown_gap is not False else None
         labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell, by_height)
         min_points = max(int(np.ceil(self.min_crown_area * ctx.info.get("points_per_m2", 0.0))), 1)
-        small = np.bincount(whole, minlength=len(tops) + 1)[1:] < min_points  # per top, understorey included
+        # per top, its understorey included
+        small = np.bincount(whole, minlength=len(tops) + 1)[1:len(tops) + 1] < min_points
         n_small = int(small.sum())
         if n_small:
             # a crown of a handful of points is a bump of its neighbour's or a stray return: without its top
