@@ -1,6 +1,6 @@
 """Trees on the real airborne references: forestseg against the CHM methods a user would pick.
 
-    PYTHONPATH=src python benchmarks/airborne_trees.py                    # every plot, every method (~5 min)
+    PYTHONPATH=src python benchmarks/airborne_trees.py                    # every plot, every method (~10 min)
     PYTHONPATH=src python benchmarks/airborne_trees.py --methods forestseg skimage-watershed-3m
     PYTHONPATH=src python benchmarks/airborne_trees.py --sweep --set min_dynamic=0 --set window=3
     bash benchmarks/peers/setup.sh skimage                                # first, for the watershed rows
