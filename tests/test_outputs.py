@@ -117,6 +117,17 @@ def test_run_keeps_lidrs_tree_ids_and_the_las_version(lidr_plot, run_out):
     assert laspy.read(path)["treeID"].dtype == np.float64  # the input untouched
 
 
+def test_a_tiled_run_keeps_lidrs_tree_ids(lidr_plot, tmp_path, capsys):
+    path, tree_id, _ = lidr_plot
+    out = tmp_path / "tiles"
+    assert main(["run", str(path), "-o", str(out), "--set", "trees.method=chm", "--set", "layers.min_points=100",
+                 "--tile-size", "20", "--workers", "1", "-q"]) == 0
+    assert sum("treeID_input" in line for line in capsys.readouterr().err.splitlines()) == 1
+    las = laspy.read(out / "clouds" / path.name)
+    np.testing.assert_array_equal(las["treeID_input"], tree_id)
+    assert (str(las.header.version), las.point_format.id) == ("1.2", 1) and las["treeID"].dtype == np.int32
+
+
 def test_trees_keeps_the_input_field_with_one_warning(lidr_plot, tmp_path, capsys):
     path, tree_id, _ = lidr_plot
     out = tmp_path / "trees.laz"

@@ -35,7 +35,7 @@ from .. import report
 from ..io.settings import plain, to_toml
 from .config import AUTO, build
 from ..core.cloud import PointCloud
-from ..core.fields import settle_inputs, stash_inputs
+from ..core.fields import INPUT_SUFFIX, settle_inputs, stash_inputs
 from ..features.geometric import written_features
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from ..gis import crs_wkt, write_geotiff, write_gpkg
@@ -742,9 +742,17 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             view = []
             step = max(1, scan["points"] // 150_000)  # the report's viewer shows at most 150 000 points
             shown = ("treeID", "layer", "HeightAboveGround", "forestseg_class", "classification", *features)
-            for path, name in zip(labelled, names):
-                def chunks(path=path):
+            for source, path, name in zip(inputs, labelled, names):
+                # the input's fields of a name the run writes (lidR's treeID) kept as NAME_input, read from the
+                # input beside its labelled copy (the same points in the same order); heights the run may reuse
+                kept = _kept_fields(source, [f for f in written_fields(config) if f != "HeightAboveGround"])
+
+                def chunks(path=path, source=source, kept=kept):
+                    originals = io.iter_chunks(source, chunk_points) if kept else None
                     for chunk in io.iter_chunks(path, chunk_points):
+                        if kept:
+                            original = next(originals)
+                            chunk = chunk.with_fields(**{new: np.asarray(original[old]) for old, new in kept.items()})
                         cls, height, valid_idx, values = layer_values(chunk)
                         ours = asprs_classification(cls, np.asarray(chunk["layer"])).astype(np.uint8)
                         new = {"forestseg_class": ours, **written_features(values_all(chunk), fc["dtype"])}
@@ -790,6 +798,18 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed,
             "tiling": settings["tiling"]}
+
+
+def _kept_fields(path, names) -> dict:
+    """{field: NAME_input} for the fields of the LAS file `path` among `names`, with one warning line each."""
+    import laspy
+
+    with laspy.open(path) as reader:
+        present = set(reader.header.point_format.dimension_names)
+    kept = {n: n + INPUT_SUFFIX for n in names if n in present}
+    for name, new in kept.items():
+        log.warning("run: the input's field %s is kept as %s (forestseg writes its own %s)", name, new, name)
+    return kept
 
 
 def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, layers, settings, timings, counts,
