@@ -91,7 +91,7 @@ def test_trees_alone_are_measured_from_their_stem_bases_in_run_and_trees(tmp_pat
     hag = np.asarray(io.read(out / "cloud.laz")["HeightAboveGround"])
     assert np.mean(hag < -0.5) < 0.001  # CSF left 6.9 % of the points more than 0.5 m below its ground
     trees = np.genfromtxt(out / "trees.csv", delimiter=",", names=True)
-    assert np.median(trees["height"]) > 12.0  # the pines are 15-22 m tall; CSF's heights were 5 m too low
+    assert np.median(trees["height_m"]) > 12.0  # the pines are 15-22 m tall; CSF's heights were 5 m too low
 
 
 @pytest.mark.parametrize("parts", [("lidR", "MixedConifer.laz"), ("spanner_4platforms", "ALS_Clip.laz")],
@@ -102,4 +102,16 @@ def test_run_with_the_default_tree_method(parts, tmp_path):
     settings = _run(source, out)
     _check_products(source, out, settings)
     assert settings["trees"]["method"] == "gae" and "trees" not in settings.get("skipped", {})
-    assert np.asarray(laspy.read(out / "cloud.laz")["treeID"]).max() > 5
+    by_run = io.read(out / "cloud.laz")
+    assert np.asarray(by_run["treeID"]).max() > 5
+    # the verbs take the run's decisions: the same trees, heights and layers
+    assert main(["trees", str(source), "-o", str(tmp_path / "trees.laz"), "-q"]) == 0
+    by_trees = io.read(tmp_path / "trees.laz")
+    np.testing.assert_array_equal(by_trees["treeID"], by_run["treeID"])
+    np.testing.assert_array_equal(by_trees["HeightAboveGround"], by_run["HeightAboveGround"])
+    radius, min_points = settings["features"]["radius"], settings["layers"]["min_points"]
+    assert main(["layers", str(source), "-o", str(tmp_path / "layers"), "--radius", str(radius),
+                 "--min-points", str(min_points), "-q"]) == 0
+    by_layers = io.read(tmp_path / "layers" / "layers.laz")
+    np.testing.assert_array_equal(by_layers["layer"], by_run["layer"])
+    np.testing.assert_array_equal(by_layers["HeightAboveGround"], by_run["HeightAboveGround"])

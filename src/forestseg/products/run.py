@@ -673,7 +673,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             log.warning("layers skipped: %s", error)
         # the points of trees only: the table and the crown polygons need each tree's points together
         xyz_t, tree_t = np.concatenate([t[0] for t in trees_parts]), np.concatenate([t[2] for t in trees_parts])
-        table = tree_table(xyz_t, np.concatenate([t[1] for t in trees_parts]), tree_t)
+        table = tree_table(xyz_t, np.concatenate([t[1] for t in trees_parts]), tree_t, airborne=decided.airborne)
         crowns = crown_polygons(xyz_t[:, :2], tree_t)
         cells = crown_cells(xyz_t[:, :2], np.concatenate([t[1] for t in trees_parts]), tree_t, extent, cell)
         counts["trees"] = len(table["treeID"])
