@@ -65,6 +65,16 @@ _GAE_PRESETS = {
 _GAE_PRESETS["learned"] = dict(_GAE_PRESETS["default"], edge_cost="gae")
 
 
+#: The paper's radius outlier filter on the voxel centroids: neighbours within this many voxels, threshold mean
+#: + this many standard deviations (Section 2.1.1).
+PAPER_OUTLIER_VOXELS = 4.0
+PAPER_OUTLIER_MULTIPLIER = 2.0
+#: A graph piece whose lowest node is within this (m) above the stem band comes down to where stems are seen.
+GROUNDED_MARGIN = 1.0
+#: The band (m) above the understorey cut whose tree points pull the points below the cut into their tree.
+LOW_POINTS_BAND = 1.5
+
+
 _OFF_LENGTHS = ("understory_height", "max_edge_length")  # False (off_ok) switches these off
 
 
@@ -243,7 +253,8 @@ class GAESegmenter(Configurable):
         np.maximum.at(vstem, vox, stem_of[idx])
         keep = np.ones(len(centroids), dtype=bool)
         if cfg["outliers"] and len(centroids) > 2:
-            keep = ~RadiusOutliers(radius=4.0 * cfg["voxel_size"], multiplier=2.0).mask(centroids)
+            keep = ~RadiusOutliers(radius=PAPER_OUTLIER_VOXELS * cfg["voxel_size"],
+                                   multiplier=PAPER_OUTLIER_MULTIPLIER).mask(centroids)
         nodes = np.flatnonzero(keep)
         k = cfg["k"]
         if len(nodes) <= k:
@@ -323,7 +334,7 @@ class GAESegmenter(Configurable):
         _, piece = connected_components(graph, directed=False)
         piece_low = np.full(piece.max() + 1, np.inf)
         np.minimum.at(piece_low, piece, hag)
-        grounded = piece_low[piece[top_nodes]] <= STEM_BAND[1] + 1.0
+        grounded = piece_low[piece[top_nodes]] <= STEM_BAND[1] + GROUNDED_MARGIN
         extra = top_nodes[((owner == 0) & grounded) | ((owner > 0) & (offset > reach))]
         group = _one_crown(xyz[extra], hag[extra], piece[extra], cfg["crown_ratio"]) if cfg["merge_tops"] \
             else np.arange(len(extra))
@@ -583,9 +594,10 @@ def _filter_segments(label, hag, min_height, min_voxels, relative_height=0.0):
 
 
 def _attach_low_points(ctx, labels, low, voxel_size):
-    """Points under the understory cut, within one voxel (xy) of a tree point in the 1.5 m above the cut
+    """Points under the understory cut, within one voxel (xy) of a tree point in the :data:`LOW_POINTS_BAND`
+    above the cut
     (the stem continuing downwards), take that tree's id."""
-    band = (labels > 0) & (ctx.hag >= low) & (ctx.hag < low + 1.5)
+    band = (labels > 0) & (ctx.hag >= low) & (ctx.hag < low + LOW_POINTS_BAND)
     below = ctx.vegetation(-np.inf) & (ctx.hag < low)
     if not band.any() or not below.any():
         return labels

@@ -11,6 +11,14 @@ cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 STEM_BAND = (0.5, 2.0)  # m above ground: below most crowns, above grass and most shrubs
 
+# What makes a column of points a stem ring when its layers are too thin to fill (sparse backpack scans):
+RING_MIN_POINTS = 8  # a circle needs points all round it
+RING_RADIUS = (0.05, 0.6)  # m: from a sapling's stem to a large trunk
+RING_MAX_MISFIT = 0.15  # mean distance to the circle, as a share of its radius: points on it, not a blob
+RING_MAX_INNER = 0.05  # share of the points in the circle's inner half: an empty centre, not a bush
+RING_SECTORS = 16  # the circle's sectors ...
+RING_MIN_SEEN = 0.5  # ... of which a ring covers at least this share: an arc seen from one side counts
+
 
 def find_stems(xyz: np.ndarray, hag: np.ndarray, band=STEM_BAND, cell: float = 0.1, layer: float = 0.1,
                min_fill: float = 0.6, max_width: float = 3.0, min_cells: int = 3, merge_distance: float = 1.0,
@@ -117,17 +125,18 @@ def _add_ring_stems(xy: np.ndarray, fine: np.ndarray, coarse: np.ndarray, merge_
     d = np.hypot(*(q - centre[lab]).T)
     misfit = np.bincount(lab, weights=np.abs(d - radius[lab]), minlength=n + 1) / np.maximum(count, 1)
     inside = np.bincount(lab, weights=(d < 0.5 * radius[lab]).astype(float), minlength=n + 1) / np.maximum(count, 1)
-    sector = (np.floor((np.arctan2(*(q - centre[lab]).T[::-1]) + np.pi) / (np.pi / 8)).astype(np.int64)) % 16
-    seen = np.bincount(np.unique(lab * 16 + sector) // 16, minlength=n + 1) / 16.0
+    width = 2 * np.pi / RING_SECTORS
+    sector = np.floor((np.arctan2(*(q - centre[lab]).T[::-1]) + np.pi) / width).astype(np.int64) % RING_SECTORS
+    seen = np.bincount(np.unique(lab * RING_SECTORS + sector) // RING_SECTORS, minlength=n + 1) / RING_SECTORS
     with np.errstate(invalid="ignore"):  # no circle (too few points, collinear): NaN radius, no ring
-        ring = (count >= 8) & (radius >= 0.05) & (radius <= 0.6) & (misfit <= 0.15 * radius) & (inside <= 0.05) & \
-            (seen >= 0.5)
+        ring = ((count >= RING_MIN_POINTS) & (radius >= RING_RADIUS[0]) & (radius <= RING_RADIUS[1])
+                & (misfit <= RING_MAX_MISFIT * radius) & (inside <= RING_MAX_INNER) & (seen >= RING_MIN_SEEN))
     ring[0] = False
     cand = np.flatnonzero(ring)
     if len(cand):
         # hollow among all the band's points too: a few columns of a bush's surface can pass for an arc
         ring[cand] = cKDTree(xy).query_ball_point(centre[cand], 0.5 * radius[cand],
-                                                  return_length=True) <= 0.05 * count[cand]
+                                                  return_length=True) <= RING_MAX_INNER * count[cand]
         if fine.max() > 0:
             near, _ = cKDTree(_centres(xy, fine)).query(centre[cand], distance_upper_bound=merge_distance)
             ring[cand] &= ~np.isfinite(near)

@@ -14,6 +14,10 @@ TABLE_FIELDS = ("treeID", "x", "y", "apex_x", "apex_y", "apex_z", "height", "dbh
 #: Largest RMS distance (m) of a DBH section's points to their circle: a stem seen from the ground lies within
 #: a few cm of it, a whorl of branch stubs around a hidden stem does not.
 MAX_RING_RMS = 0.04
+DBH_MAX_RELATIVE_RMS = 0.2  # ... and within this share of its radius: small stems are measured as closely
+DBH_MIN_POINTS = 5  # a circle through fewer points is any three points' circle
+DBH_MAX_RADIUS = 1.5  # m: no stem is wider than 3 m at breast height
+DBH_MAX_INNER = 0.1  # share of the section's points in the circle's inner half: branches or foliage, no ring
 #: On airborne data a tree's points below this height (m) come only from the low band under its crown cells
 #: (stem foot, shrubs, low branches: CHMSegmenter's low_points_from), so a lowest point there measures no crown
 #: base; a crown whose lowest point is higher hangs above a gap the scan saw.
@@ -94,7 +98,8 @@ def tree_table(xyz: np.ndarray, hag: np.ndarray, tree_id: np.ndarray, stem_band=
     gb = group[breast]
     inner = np.hypot(*(pts[breast, :2] - centre[gb]).T) < 0.5 * radius[gb]
     inner_share = np.bincount(gb, weights=inner.astype(float), minlength=n) / np.maximum(n_breast, 1)
-    fitted = (n_breast >= 5) & (radius < 1.5) & (rms <= np.minimum(0.2 * radius, MAX_RING_RMS)) & (inner_share <= 0.1)
+    fitted = ((n_breast >= DBH_MIN_POINTS) & (radius < DBH_MAX_RADIUS)
+              & (rms <= np.minimum(DBH_MAX_RELATIVE_RMS * radius, MAX_RING_RMS)) & (inner_share <= DBH_MAX_INNER))
     dbh = np.where(fitted, 2.0 * radius, np.nan)
     x = np.where(fitted, centre[:, 0], x)
     y = np.where(fitted, centre[:, 1], y)
