@@ -273,3 +273,14 @@ def test_every_command_writes_settings_that_run_accepts(plot, tmp_path):
             assert config["layers"]["min_points"] == 50 and config["features"]["radius"] == 0.7
         if name == "trees":
             assert config["trees"]["method"] == "chm" and config["trees"]["th_seed"] == 0.4
+
+
+@pytest.mark.parametrize("option", [["--workers", "1.5"], ["--workers", "0"], ["--tile-size", "-3"],
+                                    ["--buffer", "nan"], ["--scheduler", "localhost"]])
+def test_tiling_options_are_checked_before_reading_in_one_line(option, plot, tmp_path, capsys):
+    """argparse would print its usage block; a declared option is one line, like every other bad value."""
+    out = tmp_path / "out"
+    assert main(["run", str(plot), "-o", str(out), "-q", *option]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and option[0].lstrip("-").replace("-", "_")[:5] in err.replace("-", "_")
+    assert not out.exists()
