@@ -16,7 +16,7 @@ Data (../shared/data, or $FORESTSEG_SHARED_DATA):
         ground and inside a mapped quadrant; one to one (Hungarian) within 3 m. Summary: micro F1 (TP, trees
         and stems summed over the plots).
 Every method gets the cloud without its reference fields; the heights of the scoring (apex heights) are
-forestseg's (`prepare`) for every method, and the peers get them as their heights above ground. The defaults
+forestseg's (`segment_context`) for every method, and the peers get them as their heights above ground. The defaults
 are chosen on the mean of the three summaries (artemis mean, flanders mean, NEON micro F1).
 
 Methods: forestseg (`segment_trees(cloud)`, the default a user runs), forestseg-chm (`CHMSegmenter()`),
@@ -154,10 +154,10 @@ def segment(method: str, cloud, ctx, settings=None):
 
 
 def run_case(method: str, dataset: str, write: Path | None = None) -> dict:
-    from forestseg.trees import prepare
+    from forestseg.trees import segment_context
 
     cloud, ref = load(dataset)
-    ctx = prepare(cloud)
+    ctx = segment_context(cloud)
     pred, seconds, peak = segment(method, cloud, ctx)
     if peak is None:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -217,12 +217,12 @@ def table(rows) -> str:
 
 def sweep(settings_list, datasets) -> None:
     """CHMSegmenter settings on contexts prepared once (what segment_trees does after preparing)."""
-    from forestseg.trees import CHMSegmenter, prepare
+    from forestseg.trees import CHMSegmenter, segment_context
 
     data = {}
     for d in datasets:
         cloud, ref = load(d)
-        data[d] = (cloud, ref, prepare(cloud))
+        data[d] = (cloud, ref, segment_context(cloud))
     short = [d.split("-", 1)[1] for d in datasets]
     print("| settings | " + " | ".join(short) + " | artemis mean | flanders mean | NEON micro | mean of 3 | s |")
     for settings in settings_list:

@@ -96,12 +96,12 @@ def main(argv=None):
                         help="one CHMSegmenter setting (repeat); without any, the README's sweep")
     args = parser.parse_args(argv)
     from forestseg.core.params import parse_text
-    from forestseg.trees import CHMSegmenter, prepare
+    from forestseg.trees import CHMSegmenter, segment_context
 
     data = {}
     for name, loader in {**COMPOSITES, **OTHERS}.items():
         cloud, ref, stems = _load(name, loader)
-        data[name] = (cloud, ref, stems, prepare(cloud))
+        data[name] = (cloud, ref, stems, segment_context(cloud))
     declared = {p.name: p for p in CHMSegmenter.PARAMS}
     settings = [dict((k, parse_text(declared[k], v)) for k, v in (s.split("=", 1) for s in args.set))] \
         if args.set else SWEEP

@@ -65,12 +65,15 @@ def _file(*parts):
 
 def _flanders(area):
     """Vegetation points only (no ground): heights above the lowest points, as a user would give them."""
-    from forestseg.trees import lower_envelope
+    import dataclasses
+
+    from forestseg.preprocessing import prepare, survey
 
     cloud = _file("flanders_reference_trees", f"SA{area}_merged_reference.laz")
     ref = np.where(np.asarray(cloud["element_type"]) == 1, np.asarray(cloud["element_id"]), 0).astype(np.int64)
     keep = {k: v for k, v in cloud.attrs.items() if k not in ("element_id", "element_type")}
-    keep["HeightAboveGround"] = np.maximum(cloud.xyz[:, 2] - lower_envelope(cloud.xyz)[0], 0.0)
+    alone = dataclasses.replace(survey([cloud]), ground="trees alone")
+    keep["HeightAboveGround"] = prepare(cloud, alone)[1]
     from forestseg import PointCloud
 
     return PointCloud(cloud.xyz, keep, header=cloud.header, source=cloud.source), ref, None
@@ -167,11 +170,11 @@ def picture(path: Path, xyz: np.ndarray, pred: np.ndarray, title: str, max_point
 
 
 def run_case(method: str, dataset: str, pictures: Path | None = None) -> dict:
-    from forestseg.trees import CHMSegmenter, GAESegmenter, prepare, segment_trees
+    from forestseg.trees import CHMSegmenter, GAESegmenter, segment_context, segment_trees
 
     load, scorer = DATASETS[dataset]
     cloud, ref, stems = load()
-    ctx = prepare(cloud)  # heights and vegetation for the in-tree share, the same for every method
+    ctx = segment_context(cloud)  # heights and vegetation for the in-tree share, the same for every method
     veg = ~ctx.noise & ~ctx.ground
     t0 = time.perf_counter()
     if method in FORESTSEG:

@@ -16,7 +16,6 @@ Rows (every run writes one output per input, then the outputs are removed):
     python benchmarks/scale.py --scale 0.25         # a quarter of every file's side: 1/16 of the points
 """
 import argparse
-import math
 import shutil
 import sys
 import tempfile

@@ -95,10 +95,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from forestseg import read
     from forestseg.evaluation.matching import match_positions
-    from forestseg.trees import GAESegmenter, find_stems, prepare, segment_trees
+    from forestseg.trees import GAESegmenter, find_stems, segment_context, segment_trees
 
     clouds = {p: read(str(R.SHARED / "spanner_4platforms" / f"{p}_Clip.laz")) for p in ("ALS", "UAS", "MLS")}
-    mls = prepare(clouds["MLS"])
+    mls = segment_context(clouds["MLS"])
     ref = stem_rings(mls.xyz[~mls.noise], mls.hag[~mls.noise])
     print(f"MLS stem rings: {len(ref)} (radius {ref[:, 2].min():.2f}-{ref[:, 2].max():.2f} m)")
     _, stems = find_stems(mls.xyz, np.where(mls.vegetation(-np.inf), mls.hag, -1.0))

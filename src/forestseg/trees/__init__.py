@@ -34,10 +34,10 @@ from ..grid.raster import canopy_height_model
 from .chm import CHMSegmenter, locate_tops, locate_tops_points, top_dynamics
 from .gae import GAESegmenter
 from .measure import isolated_points
-from .segment import GROUND_HEIGHT, SegmentContext, context, segment_trees
+from .segment import GROUND_HEIGHT, SegmentContext, context, segment_context, segment_trees
 from .stems import STEM_BAND, find_stems
 from .table import TABLE_FIELDS, tree_table
 
 __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model", "locate_tops",
            "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "find_stems", "isolated_points",
-           "context", "SegmentContext", "STEM_BAND", "GROUND_HEIGHT"]
+           "context", "segment_context", "SegmentContext", "STEM_BAND", "GROUND_HEIGHT"]

@@ -90,6 +90,22 @@ def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarra
     return out
 
 
+def segment_context(cloud: PointCloud, platform: str | None = None, survey: Survey | None = None) -> SegmentContext:
+    """What :func:`segment_trees` gives its algorithm: the cloud prepared as ``forestseg run`` prepares it when
+    it has no heights (:func:`forestseg.preprocessing.prepare`), then :func:`context` (for benchmarks that
+    run several algorithms on one preparation)."""
+    if platform is not None:
+        check_platform(platform)
+    cloud.check()
+    work = cloud
+    if "HeightAboveGround" not in cloud.attrs:
+        classes, hag, decided = prepare(cloud, survey)
+        work = cloud.with_fields(classification=classes, HeightAboveGround=hag)
+    else:
+        decided = measure([cloud]) if survey is None else survey
+    return context(work, decided.with_platform(platform))
+
+
 def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", return_info: bool = False,
                   platform: str | None = None, survey: Survey | None = None):
     """Segment individual trees.
@@ -136,18 +152,8 @@ def segment_trees(cloud: PointCloud, algorithm=None, attribute: str = "treeID", 
     check_family(algorithm, "its", "segment_trees")
     if not isinstance(attribute, str) or not attribute:
         raise InvalidParameterError(f"segment_trees: attribute must be a non-empty string, got {attribute!r}")
-    if platform is not None:
-        check_platform(platform)
-    cloud.check()
     t0 = time.perf_counter()
-    work = cloud
-    if "HeightAboveGround" not in cloud.attrs:
-        classes, hag, decided = prepare(cloud, survey)
-        work = cloud.with_fields(classification=classes, HeightAboveGround=hag)
-    else:
-        decided = measure([cloud]) if survey is None else survey
-    decided = decided.with_platform(platform)
-    ctx = context(work, decided)
+    ctx = segment_context(cloud, platform, survey)
     min_h = algorithm.lowest_tree_height()
     if ctx.noise.all():
         raise EmptyCloudError(f"segment_trees: {cloud.source}: every point is noise")
