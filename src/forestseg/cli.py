@@ -25,7 +25,7 @@ class Progress:
     def __init__(self, steps, quiet: bool):
         from tqdm import tqdm
 
-        self.bar = tqdm(total=len(steps), disable=quiet, file=sys.stderr, leave=False,
+        self.bar = tqdm(total=len(steps), disable=quiet or None, file=sys.stderr, leave=False,
                         bar_format="{desc:<28} {bar} {n_fmt}/{total_fmt} [{elapsed}]")
         self.timings: dict[str, float] = {}
         self._current = None

@@ -682,7 +682,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             return (cls, np.asarray(chunk["HeightAboveGround"], dtype=np.float64),
                     *_valid_values(chunk, features))
 
-        for path in tqdm(labelled, desc="tables", disable=quiet, file=sys.stderr, unit="file"):
+        for path in tqdm(labelled, desc="tables", disable=quiet or None, file=sys.stderr, unit="file"):
             flagged.append(0)
             for chunk in io.iter_chunks(path, chunk_points):
                 cls, height, valid_idx, values = layer_values(chunk)

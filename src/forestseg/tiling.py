@@ -125,12 +125,18 @@ def scan_inputs(paths) -> list[InputFile]:
         if not path.is_file():
             raise InputError(f"{path}: no such file")
         try:
+            io.check_las_file(path)
             with laspy.open(path) as reader:
                 header = reader.header
                 io.check_las_header(path, header)
                 if copc.is_copc(path):
                     copc.nodes(path)  # its octree checked against the header and the file size
                 bounds = (float(header.mins[0]), float(header.mins[1]), float(header.maxs[0]), float(header.maxs[1]))
+                # the tiles are laid out from these bounds: they must be numbers a point of the file can have
+                reach = 2.0**31 * np.asarray(header.scales) + np.abs(np.asarray(header.offsets))
+                if not (np.isfinite(bounds).all() and bounds[0] <= bounds[2] and bounds[1] <= bounds[3]
+                        and (np.abs(bounds) <= np.tile(reach[:2], 2)).all()):
+                    raise InputError(f"{path}: damaged header bounds {list(bounds)}")
                 inputs.append(InputFile(os.path.abspath(path), int(header.point_count), bounds,
                                         crs_key(header), fingerprint(path)))
                 headers.append(header)
@@ -526,7 +532,8 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                     pending.add(future)
 
             submit_ready()
-            bar = tqdm(total=len(keys), initial=len(keys) - len(todo), disable=quiet, desc=f"{stage.name} tiles",
+            bar = tqdm(total=len(keys), initial=len(keys) - len(todo), disable=quiet or None,
+                       desc=f"{stage.name} tiles",
                        file=sys.stderr, unit="tile")
             for future, result, error in _completed(client, pending, scheduler, worker_timeout):
                 if future.key in file_of:  # a retiling task
@@ -642,7 +649,8 @@ def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, do
         return array
 
     fields_of = []
-    for file_index, item in enumerate(tqdm(files, desc="merge tiles", disable=quiet, file=sys.stderr, unit="file")):
+    for file_index, item in enumerate(tqdm(files, desc="merge tiles", disable=quiet or None, file=sys.stderr,
+                                           unit="file")):
         values: dict[str, np.ndarray] = {}
         best = disk_array(f"{file_index}.priority", np.uint8, 255)  # priority of the record kept for each point
         for key, name in zip(keys, names):
@@ -683,7 +691,7 @@ def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, do
         del values, best
     # trees that lost every point to a neighbour tile leave no gap in the ids
     dense = {n: np.setdiff1d(np.concatenate(u), [0]) for n, u in used_ids.items()}
-    for file_index, (item, out) in enumerate(tqdm(list(zip(files, outputs)), desc="write", disable=quiet,
+    for file_index, (item, out) in enumerate(tqdm(list(zip(files, outputs)), desc="write", disable=quiet or None,
                                                   file=sys.stderr, unit="file")):
         values = {n[len("value_"):]: np.load(merged_dir / f"{file_index}.{n}.npy", mmap_mode="r")
                   for n in fields_of[file_index]}

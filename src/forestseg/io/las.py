@@ -11,7 +11,7 @@ from .._outputs import atomic_path
 from ..cloud import PointCloud
 from ..errors import InputError
 from .filetypes import LAS_SUFFIXES, file_type
-from .las_header import check_las_header, extra_no_data
+from .las_header import check_las_file, check_las_header, extra_no_data
 
 
 # When extra fields are added to a LAS file of an old point format, it moves to the LAS 1.4 format
@@ -46,12 +46,17 @@ def read_las(path: Path) -> PointCloud:
     import laspy
 
     try:
+        check_las_file(path)  # before laspy: a damaged record count or chunk table would hang or abort it
         with laspy.open(path) as reader:
             check_las_header(path, reader.header)
             las = reader.read()
     except InputError:
         raise
     except Exception as error:  # laspy, lazrs and numpy all raise their own types for broken files
+        raise _las_error(path, error) from None
+    except BaseException as error:  # a panic in lazrs (pyo3's PanicException) is no Exception
+        if isinstance(error, (KeyboardInterrupt, SystemExit, GeneratorExit)):
+            raise
         raise _las_error(path, error) from None
     if len(las.points) != las.header.point_count:
         raise InputError(f"{path}: truncated file ({len(las.points)} of {las.header.point_count} points)")
@@ -66,6 +71,7 @@ def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
     if file_type(path) not in LAS_SUFFIXES:
         raise InputError(f"{path}: chunked reading needs a LAS/LAZ file")
     try:
+        check_las_file(path)
         with laspy.open(path) as reader:
             check_las_header(path, reader.header)
             for points in reader.chunk_iterator(chunk_size):

@@ -74,6 +74,8 @@ def _parse_ply(path: Path) -> PointCloud:
             raw = handle.read(dtype.itemsize * count)
             if len(raw) < dtype.itemsize * count:
                 raise InputError(f"{path}: truncated PLY file")
+            if len(elements) == 1 and len(handle.read(dtype.itemsize)) == dtype.itemsize:
+                raise InputError(f"{path}: the PLY file holds more vertices than the {count} of its header")
             data = np.frombuffer(raw, dtype=dtype, count=count)
             columns = {name: data[name].astype(data[name].dtype.newbyteorder("=")) for name, _ in props}
         else:

@@ -1,0 +1,196 @@
+"""Fault probe 2 (issue 21): inputs never touched, outputs all or nothing, no crash on any byte. Each case
+failed before its fix."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import forestseg
+from forestseg import io
+from forestseg.cli import main
+from forestseg.cloud import PointCloud
+
+SRC = str(Path(forestseg.__file__).resolve().parents[1])  # the forestseg under test, for subprocesses
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def _cloud(n=300, seed=0, **fields) -> PointCloud:
+    rng = np.random.default_rng(seed)
+    xyz = np.column_stack([rng.uniform(0, 20, n), rng.uniform(0, 20, n), rng.uniform(0, 10, n)])
+    return PointCloud(xyz, {k: v for k, v in fields.items()})
+
+
+# ----------------------------------------------------------------------------------------------- fuzz
+_FUZZ_RUNNER = r"""
+import faulthandler, io as _io, json, sys
+from forestseg.cli import main
+for path in sys.argv[1:]:
+    faulthandler.dump_traceback_later(30, exit=True)  # a hang, even inside compiled code, ends the run
+    out, err = _io.StringIO(), _io.StringIO()
+    sys.stdout, sys.stderr = out, err
+    try:
+        code = main(["info", path])
+    except BaseException as error:
+        code = f"raised {type(error).__name__}: {error}"
+    finally:
+        sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
+    faulthandler.cancel_dump_traceback_later()
+    print(json.dumps({"path": path, "code": code, "err": err.getvalue()}), flush=True)
+"""
+
+
+def _fuzz_sources(root: Path) -> list[Path]:
+    import laspy
+
+    rng = np.random.default_rng(3)
+    n = 400
+    cloud = _cloud(n, intensity=rng.integers(0, 500, n).astype(np.uint16),
+                   classification=rng.integers(1, 6, n).astype(np.uint8))
+    sources = [io.write(cloud, root / "v14.las"), io.write(cloud, root / "v14.laz")]
+    old = laspy.create(point_format=1, file_version="1.2")  # a LAS 1.2 file: no point count per chunk
+    old.header.scales, old.header.offsets = [0.01] * 3, [0.0] * 3
+    old.x, old.y, old.z = cloud.xyz.T
+    old.intensity = cloud["intensity"]
+    old.gps_time = np.arange(n, dtype=float)
+    for suffix in (".las", ".laz"):
+        path = root / f"v12{suffix}"
+        old.write(str(path))
+        sources.append(path)
+    return sources
+
+
+def test_fuzzed_las_and_laz_are_read_or_refused_in_one_line(tmp_path):
+    """Seeded truncations and byte flips of small LAS/LAZ files (1.2 and 1.4, plain and compressed): every
+    one is read (exit 0) or refused with one line (exit 2); never a signal, a traceback or a hang."""
+    rng = np.random.default_rng(21)
+    cases = []
+    for source in _fuzz_sources(tmp_path):
+        data = source.read_bytes()
+        size = len(data)
+        for number in range(100):
+            damaged = bytearray(data)
+            if number < 20:  # truncated, mostly inside the header, the records and the first points
+                cut = int(rng.integers(0, min(size, 600))) if number < 12 else int(rng.integers(0, size))
+                damaged = damaged[:cut]
+            else:  # bytes flipped: the header and records most often, anywhere else too
+                for _ in range(int(rng.integers(1, 4))):
+                    at = int(rng.integers(0, min(size, 400))) if rng.random() < 0.7 else int(rng.integers(0, size))
+                    damaged[at] ^= int(rng.integers(1, 256))
+            path = tmp_path / f"{source.stem}_{number}{source.suffix}"
+            path.write_bytes(bytes(damaged))
+            cases.append(path)
+    result = subprocess.run([sys.executable, "-c", _FUZZ_RUNNER, *map(str, cases)], capture_output=True,
+                            text=True, timeout=240, env={**os.environ, "PYTHONPATH": SRC})
+    assert result.returncode == 0, (result.returncode, result.stderr[-3000:])
+    seen = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    assert [s["path"] for s in seen] == [str(c) for c in cases]
+    refused = 0
+    for item in seen:
+        assert item["code"] in (0, 2), item
+        if item["code"] == 2:
+            refused += 1
+            lines = item["err"].strip().splitlines()
+            assert len(lines) == 1 and "Traceback" not in lines[0] and Path(item["path"]).name in lines[0], item
+    assert refused > len(cases) // 4  # most damage is noticed
+
+
+# ----------------------------------------------------------------------------------------------- 3-5: headers
+def _isprs(name: str) -> Path:
+    from _data import shared_data
+
+    return shared_data("isprs_filtertest", name)
+
+
+@pytest.mark.parametrize("offset, what", [(296, "chunks of"), (103, "VLRs")])
+def test_one_flipped_byte_of_samp54_is_one_line_not_an_abort_or_a_hang(offset, what, tmp_path):
+    """b[296]: the LAZ chunk size (lazrs allocated 119 GB and aborted); b[103]: the VLR count (laspy walked
+    four billion records)."""
+    data = bytearray(_isprs("samp54.laz").read_bytes())
+    data[offset] ^= 0xFF
+    bad = tmp_path / "flip.laz"
+    bad.write_bytes(bytes(data))
+    result = subprocess.run([sys.executable, "-m", "forestseg", "ground", str(bad), "-o", str(tmp_path / "g.laz")],
+                            capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONPATH": SRC})
+    assert result.returncode == 2, result.stderr[-2000:]
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "flip.laz" in lines[0] and what in lines[0], lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flip.laz"]
+
+
+def _with_count(source: Path, target: Path, count: int) -> Path:
+    import struct
+
+    data = bytearray(source.read_bytes())
+    struct.pack_into("<I", data, 107, count)
+    target.write_bytes(bytes(data))
+    return target
+
+
+def test_an_undercounting_las12_laz_header_is_refused(tmp_path, capsys):
+    """samp11.laz (LAS 1.2, no per-return counts) with its count halved read 19,005 of 38,010 points."""
+    source = _isprs("samp11.laz")
+    assert len(io.read(source)) == 38010
+    for count in (19005, 37900):
+        bad = _with_count(source, tmp_path / "under.laz", count)
+        assert main(["ground", str(bad), "-o", str(tmp_path / "g.laz"), "-q"]) == 2
+        assert "under.laz" in _one_error_line(capsys)
+        assert not (tmp_path / "g.laz").exists()
+
+
+@pytest.mark.parametrize("missing", [1000, 40])
+def test_an_undercount_within_the_last_chunk_of_a_generated_laz_is_refused(missing, tmp_path, capsys):
+    import laspy
+
+    n = 3000
+    las = laspy.create(point_format=1, file_version="1.2")
+    rng = np.random.default_rng(5)
+    las.x, las.y, las.z = rng.uniform(0, 50, n), rng.uniform(0, 50, n), rng.uniform(0, 20, n)
+    las.write(str(tmp_path / "p.laz"))
+    assert len(io.read(tmp_path / "p.laz")) == n
+    bad = _with_count(tmp_path / "p.laz", tmp_path / "under.laz", n - missing)
+    assert main(["info", str(bad)]) == 2
+    assert "the header says" in _one_error_line(capsys)
+
+
+def test_binary_ply_with_more_vertices_than_its_count_is_refused(tmp_path, capsys):
+    path = tmp_path / "p.ply"
+    io.write(_cloud(2000), path)
+    text = path.read_bytes().replace(b"element vertex 2000", b"element vertex 1000")
+    path.write_bytes(text)
+    assert main(["info", str(path)]) == 2
+    assert "p.ply" in _one_error_line(capsys)
+
+
+def test_huge_scale_is_refused(tmp_path, capsys):
+    import struct
+
+    path = io.write(_cloud(), tmp_path / "p.laz")
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<d", data, 131, 1e300)
+    path.write_bytes(bytes(data))
+    assert main(["info", str(path)]) == 2
+    assert "scale" in _one_error_line(capsys)
+
+
+def test_nan_header_bounds_in_a_tiled_run_is_one_line(tmp_path, capsys):
+    import struct
+
+    path = io.write(_cloud(), tmp_path / "p.laz")
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<d", data, 187, float("nan"))  # min x
+    path.write_bytes(bytes(data))
+    assert main(["features", str(path), "-o", str(tmp_path / "f.laz"), "--radius", "1", "--tile-size", "10",
+                 "--workers", "1", "-q"]) == 2
+    assert "bounds" in _one_error_line(capsys)
