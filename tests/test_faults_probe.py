@@ -194,3 +194,66 @@ def test_nan_header_bounds_in_a_tiled_run_is_one_line(tmp_path, capsys):
     assert main(["features", str(path), "-o", str(tmp_path / "f.laz"), "--radius", "1", "--tile-size", "10",
                  "--workers", "1", "-q"]) == 2
     assert "bounds" in _one_error_line(capsys)
+
+
+# ----------------------------------------------------------------------------------------------- 6: names
+def test_a_text_column_named_X_does_not_overwrite_the_coordinates(tmp_path, caplog):
+    path = tmp_path / "p.txt"
+    path.write_text("x y z X\n" + "".join(f"{i} {2 * i} {3 + i % 5} 5\n" for i in range(50)))
+    assert main(["voxelize", str(path), "-o", str(tmp_path / "p.las"), "--voxel-size", "0.001", "-q"]) == 0
+    out = io.read(tmp_path / "p.las")
+    order = np.argsort(out.xyz[:, 0])
+    assert np.allclose(out.xyz[order, 0], np.arange(50))
+    assert np.allclose(out["X_1"], 5)
+    assert "renamed" in caplog.text
+
+
+def test_the_las_writer_refuses_a_field_named_as_a_raw_coordinate(tmp_path):
+    from forestseg.errors import InputError
+
+    with pytest.raises(InputError, match="raw coordinate"):
+        io.write(_cloud(10, Y=np.ones(10)), tmp_path / "p.las")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".ply"])
+def test_fields_named_like_parts_of_xyz_are_kept(suffix, tmp_path):
+    n = 20
+    cloud = _cloud(n, xy=np.arange(n, dtype=np.float64), yz=np.full(n, 2.0), a=np.ones(n))
+    path = io.write(cloud, tmp_path / f"p{suffix}")
+    back = io.read(path)
+    assert set(back.attrs) == {"xy", "yz", "a"}
+    assert np.array_equal(back["xy"], np.arange(n))
+
+
+def test_duplicate_text_header_names_keep_every_column(tmp_path, caplog):
+    path = tmp_path / "p.csv"
+    path.write_text("x,y,z,a,a,x\n" + "".join(f"{i},{i},{i},1,2,3\n" for i in range(10)))
+    cloud = io.read(path)
+    assert sorted(cloud.attrs) == ["a", "a_2", "x_2"]
+    assert [float(cloud[n][0]) for n in ("a", "a_2", "x_2")] == [1.0, 2.0, 3.0]
+    assert "more than once" in caplog.text
+
+
+@pytest.mark.parametrize("header", ["x y z a", "x y z a b c"])
+def test_a_text_header_that_does_not_match_the_rows_is_refused(header, tmp_path, capsys):
+    path = tmp_path / "p.txt"
+    path.write_text(header + "\n" + "".join(f"{i} {i} {i} 1 2\n" for i in range(10)))
+    assert main(["info", str(path)]) == 2
+    assert "p.txt" in _one_error_line(capsys)
+
+
+# ----------------------------------------------------------------------------------------------- 10: scan angle
+@pytest.mark.parametrize("value", [200.0, -250.0])
+def test_scan_angle_rank_outside_las_is_refused_not_wrapped(value, tmp_path, capsys):
+    path = tmp_path / "p.txt"
+    path.write_text("x y z scan_angle_rank\n" + "".join(f"{i} {i} {i} {value}\n" for i in range(10)))
+    assert main(["voxelize", str(path), "-o", str(tmp_path / "o.las"), "--voxel-size", "0.01", "-q"]) == 2
+    assert "scan_angle_rank" in _one_error_line(capsys)
+    assert not (tmp_path / "o.las").exists()
+
+
+def test_scan_angle_rank_inside_las_is_written(tmp_path):
+    cloud = _cloud(10, scan_angle_rank=np.linspace(-90, 90, 10), extra=np.ones(10))
+    back = io.read(io.write(cloud, tmp_path / "p.las"))
+    assert np.allclose(back["scan_angle"] * 0.006, np.linspace(-90, 90, 10), atol=0.003)

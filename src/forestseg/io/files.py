@@ -1,6 +1,7 @@
 """Read and write a point-cloud file, the format chosen by the extension; every write all or nothing."""
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from .._outputs import atomic_path
@@ -8,6 +9,8 @@ from ..cloud import PointCloud
 from ..errors import InputError
 from . import las, npy, ply, text
 from .filetypes import LAS_SUFFIXES, file_type
+
+log = logging.getLogger(__name__)
 
 
 def read(path, *, check: bool = True) -> PointCloud:
@@ -29,8 +32,25 @@ def read(path, *, check: bool = True) -> PointCloud:
     if suffix in LAS_SUFFIXES:
         reader = las.read_las
     cloud = reader(path)
+    if suffix not in LAS_SUFFIXES:
+        _rename_reserved(cloud, path)
     cloud.source = str(path)
     return cloud.check() if check else cloud
+
+
+# laspy's raw integer coordinates: a field of that name would be written over them (every x 1.005)
+RESERVED_FIELDS = ("X", "Y", "Z")
+
+
+def _rename_reserved(cloud: PointCloud, path: Path) -> None:
+    """A field of a text, PLY or .npy file named as a LAS raw coordinate is renamed, with a warning."""
+    for name in [n for n in cloud.attrs if n in RESERVED_FIELDS]:
+        new, number = f"{name}_1", 1
+        while new in cloud.attrs or new.lower() in ("x", "y", "z"):
+            number += 1
+            new = f"{name}_{number}"
+        cloud.attrs = {(new if n == name else n): v for n, v in cloud.attrs.items()}
+        log.warning("%s: field %r renamed %r (X, Y and Z are the raw coordinates of LAS files)", path, name, new)
 
 
 def write(cloud: PointCloud, path) -> Path:

@@ -157,10 +157,14 @@ def _las_record(cloud: PointCloud, header, where):
     target = set(record.point_format.dimension_names)
     no_data = extra_no_data(cloud.header)
     for name, values in cloud.attrs.items():
+        if name in _XYZ_RAW:  # laspy's raw coordinates: written from cloud.xyz only
+            raise InputError(f"{where}: field {name!r} has the name of a LAS raw coordinate; rename it")
         if name in no_data and np.asarray(values).dtype.kind == "f":
             values = np.where(np.isnan(values), no_data[name], values)
         if name == "scan_angle_rank" and "scan_angle" in target and name not in target:
-            record["scan_angle"] = np.round(np.asarray(values, dtype=np.float64) / 0.006).astype(np.int16)
+            # degrees to LAS 1.4 units of 0.006 degree, refused (not wrapped) outside int16
+            steps = np.round(np.asarray(values, dtype=np.float64) / 0.006)
+            record["scan_angle"] = _fitting(steps, np.dtype(np.int16), name, where)
         elif name in target:
             values = _fitting(values, np.asarray(record[name]).dtype, name, where)
             try:

@@ -23,7 +23,7 @@ def read_npy(path: Path) -> PointCloud:
             if field.shape or field.kind not in "biuf":
                 raise InputError(f"{path}: field {name!r} has dtype {field}; point fields must be numbers")
         xyz = np.column_stack([data[n].astype(np.float64) for n in "xyz"])
-        attrs = {n: np.ascontiguousarray(data[n]) for n in data.dtype.names if n not in "xyz"}
+        attrs = {n: np.ascontiguousarray(data[n]) for n in data.dtype.names if n not in ("x", "y", "z")}
         return PointCloud(xyz, attrs, None, str(path))
     if data.ndim != 2 or data.shape[1] < 3:
         raise InputError(f"{path}: expected an (n, 3+) array or a structured array, got shape {data.shape}")

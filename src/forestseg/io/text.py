@@ -18,6 +18,24 @@ def _is_number(token: str) -> bool:
     return True
 
 
+def _unique(names: list[str], path) -> list[str]:
+    """Header names made unique (a repeated name would drop a column), with a warning for each renamed."""
+    import logging
+
+    seen = {"x", "y", "z", *names[:3]}
+    out = names[:3]
+    for name in names[3:]:
+        new, number = name, 1
+        while new in seen:
+            number += 1
+            new = f"{name}_{number}"
+        if new != name:
+            logging.getLogger(__name__).warning("%s: column %r appears more than once: renamed %r", path, name, new)
+        seen.add(new)
+        out.append(new)
+    return out
+
+
 def read_text(path: Path) -> PointCloud:
     with open(path, "r", errors="replace") as handle:
         first = handle.readline()
@@ -36,6 +54,9 @@ def read_text(path: Path) -> PointCloud:
         names = [re.sub(r"\W", "_", t) or f"field_{i}" for i, t in enumerate(tokens)]
         if [n.lower() for n in names[:3]] != ["x", "y", "z"]:
             raise InputError(f"{path}: the first three columns must be x, y, z (found {', '.join(names[:3])})")
+        if len(names) != data.shape[1]:  # a column without a name, or a name without a column
+            raise InputError(f"{path}: the header names {len(names)} columns, the rows have {data.shape[1]}")
+        names = _unique(names, path)
     else:
         names = ["x", "y", "z"] + [f"field_{i}" for i in range(3, data.shape[1])]
     attrs = {name: data[:, i].copy() for i, name in enumerate(names) if i >= 3}
