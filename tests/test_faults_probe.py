@@ -257,3 +257,78 @@ def test_scan_angle_rank_inside_las_is_written(tmp_path):
     cloud = _cloud(10, scan_angle_rank=np.linspace(-90, 90, 10), extra=np.ones(10))
     back = io.read(io.write(cloud, tmp_path / "p.las"))
     assert np.allclose(back["scan_angle"] * 0.006, np.linspace(-90, 90, 10), atol=0.003)
+
+
+# ----------------------------------------------------------------------------------------------- 2: renames
+def _digests(folder) -> dict:
+    import hashlib
+
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(Path(folder).iterdir())}
+
+
+@pytest.fixture
+def voxelized(tmp_path):
+    """An input and a first command's outputs (o.laz, o.config.toml) in tmp_path."""
+    source = io.write(_cloud(500), tmp_path / "in.laz")
+    assert main(["voxelize", str(source), "-o", str(tmp_path / "o.laz"), "--size", "1", "-q"]) == 0
+    return source
+
+
+def test_a_rename_failing_part_way_puts_the_old_outputs_back(voxelized, tmp_path, capsys, monkeypatch):
+    from forestseg import _outputs
+
+    before = _digests(tmp_path)
+    real = os.replace
+
+    def failing(src, dst, *args, **kwargs):
+        if str(dst).endswith("o.config.toml") and ".tmp" in str(src):
+            raise OSError(28, "No space left on device", str(dst))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(_outputs.os, "replace", failing)
+    assert main(["voxelize", str(voxelized), "-o", str(tmp_path / "o.laz"), "--size", "2", "-q"]) == 2
+    assert "o.config.toml" in _one_error_line(capsys)
+    assert _digests(tmp_path) == before  # o.laz is the first run's again, and no temporary is left
+
+
+def test_a_rename_failing_part_way_removes_outputs_that_were_new(tmp_path, capsys, monkeypatch):
+    from forestseg import _outputs
+
+    source = io.write(_cloud(500), tmp_path / "in.laz")
+    real = os.replace
+
+    def failing(src, dst, *args, **kwargs):
+        if str(dst).endswith("o.config.toml"):
+            raise OSError(5, "Input/output error", str(dst))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(_outputs.os, "replace", failing)
+    assert main(["voxelize", str(source), "-o", str(tmp_path / "o.laz"), "--size", "1", "-q"]) == 2
+    capsys.readouterr()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.laz"]
+
+
+def test_an_immutable_settings_file_leaves_every_output_as_it_was(voxelized, tmp_path, capsys):
+    settings = tmp_path / "o.config.toml"
+    if subprocess.run(["chattr", "+i", str(settings)], capture_output=True).returncode != 0:
+        pytest.skip("chattr +i is not available on this file system")
+    try:
+        before = _digests(tmp_path)
+        assert main(["voxelize", str(voxelized), "-o", str(tmp_path / "o.laz"), "--size", "2", "-q"]) == 2
+        assert "o.config.toml" in _one_error_line(capsys)
+        assert _digests(tmp_path) == before
+    finally:
+        subprocess.run(["chattr", "-i", str(settings)], check=False)
+
+
+def test_an_old_version_kept_by_a_killed_rename_is_restored(tmp_path):
+    from forestseg import _outputs
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    (tmp_path / f".o.laz.{dead}-0123abcd.tmp.kept").write_text("old")
+    (tmp_path / f".p.laz.{dead}-0123abcd.tmp.kept").write_text("old")
+    (tmp_path / "p.laz").write_text("new")
+    _outputs.clean_stale(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o.laz", "p.laz"]
+    assert (tmp_path / "o.laz").read_text() == "old" and (tmp_path / "p.laz").read_text() == "new"

@@ -142,6 +142,14 @@ def clean_stale(folder) -> list[Path]:
         if not match or int(match["pid"]) == os.getpid() or _alive(int(match["pid"])):
             continue
         path = Path(entry.path)
+        target = path.with_name(match["name"])
+        if entry.name.endswith(".tmp" + _KEPT) and not os.path.lexists(target):
+            # a run killed while renaming its outputs: the old version goes back in place
+            with contextlib.suppress(OSError):
+                os.rename(path, target)
+                log.warning("%s: restored from a run that died while replacing it (pid %s)", target,
+                            match["pid"])
+                continue
         try:
             if entry.is_dir(follow_symlinks=False):
                 shutil.rmtree(path)
@@ -193,6 +201,21 @@ def atomic_path(path):
 
 # ----------------------------------------------------------------------------------------------- transactions
 _local = threading.local()
+_KEPT = ".kept"  # the extension of an output's old version held while a transaction renames (see clean_stale)
+
+
+def _keep_old(path: Path) -> Path | None:
+    """The old version of `path` under a temporary name (a hard link, or the file moved aside where links
+    are not possible), or None when there is none; an output that cannot be linked nor moved (immutable)
+    raises here, before any output is replaced."""
+    if not os.path.lexists(path):
+        return None
+    old = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{_KEPT}")
+    try:
+        os.link(path, old, follow_symlinks=False)
+    except OSError:  # no hard links on this file system: move it aside (an immutable file raises here)
+        os.rename(path, old)
+    return old
 
 
 class _Transaction:
@@ -216,14 +239,34 @@ class _Transaction:
         return item[1] if item else Path(path)
 
     def commit(self) -> None:
+        """Rename every staged temporary into place, or none: each existing output is first kept as a hard
+        link (else moved aside), so that a rename failing part-way (an immutable file, a full or lost file
+        system) puts the old files back; the kept versions are removed once every new one is in place."""
         items = list(self.pending.values())
+        kept: list[tuple[Path, Path | None]] = []  # (output, its old version or None), in rename order
+        done = 0
         try:
-            for index, (path, tmp) in enumerate(items):
+            for path, _ in items:
+                kept.append((path, _keep_old(path)))
+            for path, tmp in items:
                 os.replace(tmp, path)
+                done += 1
         except BaseException:
-            for _, tmp in items[index:]:
+            for index, (path, old) in enumerate(kept):
+                with contextlib.suppress(OSError):
+                    if old is not None:
+                        os.replace(old, path)
+                    elif index < done:  # a new output that had no old version
+                        os.unlink(path)
+                if old is not None:  # a hard link to a file that never left its place stays behind
+                    _unlink(old)
+            for _, tmp in items[done:]:
                 _unlink(tmp)
             raise
+        else:
+            for _, old in kept:
+                if old is not None:
+                    _unlink(old)
         finally:
             self.pending.clear()
 
