@@ -332,3 +332,58 @@ def test_an_old_version_kept_by_a_killed_rename_is_restored(tmp_path):
     _outputs.clean_stale(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o.laz", "p.laz"]
     assert (tmp_path / "o.laz").read_text() == "old" and (tmp_path / "p.laz").read_text() == "new"
+
+
+# ----------------------------------------------------------------------------------------------- 1: log, config
+def _xyz(path: Path, n=400) -> Path:
+    np.savetxt(path, _cloud(n).xyz)
+    return path
+
+
+@pytest.mark.parametrize("which", ["input", "output", "settings", "in_folder"])
+def test_log_file_naming_an_input_or_an_output_is_refused(which, tmp_path, capsys):
+    import hashlib
+
+    source = _xyz(tmp_path / "p.xyz")
+    before = hashlib.sha256(source.read_bytes()).hexdigest()
+    if which in ("input", "in_folder"):
+        command = ["run", str(source), "-o", str(tmp_path / "r"), "--set", "trees.method=chm"]
+    else:
+        command = ["voxelize", str(source), "-o", str(tmp_path / "v.laz"), "--size", "1"]
+    log_file = {"input": source, "output": tmp_path / "v.laz", "settings": tmp_path / "v.config.toml",
+                "in_folder": tmp_path / "r" / "log.txt"}[which]
+    if which == "in_folder":
+        (tmp_path / "r").mkdir()
+    assert main([*command, "-q", "--log-file", str(log_file)]) == 2
+    assert "--log-file" in _one_error_line(capsys) or which == "input"
+    assert hashlib.sha256(source.read_bytes()).hexdigest() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.xyz"] + (["r"] if which == "in_folder" else [])
+
+
+def test_log_file_in_a_missing_folder_is_one_line(tmp_path, capsys):
+    source = _xyz(tmp_path / "p.xyz")
+    code = main(["voxelize", str(source), "-o", str(tmp_path / "v.laz"), "--size", "1",
+                 "--log-file", str(tmp_path / "nonexistent" / "x.log")])
+    assert code == 2
+    assert "x.log" in _one_error_line(capsys)
+    assert not (tmp_path / "v.laz").exists()
+
+
+def test_log_file_elsewhere_gets_the_messages(tmp_path, capsys):
+    source = _xyz(tmp_path / "p.xyz")
+    assert main(["voxelize", str(source), "-o", str(tmp_path / "v.laz"), "--size", "1", "-q",
+                 "--log-file", str(tmp_path / "x.log")]) == 0
+    assert (tmp_path / "v.laz").exists() and (tmp_path / "x.log").exists()
+
+
+def test_a_config_inside_the_output_folder_is_refused(tmp_path, capsys):
+    source = _xyz(tmp_path / "p.xyz")
+    folder = tmp_path / "r1"
+    folder.mkdir()
+    config = folder / "config.toml"
+    config.write_text('[trees]\nmethod = "chm"\n')
+    (folder / ".forestseg-run.json").write_text('{"files": ["config.toml"]}')  # an earlier run's settings
+    assert main(["run", str(source), "-o", str(folder), "--config", str(config), "--overwrite", "-q"]) == 2
+    assert "config.toml" in _one_error_line(capsys)
+    assert config.read_text() == '[trees]\nmethod = "chm"\n'
+    assert sorted(p.name for p in folder.iterdir()) == [".forestseg-run.json", "config.toml"]

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -344,6 +345,8 @@ def cmd_run(args):
         value = getattr(args, name)
         if value is not None and value is not False:
             sets.append(f"run.{name}={str(value).lower()}")
+    if args.config:  # read before any output is written, but the user's file: never replaced with the folder
+        _outputs.check_outputs([], [args.config], dirs=[args.output])
     config, given = load_config(args.config, sets)  # every option checked before any data is read
     inputs = expand_inputs(args.input)
     run(inputs, args.output, config, given, reference=args.reference, overwrite=args.overwrite, quiet=args.quiet,
@@ -853,10 +856,61 @@ def _one_line(error: BaseException) -> str:
     return " ".join(text.split()) or type(error).__name__
 
 
+def _command_paths(args) -> tuple[list[Path], list[Path], list[Path]]:
+    """The files a command reads, the files it writes and the folders it fills, from its arguments (for the
+    checks of --log-file, which is opened before the command runs)."""
+    import glob
+
+    inputs = []
+    for name in ("input", "prediction", "reference", "config"):
+        value = getattr(args, name, None)
+        for spec in (value if isinstance(value, list) else [value] if value else []):
+            spec = str(spec)
+            if os.path.isdir(spec):
+                inputs += [p for p in Path(spec).iterdir() if p.is_file()]
+            elif any(ch in spec for ch in "*?["):
+                inputs += [Path(p) for p in glob.glob(spec)]
+            else:
+                inputs.append(Path(spec))
+    outputs = [Path(v) for v in (getattr(args, n, None) for n in ("output", "trees_csv", "stems_csv")) if v]
+    folders = []
+    if outputs and (args.command in ("run", "demo", "layers") or outputs[0].is_dir() or not outputs[0].suffix):
+        folders.append(outputs[0])
+    elif outputs:
+        outputs.append(_params_path(outputs[0]))
+    return inputs, outputs, folders
+
+
+def _check_log_file(args) -> None:
+    """--log-file is an output like any other: never an input, never another output, never inside a folder
+    the command replaces, and in a folder that exists."""
+    if not args.log_file:
+        return
+    path = Path(args.log_file)
+    inputs, outputs, folders = _command_paths(args)
+    _outputs.check_outputs([path], inputs, dirs=())
+    key = _outputs.identity(path)
+    for out in outputs:
+        if _outputs.identity(out) == key:
+            raise InvalidParameterError(f"{path}: --log-file names the output {out}")
+    real = Path(os.path.realpath(path))
+    for folder in folders:
+        if Path(os.path.realpath(folder)) in real.parents:
+            raise InvalidParameterError(f"{path}: --log-file lies in the output folder {folder}, whose contents "
+                                        "are replaced; write the log elsewhere")
+    if not path.parent.is_dir():
+        raise InvalidParameterError(f"{path}: --log-file's folder {path.parent} does not exist")
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _setup_logging(args)
+    try:
+        _check_log_file(args)
+        _setup_logging(args)
+    except Exception as error:  # before the command: one line, exit 2, nothing written
+        print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
+        return 2
     try:
         with _outputs.signals_as_interrupts():
             args.func(args)
