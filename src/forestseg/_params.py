@@ -81,8 +81,8 @@ class Param:
             bounds = []
             if self.low is not None:
                 bounds.append(f"{'>' if self.low_open else '>='} {self.low:g}")
-            if self.high is not None:
-                bounds.append(f"{'<' if self.high_open else '<='} {self.high:g}")
+            if self._high() is not None:
+                bounds.append(f"{'<' if self.high_open else '<='} {self._high():g}")
             if bounds:
                 text += " " + " and ".join(bounds)
         elif self.type is str:
@@ -119,6 +119,14 @@ class Param:
             raise InvalidParameterError(f"{prefix}{self.name} must be {self.allowed()}, got {value!r}")
         return normal
 
+    def _high(self):
+        """The upper bound: the declared one, else :data:`~forestseg.limits.MAX_LENGTH` for a length in m."""
+        if self.high is None and self.unit == "m":
+            from .limits import MAX_LENGTH
+
+            return MAX_LENGTH
+        return self.high
+
     def _normal(self, value):
         if self.type is bool:
             return (True, bool(value)) if isinstance(value, (bool, np.bool_)) else (False, None)
@@ -144,7 +152,8 @@ class Param:
         if self.type in (int, float):
             if self.low is not None and (normal < self.low or (self.low_open and normal == self.low)):
                 return False, None
-            if self.high is not None and (normal > self.high or (self.high_open and normal == self.high)):
+            high = self._high()
+            if high is not None and (normal > high or (self.high_open and normal == high)):
                 return False, None
         return True, normal
 

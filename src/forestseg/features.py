@@ -38,6 +38,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from . import limits
 from ._params import REQUIRED, Param
 from .errors import EmptyCloudError, InputError, InvalidParameterError
 
@@ -439,7 +440,7 @@ def _build_grid(xyz: np.ndarray, radius: float):
 
 # Work refused up front: more neighbour pairs than this (all points' neighbourhoods together) is hours of
 # compute, almost always a radius in the wrong unit.
-MAX_NEIGHBOR_PAIRS = 2e10
+MAX_NEIGHBOR_PAIRS = limits.MAX_NEIGHBOR_PAIRS
 
 
 def mean_neighbors(xyz, radius: float, sample: int = 256, seed: int = 0) -> float:

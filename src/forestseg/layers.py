@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import limits
 from .cloud import PointCloud
 from .errors import EmptyCloudError, InvalidParameterError
 from ._params import Param, check_values
@@ -59,7 +60,7 @@ DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``densit
 DENSITY_THRESHOLDS = (1.0 / 3.0, 2.0 / 3.0)  # vegetation fraction limits meadow|medium-dense|dense
 ASPRS_VEGETATION = (3, 4, 5)  # low, medium, high vegetation
 MIN_NEIGHBORS = 3  # number_of_neighbors (the point itself included) needed to be used: >= 2 other points
-MAX_SLICES = 10_000_000
+MAX_SLICES = limits.MAX_SLICES
 
 #: Options of the layers stage (``forestseg layers``, ``[layers]`` of ``forestseg run``); the feature radius
 #: and names are :data:`forestseg.features.FEATURES_PARAMS`.

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, _outputs, io, report
+from . import __version__, _outputs, io, limits, report
 from ._config import AUTO, build, plain, to_toml
 from .cloud import PointCloud
 from .errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
@@ -238,7 +238,7 @@ def _prepare_input(cloud: PointCloud, stage, action: str, bar: _Bar):
     return cloud, original, {"outliers_flagged": int(flagged.sum()), "ground_from": used}
 
 
-MAX_RASTER_CELLS = 200_000_000  # CHM / DTM grids: 1.6 GB of float64 each
+MAX_RASTER_CELLS = limits.MAX_RASTER_CELLS
 
 
 def _check_raster(clouds, cell) -> None:

@@ -16,6 +16,7 @@ import math
 import numpy as np
 from scipy import ndimage
 
+from . import limits
 from .errors import EmptyCloudError, InputError, InvalidParameterError
 from .preprocessing import ground_model
 
@@ -82,6 +83,7 @@ def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 
     if shape is None:
         shape = (int(rows.max()) + 1, int(cols.max()) + 1)
     shape = (int(shape[0]), int(shape[1]))
+    limits.check_grid(shape[0], shape[1], resolution, "CHM")
     chm = np.full(shape[0] * shape[1], -np.inf)
     np.maximum.at(chm, rows * shape[1] + cols, np.asarray(height, dtype=np.float64))
     chm = chm.reshape(shape)
@@ -146,6 +148,7 @@ def chm_grid(xyz: np.ndarray, height: np.ndarray | None = None, cell: float = 0.
         raise EmptyCloudError("chm: no points")
     xmin, ymax, rows, cols = grid_extent(xyz[:, :2], cell) if extent is None else extent
     rows, cols = int(rows), int(cols)
+    limits.check_grid(rows, cols, cell, "CHM")
     origin = (float(xmin), float(ymax) - rows * cell)
     r, c = grid_cells(xyz, origin, cell)
     keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols) & np.isfinite(values)
@@ -170,6 +173,7 @@ def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None 
         raise EmptyCloudError("dtm: no ground points")
     xmin, ymax, rows, cols = grid_extent(ground_xyz[:, :2], cell) if extent is None else extent
     rows, cols = int(rows), int(cols)
+    limits.check_grid(rows, cols, cell, "DTM")
     elevation = ground_model(ground_xyz, cell)
     cx = xmin + (np.arange(cols) + 0.5) * cell
     cy = ymax - (np.arange(rows) + 0.5) * cell

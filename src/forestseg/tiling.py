@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import copc, io, retile
+from . import copc, io, limits, retile
 from .cloud import PointCloud
 from ._params import Param, check_values
 from .errors import ForestsegError, InputError, InvalidParameterError
@@ -47,8 +47,8 @@ DEFAULT_POINTS_PER_TILE = 4_000_000
 CHUNK_POINTS = 1_000_000
 # Bounds refused up front (the estimate is in the message): more tiles than this is a unit mistake
 # (tile size in km for m), more workers than this oversubscribes any machine.
-MAX_TILES = 100_000
-MAX_WORKERS_PER_CORE = 4
+MAX_TILES = limits.MAX_TILES
+MAX_WORKERS_PER_CORE = limits.MAX_WORKERS_PER_CORE
 FULL_HASH_BYTES = 256 * 2**20  # inputs up to this size are hashed whole (about 0.5 s); larger: head and tail
 HASH_SAMPLE_BYTES = 4 * 2**20
 WORKER_POLL_S = 2.0  # how often a run checks that its cluster still has workers

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 
+from .. import limits
 from .._params import Configurable, Param, check_family
 from ..cloud import PointCloud
 from ..errors import EmptyCloudError, InvalidParameterError
@@ -46,7 +47,7 @@ class CSF(Configurable):
         "steep": dict(class_threshold=1.0, time_step=1.0),
     }
     family = "ground"
-    MAX_CLOTH_CELLS = 25_000_000  # about 5 GB in the C++ library; larger extents are tiled instead
+    MAX_CLOTH_CELLS = limits.MAX_CLOTH_CELLS
 
     def ground_mask(self, xyz: np.ndarray) -> np.ndarray:
         # the C++ library aborts the process (bad_alloc, length_error) on a cloth it cannot allocate

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .. import limits
 from .._params import Configurable, Param, check_family
 from ..cloud import PointCloud
 from ..errors import EmptyCloudError, InvalidParameterError
@@ -41,7 +42,7 @@ class IsolatedOutliers(Configurable):
     """
 
     PARAMS = (
-        Param("k", int, 3, "neighbours that an inlier has nearby", low=1, high=1000),  # as StatisticalOutliers
+        Param("k", int, 3, "neighbours that an inlier has nearby", low=1, high=limits.MAX_K),  # as StatisticalOutliers
         Param("min_distance", float, 2.0, "a point closer than this to its k-th neighbour is never noise",
               unit="m", low=0),
         Param("spacing_factor", float, 10.0, "... nor one closer than this many median k-th neighbour distances",
@@ -64,7 +65,7 @@ class StatisticalOutliers(Configurable):
 
     PARAMS = (
         # at most 1000: k neighbours of every point beyond that is memory and time that run away
-        Param("k", int, 8, "neighbours per point (PDAL's mean_k)", low=1, high=1000),
+        Param("k", int, 8, "neighbours per point (PDAL's mean_k)", low=1, high=limits.MAX_K),
         Param("multiplier", float, 2.0, "threshold in standard deviations (PDAL's multiplier)", low=0, low_open=True),
     )
     family = "outliers"

@@ -11,6 +11,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
+from .. import limits
 from .._params import Configurable, Param, check_values
 from ..errors import EmptyCloudError
 from ..preprocessing import RadiusOutliers, voxel_downsample
@@ -108,15 +109,16 @@ class GAESegmenter(Configurable):
         Param("understory_height", **_preset("drop points lower than this above ground before the graph; false: "
                                              "keep every non-ground point", float, unit="m", off_ok=True)),
         Param("graph", **_preset("K nearest neighbours in xy (the paper) or in xyz", str, choices=("2d", "3d"))),
-        Param("k", **_preset("neighbours per node (paper: 250)", int, low=1)),
+        Param("k", **_preset("neighbours per node (paper: 250)", int, low=1, high=limits.MAX_K)),
         Param("max_edge_length", **_preset("drop graph edges longer than this (3D); false: no limit", float,
                                            unit="m", low=0, low_open=True, off_ok=True)),
         Param("node_features", **_preset("xyz: standardised coordinates (the paper); geometric: also height, "
                                          "verticality, linearity", str, choices=("xyz", "geometric"))),
-        Param("hidden_channels", **_preset("width of the first GCN layer", int, low=1)),
-        Param("out_channels", **_preset("width of the second GCN layer (the embedding)", int, low=1)),
+        Param("hidden_channels", **_preset("width of the first GCN layer", int, low=1, high=limits.MAX_CHANNELS)),
+        Param("out_channels", **_preset("width of the second GCN layer (the embedding)", int, low=1,
+                                        high=limits.MAX_CHANNELS)),
         Param("lr", **_preset("Adam learning rate (paper: 0.01)", float, low=0, low_open=True)),
-        Param("epochs", **_preset("training epochs (paper: 250)", int, low=1)),
+        Param("epochs", **_preset("training epochs (paper: 250)", int, low=1, high=limits.MAX_EPOCHS)),
         Param("max_train_edges", **_preset("positive edges drawn per epoch (as many negatives): bounds memory",
                                            int, low=1)),
         Param("partition", **_preset("components: edges with p > threshold, trees = connected components; "
