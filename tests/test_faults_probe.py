@@ -181,7 +181,7 @@ def test_huge_scale_is_refused(tmp_path, capsys):
     struct.pack_into("<d", data, 131, 1e300)
     path.write_bytes(bytes(data))
     assert main(["info", str(path)]) == 2
-    assert "scale" in _one_error_line(capsys)
+    assert "invalid header scale" in _one_error_line(capsys)
 
 
 def test_nan_header_bounds_in_a_tiled_run_is_one_line(tmp_path, capsys):
@@ -193,7 +193,7 @@ def test_nan_header_bounds_in_a_tiled_run_is_one_line(tmp_path, capsys):
     path.write_bytes(bytes(data))
     assert main(["features", str(path), "-o", str(tmp_path / "f.laz"), "--radius", "1", "--tile-size", "10",
                  "--workers", "1", "-q"]) == 2
-    assert "bounds" in _one_error_line(capsys)
+    assert "damaged header bounds" in _one_error_line(capsys)
 
 
 # ----------------------------------------------------------------------------------------------- 6: names
@@ -387,3 +387,105 @@ def test_a_config_inside_the_output_folder_is_refused(tmp_path, capsys):
     assert "config.toml" in _one_error_line(capsys)
     assert config.read_text() == '[trees]\nmethod = "chm"\n'
     assert sorted(p.name for p in folder.iterdir()) == [".forestseg-run.json", "config.toml"]
+
+
+# ----------------------------------------------------------------------------------------------- 7: limits
+@pytest.fixture(scope="module")
+def plot_file(tmp_path_factory):
+    from forestseg.synth import make_plot
+
+    cloud, _ = make_plot(seed=2, size=12.0, density=40, n_trees=4)
+    return io.write(cloud, tmp_path_factory.mktemp("plot") / "plot.laz")
+
+
+def test_trees_chm_over_10_km_is_refused_before_the_grid(plot_file, tmp_path, capsys):
+    cloud = io.read(plot_file)
+    far = PointCloud(cloud.xyz + [10_000.0, 10_000.0, 0.0], cloud.attrs)
+    both = PointCloud(np.vstack([cloud.xyz, far.xyz]), {k: np.concatenate([v, v]) for k, v in cloud.attrs.items()})
+    path = io.write(both, tmp_path / "wide.laz")
+    assert main(["trees", str(path), "-o", str(tmp_path / "t.laz"), "--method", "chm", "-q"]) == 2
+    assert "cells" in _one_error_line(capsys)
+    assert main(["trees", str(plot_file), "-o", str(tmp_path / "t.laz"), "--method", "chm", "--resolution",
+                 "0.001", "-q"]) == 2
+    assert "cells" in _one_error_line(capsys)
+    assert not (tmp_path / "t.laz").exists()
+
+
+@pytest.mark.parametrize("flag, value", [("--k", "5000"), ("--epochs", "100000000"), ("--hidden-channels", "10000000")])
+def test_graph_method_runaway_options_are_refused_before_reading(flag, value, tmp_path, capsys):
+    missing = tmp_path / "missing.laz"  # never read: the option is refused first
+    assert main(["trees", str(missing), "-o", str(tmp_path / "t.laz"), flag, value, "-q"]) == 2
+    assert flag in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize("text", ["[features]\nradius = 1e308\n", "[raster]\ncell = 1e300\n",
+                                  "[ground]\ncloth_resolution = 1e200\n"])
+def test_absurd_lengths_in_toml_are_one_line_before_reading(text, tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text(text)
+    assert main(["run", str(tmp_path / "missing.laz"), "-o", str(tmp_path / "r"), "--config", str(config), "-q"]) == 2
+    assert "c.toml:2" in _one_error_line(capsys)
+
+
+# ----------------------------------------------------------------------------------------------- 13: inputs
+@pytest.mark.parametrize("spec", ["folder", "glob"])
+def test_a_single_folder_or_glob_is_expanded_without_tiling_options(spec, plot_file, tmp_path, capsys):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for name in ("a.laz", "b.laz"):
+        cloud = io.read(plot_file)
+        shift = 0.0 if name == "a.laz" else 12.0
+        io.write(PointCloud(cloud.xyz + [shift, 0.0, 0.0], cloud.attrs, cloud.header), folder / name)
+    given = str(folder) if spec == "folder" else str(folder / "*.laz")
+    out = tmp_path / "out"
+    assert main(["features", given, "-o", str(out), "--radius", "1", "--features", "linearity", "--workers",
+                 "1", "-q"]) == 0  # with a tiling option: the known path
+    assert sorted(p.name for p in out.iterdir() if p.suffix == ".laz") == ["a.laz", "b.laz"]
+    out2 = tmp_path / "out2"
+    assert main(["features", given, "-o", str(out2), "--radius", "1", "--features", "linearity", "-q"]) == 0
+    assert sorted(p.name for p in out2.iterdir() if p.suffix == ".laz") == ["a.laz", "b.laz"]
+
+
+def test_a_folder_with_one_cloud_runs_in_memory(plot_file, tmp_path):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    io.write(io.read(plot_file), folder / "a.laz")
+    assert main(["voxelize", str(folder / "a.laz"), "-o", str(tmp_path / "v.laz"), "--size", "1", "-q"]) == 0
+    assert main(["features", str(folder), "-o", str(tmp_path / "f.laz"), "--radius", "1", "--features",
+                 "linearity", "-q"]) == 0
+    assert len(io.read(tmp_path / "f.laz")) == len(io.read(plot_file))
+
+
+# ----------------------------------------------------------------------------------------------- 14: options
+@pytest.mark.parametrize("value", ["-5", "0", "nan"])
+def test_worker_timeout_is_checked_without_tiling(value, tmp_path, capsys):
+    missing = str(tmp_path / "missing.laz")
+    for command in (["features", missing, "-o", str(tmp_path / "f.laz"), "--radius", "1"],
+                    ["trees", missing, "-o", str(tmp_path / "t.laz")],
+                    ["layers", missing, "-o", str(tmp_path / "l"), "--radius", "1"],
+                    ["run", missing, "-o", str(tmp_path / "r")]):
+        assert main([*command, "--worker-timeout", value, "-q"]) == 2
+        assert "worker_timeout must be" in _one_error_line(capsys)
+
+
+def test_evaluate_min_iou_above_one_is_refused_before_reading(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["evaluate", str(tmp_path / "missing.laz"), "--reference", str(tmp_path / "m.laz"), "--min-iou", "2"])
+    assert exit_.value.code == 2
+    assert "min-iou" in capsys.readouterr().err
+
+
+def test_evaluate_pairs_points_at_identical_coordinates_by_id(tmp_path, capsys):
+    rng = np.random.default_rng(8)
+    n = 600
+    xyz = np.column_stack([rng.uniform(0, 20, n), rng.uniform(0, 20, n), rng.uniform(0, 15, n)])
+    xyz = np.vstack([xyz, xyz])  # every position twice, each copy in another tree
+    ids = np.concatenate([np.arange(n) % 5 + 1, (np.arange(n) + 2) % 5 + 1]).astype(np.int32)
+    height = xyz[:, 2].astype(np.float32)
+    cloud = PointCloud(xyz, {"treeID": ids, "HeightAboveGround": height})
+    a = io.write(cloud, tmp_path / "a.laz")
+    order = rng.permutation(len(ids))
+    b = io.write(cloud.subset(order), tmp_path / "b.laz")
+    assert main(["evaluate", str(a), "--reference", str(b), "--reference-field", "treeID"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["f1"] == 1.0, report

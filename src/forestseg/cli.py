@@ -136,6 +136,14 @@ def _height(args, out, dtm_cell):
 
 
 def _tiling_requested(args) -> bool:
+    """Whether the command runs over tiles: several inputs or a tiling option. Every tiling option is checked
+    here, tiles or not, and a single folder or glob pattern becomes the files it names (args.input)."""
+    from .tiling import check_tiling, expand_inputs
+
+    check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler, args.worker_timeout)
+    if len(args.input) == 1 and not os.path.isfile(args.input[0]) and (
+            os.path.isdir(args.input[0]) or any(ch in args.input[0] for ch in "*?[")):
+        args.input = [str(p) for p in expand_inputs(args.input)]
     return len(args.input) > 1 or any(getattr(args, n) is not None for n in ("tile_size", "buffer", "workers",
                                                                             "scheduler"))
 
@@ -338,8 +346,9 @@ def _json_ready(value):
 def cmd_run(args):
     from ._config import load_config
     from .pipeline import run
-    from .tiling import expand_inputs
+    from .tiling import check_tiling, expand_inputs
 
+    check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler, args.worker_timeout)
     sets = list(args.set or [])
     for name in ("platform", "write_classes"):  # shortcuts for [run] keys
         value = getattr(args, name)
@@ -625,6 +634,13 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be a number > 0 and <= 1, got {text}")
+    return value
+
+
 def _tiling_options(p, title: str = "tiles (used with several inputs or any of these options)") -> None:
     from .tiling import TILING_PARAMS
 
@@ -758,7 +774,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-distance", type=_positive_float, default=2.0, help="position matching: max distance, m [2]")
     p.add_argument("--max-height-diff", type=_positive_float, default=3.0,
                    help="position matching: max height difference, m [3]")
-    p.add_argument("--min-iou", type=_positive_float, default=0.5, help="instance matching: IoU threshold [0.5]")
+    p.add_argument("--min-iou", type=_fraction, default=0.5, help="instance matching: IoU threshold, 0 < t <= 1 [0.5]")
     p.add_argument("--table", action="store_true", help="a readable table instead of JSON")
 
     p = command("outliers", cmd_outliers, "Flag (class 7) or drop outliers.",

@@ -275,12 +275,13 @@ def _quantum(cloud) -> float:
     return float(np.max(scales)) if scales is not None else 1e-6
 
 
-def pair_points(cloud, reference, name="reference") -> np.ndarray:
+def pair_points(cloud, reference, name="reference", labels=None) -> np.ndarray:
     """For every point of `cloud`, the index of the point of `reference` at the same coordinates.
 
     Coordinates are compared on the coarser of the two files' LAS scales, so the same points written with
-    other scales or offsets still pair. Points at identical coordinates pair in their file order. Raises
-    :class:`InputError` when the two clouds are not the same points.
+    other scales or offsets still pair. Points at identical coordinates pair in the order of `labels`
+    (the tree ids of `cloud` and of `reference`: a reordered copy pairs every point with its own id), then
+    in their file order. Raises :class:`InputError` when the two clouds are not the same points.
 
     >>> from forestseg.cloud import PointCloud
     >>> a = PointCloud(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]))
@@ -295,7 +296,8 @@ def pair_points(cloud, reference, name="reference") -> np.ndarray:
     quantum = max(_quantum(cloud), _quantum(reference))
     origin = np.minimum(cloud.xyz.min(axis=0), reference.xyz.min(axis=0))
     keys = [np.rint((c.xyz - origin) / quantum).astype(np.int64) for c in (cloud, reference)]
-    orders = [np.lexsort((k[:, 2], k[:, 1], k[:, 0])) for k in keys]  # stable: ties keep the file order
+    ties = [np.zeros(len(cloud), np.int64)] * 2 if labels is None else [np.asarray(v) for v in labels]
+    orders = [np.lexsort((t, k[:, 2], k[:, 1], k[:, 0])) for k, t in zip(keys, ties)]  # stable
     differ = np.any(keys[0][orders[0]] != keys[1][orders[1]], axis=1)
     if differ.any():
         raise InputError(f"{name}: {int(differ.sum())} of {len(cloud)} points are not at the coordinates of a "
@@ -328,8 +330,8 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
         ref_cloud = io.read(reference)
         if not same_crs(ref_cloud.header, cloud.header):
             raise InputError(f"{reference}: the reference is in another CRS than the prediction")
-        same = pair_points(cloud, ref_cloud, str(reference))
         ref_ids = tree_ids(ref_cloud[reference_field])
+        same = pair_points(cloud, ref_cloud, str(reference), labels=(predicted, ref_ids))
     pred = tree_table(cloud.xyz, _tree_heights(cloud), predicted)
     pred_xy = np.column_stack([pred["x"], pred["y"]])
     if positions:
