@@ -531,7 +531,7 @@ def cmd_demo(args):
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not args.overwrite:
         raise InvalidParameterError(f"{out_dir}: exists and is not an empty folder; use --overwrite to replace "
                                     "an earlier demo")
-    check_out_dir(out_dir, True, keep=("input",))  # a demo replaces an earlier demo, never the user's files
+    check_out_dir(out_dir, True)  # a demo replaces an earlier demo (its input/ too), never the user's files
     config, given = load_config(None)
     cloud, stems = make_plot(seed=args.seed)
     inputs_dir = out_dir / "input"

@@ -16,6 +16,7 @@ later run replaces only such a folder (with ``overwrite``) and refuses one holdi
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -314,11 +315,52 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     With any of `tile_size`, `buffer`, `workers`, `scheduler` (as :func:`forestseg.tiling.run_tiled`) the
     same stages run over tiles instead of on the merged inputs in memory: see :func:`run_tiles`.
     """
-    if any(v is not None for v in (tile_size, buffer, workers, scheduler)):
-        return run_tiles(inputs, out_dir, config, given, reference=reference, overwrite=overwrite, quiet=quiet,
-                         keep=keep, tile_size=tile_size, buffer=buffer, workers=workers, scheduler=scheduler,
-                         keep_work=keep_work, worker_timeout=worker_timeout)
+    with _run_lock(out_dir):  # in memory or over tiles: one run at a time writes these results
+        if any(v is not None for v in (tile_size, buffer, workers, scheduler)):
+            return run_tiles(inputs, out_dir, config, given, reference=reference, overwrite=overwrite, quiet=quiet,
+                             keep=keep, tile_size=tile_size, buffer=buffer, workers=workers, scheduler=scheduler,
+                             keep_work=keep_work, worker_timeout=worker_timeout)
+        return _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, keep)
 
+
+WORK_MARKER = ".forestseg-work"  # in a run's work folder: forestseg made it (anything else in it is its own)
+
+
+def work_folder(out_dir) -> Path:
+    """The work folder of the run writing `out_dir`: ``.DIR.forestseg-work`` beside it (tiles, the lock)."""
+    out_dir = Path(out_dir)
+    return Path(os.path.abspath(out_dir.parent / f".{out_dir.name}.forestseg-work"))
+
+
+@contextlib.contextmanager
+def _run_lock(out_dir):
+    """Hold the lock of `out_dir`'s work folder for the run (a second run on it stops at once, exit 2). A
+    work folder that forestseg did not make is refused (the run would delete it); one the run leaves
+    holding only the lock is removed."""
+    from .tiling import _locked
+
+    root = work_folder(out_dir)
+    if root.is_dir() and not (root / WORK_MARKER).exists() and any(root.iterdir()):
+        raise InvalidParameterError(f"{root}: holds files forestseg did not write (a run's work folder is "
+                                    "replaced); move them or choose another -o")
+    if root.exists() and not root.is_dir():
+        raise InvalidParameterError(f"{root}: exists and is not a folder (a run's work folder goes there)")
+    _outputs.check_writable(root.parent)
+    made = [p for p in [root.parent, *root.parent.parents] if not p.exists()]  # folders this run creates
+    root.mkdir(parents=True, exist_ok=True)
+    (root / WORK_MARKER).touch()
+    with _locked(root):
+        try:
+            yield root
+        finally:
+            with contextlib.suppress(OSError):
+                if root.is_dir() and {e.name for e in root.iterdir()} <= {WORK_MARKER, "lock"}:
+                    shutil.rmtree(root)
+                for folder in made:  # a run refused before writing leaves no empty folders behind
+                    folder.rmdir()
+
+
+def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, keep) -> dict:
     start = time.perf_counter()
     out_dir = Path(out_dir)
     check_out_dir(out_dir, overwrite, [*inputs, *([reference] if reference else [])], keep)
@@ -642,7 +684,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                     f"{TILED_CLOUDS}/NAME")
     bar = _Bar(quiet)
     skipped: dict[str, str] = {}
-    work_root = Path(os.path.abspath(out_dir.parent / f".{out_dir.name}.forestseg-work"))
+    work_root = work_folder(out_dir)
     try:
         bar.bar.total = 6
         bar.stage("scan")

@@ -100,8 +100,8 @@ def index_file(job: dict) -> dict:
             if lo == hi or (int(tx[lo]), int(ty[lo])) not in wanted:
                 continue
             name = f"{int(tx[lo])}_{int(ty[lo])}"
-            with open(partial / f"{name}.bin", "ab") as handle:
-                records[lo:hi].tofile(handle)
+            with open(partial / f"{name}.bin", "ab") as handle:  # write(), not tofile(): a full disk is ENOSPC
+                handle.write(records[lo:hi].tobytes())
             counts[name] = counts.get(name, 0) + int(hi - lo)
         start += len(chunk)
     if start != item.n_points:

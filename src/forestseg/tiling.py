@@ -539,7 +539,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                 if future.key in file_of:  # a retiling task
                     i = file_of[future.key]
                     if error is not None:  # its tiles are never submitted
-                        failed_files[i] = _one_line(error)
+                        failed_files[i] = error
                         continue
                     manifest.indexed[str(i)] = result
                     decompressed += result["decompressed"]
@@ -561,9 +561,13 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             client.close()
             if cluster is not None:
                 cluster.close()
+    for error in failed_files.values():  # the work folder could not be written (a full disk): not the input's fault
+        if isinstance(error, OSError):
+            raise error
     if failed_files:  # an input that cannot be read: the message names it
+        messages = {i: _one_line(e) for i, e in failed_files.items()}
         raise InputError("; ".join(m if files[i].path in m else f"{files[i].path}: {m}"
-                                   for i, m in sorted(failed_files.items())))
+                                   for i, m in sorted(messages.items())))
     if errors:
         listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
         raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")
