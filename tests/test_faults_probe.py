@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -489,3 +491,213 @@ def test_evaluate_pairs_points_at_identical_coordinates_by_id(tmp_path, capsys):
     assert main(["evaluate", str(a), "--reference", str(b), "--reference-field", "treeID"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["f1"] == 1.0, report
+
+
+# ----------------------------------------------------------------------------------------------- 8, 11: run, demo
+def test_an_in_memory_run_takes_the_lock_of_the_tiled_one(tmp_path, capsys):
+    from forestseg import pipeline, tiling
+
+    source = _xyz(tmp_path / "p.xyz")
+    out = tmp_path / "r"
+    root = pipeline.work_folder(out)
+    root.mkdir()
+    (root / pipeline.WORK_MARKER).touch()
+    with tiling._locked(root):  # another run holds the folder
+        assert main(["run", str(source), "-o", str(out), "--set", "trees.method=chm", "-q"]) == 2
+        assert "another forestseg run" in _one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_two_in_memory_runs_into_one_new_folder_one_is_refused(plot_file, tmp_path):
+    out = tmp_path / "r"
+    command = [sys.executable, "-m", "forestseg", "run", str(plot_file), "-o", str(out), "--set",
+               "trees.method=chm", "-q"]
+    env = {**os.environ, "PYTHONPATH": SRC}
+    runs = [subprocess.Popen(command, env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [(r.wait(timeout=300), r.stderr.read()) for r in runs]
+    codes = sorted(code for code, _ in results)
+    assert codes == [0, 2], results
+    assert "another forestseg run" in next(err for code, err in results if code == 2)
+    assert (out / "report.html").exists()
+    assert not pipeline_work(out).exists()  # removed by the run that finished
+
+
+def pipeline_work(out):
+    from forestseg import pipeline
+
+    return pipeline.work_folder(out)
+
+
+def test_a_work_folder_holding_user_files_is_refused_not_deleted(tmp_path, capsys):
+    source = _xyz(tmp_path / "p.xyz")
+    out = tmp_path / "w"
+    root = pipeline_work(out)
+    root.mkdir()
+    (root / "notes.txt").write_text("mine")
+    assert main(["run", str(source), "-o", str(out), "--set", "trees.method=chm", "--tile-size", "10", "-q"]) == 2
+    assert "did not write" in _one_error_line(capsys)
+    assert (root / "notes.txt").read_text() == "mine"
+
+
+def test_demo_overwrite_keeps_user_files_in_its_input_folder(tmp_path, capsys):
+    out = tmp_path / "d"
+    (out / "input").mkdir(parents=True)
+    (out / "input" / "reference.laz").write_text("the user's")
+    (out / ".forestseg-run.json").write_text('{"files": []}')
+    assert main(["demo", "-o", str(out), "--overwrite", "-q"]) == 2
+    assert "did not write" in _one_error_line(capsys)
+    assert (out / "input" / "reference.laz").read_text() == "the user's"
+
+
+# ----------------------------------------------------------------------------------------------- 12: full disk
+def test_a_full_disk_while_retiling_says_so_and_does_not_blame_the_input(tmp_path):
+    from forestseg.synth import make_plot
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    mount = tmp_path / "small_disk"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        cloud, _ = make_plot(seed=1, size=30.0, density=60)
+        big = io.write(cloud, tmp_path / "als.laz")
+        result = subprocess.run([sys.executable, "-m", "forestseg", "features", str(big), "-o", str(mount / "f.laz"),
+                                 "--radius", "0.5", "--features", "linearity", "--tile-size", "10", "--workers", "1",
+                                 "-q"], env={**os.environ, "PYTHONPATH": SRC}, capture_output=True, text=True,
+                                timeout=300)
+        err = result.stderr.strip().splitlines()
+        assert result.returncode == 2, result.stderr[-2000:]
+        assert len(err) == 1 and "No space left on device" in err[0], err
+        assert "als.laz:" not in err[0]
+        assert not (mount / "f.laz").exists()
+    finally:
+        subprocess.run(["umount", str(mount)], check=False)
+
+
+# ----------------------------------------------------------------------------------------------- 9: signals
+_SLOW_LAZ = r"""
+import io, sys, time
+import laspy
+
+class Slow(io.FileIO):
+    def write(self, data):  # the compressed points, written by lazrs (Rust) through this Python method
+        if sys._getframe(1).f_code.co_name in ("write_points", "done") and len(data) > 1000:
+            print("writing", flush=True)
+            time.sleep(60)
+        return super().write(data)
+
+real = laspy.LasData.write
+
+def write(self, dest, do_compress=None, laz_backend=None):
+    with Slow(dest, "wb") as handle:
+        real(self, handle, do_compress=do_compress)
+
+laspy.LasData.write = write
+from forestseg.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_inside_the_laz_writer_exits_130_or_143(signum, code, tmp_path):
+    source = io.write(_cloud(20000), tmp_path / "in.laz")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_LAZ, "voxelize", str(source), "-o", str(out / "o.laz"),
+                             "--size", "0.01", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": SRC})
+    assert proc.stdout.readline().strip() == "writing"
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == code, err
+    assert len(err.strip().splitlines()) == 1 and "error" not in err, err
+    assert list(out.iterdir()) == []
+
+
+def test_sigterm_during_a_fine_csf_cloth_ends_the_run_within_5_s(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 60_000
+    xyz = np.column_stack([rng.uniform(0, 60, n), rng.uniform(0, 60, n), rng.uniform(0, 1, n)])
+    source = tmp_path / "p.xyz"
+    np.savetxt(source, xyz, fmt="%.3f")
+    out = tmp_path / "g.laz"
+    proc = subprocess.Popen([sys.executable, "-m", "forestseg", "ground", str(source), "-o", str(out),
+                             "--cloth-resolution", "0.03", "-q"], stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": SRC})
+    from forestseg.preprocessing import ground
+
+    deadline = time.time() + 120  # wait for the cloth simulation to start (its child process)
+    while time.time() < deadline and not _children_running(proc.pid, "_csf_ground"):
+        time.sleep(0.2)
+    assert _children_running(proc.pid, "_csf_ground"), "the cloth simulation did not start"
+    time.sleep(1.0)
+    sent = time.time()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert time.time() - sent < 5, time.time() - sent
+    assert proc.returncode == 143, err
+    assert not out.exists() and not _children_running(proc.pid, "_csf_ground")
+    assert ground.CHILD_CLOTH_CELLS < (60 / 0.03) ** 2
+
+
+def _children_running(pid: int, text: str) -> bool:
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid and text in cmdline:
+            return True
+    return False
+
+
+def test_ctrl_c_to_the_process_group_while_dask_workers_start_is_quiet(plot_file, tmp_path):
+    """Ctrl-C reaches every process of the terminal's group; the Dask workers that were importing printed a
+    traceback each (about 90 lines)."""
+    proc = subprocess.Popen([sys.executable, "-m", "forestseg", "features", str(plot_file), "-o",
+                             str(tmp_path / "f.laz"), "--radius", "1", "--features", "linearity", "--tile-size", "10",
+                             "--workers", "2", "-q"], stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": SRC}, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not _children_running(proc.pid, "spawn_main"):
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before its workers started"
+    time.sleep(0.3)  # the workers are importing
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["forestseg features: interrupted"], err
+    assert not (tmp_path / "f.laz").exists()
+
+
+# ----------------------------------------------------------------------------------------------- extras
+_NO_TOMLLIB = r"""
+import importlib.abc, sys, tomllib
+class Python310(importlib.abc.MetaPathFinder):  # no tomllib, as on Python 3.10; tomli stands in for it
+    def find_spec(self, name, path=None, target=None):
+        if name == "tomllib":
+            raise ModuleNotFoundError("No module named 'tomllib'")
+del sys.modules["tomllib"]
+sys.meta_path.insert(0, Python310())
+sys.modules["tomli"] = type(sys)("tomli")
+sys.modules["tomli"].__dict__.update(loads=tomllib.loads, load=tomllib.load, TOMLDecodeError=tomllib.TOMLDecodeError)
+from forestseg._config import load_config
+config, given = load_config(sys.argv[1])
+assert config["trees"]["method"] == "chm" and ("trees", "method") in given
+print("ok")
+"""
+
+
+def test_the_configuration_loads_without_tomllib_as_on_python_310(tmp_path):
+    config = tmp_path / "c.toml"
+    config.write_text('[trees]\nmethod = "chm"\n')
+    result = subprocess.run([sys.executable, "-c", _NO_TOMLLIB, str(config)], capture_output=True, text=True,
+                            env={**os.environ, "PYTHONPATH": SRC}, timeout=120)
+    assert result.stdout.strip() == "ok", result.stderr[-2000:]
+    pyproject = Path(SRC).parent / "pyproject.toml"
+    if pyproject.exists():  # a source checkout: 3.10 installs get tomli
+        assert "tomli>=1.1; python_version < '3.11'" in pyproject.read_text()

@@ -337,19 +337,37 @@ def replace_dir(new: Path, target: Path, keep=()) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- signals
+_RECEIVED: list[int] = []  # the SIGINT / SIGTERM that arrived in the current signals_as_interrupts block
+
+
+def received_signal() -> int | None:
+    """The SIGINT or SIGTERM received during the current :func:`signals_as_interrupts` block, if any: a
+    compiled library that called back into Python when it arrived (lazrs writing a file) turns the
+    interrupt into its own error, and the command must still exit 130 / 143."""
+    return _RECEIVED[-1] if _RECEIVED else None
+
+
 @contextlib.contextmanager
 def signals_as_interrupts():
     """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) in the main thread for the block, so that it
-    cleans up exactly like Ctrl-C."""
+    cleans up exactly like Ctrl-C; both are recorded (:func:`received_signal`)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum, frame):
+        _RECEIVED.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
         raise Terminated(signum)
 
+    _RECEIVED.clear()
     previous = signal.signal(signal.SIGTERM, handler)
+    previous_int = signal.signal(signal.SIGINT, handler) if signal.getsignal(signal.SIGINT) is \
+        signal.default_int_handler else None
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if previous_int is not None:
+            signal.signal(signal.SIGINT, previous_int)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -919,7 +920,11 @@ def _check_log_file(args) -> None:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()  # imports most of forestseg: seconds, in which a Ctrl-C must not be a traceback
+    except KeyboardInterrupt:
+        print("forestseg: interrupted", file=sys.stderr)
+        return 130
     args = parser.parse_args(argv)
     try:
         _check_log_file(args)
@@ -939,11 +944,20 @@ def main(argv=None) -> int:
     except Exception as error:  # every error is one line and exit 2; --debug shows where it came from
         if args.debug:
             raise
+        signum = _outputs.received_signal()
+        if signum is not None:  # a library turned the interrupt into its own error (lazrs: "Failed to call write")
+            terminated = signum == signal.SIGTERM
+            print(f"forestseg {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+            return 143 if terminated else 130
         print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     except BaseException as error:  # a panic in a compiled library (pyo3's PanicException) is no Exception
         if args.debug or isinstance(error, (SystemExit, GeneratorExit)):
             raise
+        if _outputs.received_signal() is not None:
+            terminated = _outputs.received_signal() == signal.SIGTERM
+            print(f"forestseg {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+            return 143 if terminated else 130
         print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     return 0

@@ -363,10 +363,34 @@ def _client(workers, scheduler, quiet):
             raise ForestsegError(f"scheduler {scheduler} does not answer ({error})") from None
         return client, None
     workers = workers or os.cpu_count() or 1
-    # scheduler and dashboard on the loopback interface only: a local run serves nothing to the network
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
-    return Client(cluster), cluster
+    # The worker processes start with their stderr on /dev/null (they report through Dask, their logs are
+    # silenced): a Ctrl-C to the terminal's process group reaches them too, and each printed the traceback of
+    # the import it interrupted. This process still gets the Ctrl-C at once and stops the cluster.
+    cluster = None
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        try:
+            with open(os.devnull, "w") as devnull:
+                os.dup2(devnull.fileno(), 2)
+            # scheduler and dashboard on the loopback interface only: a local run serves nothing to the network
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        return Client(cluster), cluster
+    except BaseException as error:
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close()
+        elif isinstance(error, KeyboardInterrupt):  # a half-started cluster cannot be closed: the worker
+            # processes end with this one; Dask's exit hook and its abandoned start tasks would print tracebacks
+            from distributed.deploy.spec import SpecCluster
+
+            SpecCluster._instances.clear()
+            logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+        raise
 
 
 _SCHEDULER = re.compile(r"^(tcp|tls|ucx|ws|wss)://[^\s/]+:\d+/?$")

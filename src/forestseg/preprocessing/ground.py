@@ -6,6 +6,7 @@ import ctypes
 import glob
 import os
 import sys
+import threading
 
 import numpy as np
 
@@ -57,26 +58,92 @@ class CSF(Configurable):
             raise InvalidParameterError(
                 f"CSF: a cloth over {extent[0]:.6g} x {extent[1]:.6g} m at {self.cloth_resolution:g} m has about "
                 f"{cells:.3g} cells (at most {self.MAX_CLOTH_CELLS:.3g}); use a coarser cloth_resolution or tiles")
-        csf_module = _csf_single_threaded()
-        csf = csf_module.CSF()
-        csf.params.bSloopSmooth = bool(self.slope_smooth)
-        csf.params.cloth_resolution = float(self.cloth_resolution)
-        csf.params.rigidness = int(self.rigidness)
-        csf.params.class_threshold = float(self.class_threshold)
-        csf.params.time_step = float(self.time_step)
-        csf.params.interations = int(self.iterations)  # sic: the package's spelling
+        settings = {"slope_smooth": bool(self.slope_smooth), "cloth_resolution": float(self.cloth_resolution),
+                    "rigidness": int(self.rigidness), "class_threshold": float(self.class_threshold),
+                    "time_step": float(self.time_step), "iterations": int(self.iterations)}
         # The cloth is built in single precision internally: centre the coordinates first.
         local = xyz - xyz.min(axis=0)
         if self.detrend:
             slope_x, slope_y, offset = terrain_plane(local)
             local[:, 2] -= local[:, 0] * slope_x + local[:, 1] * slope_y + offset
-        csf.setPointCloud(np.ascontiguousarray(local))
-        ground, other = csf_module.VecInt(), csf_module.VecInt()
-        with _silenced_stdout(), _one_openmp_thread():  # the C++ library prints its progress on stdout
-            csf.do_filtering(ground, other, False)  # False: do not write cloth_nodes.txt
+        # the C++ filter holds the GIL for its whole run (minutes on a fine cloth): in the main thread, where
+        # Ctrl-C and SIGTERM are handled, a large cloth runs in a child process that the signal ends
+        if cells > CHILD_CLOTH_CELLS and threading.current_thread() is threading.main_thread():
+            ground = _csf_in_child(settings, local)
+        else:
+            ground = _csf_ground(settings, local)
         mask = np.zeros(len(xyz), dtype=bool)
-        mask[np.asarray(ground, dtype=np.int64)] = True
+        mask[ground] = True
         return mask
+
+
+CHILD_CLOTH_CELLS = 200_000  # about 2 s of cloth simulation: larger cloths run in a child process
+
+
+def _csf_ground(settings: dict, local: np.ndarray) -> np.ndarray:
+    """The indices of the ground points of CSF with `settings` on the centred points `local`."""
+    csf_module = _csf_single_threaded()
+    csf = csf_module.CSF()
+    csf.params.bSloopSmooth = settings["slope_smooth"]
+    csf.params.cloth_resolution = settings["cloth_resolution"]
+    csf.params.rigidness = settings["rigidness"]
+    csf.params.class_threshold = settings["class_threshold"]
+    csf.params.time_step = settings["time_step"]
+    csf.params.interations = settings["iterations"]  # sic: the package's spelling
+    csf.setPointCloud(np.ascontiguousarray(local))
+    ground, other = csf_module.VecInt(), csf_module.VecInt()
+    with _silenced_stdout(), _one_openmp_thread():  # the C++ library prints its progress on stdout
+        csf.do_filtering(ground, other, False)  # False: do not write cloth_nodes.txt
+    return np.asarray(ground, dtype=np.int64)
+
+
+_CHILD = """
+import json, os, sys
+import numpy as np
+from forestseg.preprocessing.ground import _csf_ground
+settings = json.loads(sys.stdin.buffer.readline())
+n = settings.pop("n")
+local = np.frombuffer(sys.stdin.buffer.read(n * 24), np.float64).reshape(n, 3).copy()
+out = os.fdopen(os.dup(1), "wb")
+os.dup2(2, 1)
+out.write(_csf_ground(settings, local).astype("<i8").tobytes())
+out.close()
+"""
+
+
+def _csf_in_child(settings: dict, local: np.ndarray) -> np.ndarray:
+    """:func:`_csf_ground` in a child process: the parent waits in short steps, so that a signal is
+    handled within a fraction of a second and ends the child (its own session: a Ctrl-C to the terminal
+    reaches only the parent)."""
+    import json
+    import subprocess
+    import tempfile
+
+    package = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([package, *filter(None, [os.environ.get("PYTHONPATH")])])}
+    # the points go through an unnamed temporary file: communicate() cannot resume writing a pipe after a
+    # timeout, and it is called in short steps here
+    with tempfile.TemporaryFile() as points:
+        points.write((json.dumps({**settings, "n": len(local)}) + "\n").encode())
+        points.write(np.ascontiguousarray(local, "<f8").tobytes())
+        points.seek(0)
+        child = subprocess.Popen([sys.executable, "-c", _CHILD], stdin=points, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, env=env, start_new_session=True)
+    try:
+        while True:
+            try:
+                out, err = child.communicate(timeout=0.2)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    if child.returncode != 0:
+        last = (err.decode(errors="replace").strip().splitlines() or ["no message"])[-1]
+        raise RuntimeError(f"CSF failed (its process ended with code {child.returncode}: {last})")
+    return np.frombuffer(out, "<i8").astype(np.int64)
 
 
 def lowest_per_cell(xyz: np.ndarray, cell: float) -> np.ndarray:
