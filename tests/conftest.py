@@ -9,6 +9,13 @@ import os
 # CSF tests check its pin.)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import sys  # noqa: E402
+
+if sys.version_info < (3, 11):  # the tests read TOML with tomllib; on 3.10 it is tomli (forestseg's fallback too)
+    import tomli  # noqa: E402
+
+    sys.modules.setdefault("tomllib", tomli)
+
 import pytest  # noqa: E402
 
 from _data import shared_data

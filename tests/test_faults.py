@@ -136,16 +136,27 @@ def test_output_that_is_a_folder_is_one_line(user_file, tmp_path, capsys):
     assert "is a folder" in _one_error_line(capsys)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_read_only_output_folder_is_one_line(user_file, tmp_path, capsys):
+    """A folder without write permission; as root (who writes through permissions: CI runs as root), a
+    read-only tmpfs mounted on it."""
     folder = tmp_path / "ro"
     folder.mkdir()
-    folder.chmod(0o555)
+    mounted = os.geteuid() == 0
+    if mounted:
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(folder)], capture_output=True)
+        if done.returncode != 0:
+            pytest.skip(f"running as root and cannot mount a read-only tmpfs: {done.stderr.decode().strip()}")
+    else:
+        folder.chmod(0o555)
     try:
         assert main(["voxelize", str(user_file), "-o", str(folder / "o.laz"), "--size", "1", "-q"]) == 2
         assert "not writable" in _one_error_line(capsys)
+        assert list(folder.iterdir()) == []
     finally:
-        folder.chmod(0o755)
+        if mounted:
+            subprocess.run(["umount", str(folder)], check=False)
+        else:
+            folder.chmod(0o755)
 
 
 def test_stale_temporaries_of_a_dead_run_are_removed(user_file, tmp_path):

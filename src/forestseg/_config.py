@@ -11,8 +11,12 @@ import dataclasses
 import datetime
 import importlib
 import math
-import tomllib
 from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: tomli is the same parser (a dependency there)
+    import tomli as tomllib
 
 import numpy as np
 
