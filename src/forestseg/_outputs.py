@@ -214,7 +214,10 @@ def _keep_old(path: Path) -> Path | None:
     try:
         os.link(path, old, follow_symlinks=False)
     except OSError:  # no hard links on this file system: move it aside (an immutable file raises here)
-        os.rename(path, old)
+        try:
+            os.rename(path, old)
+        except OSError as error:  # named by the output, not by the temporary
+            raise OSError(error.errno, f"{error.strerror} (the output cannot be replaced)", str(path)) from None
     return old
 
 
