@@ -502,7 +502,7 @@ def test_an_in_memory_run_takes_the_lock_of_the_tiled_one(tmp_path, capsys):
     root = pipeline.work_folder(out)
     root.mkdir()
     (root / pipeline.WORK_MARKER).touch()
-    with tiling._locked(root):  # another run holds the folder
+    with tiling.lock_work_folder(root):  # another run holds the folder
         assert main(["run", str(source), "-o", str(out), "--set", "trees.method=chm", "-q"]) == 2
         assert "another forestseg run" in _one_error_line(capsys)
     assert not out.exists()

@@ -337,7 +337,7 @@ def _run_lock(out_dir):
     """Hold the lock of `out_dir`'s work folder for the run (a second run on it stops at once, exit 2). A
     work folder that forestseg did not make is refused (the run would delete it); one the run leaves
     holding only the lock is removed."""
-    from .tiling import _locked
+    from .tiling import lock_work_folder
 
     root = work_folder(out_dir)
     if root.is_dir() and not (root / WORK_MARKER).exists() and any(root.iterdir()):
@@ -349,7 +349,7 @@ def _run_lock(out_dir):
     made = [p for p in [root.parent, *root.parent.parents] if not p.exists()]  # folders this run creates
     root.mkdir(parents=True, exist_ok=True)
     (root / WORK_MARKER).touch()
-    with _locked(root):
+    with lock_work_folder(root):
         try:
             yield root
         finally:

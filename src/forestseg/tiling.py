@@ -432,7 +432,7 @@ def default_work_dir(stage, outputs) -> Path:
 
 
 @contextlib.contextmanager
-def _locked(work_dir: Path):
+def lock_work_folder(work_dir: Path):
     """An exclusive lock on the work folder for the whole run: a second run on it stops at once (exit 2)."""
     import fcntl
 
@@ -453,6 +453,9 @@ def _locked(work_dir: Path):
         yield
     finally:
         handle.close()  # releases the lock
+
+
+_locked = lock_work_folder  # its earlier name
 
 
 def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=None, scheduler=None,
@@ -495,7 +498,7 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         raise InvalidParameterError(f"tiling: tile size {tile_size:g} m makes about {n_tiles:.3g} tiles over these "
                                     f"inputs (at most {MAX_TILES}); use larger tiles")
     work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
-    with _locked(work_dir):
+    with lock_work_folder(work_dir):
         return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
                           float(worker_timeout))
 
