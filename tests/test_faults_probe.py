@@ -14,9 +14,8 @@ import numpy as np
 import pytest
 
 import forestseg
-from forestseg import io
+from forestseg import PointCloud, io
 from forestseg.cli import main
-from forestseg.cloud import PointCloud
 
 SRC = str(Path(forestseg.__file__).resolve().parents[1])  # the forestseg under test, for subprocesses
 
