@@ -136,16 +136,27 @@ def test_output_that_is_a_folder_is_one_line(user_file, tmp_path, capsys):
     assert "is a folder" in _one_error_line(capsys)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_read_only_output_folder_is_one_line(user_file, tmp_path, capsys):
+    """A folder without write permission; as root (who writes through permissions: CI runs as root), a
+    read-only tmpfs mounted on it."""
     folder = tmp_path / "ro"
     folder.mkdir()
-    folder.chmod(0o555)
+    mounted = os.geteuid() == 0
+    if mounted:
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(folder)], capture_output=True)
+        if done.returncode != 0:
+            pytest.skip(f"running as root and cannot mount a read-only tmpfs: {done.stderr.decode().strip()}")
+    else:
+        folder.chmod(0o555)
     try:
         assert main(["voxelize", str(user_file), "-o", str(folder / "o.laz"), "--size", "1", "-q"]) == 2
         assert "not writable" in _one_error_line(capsys)
+        assert list(folder.iterdir()) == []
     finally:
-        folder.chmod(0o755)
+        if mounted:
+            subprocess.run(["umount", str(folder)], check=False)
+        else:
+            folder.chmod(0o755)
 
 
 def test_stale_temporaries_of_a_dead_run_are_removed(user_file, tmp_path):
@@ -338,10 +349,10 @@ def test_tiled_rerun_after_the_input_changed_recomputes(user_file, tmp_path, cle
 
 def test_a_second_run_on_the_same_outputs_stops_at_once(small_plot, tmp_path, capsys):
     from forestseg.stages import FeaturesStage
-    from forestseg.engine.tiling import locked_work_dir, default_work_dir
+    from forestseg.engine.tiling import lock_work_folder, default_work_dir
 
     out = tmp_path / "a.laz"
-    with locked_work_dir(default_work_dir(FeaturesStage(0.5), [out])):  # a run in progress on these outputs
+    with lock_work_folder(default_work_dir(FeaturesStage(0.5), [out])):  # a run in progress on these outputs
         assert main(["features", str(small_plot), "-o", str(out), *TILED]) == 2
         assert "another forestseg run" in _one_error_line(capsys)
     assert not out.exists()

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
+import signal
 import sys
 from pathlib import Path
 
@@ -108,6 +110,14 @@ def _height(args, out, dtm_cell):
 
 
 def _tiling_requested(args) -> bool:
+    """Whether the command runs over tiles: several inputs or a tiling option. Every tiling option is checked
+    here, tiles or not, and a single folder or glob pattern becomes the files it names (args.input)."""
+    from .tiling import check_tiling, expand_inputs
+
+    check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler, args.worker_timeout)
+    if len(args.input) == 1 and not os.path.isfile(args.input[0]) and (
+            os.path.isdir(args.input[0]) or any(ch in args.input[0] for ch in "*?[")):
+        args.input = [str(p) for p in expand_inputs(args.input)]
     return len(args.input) > 1 or any(getattr(args, n) is not None for n in ("tile_size", "buffer", "workers",
                                                                             "scheduler"))
 
@@ -313,15 +323,18 @@ def _json_ready(value):
 
 
 def cmd_run(args):
+    from ..engine.tiling import check_tiling, expand_inputs
     from ..products.config import load_config
     from ..products.run import run
-    from ..engine.tiling import expand_inputs
 
+    check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler, args.worker_timeout)
     sets = list(args.set or [])
     for name in ("platform", "write_classes"):  # shortcuts for [run] keys
         value = getattr(args, name)
         if value is not None and value is not False:
             sets.append(f"run.{name}={str(value).lower()}")
+    if args.config:  # read before any output is written, but the user's file: never replaced with the folder
+        output_files.check_outputs([], [args.config], dirs=[args.output])
     config, given = load_config(args.config, sets)  # every option checked before any data is read
     tiling = {name: getattr(args, name) for name in ("tile_size", "buffer", "workers", "scheduler")}
     if not args.input:  # `run --config results/config.toml`: the run that file lists, again
@@ -575,7 +588,7 @@ def cmd_demo(args):
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not args.overwrite:
         raise InvalidParameterError(f"{out_dir}: exists and is not an empty folder; use --overwrite to replace "
                                     "an earlier demo")
-    check_out_dir(out_dir, True, keep=("input",))  # a demo replaces an earlier demo, never the user's files
+    check_out_dir(out_dir, True)  # a demo replaces an earlier demo (its input/ too), never the user's files
     config, given = load_config(None)
     cloud, stems = make_plot(seed=args.seed)
     inputs_dir = out_dir / "input"
@@ -678,6 +691,13 @@ def _positive_float(text: str) -> float:
     value = float(text)
     if not (np.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be a number > 0 and <= 1, got {text}")
     return value
 
 
@@ -824,7 +844,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-distance", type=_positive_float, default=2.0, help="position matching: max distance, m [2]")
     p.add_argument("--max-height-diff", type=_positive_float, default=3.0,
                    help="position matching: max height difference, m [3]")
-    p.add_argument("--min-iou", type=_positive_float, default=0.5, help="instance matching: IoU threshold [0.5]")
+    p.add_argument("--min-iou", type=_fraction, default=0.5, help="instance matching: IoU threshold, 0 < t <= 1 [0.5]")
     p.add_argument("--table", action="store_true", help="a readable table instead of JSON")
 
     p = command("outliers", cmd_outliers, "Flag (class 7) or drop outliers.",
@@ -925,10 +945,65 @@ def _one_line(error: BaseException) -> str:
     return " ".join(text.split()) or type(error).__name__
 
 
+def _command_paths(args) -> tuple[list[Path], list[Path], list[Path]]:
+    """The files a command reads, the files it writes and the folders it fills, from its arguments (for the
+    checks of --log-file, which is opened before the command runs)."""
+    import glob
+
+    inputs = []
+    for name in ("input", "prediction", "reference", "config"):
+        value = getattr(args, name, None)
+        for spec in (value if isinstance(value, list) else [value] if value else []):
+            spec = str(spec)
+            if os.path.isdir(spec):
+                inputs += [p for p in Path(spec).iterdir() if p.is_file()]
+            elif any(ch in spec for ch in "*?["):
+                inputs += [Path(p) for p in glob.glob(spec)]
+            else:
+                inputs.append(Path(spec))
+    outputs = [Path(v) for v in (getattr(args, n, None) for n in ("output", "trees_csv", "stems_csv")) if v]
+    folders = []
+    if outputs and (args.command in ("run", "demo", "layers") or outputs[0].is_dir() or not outputs[0].suffix):
+        folders.append(outputs[0])
+    elif outputs:
+        outputs.append(_params_path(outputs[0]))
+    return inputs, outputs, folders
+
+
+def _check_log_file(args) -> None:
+    """--log-file is an output like any other: never an input, never another output, never inside a folder
+    the command replaces, and in a folder that exists."""
+    if not args.log_file:
+        return
+    path = Path(args.log_file)
+    inputs, outputs, folders = _command_paths(args)
+    output_files.check_outputs([path], inputs, dirs=())
+    key = output_files.identity(path)
+    for out in outputs:
+        if output_files.identity(out) == key:
+            raise InvalidParameterError(f"{path}: --log-file names the output {out}")
+    real = Path(os.path.realpath(path))
+    for folder in folders:
+        if Path(os.path.realpath(folder)) in real.parents:
+            raise InvalidParameterError(f"{path}: --log-file lies in the output folder {folder}, whose contents "
+                                        "are replaced; write the log elsewhere")
+    if not path.parent.is_dir():
+        raise InvalidParameterError(f"{path}: --log-file's folder {path.parent} does not exist")
+
+
 def main(argv=None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()  # imports most of forestseg: seconds, in which a Ctrl-C must not be a traceback
+    except KeyboardInterrupt:
+        print("forestseg: interrupted", file=sys.stderr)
+        return 130
     args = parser.parse_args(argv)
-    _setup_logging(args)
+    try:
+        _check_log_file(args)
+        _setup_logging(args)
+    except Exception as error:  # before the command: one line, exit 2, nothing written
+        print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
+        return 2
     try:
         with output_files.signals_as_interrupts():
             args.func(args)
@@ -941,11 +1016,20 @@ def main(argv=None) -> int:
     except Exception as error:  # every error is one line and exit 2; --debug shows where it came from
         if args.debug:
             raise
+        signum = output_files.received_signal()
+        if signum is not None:  # a library turned the interrupt into its own error (lazrs: "Failed to call write")
+            terminated = signum == signal.SIGTERM
+            print(f"forestseg {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+            return 143 if terminated else 130
         print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     except BaseException as error:  # a panic in a compiled library (pyo3's PanicException) is no Exception
         if args.debug or isinstance(error, (SystemExit, GeneratorExit)):
             raise
+        if output_files.received_signal() is not None:
+            terminated = output_files.received_signal() == signal.SIGTERM
+            print(f"forestseg {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+            return 143 if terminated else 130
         print(f"forestseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     return 0

@@ -142,6 +142,14 @@ def clean_stale(folder) -> list[Path]:
         if not match or int(match["pid"]) == os.getpid() or _alive(int(match["pid"])):
             continue
         path = Path(entry.path)
+        target = path.with_name(match["name"])
+        if entry.name.endswith(".tmp" + _KEPT) and not os.path.lexists(target):
+            # a run killed while renaming its outputs: the old version goes back in place
+            with contextlib.suppress(OSError):
+                os.rename(path, target)
+                log.warning("%s: restored from a run that died while replacing it (pid %s)", target,
+                            match["pid"])
+                continue
         try:
             if entry.is_dir(follow_symlinks=False):
                 shutil.rmtree(path)
@@ -193,6 +201,24 @@ def atomic_path(path):
 
 # ----------------------------------------------------------------------------------------------- transactions
 _local = threading.local()
+_KEPT = ".kept"  # the extension of an output's old version held while a transaction renames (see clean_stale)
+
+
+def _keep_old(path: Path) -> Path | None:
+    """The old version of `path` under a temporary name (a hard link, or the file moved aside where links
+    are not possible), or None when there is none; an output that cannot be linked nor moved (immutable)
+    raises here, before any output is replaced."""
+    if not os.path.lexists(path):
+        return None
+    old = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{_KEPT}")
+    try:
+        os.link(path, old, follow_symlinks=False)
+    except OSError:  # no hard links on this file system: move it aside (an immutable file raises here)
+        try:
+            os.rename(path, old)
+        except OSError as error:  # named by the output, not by the temporary
+            raise OSError(error.errno, f"{error.strerror} (the output cannot be replaced)", str(path)) from None
+    return old
 
 
 class _Transaction:
@@ -216,14 +242,34 @@ class _Transaction:
         return item[1] if item else Path(path)
 
     def commit(self) -> None:
+        """Rename every staged temporary into place, or none: each existing output is first kept as a hard
+        link (else moved aside), so that a rename failing part-way (an immutable file, a full or lost file
+        system) puts the old files back; the kept versions are removed once every new one is in place."""
         items = list(self.pending.values())
+        kept: list[tuple[Path, Path | None]] = []  # (output, its old version or None), in rename order
+        done = 0
         try:
-            for index, (path, tmp) in enumerate(items):
+            for path, _ in items:
+                kept.append((path, _keep_old(path)))
+            for path, tmp in items:
                 os.replace(tmp, path)
+                done += 1
         except BaseException:
-            for _, tmp in items[index:]:
+            for index, (path, old) in enumerate(kept):
+                with contextlib.suppress(OSError):
+                    if old is not None:
+                        os.replace(old, path)
+                    elif index < done:  # a new output that had no old version
+                        os.unlink(path)
+                if old is not None:  # a hard link to a file that never left its place stays behind
+                    _unlink(old)
+            for _, tmp in items[done:]:
                 _unlink(tmp)
             raise
+        else:
+            for _, old in kept:
+                if old is not None:
+                    _unlink(old)
         finally:
             self.pending.clear()
 
@@ -294,19 +340,37 @@ def replace_dir(new: Path, target: Path, keep=()) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- signals
+_RECEIVED: list[int] = []  # the SIGINT / SIGTERM that arrived in the current signals_as_interrupts block
+
+
+def received_signal() -> int | None:
+    """The SIGINT or SIGTERM received during the current :func:`signals_as_interrupts` block, if any: a
+    compiled library that called back into Python when it arrived (lazrs writing a file) turns the
+    interrupt into its own error, and the command must still exit 130 / 143."""
+    return _RECEIVED[-1] if _RECEIVED else None
+
+
 @contextlib.contextmanager
 def signals_as_interrupts():
     """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) in the main thread for the block, so that it
-    cleans up exactly like Ctrl-C."""
+    cleans up exactly like Ctrl-C; both are recorded (:func:`received_signal`)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum, frame):
+        _RECEIVED.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
         raise Terminated(signum)
 
+    _RECEIVED.clear()
     previous = signal.signal(signal.SIGTERM, handler)
+    previous_int = signal.signal(signal.SIGINT, handler) if signal.getsignal(signal.SIGINT) is \
+        signal.default_int_handler else None
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if previous_int is not None:
+            signal.signal(signal.SIGINT, previous_int)

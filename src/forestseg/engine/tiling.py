@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import limits
 from ..io import copc
 from .. import io
 from . import retile
@@ -50,8 +51,8 @@ DEFAULT_POINTS_PER_TILE = 4_000_000
 CHUNK_POINTS = 1_000_000
 # Bounds refused up front (the estimate is in the message): more tiles than this is a unit mistake
 # (tile size in km for m), more workers than this oversubscribes any machine.
-MAX_TILES = 100_000
-MAX_WORKERS_PER_CORE = 4
+MAX_TILES = limits.MAX_TILES
+MAX_WORKERS_PER_CORE = limits.MAX_WORKERS_PER_CORE
 FULL_HASH_BYTES = 256 * 2**20  # inputs up to this size are hashed whole (about 0.5 s); larger: head and tail
 HASH_SAMPLE_BYTES = 4 * 2**20
 WORKER_POLL_S = 2.0  # how often a run checks that its cluster still has workers
@@ -135,12 +136,18 @@ def scan_inputs(paths) -> list[InputFile]:
         if not path.is_file():
             raise InputError(f"{path}: no such file")
         try:
+            io.check_las_file(path)
             with laspy.open(path) as reader:
                 header = reader.header
                 io.check_las_header(path, header)
                 if copc.is_copc(path):
                     copc.nodes(path)  # its octree checked against the header and the file size
                 bounds = (float(header.mins[0]), float(header.mins[1]), float(header.maxs[0]), float(header.maxs[1]))
+                # the tiles are laid out from these bounds: they must be numbers a point of the file can have
+                reach = 2.0**31 * np.asarray(header.scales) + np.abs(np.asarray(header.offsets))
+                if not (np.isfinite(bounds).all() and bounds[0] <= bounds[2] and bounds[1] <= bounds[3]
+                        and (np.abs(bounds) <= np.tile(reach[:2], 2)).all()):
+                    raise InputError(f"{path}: damaged header bounds {list(bounds)}")
                 inputs.append(InputFile(os.path.abspath(path), int(header.point_count), bounds,
                                         crs_key(header), fingerprint(path)))
                 headers.append(header)
@@ -367,10 +374,34 @@ def dask_client(workers, scheduler):
             raise ForestsegError(f"scheduler {scheduler} does not answer ({error})") from None
         return client, None
     workers = workers or os.cpu_count() or 1
-    # scheduler and dashboard on the loopback interface only: a local run serves nothing to the network
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
-    return Client(cluster), cluster
+    # The worker processes start with their stderr on /dev/null (they report through Dask, their logs are
+    # silenced): a Ctrl-C to the terminal's process group reaches them too, and each printed the traceback of
+    # the import it interrupted. This process still gets the Ctrl-C at once and stops the cluster.
+    cluster = None
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        try:
+            with open(os.devnull, "w") as devnull:
+                os.dup2(devnull.fileno(), 2)
+            # scheduler and dashboard on the loopback interface only: a local run serves nothing to the network
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        return Client(cluster), cluster
+    except BaseException as error:
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close()
+        elif isinstance(error, KeyboardInterrupt):  # a half-started cluster cannot be closed: the worker
+            # processes end with this one; Dask's exit hook and its abandoned start tasks would print tracebacks
+            from distributed.deploy.spec import SpecCluster
+
+            SpecCluster._instances.clear()
+            logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+        raise
 
 
 _SCHEDULER = re.compile(r"^(tcp|tls|ucx|ws|wss)://[^\s/]+:\d+/?$")
@@ -403,7 +434,7 @@ def default_work_dir(stage, outputs) -> Path:
 
 
 @contextlib.contextmanager
-def locked_work_dir(work_dir: Path):
+def lock_work_folder(work_dir: Path):
     """An exclusive lock on the work folder for the whole run: a second run on it stops at once (exit 2)."""
     import fcntl
 
@@ -424,6 +455,8 @@ def locked_work_dir(work_dir: Path):
         yield
     finally:
         handle.close()  # releases the lock
+
+
 
 
 def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=None, scheduler=None,
@@ -466,7 +499,7 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         raise InvalidParameterError(f"tiling: tile size {tile_size:g} m makes about {n_tiles:.3g} tiles over these "
                                     f"inputs (at most {MAX_TILES}); use larger tiles")
     work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
-    with locked_work_dir(work_dir):
+    with lock_work_folder(work_dir):
         return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
                           float(worker_timeout))
 
@@ -531,7 +564,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                 if future.key in file_of:  # a retiling task
                     i = file_of[future.key]
                     if error is not None:  # its tiles are never submitted
-                        failed_files[i] = _one_line(error)
+                        failed_files[i] = error
                         continue
                     manifest.indexed[str(i)] = result
                     decompressed += result["decompressed"]
@@ -553,9 +586,13 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             client.close()
             if cluster is not None:
                 cluster.close()
+    for error in failed_files.values():  # the work folder could not be written (a full disk): not the input's fault
+        if isinstance(error, OSError):
+            raise error
     if failed_files:  # an input that cannot be read: the message names it
+        messages = {i: _one_line(e) for i, e in failed_files.items()}
         raise InputError("; ".join(m if files[i].path in m else f"{files[i].path}: {m}"
-                                   for i, m in sorted(failed_files.items())))
+                                   for i, m in sorted(messages.items())))
     if errors:
         listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
         raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")

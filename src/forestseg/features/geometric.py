@@ -36,6 +36,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from ..core import limits
 from ..core.params import REQUIRED, Param
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 from ..core.lazy import lazy_import, njit, prange
@@ -472,7 +473,7 @@ def _build_grid(xyz: np.ndarray, radius: float):
 
 # Work refused up front: more neighbour pairs than this (all points' neighbourhoods together) is hours of
 # compute, almost always a radius in the wrong unit.
-MAX_NEIGHBOR_PAIRS = 2e10
+MAX_NEIGHBOR_PAIRS = limits.MAX_NEIGHBOR_PAIRS
 
 
 def mean_neighbors(xyz, radius: float, sample: int = 256, seed: int = 0) -> float:

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from ..core import limits
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 from ..core.lazy import lazy_import
 
@@ -71,6 +72,7 @@ class CanopyAccumulator:
         self.origin = np.asarray(origin, dtype=np.float64)
         self.shape = (int(shape[0]), int(shape[1]))
         self.resolution = float(resolution)
+        limits.check_grid(self.shape[0], self.shape[1], self.resolution, "CHM")
         self.top = np.full(self.shape[0] * self.shape[1], -np.inf)
 
     def add(self, xy: np.ndarray, height: np.ndarray) -> np.ndarray:
@@ -170,6 +172,7 @@ def chm_grid(xyz: np.ndarray, height: np.ndarray | None = None, cell: float = 0.
         raise EmptyCloudError("chm: no points")
     xmin, ymax, rows, cols = grid_extent(xyz[:, :2], cell) if extent is None else extent
     rows, cols = int(rows), int(cols)
+    limits.check_grid(rows, cols, cell, "CHM")
     origin = (float(xmin), float(ymax) - rows * cell)
     r, c = grid_cells(xyz, origin, cell)
     keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols) & np.isfinite(values)

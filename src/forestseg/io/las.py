@@ -11,7 +11,7 @@ from ..core.outputs import atomic_path
 from ..core.cloud import PointCloud
 from ..core.errors import InputError
 from .filetypes import LAS_SUFFIXES, file_type
-from .las_header import check_las_header, extra_no_data
+from .las_header import check_las_file, check_las_header, extra_no_data
 
 
 # New fields are extra bytes, which every LAS version carries (lidR writes them in 1.2): the input's version
@@ -48,12 +48,17 @@ def read_las(path: Path) -> PointCloud:
     import laspy
 
     try:
+        check_las_file(path)  # before laspy: a damaged record count or chunk table would hang or abort it
         with laspy.open(path) as reader:
             check_las_header(path, reader.header)
             las = reader.read()
     except InputError:
         raise
     except Exception as error:  # laspy, lazrs and numpy all raise their own types for broken files
+        raise _las_error(path, error) from None
+    except BaseException as error:  # a panic in lazrs (pyo3's PanicException) is no Exception
+        if isinstance(error, (KeyboardInterrupt, SystemExit, GeneratorExit)):
+            raise
         raise _las_error(path, error) from None
     if len(las.points) != las.header.point_count:
         raise InputError(f"{path}: truncated file ({len(las.points)} of {las.header.point_count} points)")
@@ -68,6 +73,7 @@ def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
     if file_type(path) not in LAS_SUFFIXES:
         raise InputError(f"{path}: chunked reading needs a LAS/LAZ file")
     try:
+        check_las_file(path)
         with laspy.open(path) as reader:
             check_las_header(path, reader.header)
             for points in reader.chunk_iterator(chunk_size):
@@ -152,10 +158,14 @@ def _las_record(cloud: PointCloud, header, where):
     target = set(record.point_format.dimension_names)
     no_data = extra_no_data(cloud.header)
     for name, values in cloud.attrs.items():
+        if name in _XYZ_RAW:  # laspy's raw coordinates: written from cloud.xyz only
+            raise InputError(f"{where}: field {name!r} has the name of a LAS raw coordinate; rename it")
         if name in no_data and np.asarray(values).dtype.kind == "f":
             values = np.where(np.isnan(values), no_data[name], values)
         if name == "scan_angle_rank" and "scan_angle" in target and name not in target:
-            record["scan_angle"] = np.round(np.asarray(values, dtype=np.float64) / 0.006).astype(np.int16)
+            # degrees to LAS 1.4 units of 0.006 degree, refused (not wrapped) outside int16
+            steps = np.round(np.asarray(values, dtype=np.float64) / 0.006)
+            record["scan_angle"] = _fitting(steps, np.dtype(np.int16), name, where)
         elif name in target:
             values = _fitting(values, np.asarray(record[name]).dtype, name, where)
             try:

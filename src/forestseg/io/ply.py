@@ -74,6 +74,8 @@ def _parse_ply(path: Path) -> PointCloud:
             raw = handle.read(dtype.itemsize * count)
             if len(raw) < dtype.itemsize * count:
                 raise InputError(f"{path}: truncated PLY file")
+            if len(elements) == 1 and len(handle.read(dtype.itemsize)) == dtype.itemsize:
+                raise InputError(f"{path}: the PLY file holds more vertices than the {count} of its header")
             data = np.frombuffer(raw, dtype=dtype, count=count)
             columns = {name: data[name].astype(data[name].dtype.newbyteorder("=")) for name, _ in props}
         else:
@@ -81,7 +83,7 @@ def _parse_ply(path: Path) -> PointCloud:
     if not all(n in columns for n in "xyz"):
         raise InputError(f"{path}: PLY vertices lack x, y, z")
     xyz = np.column_stack([columns[n].astype(np.float64) for n in "xyz"])
-    attrs = {n: np.ascontiguousarray(v) for n, v in columns.items() if n not in "xyz"}
+    attrs = {n: np.ascontiguousarray(v) for n, v in columns.items() if n not in ("x", "y", "z")}
     return PointCloud(xyz, attrs, None, str(path))
 
 

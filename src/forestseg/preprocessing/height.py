@@ -6,6 +6,7 @@ import math
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from ..core import limits
 from ..core.params import Param
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InputError, NoGroundError
@@ -98,6 +99,7 @@ def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None 
         raise EmptyCloudError("dtm: no ground points")
     xmin, ymax, rows, cols = grid_extent(ground_xyz[:, :2], cell) if extent is None else extent
     rows, cols = int(rows), int(cols)
+    limits.check_grid(rows, cols, cell, "DTM")
     elevation = ground_model(ground_xyz, cell)
     cx = xmin + (np.arange(cols) + 0.5) * cell
     cy = ymax - (np.arange(rows) + 0.5) * cell

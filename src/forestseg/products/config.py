@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import tomllib
 from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: tomli is the same parser (a dependency there)
+    import tomli as tomllib
 
 from ..core.params import AUTO, REQUIRED, Param, markdown_table, params_of, parse_text
 from ..core.errors import InvalidParameterError
