@@ -407,8 +407,8 @@ def test_trees_chm_over_10_km_is_refused_before_the_grid(plot_file, tmp_path, ca
     assert main(["trees", str(path), "-o", str(tmp_path / "t.laz"), "--method", "chm", "-q"]) == 2
     assert "cells" in _one_error_line(capsys)
     assert main(["trees", str(plot_file), "-o", str(tmp_path / "t.laz"), "--method", "chm", "--resolution",
-                 "0.001", "-q"]) == 2
-    assert "cells" in _one_error_line(capsys)
+                 "0.001", "-q"]) == 2  # a CHM of 1 mm cells: refused as an option, before reading
+    assert "--resolution must be a number >= 0.01" in _one_error_line(capsys)
     assert not (tmp_path / "t.laz").exists()
 
 

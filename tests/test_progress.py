@@ -13,14 +13,21 @@ from forestseg.testing.synth import make_plot
 
 
 def test_off_a_terminal_steps_are_one_log_line_each(caplog, monkeypatch):
+    """A line when a step ends, with its time: a command that fails in its first step prints its error alone."""
+    import re
+
     monkeypatch.setattr(progress, "on_terminal", lambda stream=None: False)
     with caplog.at_level(logging.INFO, logger="forestseg.progress"):
         steps = progress.Progress(["read", "ground", "write"], quiet=False, label="run")
-        for name in ("read", "ground", "write"):
+        steps.step("read")
+        assert caplog.records == []  # nothing while the first step runs
+        for name in ("ground", "write"):
             steps.step(name)
         steps.close()
-    assert [r.getMessage() for r in caplog.records] == ["run: read (step 1 of 3)", "run: ground (step 2 of 3)",
-                                                        "run: write (step 3 of 3)"]
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 3
+    for message, (i, name) in zip(messages, enumerate(("read", "ground", "write"), 1)):
+        assert re.fullmatch(rf"run: {name} done in \d+\.\d s \(step {i} of 3\)", message), message
     assert set(steps.timings) == {"read", "ground", "write"}
     assert steps.bar is None
 

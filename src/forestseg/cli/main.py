@@ -112,7 +112,7 @@ def _height(args, out, dtm_cell):
 def _tiling_requested(args) -> bool:
     """Whether the command runs over tiles: several inputs or a tiling option. Every tiling option is checked
     here, tiles or not, and a single folder or glob pattern becomes the files it names (args.input)."""
-    from .tiling import check_tiling, expand_inputs
+    from ..engine.tiling import check_tiling, expand_inputs
 
     check_tiling(args.tile_size, args.buffer, args.workers, args.scheduler, args.worker_timeout)
     if len(args.input) == 1 and not os.path.isfile(args.input[0]) and (

@@ -2,7 +2,7 @@
 
 Each bound is a unit mistake or a typo long before it is a real job (a radius in km given in m, a cell of
 1 mm over 10 km). The modules that do the work check them where the work is sized (so every command and
-the Python API get the same refusal): the declared options through :class:`~forestseg._params.Param`
+the Python API get the same refusal): the declared options through :class:`~forestseg.core.params.Param`
 (``high=``; every length in metres is at most :data:`MAX_LENGTH`), the grids through :func:`check_grid`.
 """
 from __future__ import annotations

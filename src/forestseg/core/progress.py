@@ -2,8 +2,8 @@
 
 On a terminal (stderr is a TTY) the steps of a command are one bar and a long step's inner loop (tiles,
 files, chunks) a bar of its own with its rate and ETA. Off a terminal (a log file, a CI job, a pipe) there is no
-``\\r`` line at all: one log line when a step starts and, inside a long step, at most one line every
-:data:`LOG_EVERY` seconds with the count and the ETA.
+``\\r`` line at all: one log line when a step ends (with its time) and, inside a long step, at most one
+line every :data:`LOG_EVERY` seconds with the count and the ETA.
 """
 from __future__ import annotations
 
@@ -70,18 +70,18 @@ class Progress:
     def step(self, name: str | None) -> None:
         now = time.perf_counter()
         if self._current is not None:
-            self.timings[self._current] = round(self.timings.get(self._current, 0.0) + now - self._start, 3)
+            seconds = now - self._start
+            self.timings[self._current] = round(self.timings.get(self._current, 0.0) + seconds, 3)
             self._done += 1
             if self.bar is not None:
                 self.bar.update(1)
+            elif not self.quiet:  # a line per finished step: a command that fails at once prints its error alone
+                head = f"{self.label}: " if self.label else ""
+                log.info("%s%s done in %.1f s (step %d of %d)", head, self._current, seconds,
+                         min(self._done, max(self._total, 1)), self._total)
         self._current, self._start = name, now
-        if name is None:
-            return
-        if self.bar is not None:
+        if name is not None and self.bar is not None:
             self.bar.set_description_str(name)
-        elif not self.quiet:
-            head = f"{self.label}: " if self.label else ""
-            log.info("%s%s (step %d of %d)", head, name, min(self._done + 1, max(self._total, 1)), self._total)
 
     stage = step  # the run's word for it
 

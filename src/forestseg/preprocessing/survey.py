@@ -69,11 +69,21 @@ def check_platform(platform) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- density
-def density_cell(span, n: int) -> float:
-    """The cell of :func:`point_density` for `n` points spread over a bounding box of sides `span`: 1 m, or
-    larger where the points are sparser than about one per 4 m², so that a cell is not mistaken for empty
-    between two points."""
-    return max(1.0, 2.0 * math.sqrt(max(float(span[0] * span[1]), 1e-12) / max(n, 1)))
+#: The cells (m) whose occupied area the density is measured on: the finest whose occupied cells hold at
+#: least :data:`POINTS_PER_CELL` points on average. Fine cells leave out the gaps and the outline of a plot
+#: (two dense patches far apart are dense); coarser ones keep a sparse cloud's empty cells between its
+#: points from counting as gaps.
+DENSITY_CELLS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+POINTS_PER_CELL = 4.0
+#: Cells over the bounding box above which a density cell is not used (its keys would not fit in memory).
+MAX_DENSITY_GRID = 50_000_000
+
+
+def density_cells(lo, hi) -> tuple:
+    """The :data:`DENSITY_CELLS` whose grid over the bounds `lo`, `hi` stays within :data:`MAX_DENSITY_GRID`."""
+    span = np.maximum(np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64), 0.0)
+    usable = tuple(c for c in DENSITY_CELLS if (span[0] / c + 1) * (span[1] / c + 1) <= MAX_DENSITY_GRID)
+    return usable or DENSITY_CELLS[-1:]
 
 
 def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
@@ -89,14 +99,22 @@ def density_of(n: int, area: float) -> tuple[float, float]:
     return float(density), float(1.0 / math.sqrt(max(density, 1e-12)))
 
 
+def density_from_cells(n: int, occupied: dict) -> tuple[float, float, float]:
+    """(points per m², spacing, occupied area m²) of `n` points from their occupied cells (cell -> count)."""
+    if n == 0:
+        return 0.0, math.inf, 0.0
+    cell = next((c for c in sorted(occupied) if n / max(occupied[c], 1) >= POINTS_PER_CELL), max(occupied))
+    area = occupied[cell] * cell * cell
+    return (*density_of(n, area), area)
+
+
 def point_density(xyz: np.ndarray) -> tuple[float, float]:
-    """(points per m² of the occupied area, mean point spacing in m). The occupied area is the area of the
-    :func:`density_cell` cells holding a point: gaps and an irregular outline do not count."""
+    """(points per m² of the occupied area, mean point spacing in m); see :data:`DENSITY_CELLS`."""
     if len(xyz) == 0:
         return 0.0, math.inf
     lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
-    cell = density_cell(hi - lo, len(xyz))
-    return density_of(len(xyz), len(occupied_cells(xyz[:, :2], lo, hi, cell)) * cell * cell)
+    occupied = {c: len(occupied_cells(xyz[:, :2], lo, hi, c)) for c in density_cells(lo, hi)}
+    return density_from_cells(len(xyz), occupied)[:2]
 
 
 def platform_of(points_per_m2: float) -> str:
@@ -147,13 +165,12 @@ def ground_source(has_ground: list, has_height: list, raised_share: float | None
 class SurveyScan:
     """The measurements behind a :class:`Survey`, added input by input and chunk by chunk (the tiled run
     streams its inputs through it; :func:`survey` feeds whole clouds): the occupied cells of
-    :func:`point_density` over the bounds `lo`, `hi` of all `n_points` points, and the lowest points per
+    :func:`point_density` over the bounds `lo`, `hi` of all the points, and the lowest points per
     :data:`ENVELOPE_CELL` of the parts that have neither ground points nor heights."""
 
-    def __init__(self, lo, hi, n_points: int, n_inputs: int):
+    def __init__(self, lo, hi, n_inputs: int):
         self.lo, self.hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-        self.cell = density_cell(self.hi - self.lo, n_points)
-        self.keys = np.zeros(0, np.int64)
+        self.keys = {c: np.zeros(0, np.int64) for c in density_cells(self.lo, self.hi)}
         self.n_signal = 0
         self.has_ground = [False] * n_inputs
         self.has_height = [False] * n_inputs
@@ -165,7 +182,8 @@ class SurveyScan:
         lowest points; the density counts every point the file does not call noise)."""
         signal = ~np.isin(classes, NOISE_CLASSES)
         self.n_signal += int(signal.sum())
-        self.keys = np.union1d(self.keys, occupied_cells(xyz[signal, :2], self.lo, self.hi, self.cell))
+        for cell, keys in self.keys.items():
+            self.keys[cell] = np.union1d(keys, occupied_cells(xyz[signal, :2], self.lo, self.hi, cell))
         ground = bool(np.any(classes == GROUND))
         self.has_ground[index] |= ground
         self.has_height[index] = has_height
@@ -176,8 +194,7 @@ class SurveyScan:
                                           ENVELOPE_CELL)
 
     def survey(self, platform=AUTO, use_existing: bool = True) -> Survey:
-        density, spacing = density_of(self.n_signal, len(self.keys) * self.cell * self.cell) if self.n_signal \
-            else (0.0, math.inf)
+        density, spacing, area = density_from_cells(self.n_signal, {c: len(k) for c, k in self.keys.items()})
         need_envelope = not (use_existing and any(self.has_ground)) and not all(self.has_height)
         share = float(raised_cells(self.lowest).mean()) if need_envelope and len(self.lowest) else None
         source = ground_source(self.has_ground, self.has_height, share, use_existing)
@@ -187,7 +204,7 @@ class SurveyScan:
             slope = round(100.0 * math.hypot(slope_x, slope_y), 1)
         decided = Survey(platform_of(density), source, round(density, 2), round(spacing, 3),
                          None if share is None else round(share, 3), slope,
-                         area_m2=round(len(self.keys) * self.cell * self.cell, 1))
+                         area_m2=round(area, 1))
         return decided.with_platform(platform)
 
 
@@ -199,7 +216,7 @@ def survey(clouds, platform=AUTO, use_existing: bool = True, outliers=None) -> S
         return Survey(platform_of(0.0), "CSF", 0.0, math.inf).with_platform(platform)
     lo = np.min([c.xyz[:, :2].min(axis=0) for c in clouds if len(c)], axis=0)
     hi = np.max([c.xyz[:, :2].max(axis=0) for c in clouds if len(c)], axis=0)
-    scan = SurveyScan(lo, hi, sum(len(c) for c in clouds), len(clouds))
+    scan = SurveyScan(lo, hi, len(clouds))
     for i, c in enumerate(clouds):
         scan.add(i, c.xyz, _classes(c), "HeightAboveGround" in c.attrs, None if outliers is None else outliers[i])
     return scan.survey(platform, use_existing)

@@ -557,7 +557,7 @@ def _scan(files, chunk_points: int, platform, use_existing: bool, outliers=None)
         for chunk in io.iter_chunks(item.path, chunk_points):
             lo, hi = np.minimum(lo, chunk.xyz[:, :2].min(axis=0)), np.maximum(hi, chunk.xyz[:, :2].max(axis=0))
     n = sum(item.n_points for item in files)
-    scan = SurveyScan(lo, hi, n, len(files))
+    scan = SurveyScan(lo, hi, len(files))
     for i, item in enumerate(files):
         for chunk in io.iter_chunks(item.path, chunk_points):
             classes = np.asarray(chunk.attrs.get("classification", np.zeros(len(chunk), np.uint8)))

@@ -277,7 +277,7 @@ class CHMSegmenter(Configurable):
     PARAMS = (
         Param("resolution", float, 0.5, "CHM cell size; the CHM is the highest HeightAboveGround per cell; a "
               "cloud whose mean point spacing is larger gets cells of its spacing (with a warning)", unit="m",
-              low=0, low_open=True),
+              low=0.01),  # finer than 1 cm is a unit mistake (mm for m), and no cloud is that dense
         Param("min_height", float, 2.0, "lowest tree top and lowest crown cell; points below it are not trees "
               "(lidR hmin, th_tree)", unit="m", low=0),
         Param("window", float, 3.0, "fixed local-maximum window diameter; none: variable window "
