@@ -235,7 +235,8 @@ def test_far_apart_clusters_use_a_coarser_grid_correctly():
 @pytest.mark.parametrize("radius", [0, -1.0, float("nan"), float("inf"), "1", None, True])
 def test_bad_radius(radius):
     # the message of the one declaration (FEATURES_PARAMS), as layers and the run configuration give it
-    with pytest.raises(InvalidParameterError, match=r"^compute_features: radius must be a number > 0, got "):
+    with pytest.raises(InvalidParameterError,
+                       match=r"^compute_features: radius must be a number > 0 and <= 1e\+06, got "):
         compute_features(_lattice_plane(), radius)
 
 

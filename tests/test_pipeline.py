@@ -150,9 +150,11 @@ def test_a_stage_that_cannot_run_is_skipped_with_a_warning(small_plot, tmp_path,
                  "--set", "trees.min_height=500"])
     assert code == 0
     err = capsys.readouterr().err
-    assert "layers skipped" in err and "trees skipped" in err
+    # no canopy above the minimum height is a result: no trees, one warning; no height slice skips the layers
+    assert "layers skipped" in err and "no vegetation point above 500 m: no trees" in err
     settings = tomllib.loads((out / "config.toml").read_text())
-    assert set(settings["skipped"]) == {"layers", "trees"}
+    assert set(settings["skipped"]) == {"layers"}
+    assert (out / "trees.csv").read_text().count("\n") == 1  # the header alone
     assert (out / "report.html").exists() and (out / "cloud.laz").exists() and (out / "trees.csv").exists()
 
 

@@ -142,9 +142,9 @@ def test_the_cloth_reaches_the_upper_side_of_a_slope():
     assert flat_cloth[:len(ground)][upper].mean() < 0.1  # a cloth falling on the slope hangs above its top
     found = CSF().ground_mask(xyz)
     assert found[:len(ground)].mean() > 0.99 and found[len(ground):].mean() < 0.01
-    from forestseg.trees import prepare
+    from forestseg.preprocessing import prepare
 
-    assert prepare(PointCloud(xyz)).info["terrain_slope_percent"] == pytest.approx(20.0, abs=0.5)  # reported
+    assert prepare(PointCloud(xyz))[2].terrain_slope_percent == pytest.approx(20.0, abs=0.5)  # reported
 
 
 def test_backpack_ground_on_a_slope_agrees_with_the_vendor_ground_of_the_airborne_scan():

@@ -37,7 +37,7 @@ def test_off_a_terminal_a_long_loop_logs_at_most_every_30_s(caplog, monkeypatch)
     clock = iter(range(0, 10_000, 4))  # each tick 4 s later: 100 items over ~400 s
     monkeypatch.setattr(progress.time, "perf_counter", lambda: float(next(clock)))
     with caplog.at_level(logging.INFO, logger="forestseg.progress"):
-        for _ in progress.bar(range(100), desc="trees tiles", unit="tile"):
+        for _ in progress.bar(range(100), desc="trees tiles", unit="tile", quiet=False):  # whatever -q said before
             pass
     lines = [r.getMessage() for r in caplog.records]
     assert 8 <= len(lines) <= 14, lines  # ~400 s / 30 s, not one per item

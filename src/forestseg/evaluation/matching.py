@@ -24,7 +24,7 @@ import numpy as np
 from .. import io
 from ..core.errors import InputError, InvalidParameterError
 from ..gis.crs import same_crs
-from ..preprocessing import ensure_height
+from ..preprocessing import ensure_height, survey
 from ..trees import tree_table
 from ..core.lazy import lazy_import
 
@@ -334,7 +334,8 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
             raise InputError(f"{reference}: the reference is in another CRS than the prediction")
         ref_ids = tree_ids(ref_cloud[reference_field])
         same = pair_points(cloud, ref_cloud, str(reference), labels=(predicted, ref_ids))
-    pred = tree_table(cloud.xyz, _tree_heights(cloud), predicted)
+    # the positions a run's tree table gives: crown centroids on airborne data, stems on dense data
+    pred = tree_table(cloud.xyz, _tree_heights(cloud), predicted, airborne=survey([cloud]).airborne)
     pred_xy = np.column_stack([pred["x"], pred["y"]])
     if positions:
         ref = read_positions(reference)
@@ -345,7 +346,8 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
         method = "positions"
     else:
         result = match_instances(predicted, ref_ids[same], min_iou=min_iou)
-        ref_table = tree_table(ref_cloud.xyz, _tree_heights(ref_cloud), ref_ids)
+        ref_table = tree_table(ref_cloud.xyz, _tree_heights(ref_cloud), ref_ids,
+                               airborne=survey([ref_cloud]).airborne)
         ref_xy = np.column_stack([ref_table["x"], ref_table["y"]])
         # pairs hold tree ids; table rows are in increasing id order
         pred_rows = np.searchsorted(pred["treeID"], result["pairs"][:, 0])
