@@ -108,7 +108,7 @@ def _in_quadrants(xy, stems) -> np.ndarray:
 
 def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
     from forestseg.evaluation import match_instances, match_positions
-    from forestseg.trees.cells import argmax_per_group
+    from forestseg.grid.cells import argmax_per_group
 
     ids, inv = np.unique(pred, return_inverse=True)
     row = {"trees": int((ids > 0).sum())}
