@@ -204,19 +204,19 @@ def test_the_platform_decides_how_run_finds_trees(tmp_path):
 def test_a_tiled_run_takes_one_platform_for_every_tile(tmp_path):
     """A dense patch beside a sparse one, over tiles that alone would measure different platforms: the run
     measures the platform once, on both, and each tile's trees are the trees of that platform."""
-    dense, _ = make_plot(seed=3, size=20.0, density=300, n_trees=4)
-    sparse, _ = make_plot(seed=4, size=20.0, density=20, n_trees=4, platform="als")
-    xyz = np.vstack([dense.xyz, sparse.xyz + [20.0, 0.0, 0.0]])
+    dense, _ = make_plot(seed=3, size=10.0, density=250, n_trees=3)  # 10 m tiles: about one patch each
+    sparse, _ = make_plot(seed=4, size=10.0, density=20, n_trees=3, platform="als")
+    xyz = np.vstack([dense.xyz, sparse.xyz + [10.0, 0.0, 0.0]])
     classes = np.concatenate([dense["classification"], sparse["classification"]])
     plot = io.write(PointCloud(xyz, {"classification": classes}), tmp_path / "plot.laz")
     runs = {}
     for name, extra in (("auto", []), ("tls", ["--platform", "tls"]), ("als", ["--platform", "als"])):
         out = tmp_path / name
-        assert main(["run", str(plot), "-o", str(out), "--set", "trees.method=gae", "--tile-size", "20",
+        assert main(["run", str(plot), "-o", str(out), "--set", "trees.method=gae", "--tile-size", "10",
                      "--workers", "1", "-q", *extra]) == 0
         runs[name] = (tomllib.loads((out / "config.toml").read_text())["derived"]["platform"],
                       _tree_ids(out / "clouds" / "plot.laz"))
     platform, ids = runs["auto"]
-    assert platform == "tls"  # 160 points/m2 over both patches; the sparse tile alone is airborne
+    assert platform == "tls"  # 110 points/m2 over both patches; the sparse one alone has 16: airborne
     np.testing.assert_array_equal(ids, runs["tls"][1])
     assert not np.array_equal(ids, runs["als"][1])

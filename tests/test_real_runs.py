@@ -59,11 +59,24 @@ def _check_products(source, out, settings):
     assert settings["inputs"] == [str(source.resolve())]
 
 
+@pytest.fixture(scope="module")
+def chm_run(tmp_path_factory):
+    """``chm_run(parts)``: (source, output folder, settings) of `forestseg run` with the CHM method on a real
+    file, run once per file for the tests of this module."""
+    done = {}
+
+    def get(parts):
+        if parts not in done:
+            source, out = shared_data(*parts), tmp_path_factory.mktemp("run") / "out"
+            done[parts] = (source, out, _run(source, out, "--set", "trees.method=chm"))
+        return done[parts]
+
+    return get
+
+
 @pytest.mark.parametrize("parts", REAL_FILES, ids=lambda p: p[-1])
-def test_run_with_no_options_finishes_on_real_files(parts, tmp_path):
-    source = shared_data(*parts)
-    out = tmp_path / "out"
-    settings = _run(source, out, "--set", "trees.method=chm")
+def test_run_with_no_options_finishes_on_real_files(parts, chm_run, tmp_path):
+    source, out, settings = chm_run(parts)
     _check_products(source, out, settings)
     # the settings load as a configuration and name the same values (a rerun with them is the same run)
     config, _ = load_config(out / "config.toml")
@@ -82,11 +95,10 @@ def test_run_with_no_options_finishes_on_real_files(parts, tmp_path):
     assert verb_results["ground"] == settings["derived"]["ground_source"]
 
 
-def test_trees_alone_are_measured_from_their_stem_bases_in_run_and_trees(tmp_path):
-    """LPine1_demo is a TLS plot with its ground removed: CSF's ground model floated 2-7 m above the stem bases."""
-    source = shared_data("treeiso", "LPine1_demo.laz")
-    out = tmp_path / "out"
-    settings = _run(source, out, "--set", "trees.method=chm")
+def test_trees_alone_are_measured_from_their_stem_bases_in_run_and_trees(chm_run):
+    """LPine1_demo is a TLS plot with its ground removed: CSF's ground model floated 2-7 m above the stem bases.
+    (`forestseg trees` takes the same decision: test_run_with_no_options_finishes_on_real_files.)"""
+    _, out, settings = chm_run(("treeiso", "LPine1_demo.laz"))
     assert settings["derived"]["ground_source"] == "trees alone"
     hag = np.asarray(io.read(out / "cloud.laz")["HeightAboveGround"])
     assert np.mean(hag < -0.5) < 0.001  # CSF left 6.9 % of the points more than 0.5 m below its ground
