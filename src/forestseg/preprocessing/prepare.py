@@ -1,8 +1,9 @@
 """The one rule of forestseg's working classes and heights, given the run's :class:`~.survey.Survey`.
 
-:class:`forestseg.stages.ClassifyStage` and :class:`forestseg.stages.HeightStage` are these two functions on a
-region; the verbs (``segment_trees``, ``vegetation_layers``) call them on a whole cloud that has no heights
-yet, so that a verb and ``forestseg run`` give the same classes and heights on the same file.
+:class:`forestseg.stages.ClassifyStage` (:func:`working_classes`) and :class:`forestseg.stages.HeightStage`
+(:func:`heights`) are these functions on a region; the verbs (``segment_trees``, ``vegetation_layers``) call
+:func:`prepare` on a whole cloud that has no heights yet, so that a verb and ``forestseg run`` give the same
+classes and heights on the same file.
 """
 from __future__ import annotations
 
