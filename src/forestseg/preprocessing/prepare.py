@@ -100,12 +100,14 @@ def prepare(cloud: PointCloud, decided: Survey | None = None, outliers=None, gro
     return classes, heights(cloud, classes, decided, dtm_cell), decided
 
 
-def ensure_height(cloud: PointCloud, ground=None, dtm_cell: float = 0.5) -> tuple[PointCloud, np.ndarray, str]:
+def ensure_height(cloud: PointCloud, ground=None, dtm_cell: float = 0.5,
+                  decided: Survey | None = None) -> tuple[PointCloud, np.ndarray, str]:
     """(the cloud with ``HeightAboveGround``, its working classes, where the heights came from: one of
     :data:`~.survey.GROUND_SOURCES`). A cloud with a ``HeightAboveGround`` field is used as it is (its
-    classes too, as ``forestseg run``'s stages after the height stage see it); else :func:`prepare`. The
+    classes too, as ``forestseg run``'s stages after the height stage see it); else :func:`prepare` (with
+    the survey `decided`, or the cloud's own). The
     input is not modified and its Classification is left as it is."""
     if "HeightAboveGround" in cloud.attrs:
         return cloud, point_classes(cloud), "HeightAboveGround field"
-    classes, h, decided = prepare(cloud, ground=ground, dtm_cell=dtm_cell)
+    classes, h, decided = prepare(cloud, decided, ground=ground, dtm_cell=dtm_cell)
     return cloud.with_fields(HeightAboveGround=h), classes, decided.ground

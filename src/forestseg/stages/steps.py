@@ -10,7 +10,8 @@ from ..core.params import Param, check_family
 from ..features.geometric import (FEATURE_DTYPE, FEATURE_NAMES, FEATURES_PARAMS, PAPER_FEATURES, compute_features,
                                   feature_names, written_features)
 from ..layers.vegetation import LAYERS_PARAMS, point_layers
-from ..preprocessing import CSF, HEIGHT_PARAMS, Survey, heights, point_classes, prepare, survey, working_classes
+from ..preprocessing import (CSF, HEIGHT_PARAMS, Survey, ensure_height, heights, point_classes, survey,
+                             working_classes)
 from ..trees import segment_trees
 from .protocol import ConfigurableStage, TileOutput
 
@@ -235,11 +236,8 @@ class LayersStage(ConfigurableStage):
         if self.height_ref == "lowest":
             h = cloud.xyz[:, 2] - float(self.lowest)
             return h, h.astype(np.float32), "HeightAboveLowest", point_classes(cloud)
-        if "HeightAboveGround" in cloud.attrs:
-            cls = point_classes(cloud)
-        else:  # prepared as the verbs prepare a cloud: not tile-invariant, see the class docstring
-            cls, hag, _ = prepare(cloud, self.survey, dtm_cell=self.dtm_cell)
-            cloud = cloud.with_fields(HeightAboveGround=hag)
+        # without heights, prepared as the verbs prepare a cloud: not tile-invariant, see the class docstring
+        cloud, cls, _ = ensure_height(cloud, dtm_cell=self.dtm_cell, decided=self.survey)
         hag = np.asarray(cloud.attrs["HeightAboveGround"])
         return hag.astype(np.float64), hag, "HeightAboveGround", cls
 
