@@ -6,7 +6,7 @@ import pytest
 
 from forestseg import io
 from forestseg.cli.main import main
-from forestseg.engine.retile import index_file, region_of, tiles_holding
+from forestseg.engine.retile import file_parts, index_file, region_of, tiles_holding
 from forestseg.testing.synth import make_plot
 from forestseg.stages import FeaturesStage
 from forestseg.engine.tiling import read_region, read_tile, run_tiled, scan_inputs, tile_keys
@@ -42,15 +42,21 @@ def test_tile_regions_from_the_pieces_equal_a_scan_of_the_files(two_files, tmp_p
     tile_size, buffer, fields = 7.0, 2.5, ("classification", "treeID", "missing_field")
     keys = tile_keys(files, tile_size)
     digest = "d"
+    n_parts = 3  # each file retiled by three tasks, over ranges of its points
     for i, item in enumerate(files):  # chunks far smaller than a file: pieces are appended chunk by chunk
-        info = index_file({"input": item, "file_index": i, "tile_size": tile_size, "buffer": buffer,
-                           "fields": fields, "keys": keys, "pieces_dir": str(tmp_path), "digest": digest,
-                           "chunk_size": 997})
-        assert info["decompressed"] == item.n_points
+        ranges = file_parts(item.n_points, -(-item.n_points // n_parts))
+        assert len(ranges) == n_parts and ranges[0][0] == 0 and ranges[-1][1] == item.n_points
+        decompressed = 0
+        for part, (start, stop) in enumerate(ranges):
+            info = index_file({"input": item, "file_index": i, "part": part, "start": start, "stop": stop,
+                               "tile_size": tile_size, "buffer": buffer, "fields": fields, "keys": keys,
+                               "pieces_dir": str(tmp_path), "digest": digest, "chunk_size": 997})
+            decompressed += info["decompressed"]
+        assert decompressed == item.n_points
     for key in keys:
         region = region_of(key, tile_size, buffer)
         job = {"key": key, "tile_size": tile_size, "buffer": buffer, "stage": SimpleNamespace(fields=fields),
-               "sources": [0, 1], "pieces_dir": str(tmp_path), "inputs": files}
+               "sources": [0, 1], "parts": {0: n_parts, 1: n_parts}, "pieces_dir": str(tmp_path), "inputs": files}
         cloud, file_index, point_index, _ = read_tile(job)
         ref, ref_file, ref_point = read_region(files, region, fields)
         assert np.array_equal(cloud.xyz, ref.xyz) and cloud.xyz.shape == ref.xyz.shape, key

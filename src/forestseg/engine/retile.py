@@ -1,14 +1,15 @@
 """The retiling pass of a tiled run: every input read once, its points sorted into the tiles' regions.
 
-One task per input file streams it in chunks (memory bounded by the chunk) and appends each point to the
-piece of every tile whose region (the tile and its buffer) holds it: ``pieces/{file}/{ix}_{iy}.bin``, raw
+One task per part of an input file (a range of its points: a LAZ file is entered at the compressed chunk
+holding the range's first point) streams it in chunks (memory bounded by the chunk) and appends each point to
+the piece of every tile whose region (the tile and its buffer) holds it: ``pieces/{file}.{part}/{ix}_{iy}.bin``, raw
 records of x, y, z (float64), the point's index in its file (int64) and the fields the stage reads. A tile
 task then reads only its own pieces instead of decompressing every chunk that its region touches, so each
 point is decompressed once per run, whatever the tile size. A piece holds its points in file order, so a
 tile's region is the same cloud, in the same order, as a scan of the files would give
 (:func:`forestseg.engine.tiling.read_region`).
 
-A file's folder is written under a temporary name and renamed when complete, with ``index.json`` (record
+A part's folder is written under a temporary name and renamed when complete, with ``index.json`` (record
 type, points per tile, the run's digest): a killed pass leaves no half-written folder that looks finished.
 COPC inputs need no pass (:mod:`forestseg.io.copc` reads their regions by bounds).
 """
@@ -74,16 +75,17 @@ def index_file(job: dict) -> dict:
 
     item, file_index = job["input"], job["file_index"]
     tile_size, buffer, fields = job["tile_size"], job["buffer"], tuple(job["fields"])
+    first, stop = job["start"], job["stop"]
     wanted = {tuple(k) for k in job["keys"]}
-    final = Path(job["pieces_dir"]) / str(file_index)
-    partial = final.with_name(f"{file_index}.partial-{os.getpid()}")
+    final = Path(job["pieces_dir"]) / part_name(file_index, job["part"])
+    partial = final.with_name(f"{final.name}.partial-{os.getpid()}")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
     counts: dict[str, int] = {}
-    dtype, start = None, 0
+    dtype, start = None, first
     with laspy.open(item.path) as reader:
         no_data = io.extra_no_data(reader.header)
-    for chunk in io.iter_chunks(item.path, job["chunk_size"]):
+    for chunk in io.iter_chunks(item.path, job["chunk_size"], first, stop):
         if dtype is None:
             dtype = _record_type(chunk, fields, no_data)
         point, tx, ty = tiles_holding(chunk.xyz[:, 0], chunk.xyz[:, 1], tile_size, buffer)
@@ -104,15 +106,27 @@ def index_file(job: dict) -> dict:
                 handle.write(records[lo:hi].tobytes())
             counts[name] = counts.get(name, 0) + int(hi - lo)
         start += len(chunk)
-    if start != item.n_points:
+    if start != stop:
         raise InputError(f"{item.path}: truncated file ({start} of {item.n_points} points)")
     if dtype is None:
         dtype = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("point_index", "<i8")])
     (partial / INDEX).write_text(json.dumps({"dtype": dtype.descr, "counts": counts, "digest": job["digest"]}))
     shutil.rmtree(final, ignore_errors=True)
     os.replace(partial, final)
-    return {"file": file_index, "decompressed": start, "pieces": len(counts), "written": sum(counts.values()),
-            "worker_peak_mb": peak_mb()}
+    return {"file": file_index, "part": job["part"], "decompressed": start - first, "pieces": len(counts),
+            "written": sum(counts.values()), "worker_peak_mb": peak_mb()}
+
+
+def part_name(file_index: int, part: int) -> str:
+    """The folder of the pieces of one part (a range of points) of one input."""
+    return f"{file_index}.{part}"
+
+
+def file_parts(n_points: int, points_per_part: int) -> list[tuple[int, int]]:
+    """The (start, stop) point ranges that split a file into retiling tasks of at most `points_per_part`."""
+    n_parts = max(1, -(-n_points // points_per_part))
+    edges = np.linspace(0, n_points, n_parts + 1).round().astype(np.int64)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
 
 def peak_mb() -> float:
@@ -130,25 +144,30 @@ def peak_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
-def index_ok(pieces_dir: Path, file_index: int, digest: str) -> bool:
-    """A finished file folder from this run's settings and inputs (else it is redone)."""
+def index_ok(pieces_dir: Path, name: str, digest: str) -> bool:
+    """A finished part folder (:func:`part_name`) from this run's settings and inputs (else it is redone)."""
     try:
-        info = json.loads((Path(pieces_dir) / str(file_index) / INDEX).read_text())
+        info = json.loads((Path(pieces_dir) / name / INDEX).read_text())
         return info.get("digest") == digest
     except (OSError, ValueError):
         return False
 
 
-def read_piece(pieces_dir, file_index: int, key):
+def read_piece(pieces_dir, file_index: int, key, n_parts: int = 1):
     """The points of one file in the region of tile `key`: a record array (x, y, z, point_index and the
-    fields), in file order, or None when the file has none there."""
-    folder = Path(pieces_dir) / str(file_index)
-    info = json.loads((folder / INDEX).read_text())
+    fields), in file order (its parts one after the other), or None when the file has none there."""
     name = f"{key[0]}_{key[1]}"
-    count = info["counts"].get(name, 0)
-    if not count:
+    found = []
+    for part in range(n_parts):
+        folder = Path(pieces_dir) / part_name(file_index, part)
+        info = json.loads((folder / INDEX).read_text())
+        count = info["counts"].get(name, 0)
+        if not count:
+            continue
+        records = np.fromfile(folder / f"{name}.bin", np.dtype([tuple(c) for c in info["dtype"]]))
+        if len(records) != count:  # damaged after it was written
+            raise InputError(f"{folder / name}.bin: {len(records)} of {count} records (damaged work folder)")
+        found.append(records)
+    if not found:
         return None
-    records = np.fromfile(folder / f"{name}.bin", np.dtype([tuple(c) for c in info["dtype"]]))
-    if len(records) != count:  # damaged after it was written
-        raise InputError(f"{folder / name}.bin: {len(records)} of {count} records (damaged work folder)")
-    return records
+    return np.concatenate(found) if len(found) > 1 else found[0]

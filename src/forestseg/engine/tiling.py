@@ -27,6 +27,7 @@ import json
 import logging
 import math
 import os
+import pickle
 import re
 import shutil
 import sys
@@ -40,6 +41,7 @@ from ..core import limits
 from ..io import copc
 from .. import io
 from . import retile
+from .assemble import BadTile, dense_ids, merge_file, products_of, write_file
 from ..core.cloud import PointCloud
 from ..core.params import Param, check_values
 from ..core.progress import bar as progress_bar
@@ -49,6 +51,7 @@ from ..stages import LayersStage
 
 DEFAULT_POINTS_PER_TILE = 4_000_000
 CHUNK_POINTS = 1_000_000
+RETILE_POINTS = 4_000_000  # points per retiling task: a large file is retiled by several workers
 # Bounds refused up front (the estimate is in the message): more tiles than this is a unit mistake
 # (tile size in km for m), more workers than this oversubscribes any machine.
 MAX_TILES = limits.MAX_TILES
@@ -243,7 +246,7 @@ def read_tile(job: dict):
             if len(xyz):
                 parts.append((xyz, attrs, file_index, point_index))
             continue
-        records = retile.read_piece(job["pieces_dir"], file_index, key)
+        records = retile.read_piece(job["pieces_dir"], file_index, key, job["parts"][file_index])
         if records is not None:
             xyz = np.column_stack([records["x"], records["y"], records["z"]])
             attrs = {n: records[n] for n in stage.fields if n in records.dtype.names}
@@ -264,14 +267,21 @@ def run_tile(job: dict) -> dict:
     cloud, file_index, point_index, decompressed = read_tile(job)
     x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
     owned = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
-    arrays, n_ids = {"file_index": np.zeros(0, np.int32), "point_index": np.zeros(0, np.int64)}, 0
+    arrays, n_ids = {"g0_file_index": np.zeros(0, np.int32), "g0_point_index": np.zeros(0, np.int64)}, 0
     if owned.any():
         result = stage.run(cloud, owned, core)
-        arrays = {"file_index": file_index[result.index], "point_index": point_index[result.index]}
-        if result.priority is not None:
-            arrays["priority"] = result.priority
-        arrays.update({f"value_{name}": v for name, v in result.values.items()})
-        n_ids = result.n_ids
+        groups = result if isinstance(result, tuple) else (result,)
+        arrays, products = {}, {}
+        for g, part in enumerate(groups):
+            arrays[f"g{g}_file_index"] = file_index[part.index]
+            arrays[f"g{g}_point_index"] = point_index[part.index]
+            if part.priority is not None:
+                arrays[f"g{g}_priority"] = part.priority
+            arrays.update({f"g{g}_value_{name}": v for name, v in part.values.items()})
+            n_ids += part.n_ids
+            products.update(part.products or {})
+        if products:
+            arrays["products"] = np.frombuffer(pickle.dumps(products, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
     arrays["digest"] = np.frombuffer(job.get("digest", "").encode(), np.uint8)  # settings + inputs it came from
     summary = {"key": f"{key[0]}_{key[1]}", "points": int(owned.sum()), "read": len(cloud), "n_ids": n_ids,
                "decompressed": decompressed, "worker_peak_mb": retile.peak_mb()}
@@ -307,7 +317,7 @@ def _tile_ok(path: Path, digest: str, size) -> bool:
         if size is not None and path.stat().st_size != size:
             return False
         with np.load(path) as tile:
-            return bytes(tile["digest"]).decode() == digest and {"file_index", "point_index"} <= set(tile.files)
+            return bytes(tile["digest"]).decode() == digest and {"g0_file_index", "g0_point_index"} <= set(tile.files)
     except Exception:  # zipfile, numpy and OS errors: any unreadable tile is redone
         return False
 
@@ -460,7 +470,8 @@ def lock_work_folder(work_dir: Path):
 
 
 def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=None, scheduler=None,
-              work_dir=None, retries: int = 2, quiet: bool = False, worker_timeout=None) -> dict:
+              work_dir=None, retries: int = 2, quiet: bool = False, worker_timeout=None, on_products=None,
+              finish=None, client=None) -> dict:
     """Run `stage` over the inputs tile by tile on Dask and write one output per input.
 
     Parameters
@@ -483,6 +494,17 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         Attempts of a failed task (a killed worker's tasks are rerun elsewhere).
     worker_timeout : float, default=None
         Seconds without any worker after which the run stops (TileError); None: ``TILING_PARAMS``' default.
+    on_products : callable, default=None
+        ``on_products(tile name, products, offset)`` for every tile, in key order, once all are done: what
+        the stage's :class:`~forestseg.stages.TileOutput` made beside the points' values (None for a tile
+        without products), read from the tile files one at a time; the tile's ids are offset by `offset`
+        before they are made dense (``summary["ids"]``: per id field the ids kept, which become 1..N).
+    finish : callable, default=None
+        Called after `on_products`; returns the object through which every output is written
+        (:func:`forestseg.engine.assemble.write_file`): ``chunk(file_index, chunk, values)`` gives the chunk
+        to write, ``result()`` what the caller gets back per input (``summary["finished"]``).
+    client : distributed.Client, default=None
+        A client to run on (the caller's cluster); None makes one from `workers` / `scheduler`.
     """
     paths = [Path(p) for p in inputs]
     outputs = [Path(os.path.abspath(p)) for p in outputs]
@@ -501,11 +523,11 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
     work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
     with lock_work_folder(work_dir):
         return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
-                          float(worker_timeout))
+                          float(worker_timeout), on_products, finish, client)
 
 
 def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
-               worker_timeout) -> dict:
+               worker_timeout, on_products, finish, client) -> dict:
     from ..core.outputs import clean_stale
 
     need = stage.buffer
@@ -522,34 +544,36 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         clean_stale(folder)
     keys = tile_keys(files, tile_size)
     pieces_dir = work_dir / "pieces"
+    parts = {i: retile.file_parts(f.n_points, RETILE_POINTS) for i, f in enumerate(files)}
     todo = [k for k in keys if f"{k[0]}_{k[1]}" not in manifest.done]
     jobs = []
     for k in todo:
         region = retile.region_of(k, tile_size, buffer)
         sources = [i for i, f in enumerate(files) if _overlaps(f.bounds, region)]
         jobs.append({"key": k, "tile_size": tile_size, "buffer": buffer, "inputs": files, "stage": stage,
-                     "sources": sources, "pieces_dir": str(pieces_dir), "work_dir": str(work_dir),
-                     "digest": manifest.digest})
-    ready = {str(i) for i, f in enumerate(files) if copc.is_copc(f.path)} | set(manifest.indexed)
-    needed = sorted({i for job in jobs for i in job["sources"] if str(i) not in ready})  # by the tiles left
-    index_jobs = {i: {"input": files[i], "file_index": i, "tile_size": tile_size, "buffer": buffer,
-                      "fields": stage.fields, "keys": keys, "pieces_dir": str(pieces_dir), "digest": manifest.digest,
-                      "chunk_size": CHUNK_POINTS} for i in needed}
+                     "sources": sources, "parts": {i: len(parts[i]) for i in sources}, "pieces_dir": str(pieces_dir),
+                     "work_dir": str(work_dir), "digest": manifest.digest})
+    ready = {retile.part_name(i, p) for i, f in enumerate(files) if copc.is_copc(f.path)
+             for p in range(len(parts[i]))} | set(manifest.indexed)
+    needed = sorted({i for job in jobs for i in job["sources"]})  # by the tiles left
+    index_jobs = {retile.part_name(i, p): {
+        "input": files[i], "file_index": i, "part": p, "start": a, "stop": b, "tile_size": tile_size,
+        "buffer": buffer, "fields": stage.fields, "keys": keys, "pieces_dir": str(pieces_dir),
+        "digest": manifest.digest, "chunk_size": CHUNK_POINTS}
+        for i in needed for p, (a, b) in enumerate(parts[i]) if retile.part_name(i, p) not in ready}
     errors, failed_files, decompressed, region_points = {}, {}, 0, 0
-    if jobs or index_jobs:
-        client, cluster = dask_client(workers, scheduler)
-        try:
-            if not quiet and client.dashboard_link:
-                print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
+    with _cluster(client, workers, scheduler, quiet) as client:
+        if jobs or index_jobs:
             # a tile is submitted once its files are retiled (no Dask dependency: a killed worker then costs
             # only its own tasks, never the retiling results it happened to hold)
             pending = {client.submit(retile.index_file, job, retries=retries, pure=False,
-                                     key=f"{stage.name}-retile-{i}") for i, job in index_jobs.items()}
-            file_of = {f"{stage.name}-retile-{i}": i for i in index_jobs}
+                                     key=f"{stage.name}-retile-{name}") for name, job in index_jobs.items()}
+            part_of = {f"{stage.name}-retile-{name}": name for name in index_jobs}
             waiting, tile_of = list(jobs), {}
 
             def submit_ready():
-                for job in [j for j in waiting if all(str(i) in ready for i in j["sources"])]:
+                for job in [j for j in waiting if all(retile.part_name(i, p) in ready for i in j["sources"]
+                                                      for p in range(j["parts"][i]))]:
                     waiting.remove(job)
                     k = job["key"]
                     future = client.submit(run_tile, job, retries=retries, pure=False,
@@ -558,18 +582,18 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                     pending.add(future)
 
             submit_ready()
-            bar = progress_bar(total=len(keys), initial=len(keys) - len(todo), quiet=quiet, desc=f"{stage.name} tiles",
-                               unit="tile")
+            bar = progress_bar(total=len(keys), initial=len(keys) - len(todo), quiet=quiet,
+                               desc=f"{stage.name} tiles", unit="tile")
             for future, result, error in _completed(client, pending, scheduler, worker_timeout):
-                if future.key in file_of:  # a retiling task
-                    i = file_of[future.key]
+                if future.key in part_of:  # a retiling task
+                    name = part_of[future.key]
                     if error is not None:  # its tiles are never submitted
-                        failed_files[i] = error
+                        failed_files[index_jobs[name]["file_index"]] = error
                         continue
-                    manifest.indexed[str(i)] = result
+                    manifest.indexed[name] = result
                     decompressed += result["decompressed"]
                     manifest.save()
-                    ready.add(str(i))
+                    ready.add(name)
                     submit_ready()
                     continue
                 tile = tile_of[future.key]
@@ -582,27 +606,31 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                     manifest.save()
                 bar.update(1)
             bar.close()
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    for error in failed_files.values():  # the work folder could not be written (a full disk): not the input's fault
-        if isinstance(error, OSError):
-            raise error
-    if failed_files:  # an input that cannot be read: the message names it
-        messages = {i: _one_line(e) for i, e in failed_files.items()}
-        raise InputError("; ".join(m if files[i].path in m else f"{files[i].path}: {m}"
-                                   for i, m in sorted(messages.items())))
-    if errors:
-        listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
-        raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")
-    try:
-        _assemble(files, outputs, work_dir, keys, tile_size, buffer, stage, manifest.done, quiet)
-    except _BadTile as error:  # damaged after it was checked: forget it, so that the rerun recomputes it
-        manifest.done.pop(error.args[0], None)
-        manifest.save()
-        raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
-    peaks = [t.get("worker_peak_mb", 0.0) for t in (*manifest.done.values(), *manifest.indexed.values())]
+        for error in failed_files.values():  # the work folder could not be written (a full disk): not the input's fault
+            if isinstance(error, OSError):
+                raise error
+        if failed_files:  # an input that cannot be read: the message names it
+            messages = {i: _one_line(e) for i, e in failed_files.items()}
+            raise InputError("; ".join(m if files[i].path in m else f"{files[i].path}: {m}"
+                                       for i, m in sorted(messages.items())))
+        if errors:
+            listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
+            raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")
+        names = [f"{k[0]}_{k[1]}" for k in keys]
+        try:
+            if on_products is not None:  # in key order, one tile file at a time
+                offset = 0
+                for name in names:
+                    on_products(name, _products(work_dir / "tiles" / f"{name}.npz", name), offset)
+                    offset += manifest.done[name].get("n_ids", 0)
+            finished = _assemble(client, files, outputs, work_dir, keys, tile_size, buffer, stage, manifest.done,
+                                 finish() if finish is not None else None, retries, scheduler, worker_timeout, quiet)
+        except BadTile as error:  # damaged after it was checked: forget it, so that the rerun recomputes it
+            manifest.done.pop(error.args[0], None)
+            manifest.save()
+            raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
+    peaks = [t.get("worker_peak_mb", 0.0) for t in (*manifest.done.values(), *manifest.indexed.values(),
+                                                    *finished["peaks"])]
     manifest.indexed.clear()  # every tile is done: the pieces are no longer needed
     manifest.save()
     shutil.rmtree(pieces_dir, ignore_errors=True)
@@ -610,7 +638,86 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     return {"tiles": len(keys), "tile_size": tile_size, "buffer": buffer, "work_dir": str(work_dir),
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
             "read_amplification": round(decompressed / points, 4), "region_points": region_points,
-            "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0)}
+            "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0),
+            "finished": finished["results"], "ids": finished["ids"]}
+
+
+def _products(path: Path, name: str):
+    try:
+        return products_of(path)
+    except Exception as error:  # zipfile, numpy, pickle and OS errors alike
+        raise BadTile(name, f"{type(error).__name__}: {error}") from None
+
+
+@contextlib.contextmanager
+def _cluster(client, workers, scheduler, quiet):
+    """The caller's Dask client, or one made for this run (a local cluster or the `scheduler`'s), closed after."""
+    if client is not None:
+        yield client
+        return
+    client, cluster = dask_client(workers, scheduler)
+    try:
+        if not quiet and client.dashboard_link:
+            print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout, desc=None, quiet=True) -> dict:
+    """`func(job)` for every job (name -> job) as Dask tasks; their results by name. The first failure stops
+    the run with its own exception (a killed worker's tasks are rerun elsewhere first)."""
+    futures = {client.submit(func, job, retries=retries, pure=False, key=f"{name}"): name for name, job in jobs.items()}
+    results = {}
+    bar = progress_bar(total=len(jobs), quiet=quiet or desc is None, desc=desc, unit="file")
+    try:
+        for future, result, error in _completed(client, set(futures), scheduler, worker_timeout):
+            if error is not None:
+                raise error
+            results[futures[future]] = result
+            bar.update(1)
+    finally:
+        bar.close()
+    return results
+
+
+def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, stage, done: dict, finish, retries,
+              scheduler, worker_timeout, quiet) -> dict:
+    """Every input merged from its tiles, then written (one task per input file, on the workers); the
+    outputs put in place here (inside a CLI transaction they are staged with it)."""
+    names = [f"{k[0]}_{k[1]}" for k in keys]
+    offsets = dict(zip(names, np.cumsum([0] + [done[n].get("n_ids", 0) for n in names])[:-1].tolist()))
+    merged_dir, written_dir = work_dir / "merged", work_dir / "written"
+    written_dir.mkdir(exist_ok=True)
+    merge_jobs = {}
+    for file_index, item in enumerate(files):
+        tiles = []
+        for key, name in zip(keys, names):
+            x0, y0, x1, y1 = _tile_region(key, tile_size)
+            if _overlaps(item.bounds, (x0 - buffer, y0 - buffer, x1 + buffer, y1 + buffer)):
+                tiles.append((name, offsets[name]))
+        merge_jobs[f"{stage.name}-merge-{file_index}"] = {
+            "file_index": file_index, "path": item.path, "n_points": item.n_points, "tiles": tiles,
+            "tiles_dir": str(work_dir / "tiles"), "merged_dir": str(merged_dir), "id_fields": tuple(stage.id_fields)}
+    merged = run_on_cluster(client, merge_file, merge_jobs, retries, scheduler, worker_timeout,
+                            "merge tiles", quiet)
+    merged = [merged[f"{stage.name}-merge-{i}"] for i in range(len(files))]
+    dense = {f: ids.tolist() for f, ids in dense_ids(merged).items()}
+    write_jobs = {f"{stage.name}-write-{i}": {
+        "file_index": i, "path": item.path, "fields": list(merged[i]["fields"]), "merged_dir": str(merged_dir),
+        "dense": dense, "finish": finish, "chunk_size": CHUNK_POINTS,
+        "out": str(written_dir / f"{i}{Path(out).suffix}")} for i, (item, out) in enumerate(zip(files, outputs))}
+    written = run_on_cluster(client, write_file, write_jobs, retries, scheduler, worker_timeout, "write", quiet)
+    results = [written[f"{stage.name}-write-{i}"] for i in range(len(files))]
+    for i, out in enumerate(outputs):
+        with io.atomic_path(out) as tmp:
+            shutil.move(write_jobs[f"{stage.name}-write-{i}"]["out"], tmp)
+    shutil.rmtree(merged_dir, ignore_errors=True)
+    shutil.rmtree(written_dir, ignore_errors=True)
+    return {"results": [r["result"] for r in results], "ids": dense,
+            "peaks": [{"worker_peak_mb": r["worker_peak_mb"]} for r in (*merged, *results)]}
 
 
 def _completed(client, pending: set, scheduler, worker_timeout: float):
@@ -656,85 +763,6 @@ def _completed(client, pending: set, scheduler, worker_timeout: float):
 
 def _one_line(error: Exception) -> str:
     return str(error).splitlines()[0] if str(error) else type(error).__name__
-
-
-class _BadTile(Exception):
-    """(tile name, reason): a finished tile's file cannot be read."""
-
-
-def _assemble(files, outputs, work_dir: Path, keys, tile_size, buffer, stage, done: dict, quiet):
-    names = [f"{k[0]}_{k[1]}" for k in keys]
-    offsets = dict(zip(names, np.cumsum([0] + [done[n].get("n_ids", 0) for n in names])[:-1].tolist()))
-    merged_dir = work_dir / "merged"
-    merged_dir.mkdir(exist_ok=True)
-    used_ids = {n: [] for n in stage.id_fields}
-    from numpy.lib.format import open_memmap
-
-    def disk_array(name, dtype, fill):  # per-point arrays on disk: one input may not fit in memory
-        array = open_memmap(merged_dir / f"{name}.npy", mode="w+", dtype=dtype, shape=(item.n_points,))
-        array[:] = fill
-        return array
-
-    fields_of = []
-    for file_index, item in enumerate(progress_bar(files, desc="merge tiles", quiet=quiet, unit="file")):
-        values: dict[str, np.ndarray] = {}
-        best = disk_array(f"{file_index}.priority", np.uint8, 255)  # priority of the record kept for each point
-        for key, name in zip(keys, names):
-            x0, y0, x1, y1 = _tile_region(key, tile_size)
-            if not _overlaps(item.bounds, (x0 - buffer, y0 - buffer, x1 + buffer, y1 + buffer)):
-                continue
-            try:
-                with np.load(work_dir / "tiles" / f"{name}.npz") as archive:
-                    tile = {n: archive[n] for n in archive.files}  # reads (and checks) every array now
-            except Exception as error:  # zipfile, numpy and OS errors alike
-                raise _BadTile(name, f"{type(error).__name__}: {error}") from None
-            mine = tile["file_index"] == file_index
-            if not mine.any():
-                continue
-            index = tile["point_index"][mine]
-            priority = tile["priority"][mine] if "priority" in tile else np.zeros(len(index), np.uint8)
-            better = priority < best[index]
-            index = index[better]
-            best[index] = priority[better]
-            for field in tile:
-                if not field.startswith("value_"):
-                    continue
-                column = tile[field][mine][better]
-                if field[len("value_"):] in stage.id_fields:
-                    column = np.where(column > 0, column + offsets[name], 0).astype(column.dtype)
-                if field not in values:
-                    fill = np.nan if column.dtype.kind == "f" else 0
-                    values[field] = disk_array(f"{file_index}.{field}", column.dtype, fill)
-                values[field][index] = column
-        missing = int(np.count_nonzero(best == 255))
-        if missing:
-            raise TileError(f"{item.path}: {missing} points belong to no finished tile")
-        for field in stage.id_fields:
-            used_ids[field].append(np.unique(values[f"value_{field}"]))
-        for array in (*values.values(), best):
-            array.flush()
-        fields_of.append(list(values))
-        del values, best
-    # trees that lost every point to a neighbour tile leave no gap in the ids
-    dense = {n: np.setdiff1d(np.concatenate(u), [0]) for n, u in used_ids.items()}
-    for file_index, (item, out) in enumerate(progress_bar(list(zip(files, outputs)), desc="write", quiet=quiet,
-                                                          unit="file")):
-        values = {n[len("value_"):]: np.load(merged_dir / f"{file_index}.{n}.npy", mmap_mode="r")
-                  for n in fields_of[file_index]}
-
-        def chunks():
-            start = 0
-            for chunk in io.iter_chunks(item.path, CHUNK_POINTS):
-                stop = start + len(chunk)
-                part = {n: np.asarray(v[start:stop]) for n, v in values.items()}
-                for field, ids in dense.items():  # ids dense 1..N across all outputs
-                    column = part[field]
-                    part[field] = np.where(column > 0, np.searchsorted(ids, column) + 1, 0).astype(column.dtype)
-                yield chunk.with_fields(**part)
-                start = stop
-
-        io.write_las_chunks(chunks(), out)
-    shutil.rmtree(merged_dir, ignore_errors=True)
 
 
 # ----------------------------------------------------------------------------------------------- layers

@@ -10,7 +10,7 @@ from ..core.errors import InputError
 from ..grid.raster import cell_size
 from .crs import require_package
 
-__all__ = ["write_geotiff", "NODATA"]
+__all__ = ["write_geotiff", "BlockWriter", "read_coarse", "NODATA"]
 
 #: The nodata value of the rasters forestseg writes.
 NODATA = -9999.0
@@ -34,14 +34,24 @@ def write_geotiff(path, grid: np.ndarray, xmin: float, ymax: float, cell: float,
     nodata : float, default=-9999.0
     """
     rasterio = require_package("rasterio", "writing GeoTIFF")
-    from affine import Affine  # a rasterio dependency
-
     cell = cell_size(cell)
     grid = np.asarray(grid)
     if grid.ndim != 2 or grid.size == 0:
         raise InputError(f"geotiff: the grid must be a non-empty 2D array, got shape {grid.shape}")
     data = np.where(np.isfinite(grid), grid, nodata).astype(np.float32)
     rows, cols = data.shape
+    profile = _profile(rasterio, rows, cols, xmin, ymax, cell, crs_wkt, nodata)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with rasterio.Env(GDAL_PAM_ENABLED="NO"):  # no .aux.xml beside the temporary file
+            with rasterio.open(tmp, "w", **profile) as dst:
+                dst.write(data, 1)
+    return path
+
+
+def _profile(rasterio, rows, cols, xmin, ymax, cell, crs_wkt, nodata) -> dict:
+    from affine import Affine  # a rasterio dependency
+
     profile = {"driver": "GTiff", "width": cols, "height": rows, "count": 1, "dtype": "float32",
                "transform": Affine(cell, 0.0, float(xmin), 0.0, -cell, float(ymax)), "nodata": float(nodata),
                "compress": "deflate", "predictor": 3}
@@ -52,9 +62,59 @@ def write_geotiff(path, grid: np.ndarray, xmin: float, ymax: float, cell: float,
             profile["crs"] = rasterio.crs.CRS.from_wkt(crs_wkt)
         except Exception:  # PROJJSON, "EPSG:xxxx" and other forms GDAL understands
             profile["crs"] = rasterio.crs.CRS.from_user_input(crs_wkt)
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        with rasterio.Env(GDAL_PAM_ENABLED="NO"):  # no .aux.xml beside the temporary file
-            with rasterio.open(tmp, "w", **profile) as dst:
-                dst.write(data, 1)
-    return path
+    return profile
+
+
+class BlockWriter:
+    """A GeoTIFF of (rows, cols) cells written block by block (a tile's cells at a time, memory bounded by the
+    block), then made a Cloud-Optimised GeoTIFF (overviews, tiles) on :meth:`close`; all or nothing like
+    :func:`write_geotiff`. Cells no block covers are nodata."""
+
+    def __init__(self, path, rows: int, cols: int, xmin: float, ymax: float, cell: float, crs_wkt: str | None = None,
+                 nodata: float = NODATA):
+        self.rasterio = require_package("rasterio", "writing GeoTIFF")
+        self.path, self.nodata = Path(path), float(nodata)
+        self.profile = _profile(self.rasterio, int(rows), int(cols), xmin, ymax, cell_size(cell), crs_wkt, nodata)
+        self.profile.update(tiled=True, blockxsize=256, blockysize=256, BIGTIFF="IF_SAFER")
+        self.scratch = self.path.with_name(f".{self.path.name}.blocks.tif")
+        with self.rasterio.Env(GDAL_PAM_ENABLED="NO"):  # no .aux.xml beside the files
+            self.dst = self.rasterio.open(self.scratch, "w", **self.profile)
+        self.written = 0
+
+    def write(self, block: np.ndarray, row: int, col: int) -> None:
+        from rasterio.windows import Window
+
+        block = np.asarray(block)
+        if block.size:
+            data = np.where(np.isfinite(block), block, self.nodata).astype(np.float32)
+            self.dst.write(data, 1, window=Window(int(col), int(row), data.shape[1], data.shape[0]))
+            self.written += int(np.count_nonzero(np.isfinite(block)))
+
+    def close(self) -> Path:
+        """Write the COG (only when some cell has a value); returns its path, or None."""
+        from rasterio.shutil import copy
+
+        try:
+            with self.rasterio.Env(GDAL_PAM_ENABLED="NO"):
+                self.dst.close()
+                if not self.written:
+                    return None
+                with atomic_path(self.path) as tmp:
+                    copy(self.scratch, tmp, driver="COG", compress="DEFLATE", predictor="3", BIGTIFF="IF_SAFER")
+            return self.path
+        finally:
+            self.scratch.unlink(missing_ok=True)
+
+
+def read_coarse(path, step: int):
+    """(grid, xmin, ymax, cell) of a GeoTIFF read `step` cells to one (the average of each block, NaN where
+    it has no value): a map for a report, memory bounded by the coarse grid."""
+    rasterio = require_package("rasterio", "reading GeoTIFF")
+    from rasterio.enums import Resampling
+
+    with rasterio.open(path) as src:
+        shape = (max(1, -(-src.height // step)), max(1, -(-src.width // step)))
+        band = src.read(1, out_shape=shape, resampling=Resampling.average if step > 1 else Resampling.nearest,
+                        masked=True)
+        t = src.transform
+        return (np.ma.filled(band.astype(np.float32), np.nan), t.c, t.f, t.a * step)

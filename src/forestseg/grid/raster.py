@@ -78,10 +78,14 @@ class CanopyAccumulator:
     def add(self, xy: np.ndarray, height: np.ndarray) -> np.ndarray:
         """Bin the points; returns the (row, col) of every point."""
         rows, cols = grid_cells(np.asarray(xy, dtype=np.float64), self.origin, self.resolution)
+        self.add_cells(rows, cols, height)
+        return np.column_stack([rows, cols])
+
+    def add_cells(self, rows: np.ndarray, cols: np.ndarray, height: np.ndarray) -> None:
+        """Bin points already placed in cells (row = y index; those outside the grid are left out)."""
         height = np.asarray(height, dtype=np.float64)
         keep = (rows >= 0) & (rows < self.shape[0]) & (cols >= 0) & (cols < self.shape[1]) & np.isfinite(height)
         np.maximum.at(self.top, rows[keep] * self.shape[1] + cols[keep], height[keep])
-        return np.column_stack([rows, cols])
 
     def grid(self, fill_passes: int = 2) -> np.ndarray:
         """The (rows, cols) float64 grid, NaN where empty, gaps filled (:func:`fill_gaps`)."""

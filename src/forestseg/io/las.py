@@ -65,8 +65,9 @@ def read_las(path: Path) -> PointCloud:
     return las_to_cloud(las.points, las.header, path)
 
 
-def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
-    """Read a LAS/LAZ file piece by piece, for files larger than memory."""
+def iter_chunks(path, chunk_size: int = 2_000_000, start: int = 0, stop: int | None = None) -> Iterator[PointCloud]:
+    """Read a LAS/LAZ file piece by piece, for files larger than memory: the points ``start:stop`` (a LAZ
+    file is entered at the compressed chunk holding `start`, through its chunk table)."""
     import laspy
 
     path = Path(path)
@@ -76,7 +77,15 @@ def iter_chunks(path, chunk_size: int = 2_000_000) -> Iterator[PointCloud]:
         check_las_file(path)
         with laspy.open(path) as reader:
             check_las_header(path, reader.header)
-            for points in reader.chunk_iterator(chunk_size):
+            stop = reader.header.point_count if stop is None else min(int(stop), reader.header.point_count)
+            if start:
+                reader.seek(int(start))
+            left = stop - int(start)
+            while left > 0:
+                points = reader.read_points(min(chunk_size, left))
+                if len(points) == 0:
+                    break
+                left -= len(points)
                 yield las_to_cloud(points, reader.header, path)
     except InputError:
         raise

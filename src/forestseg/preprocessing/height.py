@@ -132,11 +132,11 @@ class GroundNodes:
         nodes = lowest_per_cell(np.vstack(self.parts), cell)
         for ix in range(math.floor(xmin / tile_size), math.floor((xmin + cols * cell) / tile_size) + 1):
             x0, x1 = ix * tile_size, (ix + 1) * tile_size
-            c0, c1 = _cells_of(x0, x1, xmin, cell, cols)
+            c0, c1 = cells_of(x0, x1, xmin, cell, cols)
             near_x = (nodes[:, 0] >= x0 - margin) & (nodes[:, 0] <= x1 + margin)
             for iy in range(math.floor((ymax - rows * cell) / tile_size), math.floor(ymax / tile_size) + 1):
                 y0, y1 = iy * tile_size, (iy + 1) * tile_size
-                r0, r1 = _cells_of(y0, y1, ymax, cell, rows, down=True)
+                r0, r1 = cells_of(y0, y1, ymax, cell, rows, down=True)
                 near = near_x & (nodes[:, 1] >= y0 - margin) & (nodes[:, 1] <= y1 + margin)
                 if c0 < c1 and r0 < r1 and near.any():
                     grid[r0:r1, c0:c1] = dtm_grid(nodes[near], cell,
@@ -144,7 +144,7 @@ class GroundNodes:
         return grid
 
 
-def _cells_of(a0: float, a1: float, origin: float, cell: float, n: int, down: bool = False) -> tuple[int, int]:
+def cells_of(a0: float, a1: float, origin: float, cell: float, n: int, down: bool = False) -> tuple[int, int]:
     """The cells (first, past the last) of a grid axis whose centres lie in [a0, a1); `down`: the axis counts
     from `origin` towards smaller coordinates (the rows of a north-up grid)."""
     if down:

@@ -32,24 +32,23 @@ from ..core import limits
 from ..core import outputs as output_files
 from ..core.cloud import PointCloud
 from ..core.fields import INPUT_SUFFIX, settle_inputs, stash_inputs
-from ..core.progress import Progress, bar as progress_bar
+from ..core.progress import Progress
 from ..features.geometric import written_features
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from ..core.version import __version__
-from ..engine.tiling import check_tiling, run_tiled, scan_inputs
+from ..engine.tiling import scan_inputs
 from ..gis import crs_wkt, write_geotiff, write_gpkg
 from ..gis.crs import crs_mismatch
-from ..grid.raster import CanopyAccumulator, chm_grid, crown_cells, crown_polygons, grid_extent
+from ..grid.raster import chm_grid, crown_cells, crown_polygons, grid_extent
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayersResult, LayerStats, asprs_classification,
                                  profile_borders, write_outputs)
 from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for,
-                             dtm_grid, flag_outliers, lowest_z, survey, vegetation_classes, vegetation_mask)
-from ..preprocessing.height import GroundNodes
+                             dtm_grid, flag_outliers, lowest_z, survey, vegetation_classes)
 from ..preprocessing.survey import SurveyScan
-from ..stages import Chain, ClassifyStage, HeightStage, LayersStage, TreesStage, run_whole
+from ..stages import ClassifyStage, HeightStage, LayersStage, run_whole
 from ..report.maps import in_slice, profile_slice
-from ..trees import TABLE_FIELDS, segment_trees, tree_table
+from ..trees import TABLE_FIELDS, segment_trees
 from ..trees.columns import stem_positions, written_trees
 from .config import AUTO, build
 from .stand import area_of, internal_columns, write_stand
@@ -275,6 +274,8 @@ def run(inputs, out_dir, config: dict, given: set = frozenset(), reference=None,
     """
     with _run_lock(out_dir):  # in memory or over tiles: one run at a time writes these results
         if any(v is not None for v in (tile_size, buffer, workers, scheduler)):
+            from .tiled import run_tiles
+
             return run_tiles(inputs, out_dir, config, given, reference=reference, overwrite=overwrite, quiet=quiet,
                              keep=keep, tile_size=tile_size, buffer=buffer, workers=workers, scheduler=scheduler,
                              keep_work=keep_work, worker_timeout=worker_timeout)
@@ -575,229 +576,6 @@ def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: 
                  IsolatedOutliers())["survey"]
 
 
-class _Rasters:
-    """The CHM and DTM of a tiled run, fed chunk by chunk on the grid `extent`: the highest height of each
-    cell (:class:`~forestseg.grid.raster.CanopyAccumulator`), then the gap filling on the whole grid (the
-    CHM of the whole cloud, as :func:`_write_products` makes it); the DTM tile by tile over the ground's TIN
-    nodes (:class:`~forestseg.preprocessing.height.GroundNodes`, :data:`DTM_MARGIN`)."""
-
-    def __init__(self, extent, cell: float):
-        self.extent = extent
-        xmin, ymax, rows, cols = extent
-        self.canopy = CanopyAccumulator((xmin, ymax - rows * cell), (rows, cols), cell)
-        self.ground = GroundNodes(cell)
-
-    def add(self, xyz, cls, height) -> None:
-        signal = ~np.isin(cls, NOISE_CLASSES)
-        self.canopy.add(xyz[signal, :2], height[signal])
-        self.ground.add(xyz[cls == GROUND])
-
-    def chm(self) -> np.ndarray:
-        chm = self.canopy.grid(CHM_FILL_PASSES)[::-1]  # row 0 north, as GeoTIFF stores it
-        return np.where(np.isnan(chm), np.nan, np.maximum(chm, 0.0)).astype(np.float32)
-
-    def dtm(self, tile_size: float) -> np.ndarray:
-        return self.ground.dtm(self.extent, tile_size, DTM_MARGIN)
-
-
-def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
-              quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
-              keep_work: bool = False, chunk_points: int = 1_000_000, worker_timeout=None) -> dict:
-    """:func:`run` over tiles (:func:`forestseg.engine.tiling.run_tiled`), in memory bounded by the tile for the
-    per-point work. Returns a summary like :func:`run`'s.
-
-    Two tiled passes: :class:`~forestseg.stages.ClassifyStage`, :class:`~forestseg.stages.HeightStage` and
-    :class:`~forestseg.stages.LayersStage` chained (classes, heights, features, layers), then
-    :class:`~forestseg.stages.TreesStage` (trees anchored by their apex, ids unique over tiles and inputs).
-    Then streaming passes over their outputs give the layer tables (the additive accumulators of
-    :class:`forestseg.layers.vegetation.LayerStats`), the trees table and crowns (from the points of trees), the
-    CHM and DTM (:class:`_Rasters`), the report and the cloud of each input (``clouds/NAME``: every
-    input point and field, vendor classes kept unless ``run.write_classes``).
-
-    Equal to the in-memory run where the maths allows: the derived defaults (the density is counted over all
-    points), features and layer tables given the same heights, trees whose crowns the buffer holds, the
-    CHM, the heights and the DTM away from sparse ground (a TIN over the ground of the tile and its buffer,
-    see :class:`~forestseg.stages.HeightStage`). Not equal: outlier thresholds and CSF ground are the tile's
-    (see :class:`~forestseg.stages.ClassifyStage`), so classes, and what depends on them, can differ near
-    tile borders where the files have no ground class; the tree ids are numbered by tile, not by height. Needs LAS/LAZ inputs with ``outliers.action = "flag"`` and
-    ``layers.height_ref = "ground"``; ``reference`` (evaluation) is not available over tiles.
-    """
-    start = time.perf_counter()
-    out_dir = Path(out_dir)
-    check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)
-    for key, value, why in (("outliers.action", config["outliers"]["action"], "flag"),
-                            ("layers.height_ref", config["layers"]["height_ref"], "ground")):
-        if value != why:
-            raise InvalidParameterError(f"run over tiles: {key} must be {why!r} (a tiled run keeps every point and "
-                                        f"measures heights from the ground), got {value!r}")
-    if reference:
-        raise InvalidParameterError("run over tiles: --reference is not available; evaluate the clouds with "
-                                    "`forestseg evaluate` instead")
-    check_out_dir(out_dir, overwrite, inputs, keep)
-    outliers, ground_algorithm, tree_algorithm = (build(config, "outliers"), build(config, "ground"),
-                                                  build(config, "trees"))
-    inputs = [Path(p).resolve() for p in inputs]
-    names = [p.name for p in inputs]
-    if len(set(names)) != len(names):
-        raise InvalidParameterError("run over tiles: inputs with the same file name would write the same "
-                                    f"{TILED_CLOUDS}/NAME")
-    bar = Progress(quiet=quiet, label="run", total=6)
-    skipped: dict[str, str] = {}
-    work_root = work_folder(out_dir)
-    try:
-        bar.stage("scan")
-        files = scan_inputs(inputs)
-        scan = _scan(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers)
-        decided = scan["survey"]
-        _check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
-        derived = derive_from_survey(decided, scan["points"], config)
-        resolved = _apply(config, derived)
-        _check_raster_bounds(scan["lo"], scan["hi"], resolved["raster"]["cell"])
-        lc, fc = resolved["layers"], resolved["features"]
-        features = tuple(fc["features"])
-        tiling = {"tile_size": tile_size, "buffer": buffer, "workers": workers, "scheduler": scheduler,
-                  "quiet": quiet, "worker_timeout": worker_timeout}
-
-        bar.stage("classes, heights, layers")
-        prepared = [work_root / "prepared" / n for n in names]
-        points = Chain((classify_stage(outliers, ground_algorithm, decided), height_stage(config, decided),
-                        layers_stage(resolved)),
-                       rename=(("classification", "forestseg_class"),))
-        first = run_tiled(points, inputs, prepared, **tiling)
-        bar.stage("trees")
-        labelled = [work_root / "labelled" / n for n in names]
-        second = run_tiled(TreesStage(tree_algorithm, decided, "forestseg_class"), prepared, labelled,
-                           **{**tiling, "tile_size": first["tile_size"]})
-
-        bar.stage("tables")
-        stats = LayerStats(features, lc["width"], lc["heights"], tuple(scan["lo"]))
-        veg_n, veg_lo, veg_hi = 0, np.inf, -np.inf
-        counts = {"points": 0, "noise": 0, "ground": 0}
-        trees_parts, flagged = [], []
-        cell = resolved["raster"]["cell"]
-        extent = grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)  # CHM and DTM on one grid
-        rasters = _Rasters(extent, cell)
-
-        def values_all(chunk):  # every point's feature values (float64 in the work files: the tables' accuracy)
-            return {f: np.asarray(chunk[f]) for f in features if f in chunk.attrs}
-
-        def layer_values(chunk):
-            cls = np.asarray(chunk["forestseg_class"])
-            return (cls, np.asarray(chunk["HeightAboveGround"], dtype=np.float64),
-                    *_valid_values(chunk, features))
-
-        for path in progress_bar(labelled, desc="tables", unit="file", quiet=quiet):
-            flagged.append(0)
-            for chunk in io.iter_chunks(path, chunk_points):
-                cls, height, valid_idx, values = layer_values(chunk)
-                stats.add(chunk.xyz, cls, height, valid_idx, values)
-                rasters.add(chunk.xyz, cls, height)
-                veg = vegetation_mask(cls, height)
-                if veg.any():
-                    veg_n += int(veg.sum())
-                    veg_lo, veg_hi = min(veg_lo, float(height[veg].min())), max(veg_hi, float(height[veg].max()))
-                counts["points"] += len(chunk)
-                counts["noise"] += int(np.count_nonzero(np.isin(cls, NOISE_CLASSES)))
-                counts["ground"] += int(np.count_nonzero(cls == GROUND))
-                original = np.asarray(chunk["classification"])
-                flagged[-1] += int(np.count_nonzero((cls == NOISE) & ~np.isin(original, NOISE_CLASSES)))
-                tree = np.asarray(chunk["treeID"])
-                mine = tree > 0
-                trees_parts.append((chunk.xyz[mine], height[mine], tree[mine]))
-        derived.update(derive_min_points(veg_n, veg_lo, veg_hi, config))
-        resolved = _apply(config, derived)
-        lc = resolved["layers"]
-        layers = None
-        source = f"{len(inputs)} files"
-        try:
-            tables = layer_tables(stats, lc["min_points"], source)
-        except ForestsegError as error:
-            skipped["layers"] = str(error)
-            log.warning("layers skipped: %s", error)
-        # the points of trees only: the table and the crown polygons need each tree's points together
-        xyz_t, tree_t = np.concatenate([t[0] for t in trees_parts]), np.concatenate([t[2] for t in trees_parts])
-        table = tree_table(xyz_t, np.concatenate([t[1] for t in trees_parts]), tree_t, airborne=decided.airborne)
-        crowns = crown_polygons(xyz_t[:, :2], tree_t)
-        cells = crown_cells(xyz_t[:, :2], np.concatenate([t[1] for t in trees_parts]), tree_t, extent, cell)
-        counts["trees"] = len(table["treeID"])
-        del trees_parts, xyz_t, tree_t
-
-        bar.stage("rasters")
-        chm, dtm = rasters.chm(), rasters.dtm(first["tile_size"])
-
-        bar.stage("write")
-        work = output_files.temp_dir(out_dir)
-        try:
-            (work / TILED_CLOUDS).mkdir()
-            write_classes = resolved["run"]["write_classes"]
-            view, side = [], []
-            step = max(1, scan["points"] // 150_000)  # the report's viewer shows at most 150 000 points
-            spec = profile_slice(scan["lo"], scan["hi"])
-            shown = ("treeID", "layer", "HeightAboveGround", "forestseg_class", "classification", *features)
-            for source, path, name in zip(inputs, labelled, names):
-                # the input's fields of a name the run writes (lidR's treeID) kept as NAME_input, read from the
-                # input beside its labelled copy (the same points in the same order); heights the run may reuse
-                kept = _kept_fields(source, [f for f in written_fields(config) if f != "HeightAboveGround"])
-
-                def chunks(path=path, source=source, kept=kept):
-                    originals = io.iter_chunks(source, chunk_points) if kept else None
-                    for chunk in io.iter_chunks(path, chunk_points):
-                        if kept:
-                            original = next(originals)
-                            chunk = chunk.with_fields(**{new: np.asarray(original[old]) for old, new in kept.items()})
-                        cls, height, valid_idx, values = layer_values(chunk)
-                        ours = asprs_classification(cls, np.asarray(chunk["layer"])).astype(np.uint8)
-                        new = {"forestseg_class": ours, **written_features(values_all(chunk), fc["dtype"])}
-                        if "layers" not in skipped:
-                            new["density_class"] = stats.point_density(chunk.xyz, cls, height)
-                            stats.add_density(new["density_class"], cls, height, valid_idx, values)
-                        if write_classes:
-                            new.update(classification=ours, original_classification=np.asarray(chunk["classification"]))
-                        chunk = chunk.with_fields(**new)
-                        view.append((chunk.xyz[::step], {f: np.asarray(chunk[f])[::step] for f in shown}))
-                        side.append(_profile_points(chunk.xyz, ours, spec))
-                        yield chunk
-
-                io.write_las_chunks(chunks(), work / TILED_CLOUDS / name)
-            if "layers" not in skipped:
-                layers = layers_result(stats, tables, resolved, source)
-                write_outputs(layers, work)
-                (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
-            settings = {"inputs": [str(p) for p in inputs], **resolved,
-                        "derived": {**derived, "inputs": [{"input": str(p), "outliers_flagged": f}
-                                                          for p, f in zip(inputs, flagged)]},
-                        "tiling": {"tile_size": first["tile_size"], "buffers": [first["buffer"], second["buffer"]],
-                                   "tiles": first["tiles"], "workers": workers, "scheduler": scheduler,
-                                   "worker_peak_mb": max(first["worker_peak_mb"], second["worker_peak_mb"])},
-                        **({"skipped": skipped} if skipped else {})}
-            settings["tiling"] = {k: v for k, v in settings["tiling"].items() if v is not None}
-            side = {"slice": spec, "xyz": np.concatenate([p["xyz"] for p in side]),
-                    "class": np.concatenate([p["class"] for p in side])}
-            thin = max(1, -(-len(side["xyz"]) // PROFILE_POINTS))
-            side.update(xyz=side["xyz"][::thin], **{"class": side["class"][::thin]})
-            _write_tiled_products(work, table, crowns, chm, dtm, extent, cell, layers, settings, bar.timings,
-                                  counts, inputs, view, crs_of=files[0].path, crown_cells=cells, profile=side,
-                                  facts=run_facts(derived, resolved, layers, skipped))
-            _finish(work, out_dir, keep)
-        finally:
-            shutil.rmtree(work, ignore_errors=True)
-    finally:
-        bar.close()
-    if keep_work:
-        log.info("tiles' work folder kept: %s", work_root)
-    else:
-        shutil.rmtree(work_root, ignore_errors=True)
-    elapsed = round(time.perf_counter() - start, 1)
-    tiles = f" in {first['tiles']} tiles of {first['tile_size']:g} m"
-    for line in closing_summary(out_dir, counts, run_facts(derived, resolved, layers, skipped), elapsed, tiles):
-        log.info("%s", line)
-    for stage, why in skipped.items():
-        log.warning("skipped %s: %s", stage, why)
-    return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
-            "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed,
-            "tiling": settings["tiling"]}
-
-
 def _kept_fields(path, names) -> dict:
     """{field: NAME_input} for the fields of the LAS file `path` among `names`, with one warning line each."""
     import laspy
@@ -808,28 +586,3 @@ def _kept_fields(path, names) -> dict:
     for name, new in kept.items():
         log.warning("run: the input's field %s is kept as %s (forestseg writes its own %s)", name, new, name)
     return kept
-
-
-def _write_tiled_products(work: Path, table, crowns, chm, dtm, extent, cell, layers, settings, timings, counts,
-                          inputs, view_parts, crs_of, crown_cells=None, profile=None, facts=None):
-    import laspy
-
-
-    with laspy.open(crs_of) as reader:
-        crs = crs_wkt(reader.header)
-    table = _rounded(table)
-    _write_trees(work, table, crowns, crs)
-    xmin, ymax = extent[0], extent[1]
-    write_geotiff(work / "chm.tif", chm, xmin, ymax, cell, crs)
-    if np.isfinite(dtm).any():
-        write_geotiff(work / "dtm.tif", dtm, xmin, ymax, cell, crs)
-    stand = write_stand(work, table, area_of(settings["derived"]), chm)
-    (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
-    xyz = np.concatenate([p[0] for p in view_parts])
-    view_fields = {n: np.concatenate([p[1][n] for p in view_parts]) for n in view_parts[0][1]}
-    report.write_report(work / "report.html", title="forestseg run (tiles)", inputs=[str(p) for p in inputs],
-                        params=plain(settings), timings=timings, counts=counts, chm=(chm, xmin, ymax, cell),
-                        trees=internal_columns(table), crowns=crowns, layers_result=layers,
-                        cloud_view=(xyz, view_fields),
-                        stand=stand, facts=facts, dtm=(dtm, xmin, ymax, cell), crown_cells=crown_cells,
-                        profile=profile)

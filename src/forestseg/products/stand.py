@@ -52,9 +52,17 @@ def _finite(values) -> np.ndarray:
     return v[np.isfinite(v)]
 
 
-def stand_row(trees: dict, area_m2: float, chm: np.ndarray | None) -> dict:
+def cover_cells(chm) -> tuple[int, int]:
+    """(CHM cells with a value, those above :data:`COVER_HEIGHT`): the canopy cover's counts, additive over
+    the blocks of a CHM."""
+    cells = np.asarray(chm, dtype=np.float64)
+    cells = cells[np.isfinite(cells)]
+    return len(cells), int(np.count_nonzero(cells > COVER_HEIGHT))
+
+
+def stand_row(trees: dict, area_m2: float, chm) -> dict:
     """The stand's values (:data:`STAND_FIELDS`), lengths to the centimetre; NaN where there is nothing to
-    average (no tree, no DBH)."""
+    average (no tree, no DBH). `chm`: the CHM grid, its :func:`cover_cells` counts, or None."""
     area_ha = float(area_m2) / 1e4
     trees = internal_columns(trees)
     heights = _finite(trees.get("height"))
@@ -64,9 +72,8 @@ def stand_row(trees: dict, area_m2: float, chm: np.ndarray | None) -> dict:
     top = np.sort(heights)[::-1][:max(1, int(round(TOP_TREES_PER_HA * area_ha)))]
     cover = np.nan
     if chm is not None:
-        cells = np.asarray(chm, dtype=np.float64)
-        cells = cells[np.isfinite(cells)]
-        cover = 100.0 * np.count_nonzero(cells > COVER_HEIGHT) / len(cells) if len(cells) else np.nan
+        n_cells, above = chm if isinstance(chm, tuple) else cover_cells(chm)
+        cover = 100.0 * above / n_cells if n_cells else np.nan
     mean = lambda v: float(v.mean()) if len(v) else np.nan  # noqa: E731
     return {
         "area_ha": round(area_ha, 4),
@@ -119,7 +126,7 @@ def area_of(derived: dict) -> float:
     return float(derived["points"]) / float(derived["density_per_m2"])
 
 
-def write_stand(folder, trees: dict, area_m2: float, chm: np.ndarray | None) -> dict:
+def write_stand(folder, trees: dict, area_m2: float, chm) -> dict:
     """Write stand.csv (one row) and stand_classes.csv into `folder`; returns the row."""
     folder = Path(folder)
     row = stand_row(trees, area_m2, chm)

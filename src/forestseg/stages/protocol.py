@@ -77,21 +77,27 @@ WHOLE = (-np.inf, -np.inf, np.inf, np.inf)  # the core of a single region that c
 @dataclass
 class TileOutput:
     """What a stage reports of a region: the points (`index` into the region), their `values` (name ->
-    array), a `priority` per point (None: all 0) and the number of new ids it numbered (`n_ids`)."""
+    array), a `priority` per point (None: all 0), the number of new ids it numbered (`n_ids`) and its
+    `products` (picklable, gathered by the caller of the tiled run). A stage may return a tuple of them:
+    groups of points whose priorities are merged apart (the points a tile owns, the points of its trees)."""
 
     index: np.ndarray
     values: dict
     priority: np.ndarray | None = None
     n_ids: int = 0
+    products: dict | None = None  # what the region makes beside the points' values (tables, raster blocks)
 
 
 def run_whole(stage, cloud: PointCloud) -> dict:
     """`stage` on `cloud` as one region that owns every point: its values, one per point of `cloud`."""
     owned = np.ones(len(cloud), dtype=bool)
     result = stage.run(cloud, owned, WHOLE)
-    if not np.array_equal(result.index, np.arange(len(cloud))):
-        raise AssertionError(f"{stage.name}: a single region must report each of its points once")
-    return result.values
+    values = {}
+    for group in result if isinstance(result, tuple) else (result,):
+        if not np.array_equal(group.index, np.arange(len(cloud))):
+            raise AssertionError(f"{stage.name}: a single region must report each of its points once")
+        values.update(group.values)
+    return values
 
 
 @dataclass(frozen=True)

@@ -136,7 +136,8 @@ class TreesStage(ConfigurableStage):
 
     A tree belongs to the tile whose core holds its apex; the tile reports all the points of its trees,
     buffer included, so a tree that crosses a tile border stays whole. Where two tiles claim a point, a claim
-    by a tree wins over "no tree", and the tile that owns the point wins among trees.
+    by a tree wins over "no tree", and the tile that owns the point wins among trees. Its products: the
+    table rows of its trees (``"trees"``, ids 1..n as in the values), measured on the points the tile sees.
     """
 
     PARAMS = (
@@ -174,7 +175,9 @@ class TreesStage(ConfigurableStage):
         index = np.flatnonzero((tree > 0) | owned)
         tree = tree[index]
         priority = np.where(tree > 0, np.where(owned[index], 0, 1), 2).astype(np.uint8)
-        return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()))
+        rows = {k: np.asarray(v)[anchored] for k, v in table.items()}
+        rows["treeID"] = np.arange(1, int(anchored.sum()) + 1, dtype=np.asarray(table["treeID"]).dtype)
+        return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()), {"trees": rows})
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)

@@ -1,0 +1,452 @@
+"""`forestseg run` over tiles: one tiled pass on Dask, memory held by the tile, not by the forest.
+
+Each tile task (:class:`RunTileStage`) runs the classes, heights, features, layers and trees of
+:func:`forestseg.products.run.run` on its tile and buffer, and reports two groups of points (the points it owns
+with their classes, heights, features and layers; the points of the trees whose apex it holds) and its
+products: the additive layer accumulators of its points, the CHM and DTM cells it owns, its trees' table rows
+and crown outlines. The submitting process folds the products in (the rasters written block by block into
+Cloud-Optimised GeoTIFFs), and one task per input on the workers writes that input's cloud
+(:class:`RunFinish`: forestseg's classes, density classes, the report's samples). What the submitter holds is
+the tables and bounded samples, whatever the number of points.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+from .. import report
+from ..core import outputs as output_files
+from ..core.errors import ForestsegError, InvalidParameterError
+from ..core.progress import Progress
+from ..core.version import __version__
+from ..engine.tiling import check_tiling, run_tiled, scan_inputs
+from ..features.geometric import written_features
+from ..gis import BlockWriter, crs_wkt, read_coarse
+from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent
+from ..io.settings import plain, to_toml
+from ..layers.vegetation import LayerStats, asprs_classification, vegetation_mask, write_outputs
+from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, dtm_grid, lowest_per_cell
+from ..preprocessing.height import cells_of
+from ..report.maps import in_slice, profile_slice
+from ..stages import TreesStage, run_whole
+from ..trees import TABLE_FIELDS
+from .config import build
+from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, _apply, _check_raster_bounds, _finish,
+                  _kept_fields, _rounded, _scan, _write_trees, check_out_dir, classify_stage, derive_from_survey,
+                  derive_min_points, height_stage, layer_tables, layers_result, layers_stage, work_folder,
+                  written_fields)
+from .stand import area_of, cover_cells, internal_columns, write_stand
+from .summary import closing_summary, run_facts
+
+log = logging.getLogger(__name__)
+
+VIEW_POINTS = 150_000  # the report's 3D viewer shows at most this many points
+REPORT_CELLS = 4_000_000  # the report's maps: the CHM, DTM and crowns read this many cells at most
+
+
+@dataclass(frozen=True)
+class RunTileStage:
+    """The per-tile work of ``forestseg run`` (the stage protocol, :mod:`forestseg.stages.protocol`): classes
+    and heights on the whole region, then layers (reported for the owned points) and trees (reported for
+    their points, anchored by apex), and the tile's products (see the module docstring).
+
+    `grid` is the run's raster grid ``(xmin, ymax, rows, cols, cell)``; `origin` the vertical slices' origin.
+    The buffer is the classes' and heights' margins plus the larger of the layers' and the trees' buffers,
+    so that every point the later stages look at has the classes and heights the tile would give it anyway.
+    """
+
+    classify: object
+    height: object
+    layers: object
+    trees: object
+    grid: tuple
+    origin: tuple
+    width: float
+    name = "run"
+    id_fields = ("treeID",)
+
+    @property
+    def fields(self) -> tuple:
+        stages = (self.classify, self.height, self.layers, self.trees)
+        return tuple(dict.fromkeys(f for s in stages for f in s.fields))
+
+    @property
+    def buffer(self) -> float:
+        return float(self.classify.buffer + self.height.buffer + max(self.layers.buffer, self.trees.buffer))
+
+    def settings(self) -> dict:
+        return {"stage": self.name, "stages": [s.settings() for s in (self.classify, self.height, self.layers,
+                                                                       self.trees)],
+                "grid": list(self.grid), "origin": list(self.origin), "width": self.width}
+
+    def run(self, cloud, owned, core):
+        for stage in (self.classify, self.height):  # on every point of the region: the later stages see them
+            cloud = cloud.with_fields(**run_whole(stage, cloud))
+        points = self.layers.run(cloud, owned, core)
+        points.values["forestseg_class"] = points.values.pop("classification")
+        trees = self.trees.run(cloud, owned, core)
+        points.products = self._products(cloud, points, trees, core)
+        return points, trees
+
+    def _products(self, cloud, points, trees, core) -> dict:
+        v = points.values
+        cls, height = v["forestseg_class"], np.asarray(v["HeightAboveGround"], dtype=np.float64)
+        valid = np.flatnonzero(np.asarray(v["layer"]) > 0)
+        stats = LayerStats(self._feature_names(), self.width, self.layers.heights, self.origin)
+        stats.add(cloud.xyz[points.index], cls, height, valid, {f: v[f][valid] for f in stats.names})
+        veg = height[vegetation_mask(cls, height)]
+        chm, dtm, at = self._rasters(cloud, core)
+        tree = trees.values["treeID"]
+        mine = tree > 0
+        return {"stats": stats, "vegetation": (len(veg), float(veg.min()) if len(veg) else np.inf,
+                                               float(veg.max()) if len(veg) else -np.inf),
+                "chm": chm, "dtm": dtm, "at": at, "cover": cover_cells(chm),
+                "trees": trees.products["trees"] if trees.products else None,
+                "crowns": crown_polygons(cloud.xyz[trees.index[mine], :2], tree[mine])}
+
+    def _feature_names(self):
+        from ..features.geometric import feature_names
+
+        return tuple(feature_names(list(self.layers.features) or None))
+
+    def _rasters(self, cloud, core):
+        """The CHM and DTM cells whose centres the core holds (row 0 north) and their first (row, col) on the
+        run's grid: the CHM from the region's points (its gap filling reaches a few cells across the core's
+        edge), the DTM from the region's ground nodes within :data:`DTM_MARGIN` of the core."""
+        xmin, ymax, rows, cols, cell = self.grid
+        x0, y0, x1, y1 = core
+        c0, c1 = cells_of(x0, x1, xmin, cell, cols)
+        r0, r1 = cells_of(y0, y1, ymax, cell, rows, down=True)
+        if c0 >= c1 or r0 >= r1:
+            empty = np.zeros((max(r1 - r0, 0), max(c1 - c0, 0)), np.float32)
+            return empty, empty, (r0, c0)
+        cls = np.asarray(cloud["classification"])
+        height = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
+        reach = CHM_FILL_PASSES + 1
+        R0, R1, C0, C1 = max(r0 - reach, 0), min(r1 + reach, rows), max(c0 - reach, 0), min(c1 + reach, cols)
+        canopy = CanopyAccumulator((xmin + C0 * cell, ymax - R1 * cell), (R1 - R0, C1 - C0), cell)
+        signal = ~np.isin(cls, NOISE_CLASSES)
+        xy = cloud.xyz[signal, :2]
+        # the cells of the whole grid, shifted: the same binning as the whole grid's, to the last bit
+        row = np.floor((xy[:, 1] - (ymax - rows * cell)) / cell).astype(np.int64) - (rows - R1)
+        col = np.floor((xy[:, 0] - xmin) / cell).astype(np.int64) - C0
+        canopy.add_cells(row, col, height[signal])
+        chm = canopy.grid(CHM_FILL_PASSES)[::-1][r0 - R0:r1 - R0, c0 - C0:c1 - C0]
+        chm = np.where(np.isnan(chm), np.nan, np.maximum(chm, 0.0)).astype(np.float32)
+        dtm = np.full((r1 - r0, c1 - c0), np.nan, np.float32)
+        ground = cloud.xyz[cls == GROUND]
+        if len(ground):
+            nodes = lowest_per_cell(ground, cell)
+            near = ((nodes[:, 0] >= x0 - DTM_MARGIN) & (nodes[:, 0] <= x1 + DTM_MARGIN)
+                    & (nodes[:, 1] >= y0 - DTM_MARGIN) & (nodes[:, 1] <= y1 + DTM_MARGIN))
+            if near.any():
+                dtm = dtm_grid(nodes[near], cell, extent=(xmin + c0 * cell, ymax - r0 * cell, r1 - r0, c1 - c0))[0]
+        return chm, dtm, (r0, c0)
+
+
+class RunFinish:
+    """How each input's cloud is written (one task per input, :func:`forestseg.engine.assemble.write_file`):
+    the input's fields (a field the run writes too kept as NAME_input), forestseg's ASPRS classes, the
+    features as written (``features.dtype``), the density classes (from the layer tables, summing the
+    density table), the file's classes when ``write_classes``; and what the report needs from the points:
+    counts, a sample for the 3D view, the side profile's points, the crown map's cells."""
+
+    def __init__(self, stats, features, dtype, write_classes, kept, view_step, profile, crown_grid):
+        self.stats, self.features, self.dtype, self.write_classes = stats, tuple(features), dtype, write_classes
+        self.kept, self.view_step, self.profile, self.crown_grid = kept, view_step, profile, crown_grid
+        self._reset()
+
+    def _reset(self):
+        self.counts = {"points": 0, "noise": 0, "ground": 0, "flagged": 0}
+        self.view, self.side, self.crowns = [], [], _HighestPerCell()
+        if self.stats is not None:
+            self.density = LayerStats(self.stats.names, self.stats.width, self.stats.heights, self.stats.origin)
+            self.density.classes = self.stats.classes
+
+    def __getstate__(self):  # a task gets the settings, not another task's accumulators
+        state = dict(self.__dict__)
+        for name in ("counts", "view", "side", "crowns", "density"):
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._reset()
+
+    def chunk(self, file_index, chunk, values):
+        kept = self.kept[file_index]
+        if kept:
+            chunk = chunk.with_fields(**{new: np.asarray(chunk[old]) for old, new in kept.items()})
+        cls = np.asarray(values["forestseg_class"])
+        height = np.asarray(values["HeightAboveGround"], dtype=np.float64)
+        layer = np.asarray(values["layer"])
+        ours = asprs_classification(cls, layer).astype(np.uint8)
+        original = np.asarray(chunk.attrs["classification"]) if "classification" in chunk.attrs \
+            else np.zeros(len(chunk), np.uint8)
+        c = self.counts
+        c["points"] += len(chunk)
+        c["noise"] += int(np.count_nonzero(np.isin(cls, NOISE_CLASSES)))
+        c["ground"] += int(np.count_nonzero(cls == GROUND))
+        c["flagged"] += int(np.count_nonzero((cls == NOISE) & ~np.isin(original, NOISE_CLASSES)))
+        features = {f: np.asarray(values[f]) for f in self.features if f in values}
+        new = {**values, "forestseg_class": ours, **written_features(features, self.dtype)}
+        if self.stats is not None:
+            valid = np.flatnonzero(layer > 0)
+            new["density_class"] = self.stats.point_density(chunk.xyz, cls, height)
+            self.density.add_density(new["density_class"], cls, height, valid,
+                                     {f: features[f][valid] for f in self.stats.names})
+        if self.write_classes:
+            new.update(classification=ours, original_classification=original)
+        chunk = chunk.with_fields(**new)
+        shown = ("treeID", "layer", "HeightAboveGround", "forestseg_class", "classification", *self.features)
+        self.view.append((chunk.xyz[::self.view_step],
+                          {f: np.asarray(chunk[f])[::self.view_step] for f in shown if f in chunk.attrs}))
+        inside = np.flatnonzero(in_slice(chunk.xyz, self.profile))
+        self.side.append((chunk.xyz[inside], ours[inside]))
+        tree = np.asarray(chunk["treeID"])
+        self.crowns.add(chunk.xyz[:, :2], height, tree, self.crown_grid)
+        return chunk
+
+    def result(self) -> dict:
+        side = (np.concatenate([s[0] for s in self.side]), np.concatenate([s[1] for s in self.side]))
+        thin = max(1, -(-len(side[0]) // PROFILE_POINTS))
+        return {"counts": self.counts, "view": self.view, "profile": (side[0][::thin], side[1][::thin]),
+                "density": getattr(self, "density", None), "crowns": self.crowns.cells()}
+
+
+class _HighestPerCell:
+    """The id of the highest tree point per cell of a map grid (:func:`forestseg.grid.raster.crown_cells`),
+    kept sparse (the cells holding a tree point) and fed chunk by chunk; earlier points win ties."""
+
+    def __init__(self):
+        self.key, self.h, self.id = np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+
+    def add(self, xy, height, ids, grid) -> None:
+        xmin, ymax, rows, cols, cell = grid
+        mine = ids > 0
+        xy, h, ids = xy[mine], height[mine], ids[mine].astype(np.int64)
+        r = np.floor((ymax - xy[:, 1]) / cell).astype(np.int64)
+        c = np.floor((xy[:, 0] - xmin) / cell).astype(np.int64)
+        keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+        self.merge(r[keep] * cols + c[keep], h[keep], ids[keep])
+
+    def merge(self, key, h, ids) -> None:
+        key, h, ids = np.r_[self.key, key], np.r_[self.h, h], np.r_[self.id, ids]
+        order = np.lexsort((-h, key))  # per cell the highest first; stable: the earlier of equal heights
+        first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
+        self.key, self.h, self.id = key[first], h[first], ids[first]
+
+    def cells(self):
+        return self.key, self.h, self.id
+
+
+class _Products:
+    """What the submitting process gathers from the tiles, one tile at a time: the layer accumulators, the
+    vegetation's height range, the tree rows (ids made unique by the tile's offset) and crowns, the canopy
+    cover counts; the CHM and DTM blocks go straight into their GeoTIFFs."""
+
+    def __init__(self, stats, chm_writer, dtm_writer):
+        self.stats, self.chm, self.dtm = stats, chm_writer, dtm_writer
+        self.vegetation = [0, np.inf, -np.inf]
+        self.rows, self.crowns, self.cover = [], {}, [0, 0]
+
+    def add(self, name, products, offset) -> None:
+        if products is None:
+            return
+        self.stats.merge(products["stats"])
+        n, lo, hi = products["vegetation"]
+        self.vegetation = [self.vegetation[0] + n, min(self.vegetation[1], lo), max(self.vegetation[2], hi)]
+        row, col = products["at"]
+        self.chm.write(products["chm"], row, col)
+        self.dtm.write(products["dtm"], row, col)
+        self.cover = [a + b for a, b in zip(self.cover, products["cover"])]
+        if products["trees"] is not None and len(products["trees"]["treeID"]):
+            rows = dict(products["trees"])
+            rows["treeID"] = rows["treeID"].astype(np.int64) + offset
+            self.rows.append(rows)
+        self.crowns.update({int(k) + offset: ring for k, ring in products["crowns"].items()})
+
+    def table(self, dense) -> tuple[dict, dict]:
+        """The tree table and crowns with the dense ids of the written clouds (trees that kept no point are
+        left out)."""
+        dense = np.asarray(dense, dtype=np.int64)
+        if not self.rows:
+            return {n: np.zeros(0, np.int32 if n in ("treeID", "n_points") else np.float64) for n in TABLE_FIELDS}, {}
+        table = {k: np.concatenate([r[k] for r in self.rows]) for k in self.rows[0]}
+        where = np.searchsorted(dense, table["treeID"])
+        kept = (where < len(dense)) & (dense[np.minimum(where, len(dense) - 1)] == table["treeID"])
+        table = {k: v[kept] for k, v in table.items()}
+        table["treeID"] = (where[kept] + 1).astype(np.int32)
+        order = np.argsort(table["treeID"], kind="stable")
+        table = {k: v[order] for k, v in table.items()}
+        crowns = {int(np.searchsorted(dense, k)) + 1: ring for k, ring in sorted(self.crowns.items())
+                  if k in set(dense.tolist())}
+        return table, crowns
+
+
+def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
+              quiet: bool = False, keep=(), *, tile_size=None, buffer=None, workers=None, scheduler=None,
+              keep_work: bool = False, chunk_points: int = 1_000_000, worker_timeout=None) -> dict:
+    """:func:`forestseg.products.run.run` over tiles (:func:`forestseg.engine.tiling.run_tiled` with
+    :class:`RunTileStage`). Returns a summary like the in-memory run's.
+
+    Equal to the in-memory run where the maths allows: the derived defaults (the density is counted over all
+    points), features and layer tables given the same heights, trees whose crowns the buffer holds, the
+    CHM, the heights and the DTM away from sparse ground (a TIN over the ground of the tile and its buffer).
+    Not equal: outlier thresholds and CSF ground are the tile's (see :class:`~forestseg.stages.ClassifyStage`),
+    so classes, and what depends on them, can differ near tile borders where the files have no ground class;
+    the tree ids are numbered by tile, not by height, and a tree's table row is measured on the points of the
+    tile that holds its apex. Needs LAS/LAZ inputs with ``outliers.action = "flag"`` and
+    ``layers.height_ref = "ground"``; ``reference`` (evaluation) is not available over tiles.
+    """
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)
+    for key, value, why in (("outliers.action", config["outliers"]["action"], "flag"),
+                            ("layers.height_ref", config["layers"]["height_ref"], "ground")):
+        if value != why:
+            raise InvalidParameterError(f"run over tiles: {key} must be {why!r} (a tiled run keeps every point and "
+                                        f"measures heights from the ground), got {value!r}")
+    if reference:
+        raise InvalidParameterError("run over tiles: --reference is not available; evaluate the clouds with "
+                                    "`forestseg evaluate` instead")
+    check_out_dir(out_dir, overwrite, inputs, keep)
+    outliers, ground_algorithm, tree_algorithm = (build(config, "outliers"), build(config, "ground"),
+                                                  build(config, "trees"))
+    inputs = [Path(p).resolve() for p in inputs]
+    names = [p.name for p in inputs]
+    if len(set(names)) != len(names):
+        raise InvalidParameterError("run over tiles: inputs with the same file name would write the same "
+                                    f"{TILED_CLOUDS}/NAME")
+    bar = Progress(quiet=quiet, label="run", total=4)
+    skipped: dict[str, str] = {}
+    work_root = work_folder(out_dir)
+    try:
+        bar.stage("scan")
+        files = scan_inputs(inputs)
+        scan = _scan(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers)
+        decided = scan["survey"]
+        _check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
+        derived = derive_from_survey(decided, scan["points"], config)
+        resolved = _apply(config, derived)
+        _check_raster_bounds(scan["lo"], scan["hi"], resolved["raster"]["cell"])
+        lc, fc = resolved["layers"], resolved["features"]
+        features = tuple(fc["features"])
+        cell = resolved["raster"]["cell"]
+        xmin, ymax, rows, cols = grid_extent(np.vstack([scan["lo"], scan["hi"]]), cell)  # CHM and DTM on one grid
+        layers = layers_stage(resolved)
+        stage = RunTileStage(classify_stage(outliers, ground_algorithm, decided), height_stage(config, decided),
+                             layers, TreesStage(tree_algorithm, decided), (xmin, ymax, rows, cols, cell),
+                             tuple(scan["lo"]), float(lc["width"]))
+        with laspy.open(files[0].path) as reader:
+            crs = crs_wkt(reader.header)
+        work = output_files.temp_dir(out_dir)
+        try:
+            (work / TILED_CLOUDS).mkdir()
+            stats = LayerStats(stage._feature_names(), lc["width"], lc["heights"], tuple(scan["lo"]))
+            gathered = _Products(stats, BlockWriter(work / "chm.tif", rows, cols, xmin, ymax, cell, crs),
+                                 BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs))
+            report_step = max(1, math.ceil(math.sqrt(rows * cols / REPORT_CELLS)))
+            crown_grid = (xmin, ymax, -(-rows // report_step), -(-cols // report_step), cell * report_step)
+            kept = [_kept_fields(p, [f for f in written_fields(config) if f != "HeightAboveGround"]) for p in inputs]
+            spec = profile_slice(scan["lo"], scan["hi"])
+            tables = None
+
+            def finish():
+                nonlocal resolved, tables
+                n, lo, hi = gathered.vegetation
+                derived.update(derive_min_points(n, lo, hi, config))
+                resolved = _apply(config, derived)
+                try:
+                    tables = layer_tables(stats, resolved["layers"]["min_points"], f"{len(inputs)} files")
+                except ForestsegError as error:
+                    skipped["layers"] = str(error)
+                    log.warning("layers skipped: %s", error)
+                return RunFinish(None if "layers" in skipped else stats, features, fc["dtype"],
+                                 resolved["run"]["write_classes"], kept, max(1, scan["points"] // VIEW_POINTS),
+                                 spec, crown_grid)
+
+            bar.stage("tiles")
+            summary = run_tiled(stage, inputs, [work / TILED_CLOUDS / n for n in names], tile_size=tile_size,
+                                buffer=buffer, workers=workers, scheduler=scheduler, quiet=quiet,
+                                worker_timeout=worker_timeout, work_dir=work_root / "tiles",
+                                on_products=gathered.add, finish=finish)
+            bar.stage("tables")
+            finished = summary["finished"]
+            counts = {k: sum(f["counts"][k] for f in finished) for k in ("points", "noise", "ground")}
+            table, crowns = gathered.table(summary["ids"].get("treeID", []))
+            counts["trees"] = len(table["treeID"])
+            cells = _crown_cells(finished, crown_grid)
+            layers_out = None
+            if "layers" not in skipped:
+                for f in finished:
+                    stats.dens.merge(f["density"].dens)
+                layers_out = layers_result(stats, tables, resolved, f"{len(inputs)} files")
+                write_outputs(layers_out, work)
+                (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
+
+            bar.stage("write")
+            chm_path, dtm_path = gathered.chm.close(), gathered.dtm.close()
+            tiling = {"tile_size": summary["tile_size"], "buffer": summary["buffer"], "tiles": summary["tiles"],
+                      "workers": workers, "scheduler": scheduler, "worker_peak_mb": summary["worker_peak_mb"],
+                      "read_amplification": summary["read_amplification"]}
+            settings = {"inputs": [str(p) for p in inputs], **resolved,
+                        "derived": {**derived, "inputs": [{"input": str(p), "outliers_flagged": f["counts"]["flagged"]}
+                                                          for p, f in zip(inputs, finished)]},
+                        "tiling": {k: v for k, v in tiling.items() if v is not None},
+                        **({"skipped": skipped} if skipped else {})}
+            table = _rounded(table)
+            _write_trees(work, table, crowns, crs)
+            stand = write_stand(work, table, area_of(settings["derived"]), tuple(gathered.cover))
+            (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run",
+                                                       **settings}))
+            chm = read_coarse(chm_path, report_step) if chm_path else None
+            dtm = read_coarse(dtm_path, report_step) if dtm_path else None
+            view = [v for f in finished for v in f["view"]]
+            side = (np.concatenate([f["profile"][0] for f in finished]),
+                    np.concatenate([f["profile"][1] for f in finished]))
+            thin = max(1, -(-len(side[0]) // PROFILE_POINTS))
+            report.write_report(
+                work / "report.html", title="forestseg run (tiles)", inputs=[str(p) for p in inputs],
+                params=plain(settings), timings=bar.timings, counts=counts, chm=chm, trees=internal_columns(table),
+                crowns=crowns, layers_result=layers_out,
+                cloud_view=(np.concatenate([v[0] for v in view]),
+                            {n: np.concatenate([v[1][n] for v in view]) for n in view[0][1]}),
+                stand=stand, facts=run_facts(derived, resolved, layers_out, skipped), dtm=dtm, crown_cells=cells,
+                profile={"slice": spec, "xyz": side[0][::thin], "class": side[1][::thin]})
+            _finish(work, out_dir, keep)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    finally:
+        bar.close()
+    if keep_work:
+        log.info("tiles' work folder kept: %s", work_root)
+    else:
+        shutil.rmtree(work_root / "tiles", ignore_errors=True)
+    elapsed = round(time.perf_counter() - start, 1)
+    where = f" in {summary['tiles']} tiles of {summary['tile_size']:g} m"
+    for line in closing_summary(out_dir, counts, run_facts(derived, resolved, layers_out, skipped), elapsed, where):
+        log.info("%s", line)
+    for name, why in skipped.items():
+        log.warning("skipped %s: %s", name, why)
+    return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
+            "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed,
+            "tiling": settings["tiling"]}
+
+
+def _crown_cells(finished, grid) -> np.ndarray:
+    """The report's crown map (the id of the highest tree point per cell of `grid`) from the inputs' cells."""
+    _, _, rows, cols, _ = grid
+    cells = _HighestPerCell()
+    for f in finished:
+        cells.merge(*f["crowns"])
+    out = np.zeros(rows * cols, np.int64)
+    out[cells.key] = cells.id
+    return out.reshape(rows, cols)
