@@ -199,7 +199,7 @@ def _assert_same_run(out, ref):
     mine, theirs = (tomllib.loads((d / "config.toml").read_text()) for d in (out, ref))
     tiling, ref_tiling = mine.pop("tiling"), theirs.pop("tiling")
     assert mine == theirs  # the inputs, every setting and the derived values
-    for key in ("tile_size", "buffers", "tiles"):
+    for key in ("tile_size", "buffer", "tiles"):
         assert tiling[key] == ref_tiling[key], key
     assert ref_tiling["tiles"] >= 4
 

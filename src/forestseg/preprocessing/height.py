@@ -108,42 +108,6 @@ def dtm_grid(ground_xyz: np.ndarray, cell: float = 0.5, *, extent: tuple | None 
     return np.asarray(z, dtype=np.float32).reshape(rows, cols), float(xmin), float(ymax)
 
 
-class GroundNodes:
-    """The TIN nodes of a DTM (the lowest ground point per `cell`, as :func:`ground_model` thins), gathered
-    part by part, and the DTM sampled tile by tile: a TIN per tile of `tile_size` over the nodes of the tile
-    and `margin` around it, sampled at the cells whose centre the tile holds. Away from the nodes' edge these
-    are the whole TIN's values; cells farther than `margin` from any node stay empty (NaN)."""
-
-    def __init__(self, cell: float):
-        self.cell = float(cell)
-        self.parts = []
-
-    def add(self, ground_xyz: np.ndarray) -> None:
-        if len(ground_xyz):
-            self.parts.append(lowest_per_cell(ground_xyz, self.cell))
-
-    def dtm(self, extent, tile_size: float, margin: float) -> np.ndarray:
-        """The (rows, cols) float32 grid of `extent` (``(xmin, ymax, rows, cols)``, row 0 north)."""
-        xmin, ymax, rows, cols = extent
-        rows, cols, cell = int(rows), int(cols), self.cell
-        grid = np.full((rows, cols), np.nan, np.float32)
-        if not self.parts:
-            return grid
-        nodes = lowest_per_cell(np.vstack(self.parts), cell)
-        for ix in range(math.floor(xmin / tile_size), math.floor((xmin + cols * cell) / tile_size) + 1):
-            x0, x1 = ix * tile_size, (ix + 1) * tile_size
-            c0, c1 = cells_of(x0, x1, xmin, cell, cols)
-            near_x = (nodes[:, 0] >= x0 - margin) & (nodes[:, 0] <= x1 + margin)
-            for iy in range(math.floor((ymax - rows * cell) / tile_size), math.floor(ymax / tile_size) + 1):
-                y0, y1 = iy * tile_size, (iy + 1) * tile_size
-                r0, r1 = cells_of(y0, y1, ymax, cell, rows, down=True)
-                near = near_x & (nodes[:, 1] >= y0 - margin) & (nodes[:, 1] <= y1 + margin)
-                if c0 < c1 and r0 < r1 and near.any():
-                    grid[r0:r1, c0:c1] = dtm_grid(nodes[near], cell,
-                                                  extent=(xmin + c0 * cell, ymax - r0 * cell, r1 - r0, c1 - c0))[0]
-        return grid
-
-
 def cells_of(a0: float, a1: float, origin: float, cell: float, n: int, down: bool = False) -> tuple[int, int]:
     """The cells (first, past the last) of a grid axis whose centres lie in [a0, a1); `down`: the axis counts
     from `origin` towards smaller coordinates (the rows of a north-up grid)."""

@@ -156,7 +156,7 @@ def derive_min_points(n_vegetation: int, h_min: float, h_max: float, config: dic
     return {"layers.min_points": int(np.clip(round(0.1 * n_vegetation / slices), 10, 1000))}
 
 
-def _apply(config: dict, derived: dict) -> dict:
+def apply_derived(config: dict, derived: dict) -> dict:
     resolved = {s: dict(v) for s, v in config.items()}
     for key, value in derived.items():
         if "." in key:
@@ -188,11 +188,11 @@ MAX_RASTER_CELLS = limits.MAX_RASTER_CELLS
 
 def _check_raster(clouds, cell) -> None:
     """Refuse a raster cell that makes the CHM / DTM grids too large, before the stages run."""
-    _check_raster_bounds(np.min([c.xyz[:, :2].min(axis=0) for c in clouds], axis=0),
+    check_raster_bounds(np.min([c.xyz[:, :2].min(axis=0) for c in clouds], axis=0),
                          np.max([c.xyz[:, :2].max(axis=0) for c in clouds], axis=0), cell)
 
 
-def _check_raster_bounds(lo, hi, cell) -> None:
+def check_raster_bounds(lo, hi, cell) -> None:
     if not isinstance(cell, (int, float)) or isinstance(cell, bool):
         return  # "auto": derived later from the point spacing (at least 0.25 m), checked again then
     cells = float(np.prod(np.floor((hi - lo) / float(cell)) + 1))
@@ -360,7 +360,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
         height = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
         vegetation = vegetation_classes(cls)
         derived = {**derive_defaults(decided, len(cloud), height, vegetation, config), **coarse}
-        resolved = _apply(config, derived)
+        resolved = apply_derived(config, derived)
         _check_raster(clouds, resolved["raster"]["cell"])
         counts = {"points": len(cloud), "noise": int(np.count_nonzero(np.isin(cls, NOISE_CLASSES))),
                   "ground": int(np.count_nonzero(cls == GROUND))}
@@ -427,7 +427,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
         try:
             _write_products(out_cloud, cloud, table, info, layers, evaluation, work, resolved, settings,
                             bar.timings, counts, inputs)
-            _finish(work, out_dir, keep)
+            finish_folder(work, out_dir, keep)
         finally:
             shutil.rmtree(work, ignore_errors=True)
     finally:
@@ -441,7 +441,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed}
 
 
-def _finish(work: Path, out_dir: Path, keep) -> None:
+def finish_folder(work: Path, out_dir: Path, keep) -> None:
     """List the run's files (with the caller's `keep` entries) in its marker and move `work` into place."""
     files = _files_in(work) + [f for k in keep for f in
                                ([k] if (out_dir / k).is_file() else
@@ -474,13 +474,13 @@ def _output_cloud(cloud: PointCloud, original, layers, write_classes: bool) -> P
     return PointCloud(cloud.xyz, {**attrs, **fields}, cloud.header, cloud.source)
 
 
-def _rounded(table: dict) -> dict:
+def rounded_table(table: dict) -> dict:
     """Tree table to the centimetre (float32 heights would print as 30.309999465942383)."""
     return {k: (np.round(np.asarray(v, dtype=np.float64), 2) if np.asarray(v).dtype.kind == "f" else v)
             for k, v in table.items()}
 
 
-def _write_trees(work: Path, table: dict, crowns, crs) -> None:
+def write_trees(work: Path, table: dict, crowns, crs) -> None:
     """trees.csv and trees.gpkg (points at the stems, with the apex columns; crown polygons) of the table."""
     written = written_trees(table)
     io.write_table_csv(written, work / "trees.csv")
@@ -494,9 +494,9 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     io.write(out_cloud, work / "cloud.laz")
     if table is None:
         table = {name: np.zeros(0, np.int32 if name in ("treeID", "n_points") else np.float64) for name in TABLE_FIELDS}
-    table = _rounded(table)
+    table = rounded_table(table)
     crowns = crown_polygons(cloud.xyz[:, :2], np.asarray(out_cloud["treeID"]))
-    _write_trees(work, table, crowns, crs)
+    write_trees(work, table, crowns, crs)
     cell = config["raster"]["cell"]
     extent = grid_extent(cloud.xyz[:, :2], cell)  # CHM and DTM on one grid
     signal = ~np.isin(cloud["classification"], NOISE_CLASSES)
@@ -549,7 +549,7 @@ DTM_MARGIN = 10.0
 CHM_FILL_PASSES = 2  # chm.tif's gap filling (forestseg.grid.raster.chm_grid), in memory and over tiles
 
 
-def _scan(files, chunk_points: int, platform, use_existing: bool, outliers=None) -> dict:
+def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=None) -> dict:
     """Two streaming passes over the inputs: their exact bounds, then the run's survey
     (:class:`~forestseg.preprocessing.survey.SurveyScan`, as the in-memory run measures it, the outliers
     flagged chunk by chunk where the test of trees alone needs the lowest points)."""
@@ -572,11 +572,11 @@ def _scan(files, chunk_points: int, platform, use_existing: bool, outliers=None)
 
 def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: int = 1_000_000) -> Survey:
     """The survey of LAS/LAZ files, streamed (as :func:`run_tiles` makes it before any tile runs)."""
-    return _scan(scan_inputs([Path(p) for p in paths]), chunk_points, platform, use_existing,
+    return scan_files(scan_inputs([Path(p) for p in paths]), chunk_points, platform, use_existing,
                  IsolatedOutliers())["survey"]
 
 
-def _kept_fields(path, names) -> dict:
+def kept_fields(path, names) -> dict:
     """{field: NAME_input} for the fields of the LAS file `path` among `names`, with one warning line each."""
     import laspy
 

@@ -38,8 +38,8 @@ from ..report.maps import in_slice, profile_slice
 from ..stages import TreesStage, run_whole
 from ..trees import TABLE_FIELDS
 from .config import build
-from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, _apply, _check_raster_bounds, _finish,
-                  _kept_fields, _rounded, _scan, _write_trees, check_out_dir, classify_stage, derive_from_survey,
+from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_raster_bounds, finish_folder,
+                  kept_fields, rounded_table, scan_files, write_trees, check_out_dir, classify_stage, derive_from_survey,
                   derive_min_points, height_stage, layer_tables, layers_result, layers_stage, work_folder,
                   written_fields)
 from .stand import area_of, cover_cells, internal_columns, write_stand
@@ -99,7 +99,7 @@ class RunTileStage:
         v = points.values
         cls, height = v["forestseg_class"], np.asarray(v["HeightAboveGround"], dtype=np.float64)
         valid = np.flatnonzero(np.asarray(v["layer"]) > 0)
-        stats = LayerStats(self._feature_names(), self.width, self.layers.heights, self.origin)
+        stats = LayerStats(self.feature_names(), self.width, self.layers.heights, self.origin)
         stats.add(cloud.xyz[points.index], cls, height, valid, {f: v[f][valid] for f in stats.names})
         veg = height[vegetation_mask(cls, height)]
         chm, dtm, at = self._rasters(cloud, core)
@@ -111,7 +111,7 @@ class RunTileStage:
                 "trees": trees.products["trees"] if trees.products else None,
                 "crowns": crown_polygons(cloud.xyz[trees.index[mine], :2], tree[mine])}
 
-    def _feature_names(self):
+    def feature_names(self):
         from ..features.geometric import feature_names
 
         return tuple(feature_names(list(self.layers.features) or None))
@@ -331,12 +331,12 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     try:
         bar.stage("scan")
         files = scan_inputs(inputs)
-        scan = _scan(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers)
+        scan = scan_files(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers)
         decided = scan["survey"]
-        _check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
+        check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
         derived = derive_from_survey(decided, scan["points"], config)
-        resolved = _apply(config, derived)
-        _check_raster_bounds(scan["lo"], scan["hi"], resolved["raster"]["cell"])
+        resolved = apply_derived(config, derived)
+        check_raster_bounds(scan["lo"], scan["hi"], resolved["raster"]["cell"])
         lc, fc = resolved["layers"], resolved["features"]
         features = tuple(fc["features"])
         cell = resolved["raster"]["cell"]
@@ -350,12 +350,12 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         work = output_files.temp_dir(out_dir)
         try:
             (work / TILED_CLOUDS).mkdir()
-            stats = LayerStats(stage._feature_names(), lc["width"], lc["heights"], tuple(scan["lo"]))
+            stats = LayerStats(stage.feature_names(), lc["width"], lc["heights"], tuple(scan["lo"]))
             gathered = _Products(stats, BlockWriter(work / "chm.tif", rows, cols, xmin, ymax, cell, crs),
                                  BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs))
             report_step = max(1, math.ceil(math.sqrt(rows * cols / REPORT_CELLS)))
             crown_grid = (xmin, ymax, -(-rows // report_step), -(-cols // report_step), cell * report_step)
-            kept = [_kept_fields(p, [f for f in written_fields(config) if f != "HeightAboveGround"]) for p in inputs]
+            kept = [kept_fields(p, [f for f in written_fields(config) if f != "HeightAboveGround"]) for p in inputs]
             spec = profile_slice(scan["lo"], scan["hi"])
             tables = None
 
@@ -363,7 +363,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                 nonlocal resolved, tables
                 n, lo, hi = gathered.vegetation
                 derived.update(derive_min_points(n, lo, hi, config))
-                resolved = _apply(config, derived)
+                resolved = apply_derived(config, derived)
                 try:
                     tables = layer_tables(stats, resolved["layers"]["min_points"], f"{len(inputs)} files")
                 except ForestsegError as error:
@@ -402,8 +402,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                                           for p, f in zip(inputs, finished)]},
                         "tiling": {k: v for k, v in tiling.items() if v is not None},
                         **({"skipped": skipped} if skipped else {})}
-            table = _rounded(table)
-            _write_trees(work, table, crowns, crs)
+            table = rounded_table(table)
+            write_trees(work, table, crowns, crs)
             stand = write_stand(work, table, area_of(settings["derived"]), tuple(gathered.cover))
             (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run",
                                                        **settings}))
@@ -421,7 +421,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                             {n: np.concatenate([v[1][n] for v in view]) for n in view[0][1]}),
                 stand=stand, facts=run_facts(derived, resolved, layers_out, skipped), dtm=dtm, crown_cells=cells,
                 profile={"slice": spec, "xyz": side[0][::thin], "class": side[1][::thin]})
-            _finish(work, out_dir, keep)
+            finish_folder(work, out_dir, keep)
         finally:
             shutil.rmtree(work, ignore_errors=True)
     finally:

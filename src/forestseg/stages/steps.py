@@ -247,13 +247,20 @@ class LayersStage(ConfigurableStage):
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         names = feature_names(list(self.features) or None)
         height, reported, height_field, cls = self._height(cloud)
-        points = point_layers(cloud.xyz, cls, height, self.radius, names, self.heights, self.n_jobs)
+        # the features of the owned points need their spheres only: the points one radius around the core
+        x0, y0, x1, y1 = core
+        x, y, r = cloud.xyz[:, 0], cloud.xyz[:, 1], float(self.radius)
+        near = np.flatnonzero((x >= x0 - r) & (x <= x1 + r) & (y >= y0 - r) & (y <= y1 + r))
+        points = point_layers(cloud.xyz[near], np.asarray(cls)[near], height[near], self.radius, names, self.heights,
+                              self.n_jobs)
         n = len(cloud)
         index = np.flatnonzero(owned)
-        values = {"layer": points.layer[index], height_field: reported[index],
+        layer = np.zeros(n, np.uint8)
+        layer[near] = points.layer
+        values = {"layer": layer[index], height_field: reported[index],
                   "classification": np.asarray(cls)[index].astype(np.uint8)}
         for f in names:
             full = np.zeros(n, np.int32) if f == "number_of_neighbors" else np.full(n, np.nan)
-            full[points.veg_idx] = points.features[f]
+            full[near[points.veg_idx]] = points.features[f]
             values[f] = full[index]
         return TileOutput(index, values)
