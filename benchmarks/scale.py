@@ -87,7 +87,7 @@ def _concat(parts):
 
 SURVEY_ORIGIN = (500000.0, 4000000.0)
 FEATURE_ROWS = ["inprocess", "sizes", "buffer", "workers", "trees", "mls"]
-SURVEY_ROWS = ["run", "flat", "run-workers"]
+SURVEY_ROWS = ["bcts", "run", "flat", "run-workers"]
 
 
 def build_survey(n_files, file_size, density, seed=3):
@@ -184,8 +184,9 @@ def forestseg_run(paths, tile_size, workers, root):
         psutil = None
     out = Path(tempfile.mkdtemp(prefix="run-", dir=root)) / "out"
     exe = shutil.which("forestseg") or str(Path(sys.executable).with_name("forestseg"))
-    cmd = [exe, "run", *map(str, paths), "-o", str(out), "--tile-size", f"{tile_size:g}", "--workers",
-           str(workers), "--quiet"]
+    tiling = ([] if tile_size is None else ["--tile-size", f"{tile_size:g}"]) + \
+        ([] if workers is None else ["--workers", str(workers)])  # neither: the in-memory run
+    cmd = [exe, "run", *map(str, paths), "-o", str(out), *tiling, "--quiet"]
     log = out.with_name("stderr.txt")
     peak_rss = peak_hwm = 0.0
     t0 = time.perf_counter()
@@ -241,13 +242,24 @@ def survey_rows(args, rows, root):
     """The `run`, `flat` and `run-workers` series."""
     density, tile, scale = args.survey_density, args.survey_tile_size, args.scale
     print(RUN_HEADER, flush=True)
+    if "bcts" in rows:  # issue 22's own table: the four lasR_bcts files, 100 m tiles, 2 workers
+        from _realdata import SHARED
+
+        bcts = sorted((SHARED / "lasR_bcts").glob("bcts_*.laz"))
+        if len(bcts) < 4:
+            print(f"bcts: skipped ({SHARED / 'lasR_bcts'} lacks the four bcts files)", flush=True)
+        else:
+            for paths, tiling, workers in ((bcts[:1], 100.0, 2), (bcts, 100.0, 2), (bcts, None, None)):
+                label = f"bcts, {'100 m tiles' if tiling else 'in memory'}"
+                run_row(label, len(paths), count_points(paths), workers or 1, forestseg_run(paths, tiling, workers, root))
     if "run" in rows:
         size = args.run_file_size * scale
         n_files = max(1, int(np.ceil(args.run_points * scale**2 / (density * size**2))))
         paths = build_survey(n_files, size, density)
         points = count_points(paths)
-        run_row(f"survey run, {size:g} m files, {tile:g} m tiles", n_files, points, args.run_workers,
-                forestseg_run(paths, tile, args.run_workers, root))
+        run_tile = None if args.run_tile_size == "auto" else float(args.run_tile_size)
+        run_row(f"survey run, {size:g} m files, {args.run_tile_size} tiles", n_files, points, args.run_workers,
+                forestseg_run(paths, run_tile, args.run_workers, root))
     peaks = {}
     if "flat" in rows:
         size = args.flat_file_size * scale
@@ -318,7 +330,10 @@ def main():
     parser.add_argument("--skip", default="", help="comma-separated row groups to leave out of --rows")
     survey = parser.add_argument_group("survey rows (`forestseg run` as a subprocess)")
     survey.add_argument("--survey-density", type=float, default=15.0, help="ALS pts/m² [%(default)s]")
-    survey.add_argument("--survey-tile-size", type=float, default=100.0, help="--tile-size (m) [%(default)s]")
+    survey.add_argument("--survey-tile-size", type=float, default=100.0,
+                        help="--tile-size (m) of the flat and run-workers series [%(default)s]")
+    survey.add_argument("--run-tile-size", default="auto",
+                        help="--tile-size (m) of the run row; auto: forestseg's default [%(default)s]")
     survey.add_argument("--run-points", type=float, default=100_000_000,
                         help="run: survey size in points (times scale²) [%(default)d]")
     survey.add_argument("--run-file-size", type=float, default=500.0, help="run: file side (m) [%(default)s]")

@@ -31,6 +31,7 @@ import pickle
 import re
 import shutil
 import sys
+import time
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -562,7 +563,16 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         "digest": manifest.digest, "chunk_size": CHUNK_POINTS}
         for i in needed for p, (a, b) in enumerate(parts[i]) if retile.part_name(i, p) not in ready}
     errors, failed_files, decompressed, region_points = {}, {}, 0, 0
+    seconds, clock = {}, time.perf_counter()
+
+    def phase(name):  # the wall time of each phase, for the summary
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[name] = round(now - clock, 2)
+        clock = now
+
     with _cluster(client, workers, scheduler, quiet) as client:
+        phase("cluster")
         if jobs or index_jobs:
             # a tile is submitted once its files are retiled (no Dask dependency: a killed worker then costs
             # only its own tasks, never the retiling results it happened to hold)
@@ -606,6 +616,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                     manifest.save()
                 bar.update(1)
             bar.close()
+        phase("tiles")
         for error in failed_files.values():  # the work folder could not be written (a full disk): not the input's fault
             if isinstance(error, OSError):
                 raise error
@@ -623,6 +634,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                 for name in names:
                     on_products(name, _products(work_dir / "tiles" / f"{name}.npz", name), offset)
                     offset += manifest.done[name].get("n_ids", 0)
+                phase("products")
             finished = _assemble(client, files, outputs, work_dir, keys, tile_size, buffer, stage, manifest.done,
                                  finish() if finish is not None else None, retries, scheduler, worker_timeout, quiet)
         except BadTile as error:  # damaged after it was checked: forget it, so that the rerun recomputes it
@@ -639,7 +651,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
             "read_amplification": round(decompressed / points, 4), "region_points": region_points,
             "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0),
-            "finished": finished["results"], "ids": finished["ids"]}
+            "finished": finished["results"], "ids": finished["ids"], "seconds": {**seconds, **finished["seconds"]}}
 
 
 def _products(path: Path, name: str):
@@ -701,6 +713,7 @@ def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, s
         merge_jobs[f"{stage.name}-merge-{file_index}"] = {
             "file_index": file_index, "path": item.path, "n_points": item.n_points, "tiles": tiles,
             "tiles_dir": str(work_dir / "tiles"), "merged_dir": str(merged_dir), "id_fields": tuple(stage.id_fields)}
+    start = time.perf_counter()
     merged = run_on_cluster(client, merge_file, merge_jobs, retries, scheduler, worker_timeout,
                             "merge tiles", quiet)
     merged = [merged[f"{stage.name}-merge-{i}"] for i in range(len(files))]
@@ -709,6 +722,7 @@ def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, s
         "file_index": i, "path": item.path, "fields": list(merged[i]["fields"]), "merged_dir": str(merged_dir),
         "dense": dense, "finish": finish, "chunk_size": CHUNK_POINTS,
         "out": str(written_dir / f"{i}{Path(out).suffix}")} for i, (item, out) in enumerate(zip(files, outputs))}
+    merge_s = round(time.perf_counter() - start, 2)
     written = run_on_cluster(client, write_file, write_jobs, retries, scheduler, worker_timeout, "write", quiet)
     results = [written[f"{stage.name}-write-{i}"] for i in range(len(files))]
     for i, out in enumerate(outputs):
@@ -717,6 +731,7 @@ def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, s
     shutil.rmtree(merged_dir, ignore_errors=True)
     shutil.rmtree(written_dir, ignore_errors=True)
     return {"results": [r["result"] for r in results], "ids": dense,
+            "seconds": {"merge": merge_s, "write": round(time.perf_counter() - start - merge_s, 2)},
             "peaks": [{"worker_peak_mb": r["worker_peak_mb"]} for r in (*merged, *results)]}
 
 

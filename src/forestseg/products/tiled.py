@@ -79,7 +79,7 @@ class RunTileStage:
 
     @property
     def buffer(self) -> float:
-        return float(self.classify.buffer + self.height.buffer + max(self.layers.buffer, self.trees.buffer))
+        return float(self.classify.buffer + self.height.buffer + self.after_height)
 
     def settings(self) -> dict:
         return {"stage": self.name, "stages": [s.settings() for s in (self.classify, self.height, self.layers,
@@ -87,13 +87,25 @@ class RunTileStage:
                 "grid": list(self.grid), "origin": list(self.origin), "width": self.width}
 
     def run(self, cloud, owned, core):
-        for stage in (self.classify, self.height):  # on every point of the region: the later stages see them
-            cloud = cloud.with_fields(**run_whole(stage, cloud))
-        points = self.layers.run(cloud, owned, core)
+        # each stage on the part of the region whose classes and heights are exact: the region shrinks by the
+        # margin of each stage before (the heights' TIN needs classes, the layers and trees need heights)
+        cloud = cloud.with_fields(**run_whole(self.classify, cloud))
+        inner = np.flatnonzero(_within(cloud.xyz, core, self.height.buffer + self.after_height))
+        region = cloud.subset(inner)
+        region = region.with_fields(**run_whole(self.height, region))
+        owned = owned[inner]
+        points = self.layers.run(region, owned, core)
         points.values["forestseg_class"] = points.values.pop("classification")
-        trees = self.trees.run(cloud, owned, core)
-        points.products = self._products(cloud, points, trees, core)
+        near = np.flatnonzero(_within(region.xyz, core, self.trees.buffer))
+        trees = self.trees.run(region.subset(near), owned[near], core)
+        trees.index = near[trees.index]
+        points.products = self._products(region, points, trees, core)
+        points.index, trees.index = inner[points.index], inner[trees.index]
         return points, trees
+
+    @property
+    def after_height(self) -> float:
+        return float(max(self.layers.buffer, self.trees.buffer))
 
     def _products(self, cloud, points, trees, core) -> dict:
         v = points.values
@@ -149,6 +161,13 @@ class RunTileStage:
             if near.any():
                 dtm = dtm_grid(nodes[near], cell, extent=(xmin + c0 * cell, ymax - r0 * cell, r1 - r0, c1 - c0))[0]
         return chm, dtm, (r0, c0)
+
+
+def _within(xyz, core, margin: float) -> np.ndarray:
+    """The points of a region within `margin` of the rectangle `core`."""
+    x0, y0, x1, y1 = core
+    x, y = xyz[:, 0], xyz[:, 1]
+    return (x >= x0 - margin) & (x <= x1 + margin) & (y >= y0 - margin) & (y <= y1 + margin)
 
 
 class RunFinish:
@@ -396,7 +415,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             chm_path, dtm_path = gathered.chm.close(), gathered.dtm.close()
             tiling = {"tile_size": summary["tile_size"], "buffer": summary["buffer"], "tiles": summary["tiles"],
                       "workers": workers, "scheduler": scheduler, "worker_peak_mb": summary["worker_peak_mb"],
-                      "read_amplification": summary["read_amplification"]}
+                      "read_amplification": summary["read_amplification"], "seconds": summary["seconds"]}
             settings = {"inputs": [str(p) for p in inputs], **resolved,
                         "derived": {**derived, "inputs": [{"input": str(p), "outliers_flagged": f["counts"]["flagged"]}
                                                           for p, f in zip(inputs, finished)]},
