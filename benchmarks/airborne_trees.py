@@ -55,9 +55,10 @@ DATASETS = [f"artemis-{p}" for p in ARTEMIS] + [f"flanders-{p}" for p in FLANDER
 METHODS = ["forestseg", "forestseg-chm", "lmf-dalponte", "skimage-watershed", "skimage-watershed-vwin",
            "skimage-watershed-3m"]
 # lidR's locate_trees(lmf(ws = 0.07 h + 3)) and dalponte2016 (th_seed 0.45, th_cr 0.55, max_cr 14 m): forestseg's
-# CHM method with its lidR-style settings, no saddle rule, no understorey cut, no minimum crown
+# CHM method with its lidR-style settings, no saddle rule, no understorey cut, no minimum crown, no crown_reassign
 LMF_DALPONTE = dict(window=None, smoothing=0.0, fill_passes=2, min_dynamic=0.0, relative_dynamic=0.0,
-                    crowns="dalponte", crown_gap=False, min_crown_area=0.0, join_distance=0.0)
+                    crowns="dalponte", crown_gap=False, min_crown_area=0.0, join_distance=0.0,
+                    crown_reassign=False)
 
 NEON_MIN_HEIGHT = 5.0  # stems of the map are >= 15 cm DBH: trees of 5 m and more are scored
 NEON_MAX_DISTANCE = 3.0  # apex to mapped stem: a leaning crown's apex lies metres from its stem

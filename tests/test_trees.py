@@ -365,6 +365,31 @@ def test_airborne_crown_settings_are_reachable_under_the_default_method():
     assert config["trees"]["crown_gap"] is False
 
 
+def test_crown_points_nearer_another_top_go_to_that_tree():
+    from forestseg.trees.chm import reassign_to_nearer_tops
+
+    tops = np.array([[0.0, 0.0, 20.0], [6.0, 0.0, 12.0]])  # a tall tree and a lower neighbour 6 m east
+    xy = np.array([[1.0, 0.0], [4.0, 0.0], [5.0, 0.0], [5.0, 0.0], [3.2, 0.0]])
+    height = np.array([19.0, 10.0, 11.0, 14.0, 9.0])
+    labels = np.array([1, 1, 1, 1, 0])  # the flood gave the tall crown its neighbour's flank
+    out = reassign_to_nearer_tops(xy, height, labels, tops, 0.7)
+    # 4 m from its top, 2 m from the other: moves; 5 m / 1 m: moves; above the lower top: stays; no tree: stays
+    assert out.tolist() == [1, 2, 2, 1, 0]
+    assert reassign_to_nearer_tops(xy, height, labels, tops, 0.4).tolist() == [1, 1, 2, 1, 0]  # 2 / 4 = 0.5
+    # two crowns, on by default and off, give the two trees
+    g = np.arange(-9.0, 9.0, 0.25)
+    pxy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
+    h = np.maximum(16.0 - 0.3 * np.hypot(pxy[:, 0] + 4, pxy[:, 1]) ** 2, 12.0 - 0.3 * np.hypot(pxy[:, 0] - 4,
+                                                                                            pxy[:, 1]) ** 2)
+    keep = h > 2.5
+    cloud = PointCloud(np.column_stack([pxy[keep], h[keep]]), {"classification": np.ones(keep.sum(), np.uint8)})
+    a = np.asarray(segment_trees(cloud, CHMSegmenter())[0]["treeID"])
+    b = np.asarray(segment_trees(cloud, CHMSegmenter(crown_reassign=False))[0]["treeID"])
+    assert len(np.unique(a[a > 0])) == len(np.unique(b[b > 0])) == 2
+    with pytest.raises(InvalidParameterError):
+        CHMSegmenter(crown_reassign=1.5)
+
+
 def test_crown_base_gaps_is_the_top_of_each_trees_highest_gap():
     from forestseg.trees.chm import crown_base_gaps
 

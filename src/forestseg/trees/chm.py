@@ -256,7 +256,30 @@ CLIMB = 1.05
 #: The CHM tops that seed the graph, and the crowns of dense scans that show no stems, on ground-based and
 #: dense drone data (:class:`GAESegmenter`): the settings the ground-based benchmark was measured with.
 DENSE_SETTINGS = dict(window=None, smoothing=0.0, fill_passes=2, min_dynamic=0.75, relative_dynamic=0.0,
-                      crowns="dalponte", crown_gap=False)
+                      crowns="dalponte", crown_gap=False, crown_reassign=False)
+
+#: crown_reassign: a point weighs this many of the tops nearest to it in plan
+REASSIGN_TOPS = 8
+
+
+def reassign_to_nearer_tops(xy: np.ndarray, height: np.ndarray, labels: np.ndarray, top_xyh: np.ndarray,
+                            ratio: float) -> np.ndarray:
+    """Crown labels (top index + 1, 0 none) of points (`xy`, `height`) after each labelled point moved to the
+    top nearest to it in plan among the :data:`REASSIGN_TOPS` nearest that are not lower than it, when that
+    top lies closer than `ratio` x the distance to its own crown's top (`top_xyh`: (n, 3) x, y, height)."""
+    out = labels.copy()
+    idx = np.flatnonzero(labels > 0)
+    if not len(idx) or len(top_xyh) < 2:
+        return out
+    k = min(REASSIGN_TOPS, len(top_xyh))
+    d, j = cKDTree(top_xyh[:, :2]).query(xy[idx], k)
+    d = np.where(top_xyh[j, 2] >= height[idx, None], d, np.inf)  # a top lower than the point is not its tree's
+    best = np.argmin(d, axis=1)
+    near = d[np.arange(len(idx)), best]
+    own = top_xyh[labels[idx] - 1, :2]
+    move = near < ratio * np.hypot(xy[idx, 0] - own[:, 0], xy[idx, 1] - own[:, 1])
+    out[idx[move]] = j[np.arange(len(idx)), best][move] + 1
+    return out
 
 
 class CHMSegmenter(Configurable):
@@ -270,7 +293,9 @@ class CHMSegmenter(Configurable):
     watershed), down to ``min_height`` and to ``th_seed`` x its top's height; ``"dalponte"``: the seeded
     region growing of lidR's ``dalponte2016`` (``th_seed``, ``th_crown``, ``max_crown_diameter``,
     ``join_distance``). A crown's points below a vertical gap of more than ``crown_gap`` m are the
-    understorey under it, not the tree. The defaults were chosen on the mean over the real airborne references
+    understorey under it, not the tree. A crown's point goes to another tree whose top lies closer to it in plan
+    than ``crown_reassign`` x the distance to its own top (the flood gives a taller crown the flank of a lower
+    neighbour). The defaults were chosen on the mean over the real airborne references
     (benchmarks/airborne_trees.py, README "Trees on real data").
     """
 
@@ -310,6 +335,10 @@ class CHMSegmenter(Configurable):
         Param("crown_gap", float, 2.5, "a crown's points below a vertical gap of more than this are the "
               "understorey under it, not the tree; false: every point of its cells", unit="m", low=0,
               low_open=True, off_ok=True),
+        Param("crown_reassign", float, 0.7, "a crown's point goes to another tree whose top, not lower than the "
+              "point, lies closer to it in plan than this share of the distance to its own top (flooding the CHM "
+              "hands the flank of a lower neighbour to the taller crown); false: every point keeps the crown of "
+              "its cell", low=0, high=1, low_open=True, off_ok=True),
     )
     family = "its"
 
@@ -410,4 +439,23 @@ class CHMSegmenter(Configurable):
             below[below] = ctx.hag[below] < base[labels[below]]
             labels[below] = 0
             n_under = int(below.sum())
+        if self.crown_reassign is not False and len(tops) > 1:
+            labels = reassign_to_nearer_tops(ctx.xyz[:, :2], ctx.hag, labels,
+                                             self._top_points(ctx, veg, tops, cell, origin, chm.shape),
+                                             self.crown_reassign)
         return labels, n_under, whole
+
+    def _top_points(self, ctx, veg, tops, cell, origin, shape) -> np.ndarray:
+        """(n, 3) x, y and height of each (row, col) top: its cell's highest point (the cell's centre where it
+        holds none)."""
+        vi = np.flatnonzero(veg)
+        flat = np.ravel_multi_index((cell[:, 0], cell[:, 1]), shape)
+        order = np.lexsort((-ctx.hag[vi], flat))
+        pos = np.minimum(np.searchsorted(flat[order], np.ravel_multi_index((tops[:, 0], tops[:, 1]), shape)),
+                         len(order) - 1)
+        hit = vi[order[pos]]
+        held = flat[order[pos]] == np.ravel_multi_index((tops[:, 0], tops[:, 1]), shape)
+        out = np.column_stack([ctx.xyz[hit, 0], ctx.xyz[hit, 1], ctx.hag[hit]])
+        centre = np.column_stack([origin[0] + (tops[:, 1] + 0.5) * self.resolution,
+                                  origin[1] + (tops[:, 0] + 0.5) * self.resolution, np.full(len(tops), np.inf)])
+        return np.where(held[:, None], out, centre)
