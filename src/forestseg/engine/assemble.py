@@ -56,10 +56,12 @@ def merge_file(job: dict) -> dict:
     file_index, n_points = job["file_index"], job["n_points"]
     merged = Path(job["merged_dir"])
     merged.mkdir(parents=True, exist_ok=True)
-    values: dict[str, np.ndarray] = {}
-    best: dict[int, np.ndarray] = {}
+    dtypes: dict[str, np.dtype] = {}  # the per-point arrays made so far (file name -> dtype)
 
     def disk_array(name, dtype, fill):
+        if name in dtypes:  # mapped again for each tile: a tile's pages leave the process's memory with it
+            return open_memmap(merged / f"{file_index}.{name}.npy", mode="r+")
+        dtypes[name] = np.dtype(dtype)
         array = open_memmap(merged / f"{file_index}.{name}.npy", mode="w+", dtype=dtype, shape=(n_points,))
         array[:] = fill
         return array
@@ -70,28 +72,33 @@ def merge_file(job: dict) -> dict:
             mine = group["file_index"] == file_index
             if not mine.any():
                 continue
-            if g not in best:
-                best[g] = disk_array(f"g{g}.priority", np.uint8, NO_RECORD)
+            best = disk_array(f"g{g}.priority", np.uint8, NO_RECORD)
             index = group["point_index"][mine]
             priority = group["priority"][mine] if group["priority"] is not None else np.zeros(len(index), np.uint8)
-            better = priority < best[g][index]
+            better = priority < best[index]
             index = index[better]
-            best[g][index] = priority[better]
+            best[index] = priority[better]
+            del best
             for field, column in group["values"].items():
                 column = column[mine][better]
                 if field in job["id_fields"]:
                     column = np.where(column > 0, column + offset, 0).astype(column.dtype)
-                if field not in values:
-                    values[field] = disk_array(field, column.dtype, np.nan if column.dtype.kind == "f" else 0)
-                values[field][index] = column
-    for g, priority in best.items():
-        missing = int(np.count_nonzero(priority == NO_RECORD))
-        if missing:
-            raise InputError(f"{job['path']}: {missing} points belong to no finished tile")
-    used = {f: np.unique(values[f]).tolist() for f in job["id_fields"] if f in values}
-    for array in (*values.values(), *best.values()):
-        array.flush()
-    return {"fields": {n: v.dtype.str for n, v in values.items()}, "ids": used, "worker_peak_mb": peak_mb()}
+                values = disk_array(field, column.dtype, np.nan if column.dtype.kind == "f" else 0)
+                values[index] = column
+                del values
+        del tile
+    used = {}
+    for name in dtypes:
+        array = np.load(merged / f"{file_index}.{name}.npy", mmap_mode="r")
+        if name.endswith(".priority"):
+            missing = int(np.count_nonzero(array == NO_RECORD))
+            if missing:
+                raise InputError(f"{job['path']}: {missing} points belong to no finished tile")
+        elif name in job["id_fields"]:
+            used[name] = np.unique(array).tolist()
+        del array
+    fields = {n: d.str for n, d in dtypes.items() if not n.endswith(".priority")}
+    return {"fields": fields, "ids": used, "worker_peak_mb": peak_mb()}
 
 
 def write_file(job: dict) -> dict:
@@ -99,15 +106,18 @@ def write_file(job: dict) -> dict:
     ``job["dense"]``) into ``job["out"]``, through ``job["finish"]`` (None: the values added as they are).
     Returns the finish object's result for this file."""
     file_index, merged = job["file_index"], Path(job["merged_dir"])
-    values = {n: np.load(merged / f"{file_index}.{n}.npy", mmap_mode="r") for n in job["fields"]}
     dense = {n: np.asarray(ids, dtype=np.int64) for n, ids in job["dense"].items()}
     finish = job.get("finish")
+
+    def read(name, start, stop):  # mapped for one chunk only: the file's arrays never all in memory
+        array = np.load(merged / f"{file_index}.{name}.npy", mmap_mode="r")
+        return np.array(array[start:stop])
 
     def chunks():
         start = 0
         for chunk in io.iter_chunks(job["path"], job["chunk_size"]):
             stop = start + len(chunk)
-            part = {n: np.asarray(v[start:stop]) for n, v in values.items()}
+            part = {n: read(n, start, stop) for n in job["fields"]}
             for field, ids in dense.items():
                 if field in part:
                     column = part[field]

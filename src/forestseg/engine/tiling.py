@@ -63,7 +63,7 @@ WORKER_POLL_S = 2.0  # how often a run checks that its cluster still has workers
 
 #: Tiling options declared once (the flags and the checks come from here).
 TILING_PARAMS = (
-    Param("tile_size", float, None, "tile side [from a 4 M points per tile budget]", unit="m", low=0, low_open=True,
+    Param("tile_size", float, None, "tile side [from a budget of points per tile: 4 M, 1 M for run]", unit="m", low=0, low_open=True,
           none_ok=True),
     Param("buffer", float, None, "margin read around each tile [what the stage needs]", unit="m", low=0,
           none_ok=True),
@@ -571,7 +571,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         seconds[name] = round(now - clock, 2)
         clock = now
 
-    with _cluster(client, workers, scheduler, quiet) as client:
+    with cluster(client, workers, scheduler, quiet) as client:
         phase("cluster")
         if jobs or index_jobs:
             # a tile is submitted once its files are retiled (no Dask dependency: a killed worker then costs
@@ -662,7 +662,7 @@ def _products(path: Path, name: str):
 
 
 @contextlib.contextmanager
-def _cluster(client, workers, scheduler, quiet):
+def cluster(client, workers, scheduler, quiet):
     """The caller's Dask client, or one made for this run (a local cluster or the `scheduler`'s), closed after."""
     if client is not None:
         yield client

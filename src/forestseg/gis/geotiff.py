@@ -14,6 +14,7 @@ __all__ = ["write_geotiff", "BlockWriter", "read_coarse", "NODATA"]
 
 #: The nodata value of the rasters forestseg writes.
 NODATA = -9999.0
+BLOCK_CACHE_MB = 64
 
 
 def write_geotiff(path, grid: np.ndarray, xmin: float, ymax: float, cell: float, crs_wkt: str | None = None,
@@ -77,7 +78,9 @@ class BlockWriter:
         self.profile = _profile(self.rasterio, int(rows), int(cols), xmin, ymax, cell_size(cell), crs_wkt, nodata)
         self.profile.update(tiled=True, blockxsize=256, blockysize=256, BIGTIFF="IF_SAFER")
         self.scratch = self.path.with_name(f".{self.path.name}.blocks.tif")
-        with self.rasterio.Env(GDAL_PAM_ENABLED="NO"):  # no .aux.xml beside the files
+        # no .aux.xml beside the files; GDAL's block cache (5 % of the machine's memory by default) kept small
+        self.env = dict(GDAL_PAM_ENABLED="NO", GDAL_CACHEMAX=BLOCK_CACHE_MB)
+        with self.rasterio.Env(**self.env):
             self.dst = self.rasterio.open(self.scratch, "w", **self.profile)
         self.written = 0
 
@@ -87,7 +90,8 @@ class BlockWriter:
         block = np.asarray(block)
         if block.size:
             data = np.where(np.isfinite(block), block, self.nodata).astype(np.float32)
-            self.dst.write(data, 1, window=Window(int(col), int(row), data.shape[1], data.shape[0]))
+            with self.rasterio.Env(**self.env):
+                self.dst.write(data, 1, window=Window(int(col), int(row), data.shape[1], data.shape[0]))
             self.written += int(np.count_nonzero(np.isfinite(block)))
 
     def close(self) -> Path:
@@ -95,7 +99,7 @@ class BlockWriter:
         from rasterio.shutil import copy
 
         try:
-            with self.rasterio.Env(GDAL_PAM_ENABLED="NO"):
+            with self.rasterio.Env(**self.env):
                 self.dst.close()
                 if not self.written:
                     return None

@@ -193,6 +193,16 @@ class SurveyScan:
             self.lowest = lowest_per_cell(np.vstack([self.lowest, lowest_per_cell(xyz[signal], ENVELOPE_CELL)]),
                                           ENVELOPE_CELL)
 
+    def merge(self, other: "SurveyScan") -> None:
+        """Add the measurements of another part of the same inputs (made with the same bounds)."""
+        for cell in self.keys:
+            self.keys[cell] = np.union1d(self.keys[cell], other.keys[cell])
+        self.n_signal += other.n_signal
+        self.has_ground = [a or b for a, b in zip(self.has_ground, other.has_ground)]
+        self.has_height = [a or b for a, b in zip(self.has_height, other.has_height)]
+        if len(other.lowest):
+            self.lowest = lowest_per_cell(np.vstack([self.lowest, other.lowest]), ENVELOPE_CELL)
+
     def survey(self, platform=AUTO, use_existing: bool = True) -> Survey:
         density, spacing, area = density_from_cells(self.n_signal, {c: len(k) for c, k in self.keys.items()})
         need_envelope = not (use_existing and any(self.has_ground)) and not all(self.has_height)

@@ -549,25 +549,62 @@ DTM_MARGIN = 10.0
 CHM_FILL_PASSES = 2  # chm.tif's gap filling (forestseg.grid.raster.chm_grid), in memory and over tiles
 
 
-def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=None) -> dict:
-    """Two streaming passes over the inputs: their exact bounds, then the run's survey
-    (:class:`~forestseg.preprocessing.survey.SurveyScan`, as the in-memory run measures it, the outliers
-    flagged chunk by chunk where the test of trees alone needs the lowest points)."""
-    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
-    for item in files:
-        for chunk in io.iter_chunks(item.path, chunk_points):
-            lo, hi = np.minimum(lo, chunk.xyz[:, :2].min(axis=0)), np.maximum(hi, chunk.xyz[:, :2].max(axis=0))
+def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=None, client=None,
+               retries: int = 2, scheduler=None, worker_timeout: float = 120.0) -> dict:
+    """The inputs' exact bounds and the run's survey (:class:`~forestseg.preprocessing.survey.SurveyScan`, as
+    the in-memory run measures it, the outliers flagged chunk by chunk where the test of trees alone needs the
+    lowest points), streamed: one pass over the points, on the workers of `client` (ranges of each file) or
+    here. The density grid is laid on the headers' bounds; a header whose bounds are not the points' exact
+    ones costs a second pass."""
+    lo = np.min([f.bounds[:2] for f in files], axis=0).astype(np.float64)
+    hi = np.max([f.bounds[2:] for f in files], axis=0).astype(np.float64)
+    jobs = {f"scan-{i}-{a}": {"file": i, "path": item.path, "start": a, "stop": b, "n_inputs": len(files),
+                              "lo": lo, "hi": hi, "chunk_points": chunk_points, "outliers": outliers}
+            for i, item in enumerate(files) for a, b in _scan_ranges(item.n_points, chunk_points)}
+    for _ in range(2):
+        if client is None:
+            parts = [scan_part(job) for job in jobs.values()]
+        else:
+            from ..engine.tiling import run_on_cluster
+
+            done = run_on_cluster(client, scan_part, jobs, retries, scheduler, worker_timeout)
+            parts = [done[name] for name in jobs]
+        exact_lo = np.min([p["lo"] for p in parts], axis=0)
+        exact_hi = np.max([p["hi"] for p in parts], axis=0)
+        if np.array_equal(exact_lo, lo) and np.array_equal(exact_hi, hi):
+            break
+        lo, hi = exact_lo, exact_hi
+        for job in jobs.values():
+            job.update(lo=lo, hi=hi)
+    scan = parts[0]["scan"]
+    for part in parts[1:]:
+        scan.merge(part["scan"])
     n = sum(item.n_points for item in files)
-    scan = SurveyScan(lo, hi, len(files))
-    for i, item in enumerate(files):
-        for chunk in io.iter_chunks(item.path, chunk_points):
-            classes = np.asarray(chunk.attrs.get("classification", np.zeros(len(chunk), np.uint8)))
-            has_height = "HeightAboveGround" in chunk.attrs
-            found = None  # the lowest points are looked at only where the chunk has no ground and no heights
-            if not (has_height or np.any(classes == GROUND)):
-                found = _found_noise(chunk, flag_outliers(chunk, outliers))
-            scan.add(i, chunk.xyz, classes, has_height, found)
     return {"lo": lo, "hi": hi, "points": n, "survey": scan.survey(platform, use_existing)}
+
+
+SCAN_CHUNKS = 4  # chunks of a file per scanning task
+
+
+def _scan_ranges(n_points: int, chunk_points: int):
+    step = SCAN_CHUNKS * chunk_points
+    return [(a, min(a + step, n_points)) for a in range(0, max(n_points, 1), step)]
+
+
+def scan_part(job: dict) -> dict:
+    """One task of :func:`scan_files`: a range of one input's points, in chunks (the chunks of a whole-file
+    scan: the outliers are judged per chunk)."""
+    scan = SurveyScan(job["lo"], job["hi"], job["n_inputs"])
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for chunk in io.iter_chunks(job["path"], job["chunk_points"], job["start"], job["stop"]):
+        lo, hi = np.minimum(lo, chunk.xyz[:, :2].min(axis=0)), np.maximum(hi, chunk.xyz[:, :2].max(axis=0))
+        classes = np.asarray(chunk.attrs.get("classification", np.zeros(len(chunk), np.uint8)))
+        has_height = "HeightAboveGround" in chunk.attrs
+        found = None  # the lowest points are looked at only where the chunk has no ground and no heights
+        if not (has_height or np.any(classes == GROUND)):
+            found = _found_noise(chunk, flag_outliers(chunk, job["outliers"]))
+        scan.add(job["file"], chunk.xyz, classes, has_height, found)
+    return {"scan": scan, "lo": lo, "hi": hi}
 
 
 def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: int = 1_000_000) -> Survey:

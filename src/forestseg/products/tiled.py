@@ -11,6 +11,7 @@ the tables and bounded samples, whatever the number of points.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import shutil
@@ -26,7 +27,7 @@ from ..core import outputs as output_files
 from ..core.errors import ForestsegError, InvalidParameterError
 from ..core.progress import Progress
 from ..core.version import __version__
-from ..engine.tiling import check_tiling, run_tiled, scan_inputs
+from ..engine.tiling import TILING_PARAMS, check_tiling, cluster, default_tile_size, run_tiled, scan_inputs
 from ..features.geometric import written_features
 from ..gis import BlockWriter, crs_wkt, read_coarse
 from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent
@@ -49,6 +50,9 @@ log = logging.getLogger(__name__)
 
 VIEW_POINTS = 150_000  # the report's 3D viewer shows at most this many points
 REPORT_CELLS = 4_000_000  # the report's maps: the CHM, DTM and crowns read this many cells at most
+# A run's tile does everything at once on its tile and a wide buffer: a quarter of the features' budget keeps a
+# worker near 1 GB on ALS
+POINTS_PER_TILE = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -347,10 +351,15 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     bar = Progress(quiet=quiet, label="run", total=4)
     skipped: dict[str, str] = {}
     work_root = work_folder(out_dir)
-    try:
+    if worker_timeout is None:
+        worker_timeout = next(p.default for p in TILING_PARAMS if p.name == "worker_timeout")
+    with contextlib.ExitStack() as stack:
+        stack.callback(bar.close)
         bar.stage("scan")
         files = scan_inputs(inputs)
-        scan = scan_files(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers)
+        client = stack.enter_context(cluster(None, workers, scheduler, quiet))
+        scan = scan_files(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers,
+                          client, scheduler=scheduler, worker_timeout=worker_timeout)
         decided = scan["survey"]
         check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
         derived = derive_from_survey(decided, scan["points"], config)
@@ -393,10 +402,12 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                  spec, crown_grid)
 
             bar.stage("tiles")
+            if tile_size is None:
+                tile_size = default_tile_size(files, POINTS_PER_TILE)
             summary = run_tiled(stage, inputs, [work / TILED_CLOUDS / n for n in names], tile_size=tile_size,
                                 buffer=buffer, workers=workers, scheduler=scheduler, quiet=quiet,
                                 worker_timeout=worker_timeout, work_dir=work_root / "tiles",
-                                on_products=gathered.add, finish=finish)
+                                on_products=gathered.add, finish=finish, client=client)
             bar.stage("tables")
             finished = summary["finished"]
             counts = {k: sum(f["counts"][k] for f in finished) for k in ("points", "noise", "ground")}
@@ -443,8 +454,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             finish_folder(work, out_dir, keep)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-    finally:
-        bar.close()
     if keep_work:
         log.info("tiles' work folder kept: %s", work_root)
     else:
