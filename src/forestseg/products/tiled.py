@@ -309,8 +309,8 @@ class _Products:
         table["treeID"] = (where[kept] + 1).astype(np.int32)
         order = np.argsort(table["treeID"], kind="stable")
         table = {k: v[order] for k, v in table.items()}
-        crowns = {int(np.searchsorted(dense, k)) + 1: ring for k, ring in sorted(self.crowns.items())
-                  if k in set(dense.tolist())}
+        kept_ids = set(dense.tolist())
+        crowns = {int(np.searchsorted(dense, k)) + 1: ring for k, ring in sorted(self.crowns.items()) if k in kept_ids}
         return table, crowns
 
 

@@ -17,8 +17,9 @@ A stage is an object with
 :func:`forestseg.engine.tiling.run_tiled` runs a stage over tiles on Dask; :func:`run_whole` runs it on one cloud as a
 single region covering everything, so the in-memory run and the tiles share the code of each stage.
 :class:`Chain` runs several stages on one region (each sees the values of the ones before it, on every point of
-the region); its buffer is the sum of theirs. ``forestseg run`` is :class:`ClassifyStage`, :class:`HeightStage`
-and :class:`LayersStage` (chained), then :class:`TreesStage` (a second pass: its trees need whole crowns).
+the region); its buffer is the sum of theirs. ``forestseg run`` over tiles runs :class:`ClassifyStage`,
+:class:`HeightStage`, :class:`LayersStage` and :class:`TreesStage` inside one stage
+(:class:`forestseg.products.tiled.RunTileStage`).
 """
 from __future__ import annotations
 
