@@ -3,10 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.lazy import lazy_import
-
-coo_matrix = lazy_import("scipy.sparse", "coo_matrix")
-connected_components = lazy_import("scipy.sparse.csgraph", "connected_components")
+from ..core.lazy import njit
 
 OFFSETS_3D = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)]
 
@@ -27,26 +24,82 @@ def cell_keys(coords: np.ndarray, size: float):
 
 
 def cell_components(key: np.ndarray, dims: np.ndarray, offsets) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Connected components of the occupied cells (keys) under the given neighbour offsets.
+    """Connected components of the occupied cells (keys) under the given neighbour offsets, numbered in the
+    order of their first cell in key order.
     Returns (unique keys, component of every unique key, component of every input key)."""
     ukey, inv = np.unique(key, return_inverse=True)
-    rows, cols = [], []
+    steps = []
     for off in offsets:
         step = 0
         for a, d in enumerate(off):
             step = step * dims[a] + d
-        pos = np.minimum(np.searchsorted(ukey, ukey + step), len(ukey) - 1)
-        hit = ukey[pos] == ukey + step
-        rows.append(np.flatnonzero(hit))
-        cols.append(pos[hit])
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    m = len(ukey)
-    _, comp = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, m)), directed=False)
+        steps.append(step)
+    # the steps as runs of consecutive integers: one merge over the keys per run
+    steps = np.unique(np.asarray(steps, dtype=np.int64))
+    cut = np.flatnonzero(np.diff(steps) != 1) + 1
+    runs = np.column_stack([steps[np.r_[0, cut]], steps[np.r_[cut - 1, len(steps) - 1]]]) if len(steps) else \
+        np.zeros((0, 2), dtype=np.int64)
+    comp = _sorted_components(ukey.astype(np.int64, copy=False), runs)
     return ukey, comp, comp[inv.ravel()]
+
+
+@njit(cache=True)
+def _sorted_components(ukey, runs):
+    """Union-find over the sorted keys, each key joined to the keys within key + [lo, hi] of every run (one
+    linear merge per run); each component's root is its first key, and components are numbered in that order."""
+    m = len(ukey)
+    parent = np.arange(m)
+    for r in range(len(runs)):
+        lo, hi = runs[r, 0], runs[r, 1]
+        j = 0
+        for i in range(m):
+            t = ukey[i] + lo
+            while j < m and ukey[j] < t:
+                j += 1
+            if j == m:
+                break
+            q = j
+            while q < m and ukey[q] <= ukey[i] + hi:
+                a, b = i, q
+                q += 1
+                while parent[a] != a:
+                    parent[a] = parent[parent[a]]
+                    a = parent[a]
+                while parent[b] != b:
+                    parent[b] = parent[parent[b]]
+                    b = parent[b]
+                if a < b:
+                    parent[b] = a
+                elif b < a:
+                    parent[a] = b
+    comp = np.empty(m, np.int64)
+    n = 0
+    for i in range(m):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        if r == i:
+            comp[i] = n
+            n += 1
+        else:
+            comp[i] = comp[r]
+    return comp
 
 
 def argmax_per_group(group: np.ndarray, value: np.ndarray, n_groups: int) -> np.ndarray:
     """Index of the largest `value` of every group 0..n_groups-1 (-1 for an empty group; ties: the first)."""
+    group, value = np.asarray(group), np.asarray(value)
+    exact = value.dtype.kind == "f" and not np.isnan(value).any() or \
+        value.dtype.kind in "iub" and (not len(value) or np.abs(value).max() < 2 ** 53)
+    if exact:  # no sort: each group's maximum, then the first point that reaches it
+        v = value.astype(np.float64, copy=False)
+        top = np.full(n_groups, -np.inf)
+        np.maximum.at(top, group, v)
+        at = np.flatnonzero(v == top[group])
+        best = np.full(n_groups, len(value), dtype=np.int64)
+        np.minimum.at(best, group[at], at)
+        best[best == len(value)] = -1
+        return best
     order = np.lexsort((-value, group))
     first = np.ones(len(order), dtype=bool)
     first[1:] = group[order[1:]] != group[order[:-1]]

@@ -210,11 +210,14 @@ def hull_rings(xy: np.ndarray, labels: np.ndarray, box: float | None = None) -> 
     pts, ids = xy[keep, :2], ids[keep]
     order = np.argsort(ids, kind="stable")
     pts, ids = pts[order], ids[order]
-    unique, starts = np.unique(ids, return_index=True)
+    starts = np.flatnonzero(np.concatenate([[True], ids[1:] != ids[:-1]])) if len(ids) else np.zeros(0, np.int64)
+    unique = ids[starts]
     stops = np.append(starts[1:], len(ids))
     out: dict[int, np.ndarray | None] = {}
     for label, start, stop in zip(unique.tolist(), starts.tolist(), stops.tolist()):  # Qhull has no batched form
-        sel = np.unique(pts[start:stop], axis=0)
+        sel = pts[start:stop]
+        sel = sel[np.lexsort((sel[:, 1], sel[:, 0]))]  # np.unique(sel, axis=0), without its structured sort
+        sel = sel[np.concatenate([[True], (sel[1:, 0] != sel[:-1, 0]) | (sel[1:, 1] != sel[:-1, 1])])]
         ring = None
         if len(sel) >= 3:
             try:

@@ -272,12 +272,27 @@ def reassign_to_nearer_tops(xy: np.ndarray, height: np.ndarray, labels: np.ndarr
     if not len(idx) or len(top_xyh) < 2:
         return out
     k = min(REASSIGN_TOPS, len(top_xyh))
-    d, j = cKDTree(top_xyh[:, :2]).query(xy[idx], k)
+    tree = cKDTree(top_xyh[:, :2])
+    own = top_xyh[labels[idx] - 1, :2]
+    dist = np.hypot(xy[idx, 0] - own[:, 0], xy[idx, 1] - own[:, 1])
+    # a point D from its top, whose nearest other top lies s away, is at least s - D from any other top: it can
+    # move only where s - D < ratio x D, and the neighbour search runs on those points alone
+    apart = tree.query(top_xyh[:, :2], 2)[0][:, 1]
+    can = (1.0 + ratio) * dist >= apart[labels[idx] - 1] * (1.0 - 1e-9)
+    idx, dist = idx[can], dist[can]
+    if not len(idx):
+        return out
+    # ... nor where the nearest top of all lies farther than ratio x D: the k nearest only for the rest
+    near1 = tree.query(xy[idx], 1)[0]
+    can = near1 < ratio * dist * (1.0 + 1e-9)
+    idx, dist = idx[can], dist[can]
+    if not len(idx):
+        return out
+    d, j = tree.query(xy[idx], k)
     d = np.where(top_xyh[j, 2] >= height[idx, None], d, np.inf)  # a top lower than the point is not its tree's
     best = np.argmin(d, axis=1)
     near = d[np.arange(len(idx)), best]
-    own = top_xyh[labels[idx] - 1, :2]
-    move = near < ratio * np.hypot(xy[idx, 0] - own[:, 0], xy[idx, 1] - own[:, 1])
+    move = near < ratio * dist
     out[idx[move]] = j[np.arange(len(idx)), best][move] + 1
     return out
 
@@ -378,19 +393,21 @@ class CHMSegmenter(Configurable):
             # second tops of one crown: the crown grows from its first
             top_h = chm[tops[:, 0], tops[:, 1]]
             tops = tops[top_dynamics(chm, tops) >= np.maximum(self.min_dynamic, self.relative_dynamic * top_h)]
-        # the points by height, for the understorey cut of both passes
-        by_height = np.argsort(ctx.hag) if self.crown_gap is not False else None
-        labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell, by_height)
+        crown_of = self._crown_points(ctx, veg, tops, chm, raw, origin, cell)
         min_points = max(int(np.ceil(self.min_crown_area * ctx.info.get("points_per_m2", 0.0))), 1)
         # per top, its understorey included
-        small = np.bincount(whole, minlength=len(tops) + 1)[1:len(tops) + 1] < min_points
+        small = np.bincount(crown_of, minlength=len(tops) + 1)[1:len(tops) + 1] < min_points
         n_small = int(small.sum())
+        top_xyh = self._top_points(ctx, veg, tops, cell, origin, chm.shape) \
+            if self.crown_reassign is not False and len(tops) > 1 else None
         if n_small:
             # a crown of a handful of points is a bump of its neighbour's or a stray return: without its top
             # its cells go to the crowns around it
             tops = tops[~small]
-            labels, n_under, whole = self._labels(ctx, veg, tops, chm, raw, origin, cell, by_height)
-        left = np.bincount(whole)[whole] < min_points  # crowns still too small once their neighbours grew again
+            top_xyh = None if top_xyh is None else top_xyh[~small]
+            crown_of = self._crown_points(ctx, veg, tops, chm, raw, origin, cell)
+        labels, n_under = self._cut(ctx, crown_of, top_xyh)
+        left = np.bincount(crown_of)[crown_of] < min_points  # crowns still too small once their neighbours grew again
         left &= labels > 0
         n_dropped = int(left.sum())
         labels[left] = 0
@@ -419,12 +436,12 @@ class CHMSegmenter(Configurable):
             crowns[near] = crowns[rr[near], cc[near]]
         return crowns
 
-    def _labels(self, ctx, veg, tops, chm, raw, origin, cell, by_height=None):
-        """Per point of the cloud its crown (label = top index + 1, 0 none), how many points fell below a crown
-        gap, and the labels before that cut."""
+    def _crown_points(self, ctx, veg, tops, chm, raw, origin, cell):
+        """Per point of the cloud the crown of its cell (label = top index + 1, 0 none), the low points under a
+        crown included."""
         crowns = self._crowns(tops, chm, raw)
         labels = np.zeros(len(ctx.xyz), dtype=np.int64)
-        labels[veg] = crowns[cell[:, 0], cell[:, 1]]
+        labels[veg] = crowns.ravel()[cell[:, 0] * crowns.shape[1] + cell[:, 1]]
         if self.low_points_from is not False and self.low_points_from < self.min_height:
             # a crown is a tree down to its stem's foot, as lidR's raster methods give a crown the points of its
             # cells (they give it the ground too; forestseg keeps ground, grass and noise out of trees)
@@ -432,29 +449,35 @@ class CHMSegmenter(Configurable):
             rows, cols = grid_cells(ctx.xyz[low], origin, self.resolution)
             inside = (rows >= 0) & (rows < crowns.shape[0]) & (cols >= 0) & (cols < crowns.shape[1])
             labels[low[inside]] = crowns[rows[inside], cols[inside]]
-        n_under, whole = 0, labels.copy()
+        return labels
+
+    def _cut(self, ctx, crown_of, top_xyh):
+        """The crown labels of the points after the understorey cut and crown_reassign (`top_xyh`: the tops'
+        :meth:`_top_points`, None: no reassignment), and how many points fell below a crown gap."""
+        labels, n_under = crown_of.copy(), 0
         if self.crown_gap is not False:
-            below = labels > 0
-            base = crown_base_gaps(labels, ctx.hag, self.crown_gap, by_height)
-            below[below] = ctx.hag[below] < base[labels[below]]
+            held = np.flatnonzero(labels > 0)
+            base = crown_base_gaps(labels, ctx.hag, self.crown_gap, held[np.argsort(ctx.hag[held])])
+            below = held[ctx.hag[held] < base[labels[held]]]
             labels[below] = 0
-            n_under = int(below.sum())
-        if self.crown_reassign is not False and len(tops) > 1:
-            labels = reassign_to_nearer_tops(ctx.xyz[:, :2], ctx.hag, labels,
-                                             self._top_points(ctx, veg, tops, cell, origin, chm.shape),
-                                             self.crown_reassign)
-        return labels, n_under, whole
+            n_under = len(below)
+        if top_xyh is not None:
+            labels = reassign_to_nearer_tops(ctx.xyz[:, :2], ctx.hag, labels, top_xyh, self.crown_reassign)
+        return labels, n_under
 
     def _top_points(self, ctx, veg, tops, cell, origin, shape) -> np.ndarray:
         """(n, 3) x, y and height of each (row, col) top: its cell's highest point (the cell's centre where it
         holds none)."""
         vi = np.flatnonzero(veg)
-        flat = np.ravel_multi_index((cell[:, 0], cell[:, 1]), shape)
-        order = np.lexsort((-ctx.hag[vi], flat))
-        pos = np.minimum(np.searchsorted(flat[order], np.ravel_multi_index((tops[:, 0], tops[:, 1]), shape)),
-                         len(order) - 1)
-        hit = vi[order[pos]]
-        held = flat[order[pos]] == np.ravel_multi_index((tops[:, 0], tops[:, 1]), shape)
+        flat = cell[:, 0] * shape[1] + cell[:, 1]
+        top_flat = tops[:, 0] * shape[1] + tops[:, 1]
+        is_top = np.zeros(shape[0] * shape[1], dtype=bool)
+        is_top[top_flat] = True
+        sel = np.flatnonzero(is_top[flat])  # the points of the tops' cells: the sort is over these only
+        order = sel[np.lexsort((-ctx.hag[vi[sel]], flat[sel]))]
+        pos = np.minimum(np.searchsorted(flat[order], top_flat), max(len(order) - 1, 0))
+        held = flat[order[pos]] == top_flat if len(order) else np.zeros(len(tops), dtype=bool)
+        hit = vi[order[pos]] if len(order) else np.zeros(len(tops), dtype=np.int64)
         out = np.column_stack([ctx.xyz[hit, 0], ctx.xyz[hit, 1], ctx.hag[hit]])
         centre = np.column_stack([origin[0] + (tops[:, 1] + 0.5) * self.resolution,
                                   origin[1] + (tops[:, 0] + 0.5) * self.resolution, np.full(len(tops), np.inf)])

@@ -73,11 +73,18 @@ def context(cloud: PointCloud, decided: Survey) -> SegmentContext:
 def _renumber(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
     """Tree ids 1..n by decreasing tree height (ties by apex x, y): independent of internal numbering."""
     out = np.zeros(len(labels), dtype=np.int32)
-    ids, inv = np.unique(labels, return_inverse=True)
-    inv = inv.ravel()
-    if ids[0] != 0:
-        ids = np.concatenate([[0], ids])
-        inv = inv + 1
+    labels = np.asarray(labels)
+    if len(labels) and np.can_cast(labels.dtype, np.intp) and 0 <= labels.min() and labels.max() <= 4 * len(labels):
+        present = np.bincount(labels) > 0  # the labels of a segmenter are small: no sort
+        present[0] = True
+        ids = np.flatnonzero(present)
+        inv = (np.cumsum(present) - 1)[labels]
+    else:
+        ids, inv = np.unique(labels, return_inverse=True)
+        inv = inv.ravel()
+        if ids[0] != 0:
+            ids = np.concatenate([[0], ids])
+            inv = inv + 1
     top = np.full(len(ids), -np.inf)
     np.maximum.at(top, inv, hag)
     apex = argmax_per_group(inv, hag, len(ids))
