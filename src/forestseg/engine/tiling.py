@@ -641,8 +641,9 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             manifest.done.pop(error.args[0], None)
             manifest.save()
             raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
-    peaks = [t.get("worker_peak_mb", 0.0) for t in (*manifest.done.values(), *manifest.indexed.values(),
-                                                    *finished["peaks"])]
+    phase_peaks = {"retile": [t.get("worker_peak_mb", 0.0) for t in manifest.indexed.values()],
+                   "tiles": [t.get("worker_peak_mb", 0.0) for t in manifest.done.values()], **finished["peaks"]}
+    peaks = [p for values in phase_peaks.values() for p in values]
     manifest.indexed.clear()  # every tile is done: the pieces are no longer needed
     manifest.save()
     shutil.rmtree(pieces_dir, ignore_errors=True)
@@ -651,7 +652,8 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
             "read_amplification": round(decompressed / points, 4), "region_points": region_points,
             "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0),
-            "finished": finished["results"], "ids": finished["ids"], "seconds": {**seconds, **finished["seconds"]}}
+            "finished": finished["results"], "ids": finished["ids"], "seconds": {**seconds, **finished["seconds"]},
+            "phase_peak_mb": {k: max(v, default=0.0) for k, v in phase_peaks.items()}}
 
 
 def _products(path: Path, name: str):
@@ -732,7 +734,7 @@ def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, s
     shutil.rmtree(written_dir, ignore_errors=True)
     return {"results": [r["result"] for r in results], "ids": dense,
             "seconds": {"merge": merge_s, "write": round(time.perf_counter() - start - merge_s, 2)},
-            "peaks": [{"worker_peak_mb": r["worker_peak_mb"]} for r in (*merged, *results)]}
+            "peaks": {"merge": [r["worker_peak_mb"] for r in merged], "write": [r["worker_peak_mb"] for r in results]}}
 
 
 def _completed(client, pending: set, scheduler, worker_timeout: float):

@@ -36,6 +36,7 @@ from ..core.progress import Progress
 from ..features.geometric import written_features
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from ..core.version import __version__
+from ..engine.retile import peak_mb
 from ..engine.tiling import scan_inputs
 from ..gis import crs_wkt, write_geotiff, write_gpkg
 from ..gis.crs import crs_mismatch
@@ -580,7 +581,8 @@ def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=
     for part in parts[1:]:
         scan.merge(part["scan"])
     n = sum(item.n_points for item in files)
-    return {"lo": lo, "hi": hi, "points": n, "survey": scan.survey(platform, use_existing)}
+    return {"lo": lo, "hi": hi, "points": n, "survey": scan.survey(platform, use_existing),
+            "worker_peak_mb": max(p["worker_peak_mb"] for p in parts)}
 
 
 SCAN_CHUNKS = 4  # chunks of a file per scanning task
@@ -604,7 +606,7 @@ def scan_part(job: dict) -> dict:
         if not (has_height or np.any(classes == GROUND)):
             found = _found_noise(chunk, flag_outliers(chunk, job["outliers"]))
         scan.add(job["file"], chunk.xyz, classes, has_height, found)
-    return {"scan": scan, "lo": lo, "hi": hi}
+    return {"scan": scan, "lo": lo, "hi": hi, "worker_peak_mb": peak_mb()}
 
 
 def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: int = 1_000_000) -> Survey:

@@ -426,7 +426,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             chm_path, dtm_path = gathered.chm.close(), gathered.dtm.close()
             tiling = {"tile_size": summary["tile_size"], "buffer": summary["buffer"], "tiles": summary["tiles"],
                       "workers": workers, "scheduler": scheduler, "worker_peak_mb": summary["worker_peak_mb"],
-                      "read_amplification": summary["read_amplification"], "seconds": summary["seconds"]}
+                      "read_amplification": summary["read_amplification"], "seconds": summary["seconds"],
+                      "worker_peak_mb_by_phase": {"scan": scan["worker_peak_mb"], **summary["phase_peak_mb"]}}
             settings = {"inputs": [str(p) for p in inputs], **resolved,
                         "derived": {**derived, "inputs": [{"input": str(p), "outliers_flagged": f["counts"]["flagged"]}
                                                           for p, f in zip(inputs, finished)]},
