@@ -683,14 +683,15 @@ def cluster(client, workers, scheduler, quiet):
 def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout, desc=None, quiet=True) -> dict:
     """`func(job)` for every job (name -> job) as Dask tasks; their results by name. The first failure stops
     the run with its own exception (a killed worker's tasks are rerun elsewhere first)."""
-    futures = {client.submit(func, job, retries=retries, pure=False, key=f"{name}"): name for name, job in jobs.items()}
+    pending = {client.submit(func, job, retries=retries, pure=False, key=f"{name}") for name, job in jobs.items()}
     results = {}
     bar = progress_bar(total=len(jobs), quiet=quiet or desc is None, desc=desc, unit="file")
     try:
-        for future, result, error in _completed(client, set(futures), scheduler, worker_timeout):
+        # only the unfinished futures are held: a worker forgets each result once it is here
+        for future, result, error in _completed(client, pending, scheduler, worker_timeout):
             if error is not None:
                 raise error
-            results[futures[future]] = result
+            results[future.key] = result
             bar.update(1)
     finally:
         bar.close()

@@ -8,6 +8,7 @@ from ..core.params import Configurable, Param, check_family
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..features.geometric import check_neighbor_work
+from ..grid.neighbours import knn_distances
 from .classes import NOISE, point_classes
 from ..core.lazy import lazy_import
 
@@ -20,16 +21,10 @@ def _chunks(n: int, size: int):
 
 
 def _neighbour_distances(xyz: np.ndarray, k: int, reduce) -> np.ndarray:
-    """``reduce`` of each point's distances to its `k` nearest neighbours (itself excluded), (m, k) -> (m,),
-    queried in chunks of about 1 GB of results."""
+    """``reduce`` of each point's distances to its `k` nearest neighbours (itself excluded), (m, k) -> (m,)."""
     if len(xyz) <= k:
         raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={k} needed")
-    tree = cKDTree(xyz)
-    out = np.empty(len(xyz))
-    for start, stop in _chunks(len(xyz), max(1, 2**26 // (k + 1))):
-        distance, _ = tree.query(xyz[start:stop], k=k + 1)  # the first neighbour is the point itself
-        out[start:stop] = reduce(distance[:, 1:])
-    return out
+    return knn_distances(xyz, k, reduce)
 
 
 class IsolatedOutliers(Configurable):

@@ -615,13 +615,20 @@ def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: 
                  IsolatedOutliers())["survey"]
 
 
-def kept_fields(path, names) -> dict:
-    """{field: NAME_input} for the fields of the LAS file `path` among `names`, with one warning line each."""
+def kept_fields(paths, names) -> list[dict]:
+    """Per LAS file of `paths`, {field: NAME_input} for its fields among `names`; one warning line per such
+    field, naming the files (or how many) that hold it."""
     import laspy
 
-    with laspy.open(path) as reader:
-        present = set(reader.header.point_format.dimension_names)
-    kept = {n: n + INPUT_SUFFIX for n in names if n in present}
-    for name, new in kept.items():
-        log.warning("run: the input's field %s is kept as %s (forestseg writes its own %s)", name, new, name)
+    kept = []
+    for path in paths:
+        with laspy.open(path) as reader:
+            present = set(reader.header.point_format.dimension_names)
+        kept.append({n: n + INPUT_SUFFIX for n in names if n in present})
+    for name in names:
+        holding = [Path(p).name for p, k in zip(paths, kept) if name in k]
+        if holding:
+            where = ", ".join(holding) if len(holding) <= 3 else f"{len(holding)} of {len(paths)} inputs"
+            log.warning("run: the input's field %s is kept as %s%s (forestseg writes its own %s): %s", name, name,
+                        INPUT_SUFFIX, name, where)
     return kept

@@ -49,7 +49,10 @@ from .summary import closing_summary, run_facts
 log = logging.getLogger(__name__)
 
 VIEW_POINTS = 150_000  # the report's 3D viewer shows at most this many points
-REPORT_CELLS = 4_000_000  # the report's maps: the CHM, DTM and crowns read this many cells at most
+# the report's maps (CHM, DTM, crowns) read at most this many cells, and this many along their long side: a
+# map is drawn about 1,000 pixels long, so more cells would only be held and resampled away
+REPORT_CELLS = 4_000_000
+REPORT_SIDE = 2_000
 # A run's tile does everything at once on its tile and a wide buffer: a quarter of the features' budget keeps a
 # worker near 1 GB on ALS
 POINTS_PER_TILE = 1_000_000
@@ -229,8 +232,9 @@ class RunFinish:
             new.update(classification=ours, original_classification=original)
         chunk = chunk.with_fields(**new)
         shown = ("treeID", "layer", "HeightAboveGround", "forestseg_class", "classification", *self.features)
-        self.view.append((chunk.xyz[::self.view_step],
-                          {f: np.asarray(chunk[f])[::self.view_step] for f in shown if f in chunk.attrs}))
+        # copies: a strided view would keep the whole chunk alive in the task's result on the worker
+        self.view.append((chunk.xyz[::self.view_step].copy(),
+                          {f: np.asarray(chunk[f])[::self.view_step].copy() for f in shown if f in chunk.attrs}))
         inside = np.flatnonzero(in_slice(chunk.xyz, self.profile))
         self.side.append((chunk.xyz[inside], ours[inside]))
         tree = np.asarray(chunk["treeID"])
@@ -240,7 +244,7 @@ class RunFinish:
     def result(self) -> dict:
         side = (np.concatenate([s[0] for s in self.side]), np.concatenate([s[1] for s in self.side]))
         thin = max(1, -(-len(side[0]) // PROFILE_POINTS))
-        return {"counts": self.counts, "view": self.view, "profile": (side[0][::thin], side[1][::thin]),
+        return {"counts": self.counts, "view": self.view, "profile": (side[0][::thin].copy(), side[1][::thin].copy()),
                 "density": getattr(self, "density", None), "crowns": self.crowns.cells()}
 
 
@@ -381,9 +385,9 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             stats = LayerStats(stage.feature_names(), lc["width"], lc["heights"], tuple(scan["lo"]))
             gathered = _Products(stats, BlockWriter(work / "chm.tif", rows, cols, xmin, ymax, cell, crs),
                                  BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs))
-            report_step = max(1, math.ceil(math.sqrt(rows * cols / REPORT_CELLS)))
+            report_step = max(1, math.ceil(math.sqrt(rows * cols / REPORT_CELLS)), -(-max(rows, cols) // REPORT_SIDE))
             crown_grid = (xmin, ymax, -(-rows // report_step), -(-cols // report_step), cell * report_step)
-            kept = [kept_fields(p, [f for f in written_fields(config) if f != "HeightAboveGround"]) for p in inputs]
+            kept = kept_fields(inputs, [f for f in written_fields(config) if f != "HeightAboveGround"])
             spec = profile_slice(scan["lo"], scan["hi"])
             tables = None
 

@@ -171,11 +171,16 @@ def _viewer_block(payload, height: str) -> str:
 
 
 def _page(title: str, body: str, css: str) -> str:
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+    return "".join(_page_parts(title, [body], css))
+
+
+def _page_parts(title: str, body: list, css: str) -> list:
+    """The page as a list of strings, so that a large one is written piece by piece, never joined."""
+    return ["<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
             '<meta name="viewport" content="width=device-width, initial-scale=1">'
-            f"<title>{html.escape(title)}</title><style>{css}{_asset('viewer.css')}</style></head>\n<body>{body}"
-            f"<script>{_asset('viewer.js')}</script></body></html>\n")
+            f"<title>{html.escape(title)}</title><style>{css}{_asset('viewer.css')}</style></head>\n<body>",
+            *body, f"<script>{_asset('viewer.js')}</script></body></html>\n"]
 
 
 def viewer_html(xyz: np.ndarray, fields: Mapping[str, np.ndarray], title: str = "forestseg point viewer",
@@ -739,8 +744,7 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
                  f"{_params_text(params) if params else ''}</section>")
 
     parts.append("<footer>Self-contained report: no external resources are loaded.</footer></main>")
-    page = _page(title, "".join(parts), _asset("report.css"))
     path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_text(page, encoding="utf-8")
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as handle:
+        handle.writelines(_page_parts(title, parts, _asset("report.css")))
     return path

@@ -1,0 +1,35 @@
+"""The grid k-nearest-neighbour distances against scipy's k-d tree (an independent reference)."""
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from forestseg.grid.neighbours import knn_distances
+
+
+def _clouds():
+    rng = np.random.default_rng(7)
+    forest = rng.random((20_000, 3)) * [60, 40, 25]
+    yield "uniform", forest
+    yield "duplicates", np.repeat(rng.random((2_000, 3)) * 5, 3, axis=0)
+    # a dense clump and points hundreds of metres away: the ones the k-d tree fallback takes
+    yield "isolated", np.vstack([rng.random((5_000, 3)) * 10, [[500, 500, 0], [-300, 20, 5]],
+                                 rng.random((40, 3)) * 1_000])
+    yield "line", np.c_[np.arange(1_000.0), np.zeros(1_000), np.zeros(1_000)]
+    yield "column", np.c_[np.zeros(500), np.zeros(500), rng.random(500) * 30]  # one cell: a stem, in plan view
+    yield "few", rng.random((5, 3))
+
+
+@pytest.mark.parametrize("k", [1, 3, 8])
+def test_equal_to_a_kd_tree(k):
+    for name, xyz in _clouds():
+        if len(xyz) <= k:
+            continue
+        reference = cKDTree(xyz).query(xyz, k=k + 1)[0][:, 1:]
+        assert np.array_equal(knn_distances(xyz, k), reference), name
+        # chunked and reduced: the same values
+        assert np.array_equal(knn_distances(xyz, k, lambda d: d[:, -1], chunk=997), reference[:, -1]), name
+
+
+def test_needs_more_than_k_points():
+    with pytest.raises(ValueError, match="more than k=3"):
+        knn_distances(np.zeros((3, 3)), 3)
