@@ -184,8 +184,9 @@ def forestseg_run(paths, tile_size, workers, root):
         psutil = None
     out = Path(tempfile.mkdtemp(prefix="run-", dir=root)) / "out"
     exe = shutil.which("forestseg") or str(Path(sys.executable).with_name("forestseg"))
-    tiling = ([] if tile_size is None else ["--tile-size", f"{tile_size:g}"]) + \
-        ([] if workers is None else ["--workers", str(workers)])  # neither: the in-memory run
+    # neither: the in-memory run; "auto": over tiles of the default size
+    tiling = ([] if tile_size in (None, "auto") else ["--tile-size", f"{tile_size:g}"]) + \
+        ([] if workers is None else ["--workers", str(workers)])
     cmd = [exe, "run", *map(str, paths), "-o", str(out), *tiling, "--quiet"]
     log = out.with_name("stderr.txt")
     peak_rss = peak_hwm = 0.0
@@ -249,9 +250,13 @@ def survey_rows(args, rows, root):
         if len(bcts) < 4:
             print(f"bcts: skipped ({SHARED / 'lasR_bcts'} lacks the four bcts files)", flush=True)
         else:
-            for paths, tiling, workers in ((bcts[:1], 100.0, 2), (bcts, 100.0, 2), (bcts, None, None)):
-                label = f"bcts, {'100 m tiles' if tiling else 'in memory'}"
-                run_row(label, len(paths), count_points(paths), workers or 1, forestseg_run(paths, tiling, workers, root))
+            # the 100 m tiles, the default tile size ("auto": run's budget of points per tile), in memory
+            for paths, tiling, workers in ((bcts[:1], 100.0, 2), (bcts, 100.0, 2), (bcts, "auto", 2),
+                                           (bcts, None, None)):
+                label = "bcts, " + ("in memory" if tiling is None else "default tiles" if tiling == "auto"
+                                    else f"{tiling:g} m tiles")
+                result = forestseg_run(paths, tiling, workers, root)
+                run_row(label, len(paths), count_points(paths), workers or 1, result)
     if "run" in rows:
         size = args.run_file_size * scale
         n_files = max(1, int(np.ceil(args.run_points * scale**2 / (density * size**2))))

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..core import limits
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
-from ..core.lazy import lazy_import
+from ..core.lazy import lazy_import, njit
 
 ndimage = lazy_import("scipy.ndimage")
 
@@ -200,39 +200,65 @@ def hull_rings(xy: np.ndarray, labels: np.ndarray, box: float | None = None) -> 
     >>> len(ring), ring_area(ring)
     (5, 4.0)
     """
-    from scipy.spatial import ConvexHull, QhullError
-
     xy = np.asarray(xy, dtype=np.float64)
     ids = np.asarray(labels)
     if len(ids) != len(xy):
         raise InputError(f"crowns: {len(ids)} tree ids for {len(xy)} points")
     keep = ids > 0
     pts, ids = xy[keep, :2], ids[keep]
-    order = np.argsort(ids, kind="stable")
+    order = np.lexsort((pts[:, 1], pts[:, 0], ids))  # per label by x, then y: the monotone chain's order
     pts, ids = pts[order], ids[order]
+    distinct = np.concatenate([[True], (ids[1:] != ids[:-1]) | (pts[1:, 0] != pts[:-1, 0])
+                               | (pts[1:, 1] != pts[:-1, 1])]) if len(ids) else np.zeros(0, bool)
+    pts, ids = np.ascontiguousarray(pts[distinct]), ids[distinct]
     starts = np.flatnonzero(np.concatenate([[True], ids[1:] != ids[:-1]])) if len(ids) else np.zeros(0, np.int64)
-    unique = ids[starts]
-    stops = np.append(starts[1:], len(ids))
+    stops = np.append(starts[1:], len(ids)).astype(np.int64)
+    hull, first, size = _monotone_chains(pts, starts.astype(np.int64), stops)
     out: dict[int, np.ndarray | None] = {}
-    for label, start, stop in zip(unique.tolist(), starts.tolist(), stops.tolist()):  # Qhull has no batched form
-        sel = pts[start:stop]
-        sel = sel[np.lexsort((sel[:, 1], sel[:, 0]))]  # np.unique(sel, axis=0), without its structured sort
-        sel = sel[np.concatenate([[True], (sel[1:, 0] != sel[:-1, 0]) | (sel[1:, 1] != sel[:-1, 1])])]
-        ring = None
-        if len(sel) >= 3:
-            try:
-                hull = ConvexHull(sel)
-                if hull.volume > 1e-12:  # the "volume" of a 2D hull is its area
-                    ring = sel[hull.vertices]  # 2D hulls are counter-clockwise
-            except QhullError:  # all points collinear
-                ring = None
-        if ring is not None:
-            out[int(label)] = np.vstack([ring, ring[:1]])
+    for label, a, b, k, m in zip(ids[starts].tolist(), starts.tolist(), stops.tolist(), first.tolist(),
+                                 size.tolist()):
+        ring = hull[k:k + m] if m >= 4 else None  # at least 3 distinct vertices, the first repeated last
+        if ring is not None and ring_area(ring) > 1e-12:
+            out[int(label)] = ring.copy()
         elif box is not None:
+            sel = pts[a:b]
             out[int(label)] = _ring_of_box(sel.min(axis=0) - box / 2.0, sel.max(axis=0) + box / 2.0)
         else:
             out[int(label)] = None
     return out
+
+
+@njit(cache=True)
+def _monotone_chains(pts, starts, stops):
+    """Andrew's monotone chain on each run ``starts[i]:stops[i]`` of `pts` (distinct points sorted by x, then
+    y): the closed counter-clockwise hulls, collinear points left out, one after another in one array, with
+    each one's first row and length."""
+    hull = np.empty((len(pts) + len(starts), 2))
+    first = np.empty(len(starts), np.int64)
+    size = np.empty(len(starts), np.int64)
+    at = 0
+    for g in range(len(starts)):
+        a, b = starts[g], stops[g]
+        k = 0
+        for rng in range(2):  # the lower chain left to right, then the upper one back
+            i, stop, step = (a, b, 1) if rng == 0 else (b - 2, a - 1, -1)
+            floor = 2 if rng == 0 else k + 1
+            while i != stop:
+                x, y = pts[i, 0], pts[i, 1]
+                while k >= floor:
+                    ox, oy = hull[at + k - 2, 0], hull[at + k - 2, 1]
+                    if (hull[at + k - 1, 0] - ox) * (y - oy) - (hull[at + k - 1, 1] - oy) * (x - ox) > 0:
+                        break
+                    k -= 1
+                hull[at + k, 0], hull[at + k, 1] = x, y
+                k += 1
+                i += step
+        if b - a == 1:  # one point: no upper chain closes it
+            hull[at + 1] = hull[at]
+            k = 2
+        first[g], size[g] = at, k
+        at += k
+    return hull, first, size
 
 
 def ring_area(ring: np.ndarray | None) -> float:
