@@ -33,3 +33,14 @@ def test_equal_to_a_kd_tree(k):
 def test_needs_more_than_k_points():
     with pytest.raises(ValueError, match="more than k=3"):
         knn_distances(np.zeros((3, 3)), 3)
+
+
+def test_a_plot_with_points_far_off_gets_cells_of_its_own_density():
+    # a dense 20 m plot and two returns 2 km away: the cells follow the plot, not the bounding box
+    rng = np.random.default_rng(3)
+    xyz = np.vstack([rng.random((30_000, 3)) * [20, 20, 15], [[2_000, 0, 0], [0, 2_000, 40]]])
+    reference = cKDTree(xyz).query(xyz, k=4)[0][:, 1:]
+    assert np.array_equal(knn_distances(xyz, 3), reference)
+    # clumps so far apart that no dense grid fits: the k-d tree alone, the same values
+    far = np.vstack([xyz[:2_000], xyz[:2_000] + [1e7, 1e7, 0]])
+    assert np.array_equal(knn_distances(far, 3), cKDTree(far).query(far, k=4)[0][:, 1:])

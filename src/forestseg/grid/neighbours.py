@@ -29,13 +29,23 @@ def knn_distances(xyz: np.ndarray, k: int, reduce=None, chunk: int = 2**22) -> n
     lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
     area = max(float(np.prod(np.maximum(hi - lo, 1e-9))), 1e-12)
     cell = max(float(np.sqrt(area * (k + 1) / n)), 1e-6)  # about k + 1 points per column on average
-    nx, ny = int((hi[0] - lo[0]) // cell) + 1, int((hi[1] - lo[1]) // cell) + 1
-    key = ((xyz[:, 0] - lo[0]) // cell).astype(np.int64) * ny + ((xyz[:, 1] - lo[1]) // cell).astype(np.int64)
-    order = np.argsort(xyz[:, 2], kind="stable")
-    order = order[np.argsort(key[order], kind="stable")]  # by cell, then z
-    starts = np.searchsorted(key[order], np.arange(nx * ny + 1))
+    by_z = np.argsort(xyz[:, 2], kind="stable")
+    for attempt in range(2):
+        nx, ny = int((hi[0] - lo[0]) // cell) + 1, int((hi[1] - lo[1]) // cell) + 1
+        if nx * ny > 8 * n + 1_000_000:  # points in a few clumps far apart: no dense grid
+            return _kd_tree(xyz, np.arange(n), k, reduce, chunk, np.empty((n, k)) if reduce is None else np.empty(n))
+        key = ((xyz[:, 0] - lo[0]) // cell).astype(np.int64) * ny + ((xyz[:, 1] - lo[1]) // cell).astype(np.int64)
+        order = by_z[np.argsort(key[by_z], kind="stable")]  # by cell, then z
+        sorted_key = key[order]
+        occupied = int(np.count_nonzero(sorted_key[1:] != sorted_key[:-1])) + 1
+        if attempt == 1 or n / occupied <= 4 * (k + 1):
+            break
+        # the points fill a small part of their bounding box (a plot and a few birds far off): cells of the
+        # size that holds about k + 1 points where there are points
+        cell = max(cell * float(np.sqrt((k + 1) * occupied / n)), 1e-6)
+    starts = np.searchsorted(sorted_key, np.arange(nx * ny + 1))
     sorted_xyz = np.ascontiguousarray(xyz[order])
-    del key
+    del key, sorted_key
     out = np.empty((n, k)) if reduce is None else np.empty(n)
     left = []
     for begin in range(0, n, chunk):  # in cell order: the neighbours just read stay in the cache
@@ -45,12 +55,16 @@ def knn_distances(xyz: np.ndarray, k: int, reduce=None, chunk: int = 2**22) -> n
         out[rows[done]] = found[done] if reduce is None else reduce(found[done])
         left.append(rows[~done])
     left = np.concatenate(left)
-    if len(left):
-        tree = cKDTree(xyz, balanced_tree=False)
-        for begin in range(0, len(left), chunk):
-            rows = left[begin:begin + chunk]
-            distance = tree.query(xyz[rows], k=k + 1)[0][:, 1:]  # the first neighbour is the point itself
-            out[rows] = distance if reduce is None else reduce(distance)
+    return _kd_tree(xyz, left, k, reduce, chunk, out) if len(left) else out
+
+
+def _kd_tree(xyz, rows, k, reduce, chunk, out):
+    """`out` with the rows `rows` from a k-d tree of every point."""
+    tree = cKDTree(xyz, balanced_tree=False)
+    for begin in range(0, len(rows), chunk):
+        part = rows[begin:begin + chunk]
+        distance = tree.query(xyz[part], k=k + 1)[0][:, 1:]  # the first neighbour is the point itself
+        out[part] = distance if reduce is None else reduce(distance)
     return out
 
 
