@@ -240,9 +240,9 @@ def _monotone_chains(pts, starts, stops):
     for g in range(len(starts)):
         a, b = starts[g], stops[g]
         k = 0
-        for rng in range(2):  # the lower chain left to right, then the upper one back
-            i, stop, step = (a, b, 1) if rng == 0 else (b - 2, a - 1, -1)
-            floor = 2 if rng == 0 else k + 1
+        for chain in range(2):  # the lower chain left to right, then the upper one back
+            i, stop, step = (a, b, 1) if chain == 0 else (b - 2, a - 1, -1)
+            floor = 2 if chain == 0 else k + 1
             while i != stop:
                 x, y = pts[i, 0], pts[i, 1]
                 while k >= floor:
