@@ -22,7 +22,7 @@ from ..core.lazy import lazy_import, njit
 ndimage = lazy_import("scipy.ndimage")
 
 __all__ = ["cell_size", "grid_extent", "grid_cells", "CanopyAccumulator", "canopy_height_model", "fill_gaps",
-           "chm_grid", "hull_rings", "ring_area", "hull_areas", "crown_polygons", "crown_cells"]
+           "chm_grid", "hull_rings", "ring_area", "hull_areas", "crown_polygons", "crown_cells", "highest_per_cell"]
 
 
 def cell_size(cell) -> float:
@@ -303,10 +303,10 @@ def crown_polygons(xy: np.ndarray, tree_ids: np.ndarray, min_size: float = 0.2) 
     return hull_rings(xy, tree_ids, box=float(min_size))
 
 
-def crown_cells(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, extent, cell: float) -> np.ndarray:
-    """The tree id holding each cell of the map grid `extent` (:func:`grid_extent`, row 0 north): the id of
-    the highest tree point in the cell, 0 where no tree point falls: the crowns as the CHM segments they
-    are (the report's crown map). Points with an id of 0 are ignored."""
+def highest_per_cell(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, extent, cell: float):
+    """(cell key ``row * cols + col``, height, tree id) of the highest tree point in each cell of the map grid
+    `extent` (:func:`grid_extent`, row 0 north) that holds one, sparse and in key order; of equal heights the
+    earlier point. Points with an id of 0 are ignored."""
     xmin, ymax, rows, cols = extent
     ids = np.asarray(tree_ids)
     mine = ids > 0
@@ -314,9 +314,18 @@ def crown_cells(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, extent
     r = np.floor((ymax - xy[:, 1]) / cell).astype(np.int64)
     c = np.floor((xy[:, 0] - xmin) / cell).astype(np.int64)
     keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-    key = r[keep] * cols + c[keep]
-    order = np.lexsort((-h[keep], key))  # per cell, the highest point first
+    key, h, ids = r[keep] * cols + c[keep], h[keep], ids[keep]
+    order = np.lexsort((-h, key))  # per cell, the highest point first
     first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
+    return key[first], h[first], ids[first]
+
+
+def crown_cells(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, extent, cell: float) -> np.ndarray:
+    """The tree id holding each cell of the map grid `extent` (:func:`grid_extent`, row 0 north): the id of
+    the highest tree point in the cell, 0 where no tree point falls: the crowns as the CHM segments they
+    are (the report's crown map). Points with an id of 0 are ignored."""
+    _, _, rows, cols = extent
+    key, _, ids = highest_per_cell(xy, height, tree_ids, extent, cell)
     out = np.zeros(rows * cols, np.int64)
-    out[key[first]] = ids[keep][first]
+    out[key] = ids
     return out.reshape(rows, cols)

@@ -30,7 +30,7 @@ from ..core.version import __version__
 from ..engine.tiling import TILING_PARAMS, check_tiling, cluster, default_tile_size, run_tiled, scan_inputs
 from ..features.geometric import written_features
 from ..gis import BlockWriter, crs_wkt, read_coarse
-from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent
+from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent, highest_per_cell
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import LayerStats, asprs_classification, vegetation_mask, write_outputs
 from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, dtm_grid, lowest_per_cell
@@ -257,15 +257,10 @@ class _HighestPerCell:
 
     def add(self, xy, height, ids, grid) -> None:
         xmin, ymax, rows, cols, cell = grid
-        mine = ids > 0
-        xy, h, ids = xy[mine], height[mine], ids[mine].astype(np.int64)
-        r = np.floor((ymax - xy[:, 1]) / cell).astype(np.int64)
-        c = np.floor((xy[:, 0] - xmin) / cell).astype(np.int64)
-        keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-        self.merge(r[keep] * cols + c[keep], h[keep], ids[keep])
+        self.merge(*highest_per_cell(xy, height, ids, (xmin, ymax, rows, cols), cell))
 
     def merge(self, key, h, ids) -> None:
-        key, h, ids = np.r_[self.key, key], np.r_[self.h, h], np.r_[self.id, ids]
+        key, h, ids = np.r_[self.key, key], np.r_[self.h, h], np.r_[self.id, np.asarray(ids, np.int64)]
         order = np.lexsort((-h, key))  # per cell the highest first; stable: the earlier of equal heights
         first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
         self.key, self.h, self.id = key[first], h[first], ids[first]
