@@ -628,14 +628,14 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
             raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")
         names = [f"{k[0]}_{k[1]}" for k in keys]
+        # each tile's ids are offset by the ids of the tiles before it in key order
+        offsets = dict(zip(names, np.cumsum([0] + [manifest.done[n].get("n_ids", 0) for n in names])[:-1].tolist()))
         try:
             if on_products is not None:  # in key order, one tile file at a time
-                offset = 0
                 for name in names:
-                    on_products(name, _products(work_dir / "tiles" / f"{name}.npz", name), offset)
-                    offset += manifest.done[name].get("n_ids", 0)
+                    on_products(name, _products(work_dir / "tiles" / f"{name}.npz", name), offsets[name])
                 phase("products")
-            finished = _assemble(client, files, outputs, work_dir, keys, tile_size, buffer, stage, manifest.done,
+            finished = _assemble(client, files, outputs, work_dir, keys, tile_size, buffer, stage, offsets,
                                  finish() if finish is not None else None, retries, scheduler, worker_timeout, quiet)
         except BadTile as error:  # damaged after it was checked: forget it, so that the rerun recomputes it
             manifest.done.pop(error.args[0], None)
@@ -698,12 +698,11 @@ def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout,
     return results
 
 
-def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, stage, done: dict, finish, retries,
+def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, stage, offsets: dict, finish, retries,
               scheduler, worker_timeout, quiet) -> dict:
     """Every input merged from its tiles, then written (one task per input file, on the workers); the
     outputs put in place here (inside a CLI transaction they are staged with it)."""
     names = [f"{k[0]}_{k[1]}" for k in keys]
-    offsets = dict(zip(names, np.cumsum([0] + [done[n].get("n_ids", 0) for n in names])[:-1].tolist()))
     merged_dir, written_dir = work_dir / "merged", work_dir / "written"
     written_dir.mkdir(exist_ok=True)
     merge_jobs = {}
