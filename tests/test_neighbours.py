@@ -15,6 +15,12 @@ def _clouds():
     yield "isolated", np.vstack([rng.random((5_000, 3)) * 10, [[500, 500, 0], [-300, 20, 5]],
                                  rng.random((40, 3)) * 1_000])
     yield "line", np.c_[np.arange(1_000.0), np.zeros(1_000), np.zeros(1_000)]
+    # a few points on a line: cells of micrometres, neighbours ~10^4 rings away (left to the k-d tree)
+    yield "short line", np.c_[np.arange(20.0), np.zeros(20), np.arange(20.0) % 5]
+    # sparse tops over a dense canopy and a few birds: the points searched on past RINGS and to the edge
+    canopy = rng.random((30_000, 3)) * [80, 80, 2]
+    yield "tops and birds", np.vstack([canopy, rng.random((300, 3)) * [80, 80, 10] + [0, 0, 5],
+                                       rng.random((5, 3)) * [80, 80, 0] + [0, 0, 60]])
     yield "column", np.c_[np.zeros(500), np.zeros(500), rng.random(500) * 30]  # one cell: a stem, in plan view
     yield "few", rng.random((5, 3))
 

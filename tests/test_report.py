@@ -270,6 +270,32 @@ def test_crown_polygons_contain_points():
         assert _covers(ring, xy[ids == tree]).all(), tree
 
 
+
+def test_hulls_equal_qhull():
+    """The monotone chain's hulls against Qhull's (an independent reference): the same vertices and areas, on
+    groups given in any order, with duplicate, collinear and rounded (tied x) points."""
+    from scipy.spatial import ConvexHull
+
+    from forestseg.grid.raster import hull_areas, hull_rings, ring_area
+
+    rng = np.random.default_rng(11)
+    centres = rng.uniform(0, 200, (300, 2))
+    ids = rng.integers(1, 301, 60_000)
+    xy = np.round(centres[ids - 1] + rng.normal(0, 1.5, (60_000, 2)), 2)  # cm: many equal x
+    xy[:50] = xy[50:100]  # duplicates
+    rings = hull_rings(xy, ids)
+    for tree in range(1, 301):
+        pts = xy[ids == tree]
+        reference = ConvexHull(pts)
+        ring = rings[tree]
+        assert np.array_equal(np.unique(ring[:-1], axis=0), np.unique(pts[reference.vertices], axis=0)), tree
+        assert ring_area(ring) == pytest.approx(reference.volume, rel=1e-12)
+    area = hull_areas(xy, ids - 1, 302)
+    assert np.allclose(area[:300], [ConvexHull(xy[ids == t]).volume for t in range(1, 301)], rtol=1e-12)
+    assert area[300] == area[301] == 0.0  # groups with no point
+    line = hull_rings(np.c_[np.arange(5.0), np.arange(5.0)], np.ones(5, int))
+    assert line == {1: None}  # collinear: no hull
+
 def _polygon_from_wkb(wkb: bytes) -> np.ndarray:
     order, kind, n_rings = struct.unpack_from("<BII", wkb)
     assert order == 1 and kind == 3 and n_rings == 1
@@ -476,6 +502,20 @@ def test_crown_cells_take_the_highest_tree_point():
     cells = crown_cells(xy, h, ids, (0.0, 2.0, 2, 2), 1.0)
     assert cells.tolist() == [[4, 0], [2, 3]]
 
+
+
+@pytest.mark.parametrize("spread", [1_000, 10**9])  # keys in a dense range (one pass) or far apart (sorted)
+def test_highest_of_each_equals_a_lexsort(spread):
+    from forestseg.grid.raster import highest_of_each
+
+    rng = np.random.default_rng(5)
+    key = rng.integers(0, spread, 20_000)
+    value = np.round(rng.uniform(0, 3, 20_000), 1)  # many ties: the earlier point wins
+    order = np.lexsort((-value, key))
+    reference = order[np.r_[True, key[order][1:] != key[order][:-1]]]
+    assert np.array_equal(highest_of_each(key, value), reference)
+    assert np.array_equal(highest_of_each(key, value, dense=False), reference)
+    assert len(highest_of_each(key[:0], value[:0])) == 0
 
 def test_profile_slice_is_along_the_long_axis():
     from forestseg.report.maps import in_slice, profile_slice

@@ -372,9 +372,17 @@ class _Manifest:
                                             indent=1))
 
 
+# glibc's allocator in the local workers: blocks under 64 MB from the heap, and up to 256 MB of freed heap
+# kept, so that a tile's per-point temporaries reuse pages instead of faulting fresh zeroed ones in (Dask's
+# own setting trims at 64 kB: a 260 m ALS tile spent a sixth of its time in page faults; ~10x fewer with
+# these, for ~200 MB more at a worker's peak)
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 1 << 26, "MALLOC_TRIM_THRESHOLD_": 1 << 28}
+
+
 def dask_client(workers, scheduler):
     import logging
 
+    import dask
     from distributed import Client, LocalCluster
 
     logging.getLogger("distributed").setLevel(logging.CRITICAL)  # failures are reported by tile key
@@ -396,8 +404,10 @@ def dask_client(workers, scheduler):
             with open(os.devnull, "w") as devnull:
                 os.dup2(devnull.fileno(), 2)
             # scheduler and dashboard on the loopback interface only: a local run serves nothing to the network
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
+            environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_MALLOC}
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                       dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
         finally:
             os.dup2(saved, 2)
             os.close(saved)

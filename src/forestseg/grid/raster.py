@@ -22,7 +22,8 @@ from ..core.lazy import lazy_import, njit
 ndimage = lazy_import("scipy.ndimage")
 
 __all__ = ["cell_size", "grid_extent", "grid_cells", "CanopyAccumulator", "canopy_height_model", "fill_gaps",
-           "chm_grid", "hull_rings", "ring_area", "hull_areas", "crown_polygons", "crown_cells", "highest_per_cell"]
+           "chm_grid", "hull_rings", "ring_area", "hull_areas", "crown_polygons", "crown_cells", "highest_per_cell",
+           "highest_of_each"]
 
 
 def cell_size(cell) -> float:
@@ -200,65 +201,88 @@ def hull_rings(xy: np.ndarray, labels: np.ndarray, box: float | None = None) -> 
     >>> len(ring), ring_area(ring)
     (5, 4.0)
     """
+    label, hull, first, size, area, bounds = _hulls(xy, labels)
+    out: dict[int, np.ndarray | None] = {}
+    for lab, k, m, a, lo in zip(label.tolist(), first.tolist(), size.tolist(), area.tolist(), bounds):
+        if a > 1e-12:
+            out[lab] = hull[k:k + m].copy()
+        elif box is not None:
+            out[lab] = _ring_of_box(lo[:2] - box / 2.0, lo[2:] + box / 2.0)
+        else:
+            out[lab] = None
+    return out
+
+
+def _hulls(xy, labels):
+    """The hulls of :func:`hull_rings` as arrays: the labels > 0 in increasing order, their rings one after
+    another (with each one's first row and length), their areas and their points' bounds (xmin, ymin, xmax,
+    ymax)."""
     xy = np.asarray(xy, dtype=np.float64)
     ids = np.asarray(labels)
     if len(ids) != len(xy):
         raise InputError(f"crowns: {len(ids)} tree ids for {len(xy)} points")
-    keep = ids > 0
-    pts, ids = xy[keep, :2], ids[keep]
-    order = np.lexsort((pts[:, 1], pts[:, 0], ids))  # per label by x, then y: the monotone chain's order
-    pts, ids = pts[order], ids[order]
-    distinct = np.concatenate([[True], (ids[1:] != ids[:-1]) | (pts[1:, 0] != pts[:-1, 0])
-                               | (pts[1:, 1] != pts[:-1, 1])]) if len(ids) else np.zeros(0, bool)
-    pts, ids = np.ascontiguousarray(pts[distinct]), ids[distinct]
-    starts = np.flatnonzero(np.concatenate([[True], ids[1:] != ids[:-1]])) if len(ids) else np.zeros(0, np.int64)
-    stops = np.append(starts[1:], len(ids)).astype(np.int64)
-    hull, first, size = _monotone_chains(pts, starts.astype(np.int64), stops)
-    out: dict[int, np.ndarray | None] = {}
-    for label, a, b, k, m in zip(ids[starts].tolist(), starts.tolist(), stops.tolist(), first.tolist(),
-                                 size.tolist()):
-        ring = hull[k:k + m] if m >= 4 else None  # at least 3 distinct vertices, the first repeated last
-        if ring is not None and ring_area(ring) > 1e-12:
-            out[int(label)] = ring.copy()
-        elif box is not None:
-            sel = pts[a:b]
-            out[int(label)] = _ring_of_box(sel.min(axis=0) - box / 2.0, sel.max(axis=0) + box / 2.0)
-        else:
-            out[int(label)] = None
-    return out
+    keep = np.flatnonzero(ids > 0)
+    order = keep[np.argsort(ids[keep], kind="stable")]
+    sorted_ids = ids[order]
+    starts = np.flatnonzero(np.r_[True, sorted_ids[1:] != sorted_ids[:-1]]) if len(order) else \
+        np.zeros(0, np.int64)
+    stops = np.append(starts[1:], len(order)).astype(np.int64)
+    x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+    hull, first, size, area, bounds = _monotone_chains(x, y, order.astype(np.int64), starts.astype(np.int64),
+                                                       stops)
+    return sorted_ids[starts].astype(np.int64), hull, first, size, area, bounds
 
 
 @njit(cache=True)
-def _monotone_chains(pts, starts, stops):
-    """Andrew's monotone chain on each run ``starts[i]:stops[i]`` of `pts` (distinct points sorted by x, then
-    y): the closed counter-clockwise hulls, collinear points left out, one after another in one array, with
-    each one's first row and length."""
-    hull = np.empty((len(pts) + len(starts), 2))
-    first = np.empty(len(starts), np.int64)
-    size = np.empty(len(starts), np.int64)
+def _monotone_chains(x, y, order, starts, stops):
+    """Andrew's monotone chain on the points ``order[starts[g]:stops[g]]`` of each group g, sorted by x, then
+    y, duplicates dropped: the closed counter-clockwise hulls, collinear points left out, one after another in
+    one array, with each one's first row and length, its area (shoelace) and its points' bounds."""
+    n_groups = len(starts)
+    hull = np.empty((len(order) + n_groups, 2))
+    first = np.empty(n_groups, np.int64)
+    size = np.empty(n_groups, np.int64)
+    area = np.zeros(n_groups)
+    bounds = np.empty((n_groups, 4))
+    pts = np.empty((len(order), 2))  # one group's distinct points, in chain order
     at = 0
-    for g in range(len(starts)):
-        a, b = starts[g], stops[g]
+    for g in range(n_groups):
+        idx = order[starts[g]:stops[g]]
+        idx = idx[np.argsort(y[idx], kind="mergesort")]
+        idx = idx[np.argsort(x[idx], kind="mergesort")]  # stable: by x, then y
+        n = 0
+        ylo, yhi = np.inf, -np.inf
+        for j in idx:
+            if n == 0 or x[j] != pts[n - 1, 0] or y[j] != pts[n - 1, 1]:
+                pts[n, 0], pts[n, 1] = x[j], y[j]
+                n += 1
+                ylo, yhi = min(ylo, y[j]), max(yhi, y[j])
+        bounds[g, 0], bounds[g, 1], bounds[g, 2], bounds[g, 3] = pts[0, 0], ylo, pts[n - 1, 0], yhi
         k = 0
         for chain in range(2):  # the lower chain left to right, then the upper one back
-            i, stop, step = (a, b, 1) if chain == 0 else (b - 2, a - 1, -1)
+            i, stop, step = (0, n, 1) if chain == 0 else (n - 2, -1, -1)
             floor = 2 if chain == 0 else k + 1
             while i != stop:
-                x, y = pts[i, 0], pts[i, 1]
+                px, py = pts[i, 0], pts[i, 1]
                 while k >= floor:
                     ox, oy = hull[at + k - 2, 0], hull[at + k - 2, 1]
-                    if (hull[at + k - 1, 0] - ox) * (y - oy) - (hull[at + k - 1, 1] - oy) * (x - ox) > 0:
+                    if (hull[at + k - 1, 0] - ox) * (py - oy) - (hull[at + k - 1, 1] - oy) * (px - ox) > 0:
                         break
                     k -= 1
-                hull[at + k, 0], hull[at + k, 1] = x, y
+                hull[at + k, 0], hull[at + k, 1] = px, py
                 k += 1
                 i += step
-        if b - a == 1:  # one point: no upper chain closes it
+        if n == 1:  # one point: no upper chain closes it
             hull[at + 1] = hull[at]
             k = 2
+        if k >= 4:  # at least 3 distinct vertices, the first repeated last
+            twice = 0.0
+            for v in range(at, at + k - 1):
+                twice += hull[v, 0] * hull[v + 1, 1] - hull[v + 1, 0] * hull[v, 1]
+            area[g] = abs(0.5 * twice)
         first[g], size[g] = at, k
         at += k
-    return hull, first, size
+    return hull, first, size, area, bounds
 
 
 def ring_area(ring: np.ndarray | None) -> float:
@@ -271,11 +295,10 @@ def ring_area(ring: np.ndarray | None) -> float:
 
 def hull_areas(xy: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
     """Area of the convex hull of the points of each group ``0..n-1`` (0 where there is no area)."""
-    rings = hull_rings(xy, np.asarray(group, dtype=np.int64) + 1)
-    area = np.zeros(n)
-    for label, ring in rings.items():
-        area[label - 1] = ring_area(ring)
-    return area
+    label, _, _, _, area, _ = _hulls(xy, np.asarray(group, dtype=np.int64) + 1)
+    out = np.zeros(n)
+    out[label - 1] = area
+    return out
 
 
 def _ring_of_box(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -315,9 +338,38 @@ def highest_per_cell(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, e
     c = np.floor((xy[:, 0] - xmin) / cell).astype(np.int64)
     keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
     key, h, ids = r[keep] * cols + c[keep], h[keep], ids[keep]
-    order = np.lexsort((-h, key))  # per cell, the highest point first
-    first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
+    first = highest_of_each(key, h)
     return key[first], h[first], ids[first]
+
+
+def highest_of_each(key: np.ndarray, value: np.ndarray, dense: bool = True) -> np.ndarray:
+    """Index of the highest `value` of each distinct `key` (integers >= 0), in key order; of equal values
+    the earlier. `dense`: one pass over a scratch array spanning the keys where that is small (numba), else
+    a sort (numpy only)."""
+    key = np.asarray(key, dtype=np.int64)
+    value = np.asarray(value, dtype=np.float64)
+    if not len(key):
+        return np.zeros(0, np.int64)
+    lo = int(key.min())
+    span = int(key.max()) - lo + 1
+    if dense and span <= 4 * len(key) + (1 << 22):
+        return _highest_in_range(key, value, lo, span)
+    order = np.argsort(key, kind="stable")
+    k, v = key[order], value[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    run = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(k)]))
+    hit = np.flatnonzero(v == np.maximum.reduceat(v, starts)[run])
+    return order[hit[np.r_[True, run[hit][1:] != run[hit][:-1]]]]
+
+
+@njit(cache=True)
+def _highest_in_range(key, value, lo, span):
+    best = np.full(span, -1, np.int64)
+    for i in range(len(key)):
+        j = key[i] - lo
+        if best[j] < 0 or value[i] > value[best[j]]:
+            best[j] = i
+    return best[best >= 0]
 
 
 def crown_cells(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, extent, cell: float) -> np.ndarray:

@@ -30,7 +30,7 @@ from ..core.version import __version__
 from ..engine.tiling import TILING_PARAMS, check_tiling, cluster, default_tile_size, run_tiled, scan_inputs
 from ..features.geometric import written_features
 from ..gis import BlockWriter, crs_wkt, read_coarse
-from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent, highest_per_cell
+from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent, highest_of_each, highest_per_cell
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import LayerStats, asprs_classification, vegetation_mask, write_outputs
 from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, dtm_grid, lowest_per_cell
@@ -257,12 +257,12 @@ class _HighestPerCell:
 
     def add(self, xy, height, ids, grid) -> None:
         xmin, ymax, rows, cols, cell = grid
-        self.merge(*highest_per_cell(xy, height, ids, (xmin, ymax, rows, cols), cell))
+        self.merge(*highest_per_cell(xy, height, ids, (xmin, ymax, rows, cols), cell), dense=True)
 
-    def merge(self, key, h, ids) -> None:
+    def merge(self, key, h, ids, dense=False) -> None:
+        """`dense` on the workers; the submitting process sorts, so that it never loads numba."""
         key, h, ids = np.r_[self.key, key], np.r_[self.h, h], np.r_[self.id, np.asarray(ids, np.int64)]
-        order = np.lexsort((-h, key))  # per cell the highest first; stable: the earlier of equal heights
-        first = order[np.r_[True, key[order][1:] != key[order][:-1]]] if len(order) else order
+        first = highest_of_each(key, h, dense)  # the earlier of equal heights: the cells kept so far
         self.key, self.h, self.id = key[first], h[first], ids[first]
 
     def cells(self):
