@@ -690,11 +690,14 @@ def cluster(client, workers, scheduler, quiet):
             cluster.close()
 
 
-def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout, desc=None, quiet=True) -> dict:
-    """`func(job)` for every job (name -> job) as Dask tasks; their results by name. The first failure stops
-    the run with its own exception (a killed worker's tasks are rerun elsewhere first)."""
+def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout, desc=None, quiet=True,
+                   fold=None) -> dict:
+    """`func(job)` for every job (name -> job) as Dask tasks; their results by name, or with `fold` none:
+    ``fold(result)`` in the order of `jobs`, each result dropped once folded. The first failure stops the run
+    with its own exception (a killed worker's tasks are rerun elsewhere first)."""
     pending = {client.submit(func, job, retries=retries, pure=False, key=f"{name}") for name, job in jobs.items()}
-    results = {}
+    results, names = {}, iter(jobs)
+    following = next(names, None)
     bar = progress_bar(total=len(jobs), quiet=quiet or desc is None, desc=desc, unit="file")
     try:
         # only the unfinished futures are held: a worker forgets each result once it is here
@@ -702,6 +705,9 @@ def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout,
             if error is not None:
                 raise error
             results[future.key] = result
+            while fold is not None and following in results:  # only the results that came early are held
+                fold(results.pop(following))
+                following = next(names, None)
             bar.update(1)
     finally:
         bar.close()

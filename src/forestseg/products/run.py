@@ -563,26 +563,31 @@ def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=
                               "lo": lo, "hi": hi, "chunk_points": chunk_points, "outliers": outliers}
             for i, item in enumerate(files) for a, b in _scan_ranges(item.n_points, chunk_points)}
     for _ in range(2):
+        merged = {"scan": None, "lo": np.full(2, np.inf), "hi": np.full(2, -np.inf), "worker_peak_mb": 0.0}
+
+        def fold(part, merged=merged):  # in job order, each part dropped once merged (they hold cell keys)
+            merged["lo"], merged["hi"] = np.minimum(merged["lo"], part["lo"]), np.maximum(merged["hi"], part["hi"])
+            merged["worker_peak_mb"] = max(merged["worker_peak_mb"], part["worker_peak_mb"])
+            if merged["scan"] is None:
+                merged["scan"] = part["scan"]
+            else:
+                merged["scan"].merge(part["scan"])
+
         if client is None:
-            parts = [scan_part(job) for job in jobs.values()]
+            for job in jobs.values():
+                fold(scan_part(job))
         else:
             from ..engine.tiling import run_on_cluster
 
-            done = run_on_cluster(client, scan_part, jobs, retries, scheduler, worker_timeout)
-            parts = [done[name] for name in jobs]
-        exact_lo = np.min([p["lo"] for p in parts], axis=0)
-        exact_hi = np.max([p["hi"] for p in parts], axis=0)
-        if np.array_equal(exact_lo, lo) and np.array_equal(exact_hi, hi):
+            run_on_cluster(client, scan_part, jobs, retries, scheduler, worker_timeout, fold=fold)
+        if np.array_equal(merged["lo"], lo) and np.array_equal(merged["hi"], hi):
             break
-        lo, hi = exact_lo, exact_hi
+        lo, hi = merged["lo"], merged["hi"]
         for job in jobs.values():
             job.update(lo=lo, hi=hi)
-    scan = parts[0]["scan"]
-    for part in parts[1:]:
-        scan.merge(part["scan"])
     n = sum(item.n_points for item in files)
-    return {"lo": lo, "hi": hi, "points": n, "survey": scan.survey(platform, use_existing),
-            "worker_peak_mb": max(p["worker_peak_mb"] for p in parts)}
+    return {"lo": lo, "hi": hi, "points": n, "survey": merged["scan"].survey(platform, use_existing),
+            "worker_peak_mb": merged["worker_peak_mb"]}
 
 
 SCAN_CHUNKS = 4  # chunks of a file per scanning task
