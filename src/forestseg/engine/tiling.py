@@ -374,7 +374,7 @@ class _Manifest:
 
 # glibc's allocator in the local workers: blocks under 64 MB from the heap, and up to 256 MB of freed heap
 # kept, so that a tile's per-point temporaries reuse pages instead of faulting fresh zeroed ones in (Dask's
-# own setting trims at 64 kB: a 260 m ALS tile spent a sixth of its time in page faults; ~10x fewer with
+# own setting trims at 64 kB: a 260 m ALS tile spent a fifth of its CPU time in page faults; ~10x fewer with
 # these, for ~200 MB more at a worker's peak)
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 1 << 26, "MALLOC_TRIM_THRESHOLD_": 1 << 28}
 
