@@ -504,7 +504,7 @@ def test_crown_cells_take_the_highest_tree_point():
 
 
 
-@pytest.mark.parametrize("spread", [1_000, 10**9])  # keys in a dense range (one pass) or far apart (sorted)
+@pytest.mark.parametrize("spread", [1_000, 10**9])  # keys in a dense range or far apart
 def test_highest_of_each_equals_a_lexsort(spread):
     from forestseg.grid.raster import highest_of_each
 
@@ -514,7 +514,6 @@ def test_highest_of_each_equals_a_lexsort(spread):
     order = np.lexsort((-value, key))
     reference = order[np.r_[True, key[order][1:] != key[order][:-1]]]
     assert np.array_equal(highest_of_each(key, value), reference)
-    assert np.array_equal(highest_of_each(key, value, dense=False), reference)
     assert len(highest_of_each(key[:0], value[:0])) == 0
 
 def test_profile_slice_is_along_the_long_axis():

@@ -18,6 +18,7 @@ import numpy as np
 from ..core import limits
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 from ..core.lazy import lazy_import, njit
+from .cells import argmax_per_group
 
 ndimage = lazy_import("scipy.ndimage")
 
@@ -342,34 +343,20 @@ def highest_per_cell(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, e
     return key[first], h[first], ids[first]
 
 
-def highest_of_each(key: np.ndarray, value: np.ndarray, dense: bool = True) -> np.ndarray:
+def highest_of_each(key: np.ndarray, value: np.ndarray) -> np.ndarray:
     """Index of the highest `value` of each distinct `key` (integers >= 0), in key order; of equal values
-    the earlier. `dense`: one pass over a scratch array spanning the keys where that is small (numba), else
-    a sort (numpy only)."""
+    the earlier (:func:`~forestseg.grid.cells.argmax_per_group` over the keys' range, or over the distinct keys
+    where they lie far apart)."""
     key = np.asarray(key, dtype=np.int64)
-    value = np.asarray(value, dtype=np.float64)
     if not len(key):
         return np.zeros(0, np.int64)
     lo = int(key.min())
     span = int(key.max()) - lo + 1
-    if dense and span <= 4 * len(key) + (1 << 22):
-        return _highest_in_range(key, value, lo, span)
-    order = np.argsort(key, kind="stable")
-    k, v = key[order], value[order]
-    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-    run = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(k)]))
-    hit = np.flatnonzero(v == np.maximum.reduceat(v, starts)[run])
-    return order[hit[np.r_[True, run[hit][1:] != run[hit][:-1]]]]
-
-
-@njit(cache=True)
-def _highest_in_range(key, value, lo, span):
-    best = np.full(span, -1, np.int64)
-    for i in range(len(key)):
-        j = key[i] - lo
-        if best[j] < 0 or value[i] > value[best[j]]:
-            best[j] = i
-    return best[best >= 0]
+    if span <= 4 * len(key) + (1 << 22):
+        best = argmax_per_group(key - lo, value, span)
+        return best[best >= 0]
+    distinct, group = np.unique(key, return_inverse=True)
+    return argmax_per_group(group.ravel(), value, len(distinct))
 
 
 def crown_cells(xy: np.ndarray, height: np.ndarray, tree_ids: np.ndarray, extent, cell: float) -> np.ndarray:

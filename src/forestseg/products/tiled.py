@@ -257,12 +257,11 @@ class _HighestPerCell:
 
     def add(self, xy, height, ids, grid) -> None:
         xmin, ymax, rows, cols, cell = grid
-        self.merge(*highest_per_cell(xy, height, ids, (xmin, ymax, rows, cols), cell), dense=True)
+        self.merge(*highest_per_cell(xy, height, ids, (xmin, ymax, rows, cols), cell))
 
-    def merge(self, key, h, ids, dense=False) -> None:
-        """`dense` on the workers; the submitting process sorts, so that it never loads numba."""
+    def merge(self, key, h, ids) -> None:
         key, h, ids = np.r_[self.key, key], np.r_[self.h, h], np.r_[self.id, np.asarray(ids, np.int64)]
-        first = highest_of_each(key, h, dense)  # the earlier of equal heights: the cells kept so far
+        first = highest_of_each(key, h)  # the earlier of equal heights: the cells kept so far
         self.key, self.h, self.id = key[first], h[first], ids[first]
 
     def cells(self):
