@@ -365,3 +365,14 @@ def test_tiled_trees_are_whole_unique_and_match_the_untiled_run(tmp_path):
     untiled, _ = segment_trees(merged, algorithm)
     again = match_instances(tiled, untiled["treeID"])
     assert again["recall"] >= 0.95 and again["precision"] >= 0.95, again
+
+
+def test_local_workers_share_the_cores_for_laz_unless_the_user_chose(monkeypatch):
+    from forestseg.engine import tiling
+
+    monkeypatch.delenv("RAYON_NUM_THREADS", raising=False)
+    monkeypatch.setattr(tiling.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3, 4}, raising=False)
+    assert tiling.worker_threads(2) == {"RAYON_NUM_THREADS": "2"}
+    assert tiling.worker_threads(8) == {"RAYON_NUM_THREADS": "1"}
+    monkeypatch.setenv("RAYON_NUM_THREADS", "3")
+    assert tiling.worker_threads(2) == {}

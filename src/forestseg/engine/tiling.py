@@ -379,6 +379,16 @@ class _Manifest:
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 1 << 26, "MALLOC_TRIM_THRESHOLD_": 1 << 28}
 
 
+def worker_threads(workers: int) -> dict:
+    """The environment that gives each of `workers` local workers its share of this machine's cores for LAZ
+    (lazrs decompresses and compresses on a rayon pool of every core by default: one worker reads with all of
+    them, several would oversubscribe them); nothing where the user set RAYON_NUM_THREADS."""
+    if "RAYON_NUM_THREADS" in os.environ:
+        return {}
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return {"RAYON_NUM_THREADS": str(max(1, cores // max(1, workers)))}
+
+
 def dask_client(workers, scheduler):
     import logging
 
@@ -404,7 +414,8 @@ def dask_client(workers, scheduler):
             with open(os.devnull, "w") as devnull:
                 os.dup2(devnull.fileno(), 2)
             # scheduler and dashboard on the loopback interface only: a local run serves nothing to the network
-            environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_MALLOC}
+            environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_MALLOC,
+                       **worker_threads(workers)}
             with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                        dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)

@@ -15,6 +15,7 @@ __all__ = ["write_geotiff", "BlockWriter", "read_coarse", "NODATA"]
 #: The nodata value of the rasters forestseg writes.
 NODATA = -9999.0
 BLOCK_CACHE_MB = 64
+COG_BLOCK = 512  # the COG driver's default block size
 
 
 def write_geotiff(path, grid: np.ndarray, xmin: float, ymax: float, cell: float, crs_wkt: str | None = None,
@@ -66,6 +67,15 @@ def _profile(rasterio, rows, cols, xmin, ymax, cell, crs_wkt, nodata) -> dict:
     return profile
 
 
+def overview_factors(rows: int, cols: int, block: int = COG_BLOCK) -> list[int]:
+    """The COG driver's own overview levels: halving until the largest side fits in one block."""
+    factors, side = [], max(rows, cols)
+    while side > block:
+        factors.append(2 * (factors[-1] if factors else 1))
+        side = -(-side // 2)
+    return factors
+
+
 class BlockWriter:
     """A GeoTIFF of (rows, cols) cells written block by block (a tile's cells at a time, memory bounded by the
     block), then made a Cloud-Optimised GeoTIFF (overviews, tiles) on :meth:`close`; all or nothing like
@@ -96,6 +106,7 @@ class BlockWriter:
 
     def close(self) -> Path:
         """Write the COG (only when some cell has a value); returns its path, or None."""
+        from rasterio.enums import Resampling
         from rasterio.shutil import copy
 
         try:
@@ -103,8 +114,13 @@ class BlockWriter:
                 self.dst.close()
                 if not self.written:
                     return None
+                # the overviews built here, a band of block rows at a time: the COG driver's own held the whole
+                # raster in memory (41 MB for 1600 x 6400 cells)
+                with self.rasterio.open(self.scratch, "r+") as scratch:
+                    scratch.build_overviews(overview_factors(scratch.height, scratch.width), Resampling.average)
                 with atomic_path(self.path) as tmp:
-                    copy(self.scratch, tmp, driver="COG", compress="DEFLATE", predictor="3", BIGTIFF="IF_SAFER")
+                    copy(self.scratch, tmp, driver="COG", compress="DEFLATE", predictor="3", BIGTIFF="IF_SAFER",
+                         OVERVIEWS="FORCE_USE_EXISTING")
             return self.path
         finally:
             self.scratch.unlink(missing_ok=True)
