@@ -75,7 +75,7 @@ def check_platform(platform) -> str:
 #: points from counting as gaps.
 DENSITY_CELLS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 POINTS_PER_CELL = 4.0
-#: Cells over the bounding box above which a density cell is not used (its keys would not fit in memory).
+#: Cells over the bounding box above which a density cell is not used (a bit per cell: 6 MB at this size).
 MAX_DENSITY_GRID = 50_000_000
 
 
@@ -91,6 +91,38 @@ def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
     any part of a cloud whose bounds are `lo`, `hi` can be united."""
     cells = np.floor((xy - lo) / cell).astype(np.int64)
     return np.unique(cells[:, 0] * (int(np.floor((hi[1] - lo[1]) / cell)) + 1) + cells[:, 1])
+
+
+def grid_size(lo, hi, cell: float) -> int:
+    """How many keys :func:`occupied_cells` can give over the bounds `lo`, `hi`."""
+    return (int(np.floor((hi[0] - lo[0]) / cell)) + 1) * (int(np.floor((hi[1] - lo[1]) / cell)) + 1)
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
+
+
+class CellBitmap:
+    """The occupied cells of one grid as one bit per cell: parts of a survey are united by OR, in memory fixed
+    by the grid (an eighth of a byte per cell), however many parts and points there are."""
+
+    def __init__(self, size: int):
+        self.size = int(size)
+        self.bits = np.zeros((self.size + 7) // 8, dtype=np.uint8)
+
+    def add(self, keys: np.ndarray) -> None:
+        """Set the cells of `keys` (sorted, unique); keys outside the grid are left out (points outside the
+        bounds the grid was laid on: the scan then lays it again on the points' own bounds)."""
+        keys = keys[(keys >= 0) & (keys < self.size)]
+        if len(keys):
+            byte = keys >> 3
+            starts = np.flatnonzero(np.r_[True, byte[1:] != byte[:-1]])
+            self.bits[byte[starts]] |= np.bitwise_or.reduceat((1 << (keys & 7)).astype(np.uint8), starts)
+
+    def merge(self, other: "CellBitmap") -> None:
+        self.bits |= other.bits
+
+    def count(self) -> int:
+        return int(_POPCOUNT[self.bits].sum())
 
 
 def density_of(n: int, area: float) -> tuple[float, float]:
@@ -170,7 +202,7 @@ class SurveyScan:
 
     def __init__(self, lo, hi, n_inputs: int):
         self.lo, self.hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-        self.keys = {c: np.zeros(0, np.int64) for c in density_cells(self.lo, self.hi)}
+        self.occupied = {c: CellBitmap(grid_size(self.lo, self.hi, c)) for c in density_cells(self.lo, self.hi)}
         self.n_signal = 0
         self.has_ground = [False] * n_inputs
         self.has_height = [False] * n_inputs
@@ -182,8 +214,8 @@ class SurveyScan:
         lowest points; the density counts every point the file does not call noise)."""
         signal = ~np.isin(classes, NOISE_CLASSES)
         self.n_signal += int(signal.sum())
-        for cell, keys in self.keys.items():
-            self.keys[cell] = np.union1d(keys, occupied_cells(xyz[signal, :2], self.lo, self.hi, cell))
+        for cell, occupied in self.occupied.items():
+            occupied.add(occupied_cells(xyz[signal, :2], self.lo, self.hi, cell))
         ground = bool(np.any(classes == GROUND))
         self.has_ground[index] |= ground
         self.has_height[index] = has_height
@@ -195,8 +227,8 @@ class SurveyScan:
 
     def merge(self, other: "SurveyScan") -> None:
         """Add the measurements of another part of the same inputs (made with the same bounds)."""
-        for cell in self.keys:
-            self.keys[cell] = np.union1d(self.keys[cell], other.keys[cell])
+        for cell, occupied in self.occupied.items():
+            occupied.merge(other.occupied[cell])
         self.n_signal += other.n_signal
         self.has_ground = [a or b for a, b in zip(self.has_ground, other.has_ground)]
         self.has_height = [a or b for a, b in zip(self.has_height, other.has_height)]
@@ -204,7 +236,7 @@ class SurveyScan:
             self.lowest = lowest_per_cell(np.vstack([self.lowest, other.lowest]), ENVELOPE_CELL)
 
     def survey(self, platform=AUTO, use_existing: bool = True) -> Survey:
-        density, spacing, area = density_from_cells(self.n_signal, {c: len(k) for c, k in self.keys.items()})
+        density, spacing, area = density_from_cells(self.n_signal, {c: o.count() for c, o in self.occupied.items()})
         need_envelope = not (use_existing and any(self.has_ground)) and not all(self.has_height)
         share = float(raised_cells(self.lowest).mean()) if need_envelope and len(self.lowest) else None
         source = ground_source(self.has_ground, self.has_height, share, use_existing)
