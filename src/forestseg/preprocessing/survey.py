@@ -98,9 +98,6 @@ def grid_size(lo, hi, cell: float) -> int:
     return (int(np.floor((hi[0] - lo[0]) / cell)) + 1) * (int(np.floor((hi[1] - lo[1]) / cell)) + 1)
 
 
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
-
-
 class CellBitmap:
     """The occupied cells of one grid as one bit per cell: parts of a survey are united by OR, in memory fixed
     by the grid (an eighth of a byte per cell), however many parts and points there are."""
@@ -122,7 +119,7 @@ class CellBitmap:
         self.bits |= other.bits
 
     def count(self) -> int:
-        return int(_POPCOUNT[self.bits].sum())
+        return int(np.count_nonzero(np.unpackbits(self.bits)))
 
 
 def density_of(n: int, area: float) -> tuple[float, float]:

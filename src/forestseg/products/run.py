@@ -565,7 +565,7 @@ def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=
     for _ in range(2):
         merged = {"scan": None, "lo": np.full(2, np.inf), "hi": np.full(2, -np.inf), "worker_peak_mb": 0.0}
 
-        def fold(part, merged=merged):  # in job order, each part dropped once merged (they hold cell keys)
+        def fold(part, merged=merged):  # in job order, each part dropped once merged (they hold the cell bitmaps)
             merged["lo"], merged["hi"] = np.minimum(merged["lo"], part["lo"]), np.maximum(merged["hi"], part["hi"])
             merged["worker_peak_mb"] = max(merged["worker_peak_mb"], part["worker_peak_mb"])
             if merged["scan"] is None:
