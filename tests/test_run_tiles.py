@@ -134,3 +134,65 @@ def test_stand_table_over_tiles_equals_the_in_memory_one(two_runs):
     assert abs(int(memory["trees"]) - int(tiles["trees"])) <= 2
     assert abs(float(memory["canopy_cover_percent"]) - float(tiles["canopy_cover_percent"])) < 1.0
     assert abs(float(memory["top_height_m"]) - float(tiles["top_height_m"])) < 0.5
+
+
+def _gpkg_rows(path):
+    import sqlite3
+
+    con = sqlite3.connect(str(path))
+    try:
+        layers = [r[0] for r in con.execute("SELECT table_name FROM gpkg_contents ORDER BY table_name")]
+        return {name: (con.execute(f'SELECT * FROM "{name}" ORDER BY fid').fetchall(),
+                       con.execute("SELECT min_x, min_y, max_x, max_y FROM gpkg_contents WHERE table_name = ?",
+                                   (name,)).fetchone()) for name in layers}
+    finally:
+        con.close()
+
+
+def test_trees_written_tile_by_tile_equal_the_whole_table_written_at_once(tmp_path):
+    """The submitter spools each tile's trees and streams trees.csv and trees.gpkg from the spool; the files hold
+    what the table of every tile, made dense and written at once, gives (the in-memory run's writer)."""
+    from forestseg.products.run import rounded_table, write_trees
+    from forestseg.products.tiled import SUMMARY_COLUMNS, _TreeSpool
+    from forestseg.trees import TABLE_FIELDS
+
+    rng = np.random.default_rng(5)
+    spool, rows_all, crowns_all, offset = _TreeSpool(tmp_path), [], {}, 0
+    for n in (3, 0, 5, 2, 4):  # a tile without trees is not spooled
+        rows = {name: rng.uniform(0.0, 30.0, n) for name in TABLE_FIELDS}
+        rows["treeID"], rows["n_points"] = np.arange(1, n + 1) + offset, rng.integers(5, 50, n)
+        rows["dbh"][::2] = np.nan
+        crowns = {int(i): rng.uniform(0.0, 10.0, (int(rng.integers(3, 7)), 2)) for i in rows["treeID"]}
+        if n:
+            spool.add(rows, crowns)
+        rows_all.append(rows)
+        crowns_all.update(crowns)
+        offset += n
+    raw = np.concatenate([r["treeID"] for r in rows_all])
+    dense = np.sort(rng.choice(raw, size=10, replace=False))  # four trees kept no point
+    (tmp_path / "streamed").mkdir()
+    (tmp_path / "whole").mkdir()
+    summary = spool.write(tmp_path / "streamed", dense, None)
+
+    table = {k: np.concatenate([r[k] for r in rows_all]) for k in TABLE_FIELDS}
+    kept = np.isin(table["treeID"], dense)
+    table = {k: v[kept] for k, v in table.items()}
+    table["treeID"] = (np.searchsorted(dense, table["treeID"]) + 1).astype(np.int32)
+    crowns = {int(np.searchsorted(dense, k)) + 1: ring for k, ring in sorted(crowns_all.items()) if k in dense}
+    write_trees(tmp_path / "whole", rounded_table(table), crowns, None)
+
+    assert (tmp_path / "streamed" / "trees.csv").read_text() == (tmp_path / "whole" / "trees.csv").read_text()
+    assert _gpkg_rows(tmp_path / "streamed" / "trees.gpkg") == _gpkg_rows(tmp_path / "whole" / "trees.gpkg")
+    assert list(summary) == list(SUMMARY_COLUMNS)
+    assert summary["treeID"].tolist() == list(range(1, 11))
+    np.testing.assert_array_equal(summary["height"], rounded_table(table)["height"])
+    assert len(list(tmp_path.glob("*.npz"))) == 4
+
+
+def test_no_tree_in_any_tile_writes_empty_tree_files(tmp_path):
+    from forestseg.products.tiled import _TreeSpool
+
+    summary = _TreeSpool(tmp_path).write(tmp_path, [], None)
+    assert len(summary["treeID"]) == 0
+    assert (tmp_path / "trees.csv").read_text().splitlines()[0].startswith("treeID,stem_x,stem_y")
+    assert _gpkg_rows(tmp_path / "trees.gpkg")["trees"] == ([], (None, None, None, None))

@@ -746,7 +746,7 @@ def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, s
     merged = run_on_cluster(client, merge_file, merge_jobs, retries, scheduler, worker_timeout,
                             "merge tiles", quiet)
     merged = [merged[f"{stage.name}-merge-{i}"] for i in range(len(files))]
-    dense = {f: ids.tolist() for f, ids in dense_ids(merged).items()}
+    dense = dense_ids(merged)
     write_jobs = {f"{stage.name}-write-{i}": {
         "file_index": i, "path": item.path, "fields": list(merged[i]["fields"]), "merged_dir": str(merged_dir),
         "dense": dense, "finish": finish, "chunk_size": CHUNK_POINTS,
@@ -769,18 +769,27 @@ def _completed(client, pending: set, scheduler, worker_timeout: float):
     meanwhile). Stops (TileError) when the cluster has had no worker for `worker_timeout` seconds, or
     (ForestsegError) when the scheduler stops answering, instead of waiting forever for tasks that nothing
     can run."""
+    import queue
     import time
 
-    from distributed import wait
-
+    # one done-callback per future: `distributed.wait(FIRST_COMPLETED)` in a loop leaves a waiter on every
+    # unfinished future at each call, so the submitter's memory grew with tasks x polls
+    done, watched = queue.SimpleQueue(), set()
     lonely_since = None
     while pending:
+        for future in pending - watched:
+            watched.add(future)
+            future.add_done_callback(done.put)
+        finished = set()
         try:
-            finished = wait(list(pending), timeout=min(WORKER_POLL_S, worker_timeout),
-                            return_when="FIRST_COMPLETED").done
-        except TimeoutError:
-            finished = set()
+            finished.add(done.get(timeout=min(WORKER_POLL_S, worker_timeout)))
+            while True:
+                finished.add(done.get_nowait())
+        except queue.Empty:
+            pass
+        finished &= pending
         pending -= finished
+        watched -= finished
         for future in finished:
             if future.status == "error":
                 yield future, None, future.exception()

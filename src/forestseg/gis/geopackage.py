@@ -14,7 +14,7 @@ from ..core.outputs import atomic_path
 from ..core.errors import InputError
 from .crs import pyproj_crs
 
-__all__ = ["write_gpkg", "PRIVATE_SRS_ID"]
+__all__ = ["write_gpkg", "GeoPackageWriter", "PRIVATE_SRS_ID"]
 
 PRIVATE_SRS_ID = 100000  # first srs_id used for a CRS that has no EPSG code (GeoPackage allows any)
 
@@ -123,59 +123,90 @@ def write_gpkg(path, layers: Mapping[str, object], crs_wkt: str | None = None) -
         Cartesian).
     """
     tables = {str(name): _layer_table(str(name), layer) for name, layer in layers.items()}
-    srs = _srs_record(crs_wkt)
-    srs_id = srs[0] if srs else -1
-    path = Path(path)
-    with atomic_path(path) as tmp:
+    with GeoPackageWriter(path, crs_wkt) as gpkg:
+        for name, table in tables.items():
+            gpkg.append_normalised(name, *table)
+    return Path(path)
+
+
+class GeoPackageWriter:
+    """A GeoPackage written a part at a time: ``append(name, layer)`` (a layer as :func:`write_gpkg` takes it)
+    adds features to layer `name`, creating it with the first part's columns. Used as a context manager: the
+    file appears when the block ends without an error, else not at all. Holds one part, not the layers."""
+
+    def __init__(self, path, crs_wkt: str | None = None):
+        self.path, self.crs_wkt = Path(path), crs_wkt
+        self._extents: dict[str, list] = {}
+
+    def __enter__(self) -> "GeoPackageWriter":
+        srs = _srs_record(self.crs_wkt)
+        self.srs_id = srs[0] if srs else -1
+        self._atomic = atomic_path(self.path)
+        tmp = self._atomic.__enter__()
         tmp.unlink()  # sqlite3 must create the file itself
-        con = sqlite3.connect(str(tmp))
-        try:
-            cur = con.cursor()
-            cur.execute("PRAGMA application_id = 1196444487")  # 'GPKG'
-            cur.execute("PRAGMA user_version = 10200")
-            cur.execute("""CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT NOT NULL, srs_id INTEGER NOT NULL
-                PRIMARY KEY, organization TEXT NOT NULL, organization_coordsys_id INTEGER NOT NULL,
-                definition TEXT NOT NULL, description TEXT)""")
-            rows = [("WGS 84 geodetic", 4326, "EPSG", 4326, _WGS84_WKT1, "longitude/latitude on WGS 84"),
-                    ("Undefined Cartesian SRS", -1, "NONE", -1, "undefined", "undefined Cartesian coordinate system"),
-                    ("Undefined geographic SRS", 0, "NONE", 0, "undefined", "undefined geographic coordinate system")]
-            if srs:
-                rows = [r for r in rows if r[1] != srs[0]] + [(srs[1], srs[0], srs[2], srs[3], srs[4], None)]
-            cur.executemany("INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)", rows)
-            cur.execute("""CREATE TABLE gpkg_contents (table_name TEXT NOT NULL PRIMARY KEY, data_type TEXT NOT
-                NULL, identifier TEXT UNIQUE, description TEXT DEFAULT '', last_change DATETIME NOT NULL DEFAULT
-                (strftime('%Y-%m-%dT%H:%M:%fZ','now')), min_x DOUBLE, min_y DOUBLE, max_x DOUBLE, max_y DOUBLE,
-                srs_id INTEGER, CONSTRAINT fk_gc_r_srs_id FOREIGN KEY (srs_id) REFERENCES
-                gpkg_spatial_ref_sys(srs_id))""")
-            cur.execute("""CREATE TABLE gpkg_geometry_columns (table_name TEXT NOT NULL, column_name TEXT NOT
-                NULL, geometry_type_name TEXT NOT NULL, srs_id INTEGER NOT NULL, z TINYINT NOT NULL, m TINYINT
-                NOT NULL, CONSTRAINT pk_geom_cols PRIMARY KEY (table_name, column_name), CONSTRAINT
-                uk_gc_table_name UNIQUE (table_name), CONSTRAINT fk_gc_tn FOREIGN KEY (table_name) REFERENCES
-                gpkg_contents(table_name), CONSTRAINT fk_gc_srs FOREIGN KEY (srs_id) REFERENCES
-                gpkg_spatial_ref_sys (srs_id))""")
-            for name, (columns, geoms, wkb) in tables.items():
-                type_name = "POINT" if wkb == 1 else "POLYGON"
-                safe = {k: v for k, v in columns.items() if k.lower() not in ("fid", "geom")}
-                defs = ", ".join(f"{_sql_name(k)} {_column_type(v)}" for k, v in safe.items())
-                cur.execute(f"CREATE TABLE {_sql_name(name)} (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, "
-                            f"geom {type_name}{', ' + defs if defs else ''})")
-                blobs = [_gpkg_blob(srs_id, wkb, [g]) for g in geoms]
-                values = [_python_values(v) for v in safe.values()]
-                marks = ", ".join("?" * (1 + len(safe)))
-                names = ", ".join(["geom", *(_sql_name(k) for k in safe)])
-                cur.executemany(f"INSERT INTO {_sql_name(name)} ({names}) VALUES ({marks})",
-                                zip(blobs, *values))
-                if geoms:
-                    allpts = np.vstack(geoms)
-                    (x0, y0), (x1, y1) = allpts.min(axis=0).tolist(), allpts.max(axis=0).tolist()
-                else:
-                    x0 = y0 = x1 = y1 = None
-                cur.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier, description, min_x, "
-                            "min_y, max_x, max_y, srs_id) VALUES (?, 'features', ?, '', ?, ?, ?, ?, ?)",
-                            (name, name, x0, y0, x1, y1, srs_id))
-                cur.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)",
-                            (name, type_name, srs_id))
-            con.commit()
-        finally:
-            con.close()
-    return path
+        self._con = sqlite3.connect(str(tmp))
+        cur = self._con.cursor()
+        cur.execute("PRAGMA application_id = 1196444487")  # 'GPKG'
+        cur.execute("PRAGMA user_version = 10200")
+        cur.execute("""CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT NOT NULL, srs_id INTEGER NOT NULL
+            PRIMARY KEY, organization TEXT NOT NULL, organization_coordsys_id INTEGER NOT NULL,
+            definition TEXT NOT NULL, description TEXT)""")
+        rows = [("WGS 84 geodetic", 4326, "EPSG", 4326, _WGS84_WKT1, "longitude/latitude on WGS 84"),
+                ("Undefined Cartesian SRS", -1, "NONE", -1, "undefined", "undefined Cartesian coordinate system"),
+                ("Undefined geographic SRS", 0, "NONE", 0, "undefined", "undefined geographic coordinate system")]
+        if srs:
+            rows = [r for r in rows if r[1] != srs[0]] + [(srs[1], srs[0], srs[2], srs[3], srs[4], None)]
+        cur.executemany("INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)", rows)
+        cur.execute("""CREATE TABLE gpkg_contents (table_name TEXT NOT NULL PRIMARY KEY, data_type TEXT NOT
+            NULL, identifier TEXT UNIQUE, description TEXT DEFAULT '', last_change DATETIME NOT NULL DEFAULT
+            (strftime('%Y-%m-%dT%H:%M:%fZ','now')), min_x DOUBLE, min_y DOUBLE, max_x DOUBLE, max_y DOUBLE,
+            srs_id INTEGER, CONSTRAINT fk_gc_r_srs_id FOREIGN KEY (srs_id) REFERENCES
+            gpkg_spatial_ref_sys(srs_id))""")
+        cur.execute("""CREATE TABLE gpkg_geometry_columns (table_name TEXT NOT NULL, column_name TEXT NOT
+            NULL, geometry_type_name TEXT NOT NULL, srs_id INTEGER NOT NULL, z TINYINT NOT NULL, m TINYINT
+            NOT NULL, CONSTRAINT pk_geom_cols PRIMARY KEY (table_name, column_name), CONSTRAINT
+            uk_gc_table_name UNIQUE (table_name), CONSTRAINT fk_gc_tn FOREIGN KEY (table_name) REFERENCES
+            gpkg_contents(table_name), CONSTRAINT fk_gc_srs FOREIGN KEY (srs_id) REFERENCES
+            gpkg_spatial_ref_sys (srs_id))""")
+        return self
+
+    def append(self, name: str, layer) -> None:
+        self.append_normalised(str(name), *_layer_table(str(name), layer))
+
+    def append_normalised(self, name: str, columns: dict, geoms: list, wkb: int) -> None:
+        cur = self._con.cursor()
+        safe = {k: v for k, v in columns.items() if k.lower() not in ("fid", "geom")}
+        type_name = "POINT" if wkb == 1 else "POLYGON"
+        if name not in self._extents:
+            defs = ", ".join(f"{_sql_name(k)} {_column_type(v)}" for k, v in safe.items())
+            cur.execute(f"CREATE TABLE {_sql_name(name)} (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, "
+                        f"geom {type_name}{', ' + defs if defs else ''})")
+            cur.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id) "
+                        "VALUES (?, 'features', ?, '', ?)", (name, name, self.srs_id))
+            cur.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)",
+                        (name, type_name, self.srs_id))
+            self._extents[name] = [np.inf, np.inf, -np.inf, -np.inf]
+        blobs = [_gpkg_blob(self.srs_id, wkb, [g]) for g in geoms]
+        values = [_python_values(v) for v in safe.values()]
+        marks = ", ".join("?" * (1 + len(safe)))
+        names = ", ".join(["geom", *(_sql_name(k) for k in safe)])
+        cur.executemany(f"INSERT INTO {_sql_name(name)} ({names}) VALUES ({marks})", zip(blobs, *values))
+        if geoms:
+            allpts = np.vstack(geoms)
+            lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+            box = self._extents[name]
+            self._extents[name] = [min(box[0], lo[0]), min(box[1], lo[1]), max(box[2], hi[0]), max(box[3], hi[1])]
+
+    def __exit__(self, kind, error, trace):
+        if kind is None:
+            try:
+                cur = self._con.cursor()
+                for name, box in self._extents.items():
+                    box = [float(v) for v in box] if np.isfinite(box[0]) else [None] * 4
+                    cur.execute("UPDATE gpkg_contents SET min_x = ?, min_y = ?, max_x = ?, max_y = ? "
+                                "WHERE table_name = ?", (*box, name))
+                self._con.commit()
+            except BaseException as failure:  # no half-written file
+                kind, error, trace = type(failure), failure, failure.__traceback__
+        self._con.close()
+        return self._atomic.__exit__(kind, error, trace)

@@ -10,8 +10,8 @@ from .filetypes import LAS_SUFFIXES, SUFFIXES, TEXT_SUFFIXES, file_type
 from .files import read, write
 from .las import iter_chunks, las_to_cloud, write_las_chunks
 from .las_header import check_las_file, check_las_header, extra_no_data
-from .tables import table_csv, write_table_csv
+from .tables import table_csv, write_table_csv, write_table_parts_csv
 
 __all__ = ["read", "write", "iter_chunks", "write_las_chunks", "las_to_cloud", "check_las_header", "check_las_file",
            "extra_no_data",
-           "file_type", "SUFFIXES", "LAS_SUFFIXES", "TEXT_SUFFIXES", "table_csv", "write_table_csv", "atomic_path"]
+           "file_type", "SUFFIXES", "LAS_SUFFIXES", "TEXT_SUFFIXES", "table_csv", "write_table_csv", "write_table_parts_csv", "atomic_path"]

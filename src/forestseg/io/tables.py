@@ -38,10 +38,10 @@ def _cell(value):
     return value
 
 
-def table_csv(table: dict) -> str:
-    """The CSV text of a dict of equal-length columns, the one CSV format forestseg writes: a header line,
-    one line per row ending in "\\n", floats at round-trip precision (:func:`rounded` first for the rule),
-    NaN as an empty field, inf as the word, integers as integers."""
+def table_csv(table: dict, header: bool = True) -> str:
+    """The CSV text of a dict of equal-length columns, the one CSV format forestseg writes: a header line
+    (unless not `header`), one line per row ending in "\\n", floats at round-trip precision (:func:`rounded`
+    first for the rule), NaN as an empty field, inf as the word, integers as integers."""
     import csv
     import io as text_io
 
@@ -50,7 +50,8 @@ def table_csv(table: dict) -> str:
         raise ValueError(f"table columns differ in length: {dict(zip(table, map(len, columns)))}")
     buffer = text_io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(list(table))
+    if header:
+        writer.writerow(list(table))
     writer.writerows([_cell(v) for v in row] for row in zip(*columns))
     return buffer.getvalue()
 
@@ -60,4 +61,19 @@ def write_table_csv(table: dict, path) -> Path:
     text = table_csv(table)
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text, encoding="utf-8", newline="")
+    return Path(path)
+
+
+def write_table_parts_csv(parts, path) -> Path:
+    """The tables of the iterable `parts` (the same columns in the same order; at least one, which may be
+    empty) as one CSV file, written a part at a time, all or nothing."""
+    columns = None
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="") as out:
+        for part in parts:
+            if columns is not None and list(part) != columns:
+                raise ValueError(f"table parts differ in their columns: {columns} and {list(part)}")
+            out.write(table_csv(part, header=columns is None))
+            columns = list(part)
+        if columns is None:
+            raise ValueError(f"{path}: no table to write")
     return Path(path)

@@ -15,6 +15,7 @@ import contextlib
 import logging
 import math
 import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,14 +23,14 @@ from pathlib import Path
 import laspy
 import numpy as np
 
-from .. import report
+from .. import io, report
 from ..core import outputs as output_files
 from ..core.errors import ForestsegError, InvalidParameterError
 from ..core.progress import Progress
 from ..core.version import __version__
 from ..engine.tiling import TILING_PARAMS, check_tiling, cluster, default_tile_size, run_tiled, scan_inputs
 from ..features.geometric import written_features
-from ..gis import BlockWriter, crs_wkt, read_coarse
+from ..gis import BlockWriter, GeoPackageWriter, crs_wkt, read_coarse
 from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent, highest_of_each, highest_per_cell
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import LayerStats, asprs_classification, vegetation_mask, write_outputs
@@ -38,9 +39,10 @@ from ..preprocessing.height import cells_of
 from ..report.maps import in_slice, profile_slice
 from ..stages import TreesStage, run_whole
 from ..trees import TABLE_FIELDS
+from ..trees.columns import stem_positions, written_trees
 from .config import build
 from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_raster_bounds, finish_folder,
-                  kept_fields, rounded_table, scan_files, write_trees, check_out_dir, classify_stage, derive_from_survey,
+                  kept_fields, rounded_table, scan_files, check_out_dir, classify_stage, derive_from_survey,
                   derive_min_points, height_stage, layer_tables, layers_result, layers_stage, work_folder,
                   written_fields)
 from .stand import area_of, cover_cells, internal_columns, write_stand
@@ -184,9 +186,10 @@ class RunFinish:
     density table), the file's classes when ``write_classes``; and what the report needs from the points:
     counts, a sample for the 3D view, the side profile's points, the crown map's cells."""
 
-    def __init__(self, stats, features, dtype, write_classes, kept, view_step, profile, crown_grid):
+    def __init__(self, stats, features, dtype, write_classes, kept, view_step, profile, profile_step, crown_grid):
         self.stats, self.features, self.dtype, self.write_classes = stats, tuple(features), dtype, write_classes
         self.kept, self.view_step, self.profile, self.crown_grid = kept, view_step, profile, crown_grid
+        self.profile_step = profile_step
         self._reset()
 
     def _reset(self):
@@ -235,7 +238,7 @@ class RunFinish:
         # copies: a strided view would keep the whole chunk alive in the task's result on the worker
         self.view.append((chunk.xyz[::self.view_step].copy(),
                           {f: np.asarray(chunk[f])[::self.view_step].copy() for f in shown if f in chunk.attrs}))
-        inside = np.flatnonzero(in_slice(chunk.xyz, self.profile))
+        inside = np.flatnonzero(in_slice(chunk.xyz, self.profile))[::self.profile_step]
         self.side.append((chunk.xyz[inside], ours[inside]))
         tree = np.asarray(chunk["treeID"])
         self.crowns.add(chunk.xyz[:, :2], height, tree, self.crown_grid)
@@ -268,15 +271,96 @@ class _HighestPerCell:
         return self.key, self.h, self.id
 
 
+#: the tree columns the submitting process keeps of every tree, for the stand table and the report; trees.csv and
+#: trees.gpkg get every column, streamed from the spool
+SUMMARY_COLUMNS = ("treeID", "x", "y", "apex_x", "apex_y", "height", "dbh", "crown_base_height", "crown_area",
+                   "n_points")
+
+
+def _dense_ids(ids, dense) -> tuple[np.ndarray, np.ndarray]:
+    """(kept, new ids): which of the tile-offset `ids` kept a point in the written clouds (are in the sorted
+    `dense`), and their ids 1..N there."""
+    where = np.searchsorted(dense, ids)
+    kept = (where < len(dense)) & (dense[np.minimum(where, len(dense) - 1)] == ids)
+    return kept, (where + 1).astype(np.int32)
+
+
+class _TreeSpool:
+    """The tiles' tree rows and crown rings, on disk one file a tile in the order of their ids, and the
+    :data:`SUMMARY_COLUMNS` of every tree in memory: the submitting process holds a tile's trees at a time."""
+
+    def __init__(self, folder: Path):
+        self.folder, self.n_parts, self.summary = Path(folder), 0, []
+
+    def add(self, rows: dict, crowns: dict) -> None:
+        ids = np.fromiter(crowns.keys(), np.int64, len(crowns))
+        rings = [np.asarray(r, np.float64).reshape(-1, 2) for r in crowns.values()]
+        np.savez(self.folder / f"{self.n_parts:06d}.npz", **{f"row.{k}": np.asarray(v) for k, v in rows.items()},
+                 crown_id=ids, crown_size=np.array([len(r) for r in rings], np.int64),
+                 crown_xy=np.concatenate(rings) if rings else np.zeros((0, 2)))
+        self.summary.append({k: np.asarray(rows[k]) for k in SUMMARY_COLUMNS if k in rows})
+        self.n_parts += 1
+
+    def parts(self, dense):
+        """(rows, crowns) of each tile with the dense ids, the trees that kept no point left out."""
+        for part in range(self.n_parts):
+            with np.load(self.folder / f"{part:06d}.npz") as archive:
+                rows = {k[4:]: archive[k] for k in archive.files if k.startswith("row.")}
+                ids, sizes, xy = archive["crown_id"], archive["crown_size"], archive["crown_xy"]
+            kept, new = _dense_ids(rows["treeID"], dense)
+            order = np.argsort(new[kept], kind="stable")
+            rows = {k: v[kept][order] for k, v in rows.items()}
+            rows["treeID"] = new[kept][order]
+            kept, new = _dense_ids(ids, dense)
+            rings = np.split(xy, np.cumsum(sizes)[:-1]) if len(sizes) else []
+            crowns = {int(new[i]): rings[i] for i in np.flatnonzero(kept)[np.argsort(ids[kept], kind="stable")]}
+            yield rows, crowns
+
+    def summary_table(self, dense) -> dict:
+        if not self.summary:
+            return {n: np.zeros(0, np.int32 if n in ("treeID", "n_points") else np.float64) for n in SUMMARY_COLUMNS}
+        table = {k: np.concatenate([s[k] for s in self.summary]) for k in self.summary[0]}
+        kept, new = _dense_ids(table["treeID"], dense)
+        order = np.argsort(new[kept], kind="stable")
+        table = {k: v[kept][order] for k, v in table.items()}
+        table["treeID"] = new[kept][order]
+        return table
+
+    def write(self, work: Path, dense, crs) -> dict:
+        """trees.csv and trees.gpkg, a tile at a time, as :func:`forestseg.products.run.write_trees` writes
+        them; returns the summary columns of the trees written (ids 1..N, rounded like the files)."""
+        dense = np.asarray(dense, dtype=np.int64)
+        with GeoPackageWriter(work / "trees.gpkg", crs) as gpkg:
+            def written_parts():
+                empty = True
+                for rows, crowns in self.parts(dense):
+                    if not len(rows["treeID"]) and not crowns:
+                        continue
+                    written = written_trees(rounded_table(rows))
+                    gpkg.append("trees", {"geometry": stem_positions(written), **written})
+                    if crowns:
+                        gpkg.append("crowns", crowns)
+                    empty = False
+                    yield written
+                if empty:
+                    written = written_trees({n: np.zeros(0, np.int32 if n in ("treeID", "n_points") else np.float64)
+                                             for n in TABLE_FIELDS})
+                    gpkg.append("trees", {"geometry": stem_positions(written), **written})
+                    yield written
+
+            io.write_table_parts_csv(written_parts(), work / "trees.csv")
+        return rounded_table(self.summary_table(dense))
+
+
 class _Products:
     """What the submitting process gathers from the tiles, one tile at a time: the layer accumulators, the
-    vegetation's height range, the tree rows (ids made unique by the tile's offset) and crowns, the canopy
-    cover counts; the CHM and DTM blocks go straight into their GeoTIFFs."""
+    vegetation's height range, the canopy cover counts; the CHM and DTM blocks go straight into their
+    GeoTIFFs, the tree rows (ids made unique by the tile's offset) and crowns into the spool."""
 
-    def __init__(self, stats, chm_writer, dtm_writer):
-        self.stats, self.chm, self.dtm = stats, chm_writer, dtm_writer
+    def __init__(self, stats, chm_writer, dtm_writer, trees: _TreeSpool):
+        self.stats, self.chm, self.dtm, self.trees = stats, chm_writer, dtm_writer, trees
         self.vegetation = [0, np.inf, -np.inf]
-        self.rows, self.crowns, self.cover = [], {}, [0, 0]
+        self.cover = [0, 0]
 
     def add(self, name, products, offset) -> None:
         if products is None:
@@ -288,28 +372,11 @@ class _Products:
         self.chm.write(products["chm"], row, col)
         self.dtm.write(products["dtm"], row, col)
         self.cover = [a + b for a, b in zip(self.cover, products["cover"])]
-        if products["trees"] is not None and len(products["trees"]["treeID"]):
-            rows = dict(products["trees"])
-            rows["treeID"] = rows["treeID"].astype(np.int64) + offset
-            self.rows.append(rows)
-        self.crowns.update({int(k) + offset: ring for k, ring in products["crowns"].items()})
-
-    def table(self, dense) -> tuple[dict, dict]:
-        """The tree table and crowns with the dense ids of the written clouds (trees that kept no point are
-        left out)."""
-        dense = np.asarray(dense, dtype=np.int64)
-        if not self.rows:
-            return {n: np.zeros(0, np.int32 if n in ("treeID", "n_points") else np.float64) for n in TABLE_FIELDS}, {}
-        table = {k: np.concatenate([r[k] for r in self.rows]) for k in self.rows[0]}
-        where = np.searchsorted(dense, table["treeID"])
-        kept = (where < len(dense)) & (dense[np.minimum(where, len(dense) - 1)] == table["treeID"])
-        table = {k: v[kept] for k, v in table.items()}
-        table["treeID"] = (where[kept] + 1).astype(np.int32)
-        order = np.argsort(table["treeID"], kind="stable")
-        table = {k: v[order] for k, v in table.items()}
-        kept_ids = set(dense.tolist())
-        crowns = {int(np.searchsorted(dense, k)) + 1: ring for k, ring in sorted(self.crowns.items()) if k in kept_ids}
-        return table, crowns
+        rows = products["trees"] if products["trees"] is not None else {}
+        if len(rows.get("treeID", [])) or products["crowns"]:
+            rows = {**rows, "treeID": np.asarray(rows["treeID"], np.int64) + offset} if rows else \
+                {n: np.zeros(0, np.int64 if n == "treeID" else np.float64) for n in TABLE_FIELDS}
+            self.trees.add(rows, {int(k) + offset: ring for k, ring in products["crowns"].items()})
 
 
 def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,
@@ -377,12 +444,18 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         try:
             (work / TILED_CLOUDS).mkdir()
             stats = LayerStats(stage.feature_names(), lc["width"], lc["heights"], tuple(scan["lo"]))
+            spool = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="trees-", dir=work_root)))
             gathered = _Products(stats, BlockWriter(work / "chm.tif", rows, cols, xmin, ymax, cell, crs),
-                                 BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs))
+                                 BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs), _TreeSpool(spool))
             report_step = max(1, math.ceil(math.sqrt(rows * cols / REPORT_CELLS)), -(-max(rows, cols) // REPORT_SIDE))
             crown_grid = (xmin, ymax, -(-rows // report_step), -(-cols // report_step), cell * report_step)
             kept = kept_fields(inputs, [f for f in written_fields(config) if f != "HeightAboveGround"])
             spec = profile_slice(scan["lo"], scan["hi"])
+            # every n-th point of the slice in each input, n from the slice's share of the extent: the inputs'
+            # profile points add up to about PROFILE_POINTS however many there are
+            short_side = float(np.min(np.subtract(scan["hi"], scan["lo"])[:2]))
+            in_profile = scan["points"] * min(1.0, spec["width"] / short_side) if short_side > 0 else scan["points"]
+            profile_step = max(1, math.ceil(in_profile / PROFILE_POINTS))
             tables = None
 
             def finish():
@@ -397,7 +470,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                     log.warning("layers skipped: %s", error)
                 return RunFinish(None if "layers" in skipped else stats, features, fc["dtype"],
                                  resolved["run"]["write_classes"], kept, max(1, scan["points"] // VIEW_POINTS),
-                                 spec, crown_grid)
+                                 spec, profile_step, crown_grid)
 
             bar.stage("tiles")
             if tile_size is None:
@@ -409,8 +482,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             bar.stage("tables")
             finished = summary["finished"]
             counts = {k: sum(f["counts"][k] for f in finished) for k in ("points", "noise", "ground")}
-            table, crowns = gathered.table(summary["ids"].get("treeID", []))
-            counts["trees"] = len(table["treeID"])
             cells = _crown_cells(finished, crown_grid)
             layers_out = None
             if "layers" not in skipped:
@@ -431,8 +502,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                                           for p, f in zip(inputs, finished)]},
                         "tiling": {k: v for k, v in tiling.items() if v is not None},
                         **({"skipped": skipped} if skipped else {})}
-            table = rounded_table(table)
-            write_trees(work, table, crowns, crs)
+            table = gathered.trees.write(work, summary["ids"].get("treeID", []), crs)
+            counts["trees"] = len(table["treeID"])
             stand = write_stand(work, table, area_of(settings["derived"]), tuple(gathered.cover))
             (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run",
                                                        **settings}))
@@ -445,7 +516,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             report.write_report(
                 work / "report.html", title="forestseg run (tiles)", inputs=[str(p) for p in inputs],
                 params=plain(settings), timings=bar.timings, counts=counts, chm=chm, trees=internal_columns(table),
-                crowns=crowns, layers_result=layers_out,
+                layers_result=layers_out,
                 cloud_view=(np.concatenate([v[0] for v in view]),
                             {n: np.concatenate([v[1][n] for v in view]) for n in view[0][1]}),
                 stand=stand, facts=run_facts(derived, resolved, layers_out, skipped), dtm=dtm, crown_cells=cells,
