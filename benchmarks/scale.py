@@ -223,6 +223,9 @@ def _k(rate):
     return f"{rate / 1e3:.0f}" if rate >= 1e5 else f"{rate / 1e3:.3g}"
 
 
+PHASES = []  # (row, {phase: s}) of the rows printed, listed under the table
+
+
 def run_row(label, n_files, points, workers, result):
     def key(name, fmt):
         value = result["tiling"].get(name)
@@ -237,6 +240,7 @@ def run_row(label, n_files, points, workers, result):
           f"{_k(points / s)} | {_k(points / s / workers)} | {result['submitter_mb']:.0f} "
           f"({result['sampled_rss_mb']:.0f} / {result['hwm_mb']:.0f}) | {key('worker_peak_mb', '.0f')} | "
           f"{key('read_amplification', '.2f')} |", flush=True)
+    PHASES.append((f"{label}, {n_files} files, {workers} workers", result["tiling"].get("seconds", {})))
 
 
 def survey_rows(args, rows, root):
@@ -287,6 +291,9 @@ def survey_rows(args, rows, root):
             run_row(f"workers, {size:g} m files, {tile:g} m tiles", len(paths), points, workers, result)
             if not result["rc"]:
                 times[workers] = result["s"]
+    for label, seconds in PHASES:
+        print(f"phases of {label} (s): " + ", ".join(f"{k} {v:g}" for k, v in seconds.items() if k != "cluster"),
+              flush=True)
     if len(peaks) > 1:
         lo, hi = min(peaks), max(peaks)
         print(f"submitter peak RSS by file count: " + ", ".join(f"{n}: {mb:.0f} MB" for n, mb in peaks.items())

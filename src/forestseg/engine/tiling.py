@@ -517,10 +517,10 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
     worker_timeout : float, default=None
         Seconds without any worker after which the run stops (TileError); None: ``TILING_PARAMS``' default.
     on_products : callable, default=None
-        ``on_products(tile name, products, offset)`` for every tile, in key order, once all are done: what
-        the stage's :class:`~forestseg.stages.TileOutput` made beside the points' values (None for a tile
-        without products), read from the tile files one at a time; the tile's ids are offset by `offset`
-        before they are made dense (``summary["ids"]``: per id field the ids kept, which become 1..N).
+        ``on_products(tile name, products, offset)`` for every tile, in key order, each once it and every
+        tile before it are done (while the others run): what the stage's :class:`~forestseg.stages.TileOutput`
+        made beside the points' values (None for a tile without products), read from the tile files one at a
+        time; the tile's ids are offset by `offset` before they are made dense (``summary["ids"]``: per id field the ids kept, which become 1..N).
     finish : callable, default=None
         Called after `on_products`; returns the object through which every output is written
         (:func:`forestseg.engine.assemble.write_file`): ``chunk(file_index, chunk, values)`` gives the chunk
@@ -592,8 +592,21 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         seconds[name] = round(now - clock, 2)
         clock = now
 
-    with cluster(client, workers, scheduler, quiet) as client:
+    names = [f"{k[0]}_{k[1]}" for k in keys]
+    folded = [0, 0]  # how many tiles (a prefix of `names`) on_products has had, and their ids
+
+    def fold_finished():
+        """on_products for the finished tiles in key order, as far as every tile before is finished (while
+        the others run): each tile's ids are offset by the ids of the tiles before it in key order."""
+        while on_products is not None and folded[0] < len(names) and names[folded[0]] in manifest.done:
+            name = names[folded[0]]
+            on_products(name, _products(work_dir / "tiles" / f"{name}.npz", name), folded[1])
+            folded[0] += 1
+            folded[1] += manifest.done[name].get("n_ids", 0)
+
+    with cluster(client, workers, scheduler, quiet) as client, _forgetting_bad_tiles(manifest):
         phase("cluster")
+        fold_finished()  # those of an earlier, interrupted run
         if jobs or index_jobs:
             # a tile is submitted once its files are retiled (no Dask dependency: a killed worker then costs
             # only its own tasks, never the retiling results it happened to hold)
@@ -635,6 +648,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
                     decompressed += result.get("decompressed", 0)
                     region_points += result.get("read", 0)
                     manifest.save()
+                    fold_finished()
                 bar.update(1)
             bar.close()
         phase("tiles")
@@ -648,20 +662,12 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         if errors:
             listed = "; ".join(f"tile {k}: {v}" for k, v in sorted(errors.items()))
             raise TileError(f"{len(errors)} of {len(keys)} tiles failed ({listed}); rerun to resume")
-        names = [f"{k[0]}_{k[1]}" for k in keys]
-        # each tile's ids are offset by the ids of the tiles before it in key order
         offsets = dict(zip(names, np.cumsum([0] + [manifest.done[n].get("n_ids", 0) for n in names])[:-1].tolist()))
-        try:
-            if on_products is not None:  # in key order, one tile file at a time
-                for name in names:
-                    on_products(name, _products(work_dir / "tiles" / f"{name}.npz", name), offsets[name])
-                phase("products")
-            finished = _assemble(client, files, outputs, work_dir, keys, tile_size, buffer, stage, offsets,
-                                 finish() if finish is not None else None, retries, scheduler, worker_timeout, quiet)
-        except BadTile as error:  # damaged after it was checked: forget it, so that the rerun recomputes it
-            manifest.done.pop(error.args[0], None)
-            manifest.save()
-            raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
+        fold_finished()
+        if on_products is not None:
+            phase("products")  # what was left to fold once the last tile was done
+        finished = _assemble(client, files, outputs, work_dir, keys, tile_size, buffer, stage, offsets,
+                             finish() if finish is not None else None, retries, scheduler, worker_timeout, quiet)
     phase_peaks = {"retile": [t.get("worker_peak_mb", 0.0) for t in manifest.indexed.values()],
                    "tiles": [t.get("worker_peak_mb", 0.0) for t in manifest.done.values()], **finished["peaks"]}
     peaks = [p for values in phase_peaks.values() for p in values]
@@ -675,6 +681,17 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
             "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0),
             "finished": finished["results"], "ids": finished["ids"], "seconds": {**seconds, **finished["seconds"]},
             "phase_peak_mb": {k: max(v, default=0.0) for k, v in phase_peaks.items()}}
+
+
+@contextlib.contextmanager
+def _forgetting_bad_tiles(manifest):
+    """A tile file damaged after it was checked is forgotten, so that the rerun recomputes it."""
+    try:
+        yield
+    except BadTile as error:
+        manifest.done.pop(error.args[0], None)
+        manifest.save()
+        raise TileError(f"tile {error.args[0]}: unreadable tile file ({error.args[1]}); rerun to recompute it") from None
 
 
 def _products(path: Path, name: str):

@@ -49,7 +49,7 @@ from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, Isolate
 from ..preprocessing.survey import SurveyScan
 from ..stages import ClassifyStage, HeightStage, LayersStage, run_whole
 from ..report.maps import in_slice, profile_slice
-from ..trees import TABLE_FIELDS, segment_trees
+from ..trees import empty_tree_table, segment_trees
 from ..trees.columns import stem_positions, written_trees
 from .config import AUTO, build
 from .stand import area_of, internal_columns, write_stand
@@ -494,7 +494,7 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
     crs = crs_wkt(cloud.header) if cloud.header is not None else None
     io.write(out_cloud, work / "cloud.laz")
     if table is None:
-        table = {name: np.zeros(0, np.int32 if name in ("treeID", "n_points") else np.float64) for name in TABLE_FIELDS}
+        table = empty_tree_table()
     table = rounded_table(table)
     crowns = crown_polygons(cloud.xyz[:, :2], np.asarray(out_cloud["treeID"]))
     write_trees(work, table, crowns, crs)

@@ -6,8 +6,9 @@ with their classes, heights, features and layers; the points of the trees whose 
 products: the additive layer accumulators of its points, the CHM and DTM cells it owns, its trees' table rows
 and crown outlines. The submitting process folds the products in (the rasters written block by block into
 Cloud-Optimised GeoTIFFs), and one task per input on the workers writes that input's cloud
-(:class:`RunFinish`: forestseg's classes, density classes, the report's samples). What the submitter holds is
-the tables and bounded samples, whatever the number of points.
+(:class:`RunFinish`: forestseg's classes, density classes, the report's samples). The trees' rows and crowns
+go to a spool on disk, a tile at a time, and trees.csv and trees.gpkg are streamed from it: what the submitter
+holds is the tables, bounded samples and :data:`SUMMARY_COLUMNS` of each tree, whatever the number of points.
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, dtm_grid, lowest_per_c
 from ..preprocessing.height import cells_of
 from ..report.maps import in_slice, profile_slice
 from ..stages import TreesStage, run_whole
-from ..trees import TABLE_FIELDS
+from ..trees import empty_tree_table
 from ..trees.columns import stem_positions, written_trees
 from .config import build
 from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_raster_bounds, finish_folder,
@@ -285,6 +286,15 @@ def _dense_ids(ids, dense) -> tuple[np.ndarray, np.ndarray]:
     return kept, (where + 1).astype(np.int32)
 
 
+def _made_dense(rows: dict, dense) -> dict:
+    """The rows of `rows` whose tree kept a point, by their new ids 1..N, with those ids."""
+    kept, new = _dense_ids(rows["treeID"], dense)
+    order = np.argsort(new[kept], kind="stable")
+    out = {k: v[kept][order] for k, v in rows.items()}
+    out["treeID"] = new[kept][order]
+    return out
+
+
 class _TreeSpool:
     """The tiles' tree rows and crown rings, on disk one file a tile in the order of their ids, and the
     :data:`SUMMARY_COLUMNS` of every tree in memory: the submitting process holds a tile's trees at a time."""
@@ -307,24 +317,15 @@ class _TreeSpool:
             with np.load(self.folder / f"{part:06d}.npz") as archive:
                 rows = {k[4:]: archive[k] for k in archive.files if k.startswith("row.")}
                 ids, sizes, xy = archive["crown_id"], archive["crown_size"], archive["crown_xy"]
-            kept, new = _dense_ids(rows["treeID"], dense)
-            order = np.argsort(new[kept], kind="stable")
-            rows = {k: v[kept][order] for k, v in rows.items()}
-            rows["treeID"] = new[kept][order]
             kept, new = _dense_ids(ids, dense)
             rings = np.split(xy, np.cumsum(sizes)[:-1]) if len(sizes) else []
             crowns = {int(new[i]): rings[i] for i in np.flatnonzero(kept)[np.argsort(ids[kept], kind="stable")]}
-            yield rows, crowns
+            yield _made_dense(rows, dense), crowns
 
     def summary_table(self, dense) -> dict:
         if not self.summary:
-            return {n: np.zeros(0, np.int32 if n in ("treeID", "n_points") else np.float64) for n in SUMMARY_COLUMNS}
-        table = {k: np.concatenate([s[k] for s in self.summary]) for k in self.summary[0]}
-        kept, new = _dense_ids(table["treeID"], dense)
-        order = np.argsort(new[kept], kind="stable")
-        table = {k: v[kept][order] for k, v in table.items()}
-        table["treeID"] = new[kept][order]
-        return table
+            return empty_tree_table(SUMMARY_COLUMNS)
+        return _made_dense({k: np.concatenate([s[k] for s in self.summary]) for k in self.summary[0]}, dense)
 
     def write(self, work: Path, dense, crs) -> dict:
         """trees.csv and trees.gpkg, a tile at a time, as :func:`forestseg.products.run.write_trees` writes
@@ -343,8 +344,7 @@ class _TreeSpool:
                     empty = False
                     yield written
                 if empty:
-                    written = written_trees({n: np.zeros(0, np.int32 if n in ("treeID", "n_points") else np.float64)
-                                             for n in TABLE_FIELDS})
+                    written = written_trees(empty_tree_table())
                     gpkg.append("trees", {"geometry": stem_positions(written), **written})
                     yield written
 
@@ -372,11 +372,10 @@ class _Products:
         self.chm.write(products["chm"], row, col)
         self.dtm.write(products["dtm"], row, col)
         self.cover = [a + b for a, b in zip(self.cover, products["cover"])]
-        rows = products["trees"] if products["trees"] is not None else {}
-        if len(rows.get("treeID", [])) or products["crowns"]:
-            rows = {**rows, "treeID": np.asarray(rows["treeID"], np.int64) + offset} if rows else \
-                {n: np.zeros(0, np.int64 if n == "treeID" else np.float64) for n in TABLE_FIELDS}
-            self.trees.add(rows, {int(k) + offset: ring for k, ring in products["crowns"].items()})
+        rows = products["trees"] if products["trees"] is not None else empty_tree_table()
+        if len(rows["treeID"]) or products["crowns"]:
+            self.trees.add({**rows, "treeID": np.asarray(rows["treeID"], np.int64) + offset},
+                           {int(k) + offset: ring for k, ring in products["crowns"].items()})
 
 
 def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference=None, overwrite: bool = False,

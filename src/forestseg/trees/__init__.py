@@ -36,8 +36,8 @@ from .gae import GAESegmenter
 from .measure import isolated_points
 from .segment import GROUND_HEIGHT, SegmentContext, context, segment_context, segment_trees
 from .stems import STEM_BAND, find_stems
-from .table import TABLE_FIELDS, tree_table
+from .table import TABLE_FIELDS, empty_tree_table, tree_table
 
 __all__ = ["segment_trees", "GAESegmenter", "CHMSegmenter", "tree_table", "canopy_height_model", "locate_tops",
-           "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "find_stems", "isolated_points",
+           "locate_tops_points", "top_dynamics", "TABLE_FIELDS", "empty_tree_table", "find_stems", "isolated_points",
            "context", "segment_context", "SegmentContext", "STEM_BAND", "GROUND_HEIGHT"]

@@ -24,6 +24,11 @@ DBH_MAX_INNER = 0.1  # share of the section's points in the circle's inner half:
 AIRBORNE_CROWN_BASE_FROM = 2.0
 
 
+def empty_tree_table(fields=TABLE_FIELDS) -> dict:
+    """A tree table of no tree: the `fields`, integer ids and counts, float measures."""
+    return {n: np.zeros(0, np.int32 if n in ("treeID", "n_points") else np.float64) for n in fields}
+
+
 def _main_stem_points(pts: np.ndarray, h: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
     """Mask of the points of each tree's biggest stem (:func:`find_stems` on the trees' points)."""
     stem, _ = find_stems(pts, h)
