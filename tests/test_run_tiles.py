@@ -153,11 +153,11 @@ def test_trees_written_tile_by_tile_equal_the_whole_table_written_at_once(tmp_pa
     """The submitter spools each tile's trees and streams trees.csv and trees.gpkg from the spool; the files hold
     what the table of every tile, made dense and written at once, gives (the in-memory run's writer)."""
     from forestseg.products.run import rounded_table, write_trees
-    from forestseg.products.tiled import SUMMARY_COLUMNS, _TreeSpool
+    from forestseg.products.tiled import SUMMARY_COLUMNS, TreeSpool
     from forestseg.trees import TABLE_FIELDS
 
     rng = np.random.default_rng(5)
-    spool, rows_all, crowns_all, offset = _TreeSpool(tmp_path), [], {}, 0
+    spool, rows_all, crowns_all, offset = TreeSpool(tmp_path), [], {}, 0
     for n in (3, 0, 5, 2, 4):  # a tile without trees is not spooled
         rows = {name: rng.uniform(0.0, 30.0, n) for name in TABLE_FIELDS}
         rows["treeID"], rows["n_points"] = np.arange(1, n + 1) + offset, rng.integers(5, 50, n)
@@ -190,9 +190,9 @@ def test_trees_written_tile_by_tile_equal_the_whole_table_written_at_once(tmp_pa
 
 
 def test_no_tree_in_any_tile_writes_empty_tree_files(tmp_path):
-    from forestseg.products.tiled import _TreeSpool
+    from forestseg.products.tiled import TreeSpool
 
-    summary = _TreeSpool(tmp_path).write(tmp_path, [], None)
+    summary = TreeSpool(tmp_path).write(tmp_path, [], None)
     assert len(summary["treeID"]) == 0
     assert (tmp_path / "trees.csv").read_text().splitlines()[0].startswith("treeID,stem_x,stem_y")
     assert _gpkg_rows(tmp_path / "trees.gpkg")["trees"] == ([], (None, None, None, None))

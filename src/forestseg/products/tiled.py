@@ -295,7 +295,7 @@ def _made_dense(rows: dict, dense) -> dict:
     return out
 
 
-class _TreeSpool:
+class TreeSpool:
     """The tiles' tree rows and crown rings, on disk one file a tile in the order of their ids, and the
     :data:`SUMMARY_COLUMNS` of every tree in memory: the submitting process holds a tile's trees at a time."""
 
@@ -357,7 +357,7 @@ class _Products:
     vegetation's height range, the canopy cover counts; the CHM and DTM blocks go straight into their
     GeoTIFFs, the tree rows (ids made unique by the tile's offset) and crowns into the spool."""
 
-    def __init__(self, stats, chm_writer, dtm_writer, trees: _TreeSpool):
+    def __init__(self, stats, chm_writer, dtm_writer, trees: TreeSpool):
         self.stats, self.chm, self.dtm, self.trees = stats, chm_writer, dtm_writer, trees
         self.vegetation = [0, np.inf, -np.inf]
         self.cover = [0, 0]
@@ -445,7 +445,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             stats = LayerStats(stage.feature_names(), lc["width"], lc["heights"], tuple(scan["lo"]))
             spool = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="trees-", dir=work_root)))
             gathered = _Products(stats, BlockWriter(work / "chm.tif", rows, cols, xmin, ymax, cell, crs),
-                                 BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs), _TreeSpool(spool))
+                                 BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs), TreeSpool(spool))
             report_step = max(1, math.ceil(math.sqrt(rows * cols / REPORT_CELLS)), -(-max(rows, cols) // REPORT_SIDE))
             crown_grid = (xmin, ymax, -(-rows // report_step), -(-cols // report_step), cell * report_step)
             kept = kept_fields(inputs, [f for f in written_fields(config) if f != "HeightAboveGround"])
