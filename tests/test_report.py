@@ -18,7 +18,7 @@ import pytest
 
 from _data import shared_data
 from forestseg import report
-from forestseg.gis import crs_wkt, write_geotiff, write_gpkg
+from forestseg.gis import GeoPackageWriter, crs_wkt, write_geotiff, write_gpkg
 from forestseg.grid.raster import chm_grid, crown_polygons, grid_extent
 from forestseg.preprocessing import dtm_grid
 from forestseg.core.errors import MissingDimensionError
@@ -366,6 +366,31 @@ def test_gpkg_private_srs_and_plain_tables(tmp_path):
     pyogrio = pytest.importorskip("pyogrio")
     meta, _, geoms, _ = pyogrio.raw.read(path, layer="plots")
     assert pyproj.CRS.from_user_input(meta["crs"]).equals(pyproj.CRS.from_wkt(LOCAL_TM), ignore_axis_order=True)
+
+
+def test_gpkg_written_in_parts_equals_one_write_and_a_failed_write_leaves_no_file(plot, tmp_path):
+    trees, crowns = plot["trees"], plot["crowns"]
+    whole = write_gpkg(tmp_path / "whole.gpkg", {"trees": trees, "crowns": crowns}, UTM11)
+    ids = sorted(crowns)
+    with GeoPackageWriter(tmp_path / "parts.gpkg", UTM11) as gpkg:
+        for part in (slice(0, 7), slice(7, 8), slice(8, None)):
+            gpkg.append("trees", {k: np.asarray(v)[part] for k, v in trees.items()})
+            gpkg.append("crowns", {t: crowns[t] for t in ids[part]})
+
+    def content(path):
+        con = sqlite3.connect(path)
+        try:
+            return [con.execute(f"SELECT * FROM {t} ORDER BY fid").fetchall() for t in ("trees", "crowns")] + \
+                [con.execute("SELECT table_name, min_x, min_y, max_x, max_y, srs_id FROM gpkg_contents "
+                             "ORDER BY table_name").fetchall()]
+        finally:
+            con.close()
+
+    assert content(tmp_path / "parts.gpkg") == content(whole)
+    with pytest.raises(RuntimeError), GeoPackageWriter(tmp_path / "failed.gpkg", UTM11) as gpkg:
+        gpkg.append("trees", trees)
+        raise RuntimeError("the run stopped")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["parts.gpkg", "whole.gpkg"]
 
 
 # ----------------------------------------------------------------------------------------------- viewer

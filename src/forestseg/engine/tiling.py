@@ -520,7 +520,8 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         ``on_products(tile name, products, offset)`` for every tile, in key order, each once it and every
         tile before it are done (while the others run): what the stage's :class:`~forestseg.stages.TileOutput`
         made beside the points' values (None for a tile without products), read from the tile files one at a
-        time; the tile's ids are offset by `offset` before they are made dense (``summary["ids"]``: per id field the ids kept, which become 1..N).
+        time; the tile's ids are offset by `offset` before they are made dense (``summary["ids"]``: per id
+        field the ids kept, which become 1..N).
     finish : callable, default=None
         Called after `on_products`; returns the object through which every output is written
         (:func:`forestseg.engine.assemble.write_file`): ``chunk(file_index, chunk, values)`` gives the chunk

@@ -125,7 +125,7 @@ def write_gpkg(path, layers: Mapping[str, object], crs_wkt: str | None = None) -
     tables = {str(name): _layer_table(str(name), layer) for name, layer in layers.items()}
     with GeoPackageWriter(path, crs_wkt) as gpkg:
         for name, table in tables.items():
-            gpkg.append_normalised(name, *table)
+            gpkg._append_table(name, *table)
     return Path(path)
 
 
@@ -171,9 +171,9 @@ class GeoPackageWriter:
         return self
 
     def append(self, name: str, layer) -> None:
-        self.append_normalised(str(name), *_layer_table(str(name), layer))
+        self._append_table(str(name), *_layer_table(str(name), layer))
 
-    def append_normalised(self, name: str, columns: dict, geoms: list, wkb: int) -> None:
+    def _append_table(self, name: str, columns: dict, geoms: list, wkb: int) -> None:
         cur = self._con.cursor()
         safe = {k: v for k, v in columns.items() if k.lower() not in ("fid", "geom")}
         type_name = "POINT" if wkb == 1 else "POLYGON"

@@ -16,7 +16,6 @@ import contextlib
 import logging
 import math
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -443,7 +442,9 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         try:
             (work / TILED_CLOUDS).mkdir()
             stats = LayerStats(stage.feature_names(), lc["width"], lc["heights"], tuple(scan["lo"]))
-            spool = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="trees-", dir=work_root)))
+            # in the tiles' work folder: removed with it, and as stale by the next run if this one is killed
+            spool = output_files.temp_dir(work_root / "tiles" / "trees")
+            stack.callback(shutil.rmtree, spool, True)
             gathered = _Products(stats, BlockWriter(work / "chm.tif", rows, cols, xmin, ymax, cell, crs),
                                  BlockWriter(work / "dtm.tif", rows, cols, xmin, ymax, cell, crs), TreeSpool(spool))
             report_step = max(1, math.ceil(math.sqrt(rows * cols / REPORT_CELLS)), -(-max(rows, cols) // REPORT_SIDE))
