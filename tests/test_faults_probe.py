@@ -577,6 +577,12 @@ def test_a_full_disk_while_retiling_says_so_and_does_not_blame_the_input(tmp_pat
 
 
 # ----------------------------------------------------------------------------------------------- 9: signals
+def _ctrl_c_back():
+    """In the child: SIGINT as a foreground command gets it (a test runner started in the background, `cmd &`
+    in a script, hands its children SIGINT ignored, and Python keeps it ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 _SLOW_LAZ = r"""
 import io, sys, time
 import laspy
@@ -606,7 +612,7 @@ def test_a_signal_inside_the_laz_writer_exits_130_or_143(signum, code, tmp_path)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-c", _SLOW_LAZ, "voxelize", str(source), "-o", str(out / "o.laz"),
                              "--size", "0.01", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": SRC})
+                            env={**os.environ, "PYTHONPATH": SRC}, preexec_fn=_ctrl_c_back)
     assert proc.stdout.readline().strip() == "writing"
     proc.send_signal(signum)
     _, err = proc.communicate(timeout=30)
@@ -661,7 +667,7 @@ def test_ctrl_c_to_the_process_group_while_dask_workers_start_is_quiet(plot_file
     proc = subprocess.Popen([sys.executable, "-m", "forestseg", "features", str(plot_file), "-o",
                              str(tmp_path / "f.laz"), "--radius", "1", "--features", "linearity", "--tile-size", "10",
                              "--workers", "2", "-q"], stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": SRC}, start_new_session=True)
+                            env={**os.environ, "PYTHONPATH": SRC}, start_new_session=True, preexec_fn=_ctrl_c_back)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None and not _children_running(proc.pid, "spawn_main"):
         time.sleep(0.05)
