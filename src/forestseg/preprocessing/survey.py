@@ -86,16 +86,22 @@ def density_cells(lo, hi) -> tuple:
     return usable or DENSITY_CELLS[-1:]
 
 
+def _grid_shape(lo, hi, cell: float) -> tuple[int, int]:
+    """(columns along x, rows along y) of the `cell`-sized grid from `lo` that holds `hi`."""
+    return int(np.floor((hi[0] - lo[0]) / cell)) + 1, int(np.floor((hi[1] - lo[1]) / cell)) + 1
+
+
 def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
     """The keys (unique, sorted) of the `cell`-sized cells from `lo` that hold a point of `xy`; the keys of
     any part of a cloud whose bounds are `lo`, `hi` can be united."""
     cells = np.floor((xy - lo) / cell).astype(np.int64)
-    return np.unique(cells[:, 0] * (int(np.floor((hi[1] - lo[1]) / cell)) + 1) + cells[:, 1])
+    return np.unique(cells[:, 0] * _grid_shape(lo, hi, cell)[1] + cells[:, 1])
 
 
 def grid_size(lo, hi, cell: float) -> int:
     """How many keys :func:`occupied_cells` can give over the bounds `lo`, `hi`."""
-    return (int(np.floor((hi[0] - lo[0]) / cell)) + 1) * (int(np.floor((hi[1] - lo[1]) / cell)) + 1)
+    nx, ny = _grid_shape(lo, hi, cell)
+    return nx * ny
 
 
 class CellBitmap:
