@@ -658,8 +658,15 @@ def profile_figure(result: LayersResult):
     centre = (hs["z_min"] + hs["z_max"]) / 2.0
     cols = min(4, max(1, len(names)))
     rows = max(1, math.ceil(len(names) / cols))
-    fig = Figure(figsize=(3.0 * cols, 4.0 * rows), layout="constrained")
+    width, height = 3.0 * cols, 4.0 * rows
+    fig = Figure(figsize=(width, height))
     FigureCanvasAgg(fig)
+    # margins fixed in inches: equal panels need no layout engine, and the constrained one took two thirds of
+    # the time of each of the figure's three renderings (png, svg, the report's png)
+    bottom, top, gap = 0.45, 0.65, 0.6  # inches: tick labels, the titles, tick labels and a title between rows
+    panel = (height - bottom - top - gap * (rows - 1)) / rows
+    fig.subplots_adjust(left=0.75 / width, right=1 - 0.25 / width, bottom=bottom / height, top=1 - top / height,
+                        wspace=0.16, hspace=gap / panel)
     axes = fig.subplots(rows, cols, squeeze=False, sharey=True)
     for ax, name in zip(axes.ravel(), names):
         ax.plot(hs[name], centre, marker=".", lw=1.0)
