@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from forestseg.core.errors import EmptyCloudError, InputError, InvalidParameterError
+from forestseg.features import geometric
 from forestseg.features.geometric import FEATURE_NAMES, PAPER_FEATURES, compute_features
 
 try:
@@ -122,6 +123,48 @@ def _lattice(n=11):
     i, j = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float), indexing="ij")
     return i.ravel(), j.ravel()
 
+
+
+def _dense_cloud(lattice: bool, origin=(12.5, 45.25, 7.75)):
+    """A blob of 900 points, 300-400 of them within 0.6 m of each (the cells' sums path); with `lattice`, points
+    on the borders of thirds of 0.6 m and at exactly 0.6 m from each other, some doubled."""
+    blob = np.random.default_rng(5).normal(0.0, 0.35, (900, 3))
+    parts = [blob]
+    if lattice:
+        g = np.arange(-3, 4) * 0.2
+        grid = np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3)
+        parts += [grid, grid[:20]]
+    return np.vstack(parts) + origin
+
+
+@pytest.mark.parametrize("split", [2, 3, 4])
+def test_whole_cell_sums_match_the_brute_force_reference(split, monkeypatch):
+    monkeypatch.setattr(geometric, "DENSE_SPLITS", ((0.0, split),))
+    xyz = _dense_cloud(lattice=False)
+    ours = compute_features(xyz, 0.6, FEATURE_NAMES)
+    ref = reference_features(xyz, 0.6)
+    assert ours["number_of_neighbors"].mean() > 250  # most neighbours come from whole cells
+    for name in FEATURE_NAMES:
+        a, b = np.asarray(ours[name], dtype=np.float64), ref[name]
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=f"{name}: NaN pattern")
+        ok = ~np.isnan(b)
+        np.testing.assert_allclose(a[ok], b[ok], rtol=1e-7, atol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize("split", [2, 3, 4])
+def test_whole_cell_sums_find_the_walks_neighbours_on_cell_borders(split, monkeypatch):
+    xyz = _dense_cloud(lattice=True, origin=(512_345.0, 5_123_456.0, 310.0))  # survey coordinates
+    monkeypatch.setattr(geometric, "DENSE_SPLITS", ())
+    walked = compute_features(xyz, 0.6, FEATURE_NAMES)
+    monkeypatch.setattr(geometric, "DENSE_SPLITS", ((0.0, split),))
+    summed = compute_features(xyz, 0.6, FEATURE_NAMES)
+    np.testing.assert_array_equal(summed["number_of_neighbors"], walked["number_of_neighbors"])
+    for name in FEATURE_NAMES[:-1]:
+        a, b = summed[name], walked[name]
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=f"{name}: NaN pattern")
+        ok = ~np.isnan(b)
+        # a cell's offset from a point at 5e6 m is known to ~1e-9 m: far below the fields' float32 (1.2e-4)
+        np.testing.assert_allclose(a[ok], b[ok], rtol=1e-6, atol=1e-8, err_msg=name)
 
 def test_horizontal_plane_and_boundary_inclusion():
     i, j = _lattice()
@@ -353,18 +396,20 @@ def _run_cloudcompare(xyz, r, tmp_path):
 
 
 @pytest.mark.parametrize(
-    "clip, radius, crop",
+    "folder, clip, radius, crop",
     [
-        ("ALS_Clip.laz", 1.0, None),
+        ("spanner_4platforms", "ALS_Clip.laz", 1.0, None),
         # the full 391k-point UAS clip takes CloudCompare ~75 s on 2 cores: a 10 m x 8 m crop (~63k points)
-        ("UAS_Clip.laz", 0.5, ((8.0, 8.0), (18.0, 16.0))),
+        ("spanner_4platforms", "UAS_Clip.laz", 0.5, ((8.0, 8.0), (18.0, 16.0))),
+        # TLS, ~1,500 neighbours a point (55k points): the whole cells' sums (dense_feature_kernel)
+        ("treeiso", "LPine1_demo.laz", 0.5, ((8.0, 5.0), (10.0, 7.0))),
     ],
 )
-def test_agrees_with_cloudcompare(clip, radius, crop, tmp_path):
+def test_agrees_with_cloudcompare(folder, clip, radius, crop, tmp_path):
     if shutil.which("CloudCompare") is None:
         pytest.skip("CloudCompare is not on PATH")
     laspy = pytest.importorskip("laspy")
-    path = shared_data("spanner_4platforms", clip)
+    path = shared_data(folder, clip)
     xyz = laspy.read(path).xyz
     xyz = xyz - xyz.min(axis=0)
     if crop is not None:
@@ -388,7 +433,8 @@ def test_agrees_with_cloudcompare(clip, radius, crop, tmp_path):
         frac = agree.mean()
         frac_inner = agree[~boundary].mean()
         report.append(f"{name}: {frac:.4%} (off the r boundary {frac_inner:.4%})")
-        assert frac >= 0.99, report[-1]
+        # in a dense cloud many points have a neighbour within float32 rounding of r (the LPine1 crop: a fifth)
+        assert frac >= 0.99 - boundary.mean(), report[-1]
         # undefined at the same points, except where float32 can move a neighbour across the sphere
         assert not ((nan_a != nan_b) & ~boundary).any(), name
         # off the boundary the only differences are CC's float32 plane normals when l3 ~ l2 (a few 1e-5)

@@ -26,7 +26,9 @@ and ``roughness`` is NaN (CC: distance along x) where the other neighbours all c
 
 CloudCompare stores coordinates as float32; this module works in float64 throughout, with every neighbour
 offset taken relative to the query point, so results agree with CC to float32 precision except for points
-lying within float32 rounding of the sphere boundary.
+lying within float32 rounding of the sphere boundary. In dense clouds the sums of a cell lying wholly inside a
+point's sphere are taken as a whole (kept relative to the cell's centre, then shifted to the point): the same
+neighbours, the sums to about 1e-9 of the walk's.
 """
 from __future__ import annotations
 
@@ -108,9 +110,13 @@ _DBL_EPS = float(np.finfo(np.float64).eps)  # CC: std::numeric_limits<double>::e
 _FLT_EPS = float(np.finfo(np.float32).eps)  # CC: ZERO_TOLERANCE = FLT_EPSILON
 
 _BITS = 21  # bits per axis in a cell key
-_MAX_CELLS_PER_AXIS = (1 << _BITS) - 3  # leaves room for the +1 neighbour cell
+_MAX_CELLS_PER_AXIS = (1 << _BITS) - 6  # leaves room for the neighbour cells, up to 4 away (a quarter of r)
 _CELL_MARGIN = 1e-8  # cell size slightly above r so that rounding can never hide a neighbour 2 cells away
 _BLOCK_POINTS = 4096  # points per parallel work item
+# Cells of a half or a third of the radius (dense_feature_kernel) from these mean neighbour counts up, where
+# whole cells' sums cost less than walking their points (LPine1's TLS plot, 2,000 neighbours at 0.5 m: 20 s ->
+# 9 s; the break-even near 200)
+DENSE_SPLITS = ((250.0, 2), (1500.0, 3))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -367,6 +373,140 @@ def feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, bl
                                 need_eig)
 
 
+@njit(parallel=True, cache=True)
+def _cell_moments(sxyz, cell_start, cell_ix, cell_iy, cell_iz, lo, cell):
+    """Per cell: its points' sums of (x - c), (y - c), ... and of the products, c the cell's centre."""
+    ncell = len(cell_start) - 1
+    mom = np.zeros((ncell, 9))
+    for c in prange(ncell):
+        ox = lo[0] + (cell_ix[c] + 0.5) * cell
+        oy = lo[1] + (cell_iy[c] + 0.5) * cell
+        oz = lo[2] + (cell_iz[c] + 0.5) * cell
+        for i in range(cell_start[c], cell_start[c + 1]):
+            dx = sxyz[i, 0] - ox
+            dy = sxyz[i, 1] - oy
+            dz = sxyz[i, 2] - oz
+            mom[c, 0] += dx
+            mom[c, 1] += dy
+            mom[c, 2] += dz
+            mom[c, 3] += dx * dx
+            mom[c, 4] += dy * dy
+            mom[c, 5] += dz * dz
+            mom[c, 6] += dx * dy
+            mom[c, 7] += dx * dz
+            mom[c, 8] += dy * dz
+    return mom
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def dense_feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, lo, cell, reach,
+                         r2, inside2, outside2, mom, slot, out, counts, vdens_coef, need_eig):
+    """feature_kernel on cells of a fraction of the radius: a cell whose box lies wholly within the radius of
+    the point adds its sums (shifted from its centre to the point), one wholly beyond it is skipped, and only
+    the cells the sphere's surface crosses are walked point by point."""
+    nblocks = len(block_start) - 1
+    shift_x = np.int64(2 * _BITS)
+    shift_y = np.int64(_BITS)
+    side = 2 * reach + 1
+    for b in prange(nblocks):
+        lo_r = np.empty(side * side, dtype=np.int64)
+        hi_r = np.empty(side * side, dtype=np.int64)
+        for c in range(block_start[b], block_start[b + 1]):
+            ix = cell_ix[c]
+            iy = cell_iy[c]
+            iz = cell_iz[c]
+            izlo = iz - reach if iz >= reach else 0
+            nr = 0
+            # the cells (ix+dx, iy+dy, iz-reach..iz+reach) are consecutive in key order: one cell range each
+            for dx in range(-reach, reach + 1):
+                jx = ix + dx
+                if jx < 0:
+                    continue
+                for dy in range(-reach, reach + 1):
+                    jy = iy + dy
+                    if jy < 0:
+                        continue
+                    base = (jx << shift_x) | (jy << shift_y)
+                    a = np.searchsorted(ukeys, base | izlo)
+                    e = np.searchsorted(ukeys, base | (iz + reach), side="right")
+                    if e > a:
+                        lo_r[nr] = a
+                        hi_r[nr] = e
+                        nr += 1
+            for i in range(cell_start[c], cell_start[c + 1]):
+                px = sxyz[i, 0]
+                py = sxyz[i, 1]
+                pz = sxyz[i, 2]
+                n = 0
+                sx = 0.0
+                sy = 0.0
+                sz = 0.0
+                sxx = 0.0
+                syy = 0.0
+                szz = 0.0
+                sxy = 0.0
+                sxz = 0.0
+                syz = 0.0
+                for k in range(nr):
+                    # the column's nearest and farthest horizontal distances from the point, once for its cells
+                    x0 = lo[0] + cell_ix[lo_r[k]] * cell - px
+                    y0 = lo[1] + cell_iy[lo_r[k]] * cell - py
+                    x1 = x0 + cell
+                    y1 = y0 + cell
+                    nx = x0 if x0 > 0.0 else (-x1 if x1 < 0.0 else 0.0)
+                    ny = y0 if y0 > 0.0 else (-y1 if y1 < 0.0 else 0.0)
+                    near2 = nx * nx + ny * ny
+                    if near2 > outside2:
+                        continue
+                    fx = max(-x0, x1)
+                    fy = max(-y0, y1)
+                    far2 = fx * fx + fy * fy
+                    ox = x0 + 0.5 * cell
+                    oy = y0 + 0.5 * cell
+                    for q in range(lo_r[k], hi_r[k]):
+                        z0 = lo[2] + cell_iz[q] * cell - pz
+                        z1 = z0 + cell
+                        nz = z0 if z0 > 0.0 else (-z1 if z1 < 0.0 else 0.0)
+                        if near2 + nz * nz > outside2:
+                            continue
+                        fz = max(-z0, z1)
+                        if far2 + fz * fz <= inside2:
+                            m = cell_start[q + 1] - cell_start[q]
+                            oz = z0 + 0.5 * cell
+                            mx = mom[q, 0]
+                            my = mom[q, 1]
+                            mz = mom[q, 2]
+                            n += m
+                            sx += mx + m * ox
+                            sy += my + m * oy
+                            sz += mz + m * oz
+                            sxx += mom[q, 3] + 2.0 * ox * mx + m * ox * ox
+                            syy += mom[q, 4] + 2.0 * oy * my + m * oy * oy
+                            szz += mom[q, 5] + 2.0 * oz * mz + m * oz * oz
+                            sxy += mom[q, 6] + ox * my + oy * mx + m * ox * oy
+                            sxz += mom[q, 7] + ox * mz + oz * mx + m * ox * oz
+                            syz += mom[q, 8] + oy * mz + oz * my + m * oy * oz
+                            continue
+                        for j in range(cell_start[q], cell_start[q + 1]):
+                            dx_ = sxyz[j, 0] - px
+                            dy_ = sxyz[j, 1] - py
+                            dz_ = sxyz[j, 2] - pz
+                            if dx_ * dx_ + dy_ * dy_ + dz_ * dz_ <= r2:
+                                n += 1
+                                sx += dx_
+                                sy += dy_
+                                sz += dz_
+                                sxx += dx_ * dx_
+                                syy += dy_ * dy_
+                                szz += dz_ * dz_
+                                sxy += dx_ * dy_
+                                sxz += dx_ * dz_
+                                syz += dy_ * dz_
+                dst = order[i]
+                counts[dst] = n
+                _point_features(n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz, slot, out, dst, vdens_coef,
+                                need_eig)
+
 # ----------------------------------------------------------------------------------------------------------
 # public API
 # ----------------------------------------------------------------------------------------------------------
@@ -446,11 +586,11 @@ def _gather_rows(xyz, order):
     return out
 
 
-def _build_grid(xyz: np.ndarray, radius: float):
-    """Sort the points into cells of size >= radius; return everything the kernel needs."""
+def _build_grid(xyz: np.ndarray, radius: float, split: int = 1):
+    """Sort the points into cells of size >= radius / split; return everything the kernels need."""
     lo = xyz.min(axis=0)
     extent = float((xyz.max(axis=0) - lo).max())
-    cell = max(radius * (1.0 + _CELL_MARGIN), extent / _MAX_CELLS_PER_AXIS * (1.0 + _CELL_MARGIN))
+    cell = max(radius / split * (1.0 + _CELL_MARGIN), extent / _MAX_CELLS_PER_AXIS * (1.0 + _CELL_MARGIN))
     keys = _cell_keys(xyz, lo, 1.0 / cell, _MAX_CELLS_PER_AXIS - 1)
     order = np.argsort(keys, kind="stable")  # stable: the result does not depend on the sort implementation
     skeys = keys[order]
@@ -468,7 +608,8 @@ def _build_grid(xyz: np.ndarray, radius: float):
     targets = np.arange(_BLOCK_POINTS, len(xyz), _BLOCK_POINTS)
     cuts = np.searchsorted(cell_start[1:], targets, side="left") + 1
     block_start = np.unique(np.concatenate(([0], cuts, [len(ukeys)]))).astype(np.int64)
-    return sxyz, order.astype(np.int64, copy=False), ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start
+    return (sxyz, order.astype(np.int64, copy=False), ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start,
+            lo, cell)
 
 
 # Work refused up front: more neighbour pairs than this (all points' neighbourhoods together) is hours of
@@ -551,7 +692,7 @@ def compute_features(xyz, radius, features=None, n_jobs=None, *, strict: bool = 
 
 
 def _features(xyz, r, names, threads, n, strict):
-    check_neighbor_work(xyz, r, "features")
+    mean = check_neighbor_work(xyz, r, "features")
 
     wanted = [FEATURE_NAMES.index(name) for name in names]
     slot = np.full(len(FEATURE_NAMES), -1, dtype=np.int64)
@@ -560,7 +701,13 @@ def _features(xyz, r, names, threads, n, strict):
         slot[f] = row
     need_eig = any(f in _EIGEN_FEATURES for f in float_ids)
 
-    sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start = _build_grid(xyz, r)
+    split = max((k for least, k in DENSE_SPLITS if mean >= least), default=1)
+    sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, lo, cell = _build_grid(xyz, r, split)
+    if split > 1:
+        mom = _cell_moments(sxyz, cell_start, cell_ix, cell_iy, cell_iz, lo, cell)
+        reach = int(math.ceil(r / cell))
+        slack = 1e-7 * r + 1e-6  # box corners and cells rounded: such cells are walked point by point
+        inside2, outside2 = max(r - slack, 0.0) ** 2, (r + slack) ** 2
     out = np.empty((len(float_ids), n), dtype=np.float64)
     counts = np.empty(n, dtype=np.int64)
     vdens_coef = 4.0 / 3.0 * math.pi * r ** 3
@@ -572,8 +719,13 @@ def _features(xyz, r, names, threads, n, strict):
     shown = progress_bar(total=n, desc="features", unit="point") if n >= PROGRESS_POINTS else None
     with numba.parallel_chunksize(1):
         for first in range(0, nblocks, step):
-            feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz,
-                    block_start[first:first + step + 1], r * r, slot, out, counts, vdens_coef, need_eig)
+            blocks = block_start[first:first + step + 1]
+            if split > 1:
+                dense_feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, blocks, lo, cell,
+                                     reach, r * r, inside2, outside2, mom, slot, out, counts, vdens_coef, need_eig)
+            else:
+                feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, blocks, r * r, slot, out,
+                               counts, vdens_coef, need_eig)
             if shown is not None:
                 last = block_start[min(first + step, nblocks)]
                 shown.update(int(cell_start[last] - cell_start[block_start[first]]))
