@@ -61,6 +61,26 @@ def test_run_writes_every_product_and_refuses_to_overwrite(small_plot, tmp_path,
     assert "another run's results" in capsys.readouterr().err
 
 
+
+def test_the_in_memory_run_gives_the_feature_kernel_every_thread(small_plot, tmp_path, monkeypatch):
+    """Over tiles each worker takes one core's share; in memory the run's features take them all, as the
+    features verb does."""
+    from forestseg.features.geometric import kernel_threads
+    from forestseg.layers import vegetation
+
+    threads, compute = [], vegetation.compute_features
+
+    def recording(*args, **kwargs):
+        threads.append(kwargs.get("n_jobs"))
+        return compute(*args, **kwargs)
+
+    monkeypatch.setattr(vegetation, "compute_features", recording)
+    plot, _, config = small_plot
+    assert main(["run", str(plot), "-o", str(tmp_path / "out"), "--config", str(config), "-q"]) == 0
+    assert threads == [kernel_threads()]
+    vegetation.vegetation_layers(io.read(plot), 0.5, min_points=200, quiet=True)
+    assert threads[1:] in ([None], [kernel_threads()])  # None: compute_features' every thread
+
 def test_run_with_a_broken_config_leaves_nothing(small_plot, tmp_path, capsys):
     plot, _, _ = small_plot
     bad = tmp_path / "bad.toml"

@@ -532,6 +532,11 @@ def feature_names(features) -> tuple[str, ...]:
     return tuple(names)
 
 
+def kernel_threads() -> int:
+    """The threads compute_features runs on with ``n_jobs=None``: every thread numba has."""
+    return _check_n_jobs(None)
+
+
 def _check_n_jobs(n_jobs) -> int:
     max_threads = numba.config.NUMBA_NUM_THREADS
     if n_jobs is None or n_jobs == -1:

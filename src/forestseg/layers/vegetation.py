@@ -430,7 +430,7 @@ class LayerStats:
         return density
 
 
-def region_features(xyz, radius, names, n_jobs=1):
+def region_features(xyz, radius, names, n_jobs=None):
     """compute_features, also where no point of a (small) region has 3 neighbours (not strict: a sparse
     region is no mistake) or there is no point at all."""
     if len(xyz) == 0:
@@ -451,7 +451,7 @@ class PointLayers:
 
 
 def point_layers(xyz: np.ndarray, cls: np.ndarray, height: np.ndarray, radius: float, names, heights,
-                 n_jobs: int = 1) -> PointLayers:
+                 n_jobs: int | None = None) -> PointLayers:
     """Features on the vegetation points (neither ground, 2, nor noise, 7 / 18, with a height) and the layer of
     every point; the one code path of :func:`vegetation_layers` and of the tiled stage."""
     veg_idx = np.flatnonzero(vegetation_mask(cls, height))

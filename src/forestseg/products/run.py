@@ -33,7 +33,7 @@ from ..core import outputs as output_files
 from ..core.cloud import PointCloud
 from ..core.fields import INPUT_SUFFIX, settle_inputs, stash_inputs
 from ..core.progress import Progress
-from ..features.geometric import written_features
+from ..features.geometric import kernel_threads, written_features
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from ..core.version import __version__
 from ..engine.retile import peak_mb
@@ -225,12 +225,13 @@ def height_stage(config: dict, decided: Survey):
     return HeightStage(decided, config["ground"]["dtm_cell"])
 
 
-def layers_stage(resolved: dict, lowest: float = 0.0):
+def layers_stage(resolved: dict, lowest: float = 0.0, n_jobs: int = 1):
     """The run's per-point layers (:class:`forestseg.stages.LayersStage`) from the resolved configuration; the
-    cloud it sees has heights already (no ground margin)."""
+    cloud it sees has heights already (no ground margin). `n_jobs`: the feature kernel's threads (a tile's
+    worker has one core's share, the in-memory run every core)."""
     lc, fc = resolved["layers"], resolved["features"]
     return LayersStage(float(fc["radius"]), tuple(fc["features"]), tuple(lc["heights"]), lc["height_ref"],
-                       float(lowest), 0.0)
+                       float(lowest), 0.0, n_jobs)
 
 
 def _valid_values(cloud: PointCloud, features) -> tuple:
@@ -371,7 +372,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
         lc, fc = resolved["layers"], resolved["features"]
         # the layers stage on the whole cloud as one region, the tables from its accumulators (as over tiles)
         lowest = lowest_z(cloud.xyz[:, 2], cls) if lc["height_ref"] == "lowest" else 0.0
-        values = run_whole(layers_stage(resolved, lowest), cloud)
+        values = run_whole(layers_stage(resolved, lowest, kernel_threads()), cloud)
         values.pop("classification")  # unchanged: the cloud has ground classes and heights
         cloud = cloud.with_fields(**values)
         stats = LayerStats(fc["features"], lc["width"], lc["heights"], tuple(cloud.xyz[:, :2].min(axis=0)))
