@@ -232,8 +232,9 @@ def _eigh3(a00, a11, a22, a01, a02, a12):
 # the kernel
 # ----------------------------------------------------------------------------------------------------------
 @njit(cache=True)
-def _point_features(n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz, slot, out, dst, vdens_coef, need_eig):
-    """Write the requested features of one point (sums are relative to the query point)."""
+def _point_features(sums, slot, out, dst, vdens_coef, need_eig):
+    """Write the requested features of one point from its count and sums (relative to the point: _walk's)."""
+    n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz = sums
     nan = np.nan
     if slot[_VDENS] >= 0:
         out[slot[_VDENS], dst] = n / vdens_coef
@@ -306,71 +307,77 @@ def _point_features(n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz, slot, out, dst,
         out[slot[_ROUGH], dst] = value
 
 
+NO_SUMS = (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # a point's count and sums before any neighbour
+
+
+@njit(cache=True)
+def _column_ranges(ukeys, ix, iy, iz, reach, lo_r, hi_r):
+    """Into lo_r, hi_r: the ranges of `ukeys` holding the cells (ix + dx, iy + dy, iz - reach .. iz + reach) for
+    |dx|, |dy| <= reach (consecutive in key order: one range per column); returns how many there are."""
+    shift_x = np.int64(2 * _BITS)
+    shift_y = np.int64(_BITS)
+    izlo = iz - reach if iz >= reach else 0
+    nr = 0
+    for dx in range(-reach, reach + 1):
+        jx = ix + dx
+        if jx < 0:
+            continue
+        for dy in range(-reach, reach + 1):
+            jy = iy + dy
+            if jy < 0:
+                continue
+            base = (jx << shift_x) | (jy << shift_y)
+            a = np.searchsorted(ukeys, base | izlo)
+            e = np.searchsorted(ukeys, base | (iz + reach), side="right")
+            if e > a:
+                lo_r[nr] = a
+                hi_r[nr] = e
+                nr += 1
+    return nr
+
+
+@njit(cache=True)
+def _walk(sxyz, first, last, px, py, pz, r2, sums):
+    """`sums` (count, sums of the offsets from (px, py, pz) and of their products) with the points first..last
+    lying within the radius (squared: r2)."""
+    n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz = sums
+    for j in range(first, last):
+        dx = sxyz[j, 0] - px
+        dy = sxyz[j, 1] - py
+        dz = sxyz[j, 2] - pz
+        if dx * dx + dy * dy + dz * dz <= r2:
+            n += 1
+            sx += dx
+            sy += dy
+            sz += dz
+            sxx += dx * dx
+            syy += dy * dy
+            szz += dz * dz
+            sxy += dx * dy
+            sxz += dx * dz
+            syz += dy * dz
+    return n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_iz, block_start, r2, slot, out, counts,
             vdens_coef, need_eig):
     nblocks = len(block_start) - 1
-    shift_x = np.int64(2 * _BITS)
-    shift_y = np.int64(_BITS)
     for b in prange(nblocks):
         lo_r = np.empty(9, dtype=np.int64)
         hi_r = np.empty(9, dtype=np.int64)
         for c in range(block_start[b], block_start[b + 1]):
-            ix = cell_ix[c]
-            iy = cell_iy[c]
-            iz = cell_iz[c]
-            izlo = iz - 1 if iz > 0 else iz
-            nr = 0
-            # the 3 cells (ix+dx, iy+dy, iz-1..iz+1) are consecutive in key order: one point range each
-            for dx in range(-1, 2):
-                jx = ix + dx
-                if jx < 0:
-                    continue
-                for dy in range(-1, 2):
-                    jy = iy + dy
-                    if jy < 0:
-                        continue
-                    base = (jx << shift_x) | (jy << shift_y)
-                    a = np.searchsorted(ukeys, base | izlo)
-                    e = np.searchsorted(ukeys, base | (iz + 1), side="right")
-                    if e > a:
-                        lo_r[nr] = cell_start[a]
-                        hi_r[nr] = cell_start[e]
-                        nr += 1
+            nr = _column_ranges(ukeys, cell_ix[c], cell_iy[c], cell_iz[c], 1, lo_r, hi_r)
             for i in range(cell_start[c], cell_start[c + 1]):
                 px = sxyz[i, 0]
                 py = sxyz[i, 1]
                 pz = sxyz[i, 2]
-                n = 0
-                sx = 0.0
-                sy = 0.0
-                sz = 0.0
-                sxx = 0.0
-                syy = 0.0
-                szz = 0.0
-                sxy = 0.0
-                sxz = 0.0
-                syz = 0.0
-                for k in range(nr):
-                    for j in range(lo_r[k], hi_r[k]):
-                        dx_ = sxyz[j, 0] - px
-                        dy_ = sxyz[j, 1] - py
-                        dz_ = sxyz[j, 2] - pz
-                        if dx_ * dx_ + dy_ * dy_ + dz_ * dz_ <= r2:
-                            n += 1
-                            sx += dx_
-                            sy += dy_
-                            sz += dz_
-                            sxx += dx_ * dx_
-                            syy += dy_ * dy_
-                            szz += dz_ * dz_
-                            sxy += dx_ * dy_
-                            sxz += dx_ * dz_
-                            syz += dy_ * dz_
+                sums = NO_SUMS
+                for k in range(nr):  # every point of the column's 3 cells
+                    sums = _walk(sxyz, cell_start[lo_r[k]], cell_start[hi_r[k]], px, py, pz, r2, sums)
                 dst = order[i]
-                counts[dst] = n
-                _point_features(n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz, slot, out, dst, vdens_coef,
-                                need_eig)
+                counts[dst] = sums[0]
+                _point_features(sums, slot, out, dst, vdens_coef, need_eig)
 
 
 @njit(parallel=True, cache=True)
@@ -405,48 +412,17 @@ def dense_feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_
     the point adds its sums (shifted from its centre to the point), one wholly beyond it is skipped, and only
     the cells the sphere's surface crosses are walked point by point."""
     nblocks = len(block_start) - 1
-    shift_x = np.int64(2 * _BITS)
-    shift_y = np.int64(_BITS)
     side = 2 * reach + 1
     for b in prange(nblocks):
         lo_r = np.empty(side * side, dtype=np.int64)
         hi_r = np.empty(side * side, dtype=np.int64)
         for c in range(block_start[b], block_start[b + 1]):
-            ix = cell_ix[c]
-            iy = cell_iy[c]
-            iz = cell_iz[c]
-            izlo = iz - reach if iz >= reach else 0
-            nr = 0
-            # the cells (ix+dx, iy+dy, iz-reach..iz+reach) are consecutive in key order: one cell range each
-            for dx in range(-reach, reach + 1):
-                jx = ix + dx
-                if jx < 0:
-                    continue
-                for dy in range(-reach, reach + 1):
-                    jy = iy + dy
-                    if jy < 0:
-                        continue
-                    base = (jx << shift_x) | (jy << shift_y)
-                    a = np.searchsorted(ukeys, base | izlo)
-                    e = np.searchsorted(ukeys, base | (iz + reach), side="right")
-                    if e > a:
-                        lo_r[nr] = a
-                        hi_r[nr] = e
-                        nr += 1
+            nr = _column_ranges(ukeys, cell_ix[c], cell_iy[c], cell_iz[c], reach, lo_r, hi_r)
             for i in range(cell_start[c], cell_start[c + 1]):
                 px = sxyz[i, 0]
                 py = sxyz[i, 1]
                 pz = sxyz[i, 2]
-                n = 0
-                sx = 0.0
-                sy = 0.0
-                sz = 0.0
-                sxx = 0.0
-                syy = 0.0
-                szz = 0.0
-                sxy = 0.0
-                sxz = 0.0
-                syz = 0.0
+                n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz = NO_SUMS
                 for k in range(nr):
                     # the column's nearest and farthest horizontal distances from the point, once for its cells
                     x0 = lo[0] + cell_ix[lo_r[k]] * cell - px
@@ -470,42 +446,30 @@ def dense_feature_kernel(sxyz, order, ukeys, cell_start, cell_ix, cell_iy, cell_
                         if near2 + nz * nz > outside2:
                             continue
                         fz = max(-z0, z1)
-                        if far2 + fz * fz <= inside2:
-                            m = cell_start[q + 1] - cell_start[q]
-                            oz = z0 + 0.5 * cell
-                            mx = mom[q, 0]
-                            my = mom[q, 1]
-                            mz = mom[q, 2]
-                            n += m
-                            sx += mx + m * ox
-                            sy += my + m * oy
-                            sz += mz + m * oz
-                            sxx += mom[q, 3] + 2.0 * ox * mx + m * ox * ox
-                            syy += mom[q, 4] + 2.0 * oy * my + m * oy * oy
-                            szz += mom[q, 5] + 2.0 * oz * mz + m * oz * oz
-                            sxy += mom[q, 6] + ox * my + oy * mx + m * ox * oy
-                            sxz += mom[q, 7] + ox * mz + oz * mx + m * ox * oz
-                            syz += mom[q, 8] + oy * mz + oz * my + m * oy * oz
+                        if far2 + fz * fz > inside2:  # the sphere's surface crosses the cell
+                            n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz = _walk(
+                                sxyz, cell_start[q], cell_start[q + 1], px, py, pz, r2,
+                                (n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz))
                             continue
-                        for j in range(cell_start[q], cell_start[q + 1]):
-                            dx_ = sxyz[j, 0] - px
-                            dy_ = sxyz[j, 1] - py
-                            dz_ = sxyz[j, 2] - pz
-                            if dx_ * dx_ + dy_ * dy_ + dz_ * dz_ <= r2:
-                                n += 1
-                                sx += dx_
-                                sy += dy_
-                                sz += dz_
-                                sxx += dx_ * dx_
-                                syy += dy_ * dy_
-                                szz += dz_ * dz_
-                                sxy += dx_ * dy_
-                                sxz += dx_ * dz_
-                                syz += dy_ * dz_
+                        m = cell_start[q + 1] - cell_start[q]
+                        oz = z0 + 0.5 * cell
+                        mx = mom[q, 0]
+                        my = mom[q, 1]
+                        mz = mom[q, 2]
+                        n += m
+                        sx += mx + m * ox
+                        sy += my + m * oy
+                        sz += mz + m * oz
+                        sxx += mom[q, 3] + 2.0 * ox * mx + m * ox * ox
+                        syy += mom[q, 4] + 2.0 * oy * my + m * oy * oy
+                        szz += mom[q, 5] + 2.0 * oz * mz + m * oz * oz
+                        sxy += mom[q, 6] + ox * my + oy * mx + m * ox * oy
+                        sxz += mom[q, 7] + ox * mz + oz * mx + m * ox * oz
+                        syz += mom[q, 8] + oy * mz + oz * my + m * oy * oz
                 dst = order[i]
                 counts[dst] = n
-                _point_features(n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz, slot, out, dst, vdens_coef,
-                                need_eig)
+                _point_features((n, sx, sy, sz, sxx, syy, szz, sxy, sxz, syz), slot, out, dst, vdens_coef, need_eig)
+
 
 # ----------------------------------------------------------------------------------------------------------
 # public API
