@@ -61,7 +61,6 @@ def test_run_writes_every_product_and_refuses_to_overwrite(small_plot, tmp_path,
     assert "another run's results" in capsys.readouterr().err
 
 
-
 def test_the_in_memory_run_gives_the_feature_kernel_every_thread(small_plot, tmp_path, monkeypatch):
     """Over tiles each worker takes one core's share; in memory the run's features take them all, as the
     features verb does."""
@@ -80,6 +79,7 @@ def test_the_in_memory_run_gives_the_feature_kernel_every_thread(small_plot, tmp
     assert threads == [kernel_threads()]
     vegetation.vegetation_layers(io.read(plot), 0.5, min_points=200, quiet=True)
     assert threads[1:] in ([None], [kernel_threads()])  # None: compute_features' every thread
+
 
 def test_run_with_a_broken_config_leaves_nothing(small_plot, tmp_path, capsys):
     plot, _, _ = small_plot

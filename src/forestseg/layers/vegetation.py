@@ -661,8 +661,7 @@ def profile_figure(result: LayersResult):
     width, height = 3.0 * cols, 4.0 * rows
     fig = Figure(figsize=(width, height))
     FigureCanvasAgg(fig)
-    # margins fixed in inches: equal panels need no layout engine, and the constrained one took two thirds of
-    # the time of each of the figure's three renderings (png, svg, the report's png)
+    # margins fixed in inches: equal panels need no layout engine, the costliest part of drawing the figure
     bottom, top, gap = 0.45, 0.65, 0.6  # inches: tick labels, the titles, tick labels and a title between rows
     panel = (height - bottom - top - gap * (rows - 1)) / rows
     fig.subplots_adjust(left=0.75 / width, right=1 - 0.25 / width, bottom=bottom / height, top=1 - top / height,
