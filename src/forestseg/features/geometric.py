@@ -113,9 +113,8 @@ _BITS = 21  # bits per axis in a cell key
 _MAX_CELLS_PER_AXIS = (1 << _BITS) - 6  # leaves room for the neighbour cells, up to 4 away (a quarter of r)
 _CELL_MARGIN = 1e-8  # cell size slightly above r so that rounding can never hide a neighbour 2 cells away
 _BLOCK_POINTS = 4096  # points per parallel work item
-# Cells of a half or a third of the radius (dense_feature_kernel) from these mean neighbour counts up, where
-# whole cells' sums cost less than walking their points (LPine1's TLS plot, 2,000 neighbours at 0.5 m: 20 s ->
-# 9 s; the break-even near 200)
+# Cells of a half or a third of the radius (dense_feature_kernel) from these mean neighbour counts up: there
+# whole cells' sums cost less than walking their points (benchmarks/features_dense.py)
 DENSE_SPLITS = ((250.0, 2), (1500.0, 3))
 
 
