@@ -368,7 +368,7 @@ def test_gpkg_private_srs_and_plain_tables(tmp_path):
     assert pyproj.CRS.from_user_input(meta["crs"]).equals(pyproj.CRS.from_wkt(LOCAL_TM), ignore_axis_order=True)
 
 
-def test_gpkg_written_in_parts_equals_one_write_and_a_failed_write_leaves_no_file(plot, tmp_path):
+def test_gpkg_written_in_parts_equals_one_write_and_a_failed_write_leaves_no_file(plot, tmp_path, monkeypatch):
     trees, crowns = plot["trees"], plot["crowns"]
     whole = write_gpkg(tmp_path / "whole.gpkg", {"trees": trees, "crowns": crowns}, UTM11)
     ids = sorted(crowns)
@@ -390,6 +390,32 @@ def test_gpkg_written_in_parts_equals_one_write_and_a_failed_write_leaves_no_fil
     with pytest.raises(RuntimeError), GeoPackageWriter(tmp_path / "failed.gpkg", UTM11) as gpkg:
         gpkg.append("trees", trees)
         raise RuntimeError("the run stopped")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["parts.gpkg", "whole.gpkg"]
+
+    opened = sqlite3.connect
+
+    class FullDisk:  # the GeoPackage's first table is written, its second one no longer fits
+        def __init__(self, path):
+            self.con, self.statements = opened(path), 0
+
+        def cursor(self):
+            return self
+
+        def execute(self, sql, *args):
+            self.statements += 1
+            if self.statements > 3:
+                raise sqlite3.OperationalError("database or disk is full")
+            return self.con.execute(sql, *args)
+
+        def executemany(self, sql, rows):
+            return self.con.executemany(sql, rows)
+
+        def close(self):
+            self.con.close()
+
+    monkeypatch.setattr(sqlite3, "connect", FullDisk)
+    with pytest.raises(sqlite3.OperationalError), GeoPackageWriter(tmp_path / "full.gpkg", UTM11):
+        pass
     assert sorted(p.name for p in tmp_path.iterdir()) == ["parts.gpkg", "whole.gpkg"]
 
 

@@ -143,8 +143,20 @@ class GeoPackageWriter:
         self.srs_id = srs[0] if srs else -1
         self._atomic = atomic_path(self.path)
         tmp = self._atomic.__enter__()
-        tmp.unlink()  # sqlite3 must create the file itself
-        self._con = sqlite3.connect(str(tmp))
+        self._con = None
+        try:
+            tmp.unlink()  # sqlite3 must create the file itself
+            self._con = sqlite3.connect(str(tmp))
+            self._create_metadata(srs)
+        except BaseException as failure:  # the temporary file goes too, as from a failed block
+            if self._con is not None:
+                self._con.close()
+            self._atomic.__exit__(type(failure), failure, failure.__traceback__)
+            raise
+        return self
+
+    def _create_metadata(self, srs) -> None:
+        """The GeoPackage's own tables: its reference systems, contents and geometry columns."""
         cur = self._con.cursor()
         cur.execute("PRAGMA application_id = 1196444487")  # 'GPKG'
         cur.execute("PRAGMA user_version = 10200")
@@ -168,7 +180,6 @@ class GeoPackageWriter:
             uk_gc_table_name UNIQUE (table_name), CONSTRAINT fk_gc_tn FOREIGN KEY (table_name) REFERENCES
             gpkg_contents(table_name), CONSTRAINT fk_gc_srs FOREIGN KEY (srs_id) REFERENCES
             gpkg_spatial_ref_sys (srs_id))""")
-        return self
 
     def append(self, name: str, layer) -> None:
         self._append_table(str(name), *_layer_table(str(name), layer))
