@@ -3,7 +3,7 @@
 import numpy as np
 
 from forestseg.preprocessing.survey import (CellBitmap, DENSITY_CELLS, SurveyScan, density_from_cells, grid_size,
-                                            occupied_cells, point_density)
+                                            occupied_cells, occupied_cells_by_size, point_density)
 
 
 def test_bitmap_of_parts_counts_the_union_of_their_cells():
@@ -48,3 +48,16 @@ def test_a_survey_scanned_in_parts_measures_the_whole_clouds_density():
     assert density == round(density_from_cells(len(xyz), expected)[0], 2)
     assert np.isclose(density, point_density(xyz)[0], rtol=1e-3)
     assert 15 < density < 25  # the patches hold 22 points per m², the bounding box 1.7
+
+
+def test_cells_by_size_equal_each_size_counted_on_the_points():
+    rng = np.random.default_rng(8)
+    lo = np.array([512_345.25, 5_401_234.5])  # survey coordinates
+    hi = lo + [300.0, 170.0]
+    xy = lo + rng.uniform(0, 1, (30000, 2)) * (hi - lo)
+    xy[:2000] = lo + np.floor(xy[:2000] - lo)  # points on the borders of the 1 m cells (and of every coarser one)
+    xy[2000:2100] = hi
+    xy[2100:2150] = lo - [3.0, 0.5]  # off the bounds: keys the bitmap leaves out, the same at every size
+    cells = DENSITY_CELLS + (3.0,)  # 3 m is no power of two times 1 m: counted on the points
+    for cell, keys in occupied_cells_by_size(xy, lo, hi, cells).items():
+        assert np.array_equal(keys, occupied_cells(xy, lo, hi, cell)), cell

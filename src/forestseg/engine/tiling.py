@@ -368,8 +368,8 @@ class _Manifest:
 
     def save(self):
         with io.atomic_path(self.path) as tmp:
-            Path(tmp).write_text(json.dumps({"config": self.config, "indexed": self.indexed, "done": self.done},
-                                            indent=1))
+            # no indent: json's C encoder (an indented dump is encoded in Python, ~15 ms for 150 tiles, at every task)
+            Path(tmp).write_text(json.dumps({"config": self.config, "indexed": self.indexed, "done": self.done}))
 
 
 # glibc's allocator in the local workers: blocks under 64 MB from the heap, and up to 256 MB of freed heap

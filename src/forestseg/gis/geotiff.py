@@ -86,7 +86,11 @@ class BlockWriter:
         self.rasterio = require_package("rasterio", "writing GeoTIFF")
         self.path, self.nodata = Path(path), float(nodata)
         self.profile = _profile(self.rasterio, int(rows), int(cols), xmin, ymax, cell_size(cell), crs_wkt, nodata)
+        # the scratch uncompressed: a tile's block rarely fills whole GeoTIFF blocks, and a compressed block is read
+        # back, decompressed and compressed again by every tile that touches it (the COG is compressed once)
         self.profile.update(tiled=True, blockxsize=256, blockysize=256, BIGTIFF="IF_SAFER")
+        for key in ("compress", "predictor"):
+            self.profile.pop(key, None)
         self.scratch = self.path.with_name(f".{self.path.name}.blocks.tif")
         # no .aux.xml beside the files; GDAL's block cache (5 % of the machine's memory by default) kept small
         self.env = dict(GDAL_PAM_ENABLED="NO", GDAL_CACHEMAX=BLOCK_CACHE_MB)

@@ -98,6 +98,27 @@ def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
     return np.unique(cells[:, 0] * _grid_shape(lo, hi, cell)[1] + cells[:, 1])
 
 
+def occupied_cells_by_size(xy: np.ndarray, lo, hi, cells) -> dict:
+    """:func:`occupied_cells` for each of `cells` (m), from one pass over the points: a size that is the finest
+    times a power of two gets its cells from the finest's occupied ones (floor division of their indices: a
+    division by a power of two is exact in floating point, so the keys are those of the points themselves)."""
+    fine = min(cells)
+    index = np.floor((xy - lo) / fine).astype(np.int64)
+    fine_rows = _grid_shape(lo, hi, fine)[1]
+    keys, first = np.unique(index[:, 0] * fine_rows + index[:, 1], return_index=True)
+    col, row = index[first].T  # not from the keys: a point off the bounds has a negative index
+    out = {}
+    for cell in cells:
+        factor = cell / fine
+        if factor == 1.0:
+            out[cell] = keys
+        elif factor == int(factor) and int(factor) & (int(factor) - 1) == 0:
+            out[cell] = np.unique((col // int(factor)) * _grid_shape(lo, hi, cell)[1] + row // int(factor))
+        else:
+            out[cell] = occupied_cells(xy, lo, hi, cell)
+    return out
+
+
 def grid_size(lo, hi, cell: float) -> int:
     """How many keys :func:`occupied_cells` can give over the bounds `lo`, `hi`."""
     nx, ny = _grid_shape(lo, hi, cell)
@@ -217,8 +238,8 @@ class SurveyScan:
         lowest points; the density counts every point the file does not call noise)."""
         signal = ~np.isin(classes, NOISE_CLASSES)
         self.n_signal += int(signal.sum())
-        for cell, occupied in self.occupied.items():
-            occupied.add(occupied_cells(xyz[signal, :2], self.lo, self.hi, cell))
+        for cell, keys in occupied_cells_by_size(xyz[signal, :2], self.lo, self.hi, tuple(self.occupied)).items():
+            self.occupied[cell].add(keys)
         ground = bool(np.any(classes == GROUND))
         self.has_ground[index] |= ground
         self.has_height[index] = has_height

@@ -25,8 +25,13 @@ def crown_adjacency(cells: np.ndarray) -> np.ndarray:
                  (cells[:-1, :-1], cells[1:, 1:]), (cells[:-1, 1:], cells[1:, :-1])):
         touch = (a != b) & (a > 0) & (b > 0)
         pairs.append(np.column_stack([a[touch], b[touch]]))
-    pairs = np.vstack(pairs) if pairs else np.zeros((0, 2), np.int64)
-    return np.unique(np.sort(pairs, axis=1), axis=0) if len(pairs) else pairs.reshape(0, 2)
+    pairs = np.sort(np.vstack(pairs).astype(np.int64), axis=1)
+    if not len(pairs):
+        return pairs.reshape(0, 2)
+    # one integer per pair: numpy's unique of rows sorts them as records, many times slower
+    span = int(pairs[:, 1].max()) + 1
+    keys = np.unique(pairs[:, 0] * span + pairs[:, 1])
+    return np.column_stack([keys // span, keys % span])
 
 
 def crown_colours(cells: np.ndarray, n_colours: int = len(CROWN_PALETTE)) -> dict[int, int]:
@@ -45,12 +50,16 @@ def crown_colours(cells: np.ndarray, n_colours: int = len(CROWN_PALETTE)) -> dic
     else:
         dst, starts = np.zeros(0, np.int64), np.zeros(len(ids) + 1, np.int64)
     degree = np.diff(starts)
-    colour = np.full(len(ids), -1, np.int64)
-    for node in np.argsort(-degree, kind="stable"):  # a loop over trees, not cells: thousands at most
-        used = colour[dst[starts[node]:starts[node + 1]]]
-        free = np.setdiff1d(np.arange(n_colours), used)
-        colour[node] = free[0] if len(free) else np.bincount(used[used >= 0], minlength=n_colours).argmin()
-    return {int(t): int(colour[index[int(t)]]) for t in ids}
+    colour = [-1] * len(ids)
+    neighbours, bounds = dst.tolist(), starts.tolist()
+    # a loop over trees, not cells, on Python lists: a numpy call per tree costs more than the tree's few neighbours
+    for node in np.argsort(-degree, kind="stable").tolist():
+        used = [colour[j] for j in neighbours[bounds[node]:bounds[node + 1]]]
+        free = next((c for c in range(n_colours) if c not in used), None)
+        if free is None:  # every colour beside it: the one its neighbours use least
+            free = min(range(n_colours), key=used.count)
+        colour[node] = free
+    return {int(t): colour[index[int(t)]] for t in ids}
 
 
 def crown_image(cells: np.ndarray, chm: np.ndarray | None) -> np.ndarray:
