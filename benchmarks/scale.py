@@ -32,6 +32,7 @@ seen), each worker's peak (tiling.worker_peak_mb), read amplification when repor
 """
 import argparse
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -190,6 +191,7 @@ def forestseg_run(paths, tile_size, workers, root):
     cmd = [exe, "run", *map(str, paths), "-o", str(out), *tiling, "--quiet"]
     log = out.with_name("stderr.txt")
     peak_rss = peak_hwm = 0.0
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     with open(log, "wb") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
@@ -204,6 +206,9 @@ def forestseg_run(paths, tile_size, workers, root):
             peak_hwm = max(peak_hwm, mem.get("VmHWM", 0.0))
             time.sleep(0.2)
     seconds = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # the command and every process it waited for (the local cluster's nannies and workers)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     tiling = {}
     if proc.returncode == 0 and (out / "config.toml").exists():
         with open(out / "config.toml", "rb") as handle:
@@ -211,7 +216,7 @@ def forestseg_run(paths, tile_size, workers, root):
     lines = log.read_text(errors="replace").strip().splitlines() if proc.returncode else []
     shutil.rmtree(out.parent, ignore_errors=True)
     return {"s": seconds, "rc": proc.returncode, "error": lines[-1] if lines else "", "tiling": tiling,
-            "submitter_mb": max(peak_rss, peak_hwm), "sampled_rss_mb": peak_rss, "hwm_mb": peak_hwm}
+            "submitter_mb": max(peak_rss, peak_hwm), "sampled_rss_mb": peak_rss, "hwm_mb": peak_hwm, "cpu_s": cpu}
 
 
 RUN_HEADER = ("| run | files | M points | tiles | workers | s | k pts/s | k pts/s/worker | submitter peak MB "
@@ -240,7 +245,8 @@ def run_row(label, n_files, points, workers, result):
           f"{_k(points / s)} | {_k(points / s / workers)} | {result['submitter_mb']:.0f} "
           f"({result['sampled_rss_mb']:.0f} / {result['hwm_mb']:.0f}) | {key('worker_peak_mb', '.0f')} | "
           f"{key('read_amplification', '.2f')} |", flush=True)
-    PHASES.append((f"{label}, {n_files} files, {workers} workers", result["tiling"].get("seconds", {})))
+    PHASES.append((f"{label}, {n_files} files, {workers} workers",
+                   {**result["tiling"].get("seconds", {}), "cpu": round(result["cpu_s"], 1)}))
 
 
 def survey_rows(args, rows, root):
@@ -290,7 +296,7 @@ def survey_rows(args, rows, root):
             result = forestseg_run(paths, tile, workers, root)
             run_row(f"workers, {size:g} m files, {tile:g} m tiles", len(paths), points, workers, result)
             if not result["rc"]:
-                times[workers] = result["s"]
+                times[workers] = result["s"], result["cpu_s"]
     for label, seconds in PHASES:
         print(f"phases of {label} (s): " + ", ".join(f"{k} {v:g}" for k, v in seconds.items() if k != "cluster"),
               flush=True)
@@ -299,8 +305,13 @@ def survey_rows(args, rows, root):
         print(f"submitter peak RSS by file count: " + ", ".join(f"{n}: {mb:.0f} MB" for n, mb in peaks.items())
               + f"; {hi} files / {lo}: {peaks[hi] / peaks[lo]:.2f} x (target <= 1.25)", flush=True)
     if len(times) == 2:
-        print(f"2 workers vs 1: {times[1]:.1f} s / {times[2]:.1f} s = {times[1] / times[2]:.2f} x speedup "
-              f"(target >= 1.8)", flush=True)
+        (one, cpu_one), (two, cpu_two) = times[1], times[2]
+        print(f"2 workers vs 1: {one:.1f} s / {two:.1f} s = {one / two:.2f} x speedup (target >= 1.8)", flush=True)
+        # however the work is spread, the cores cannot finish the 2-worker run's CPU seconds sooner than this
+        cores = os.cpu_count() or 1
+        print(f"CPU seconds: 1 worker {cpu_one:.1f} ({cpu_one / one:.2f} cores busy on average), 2 workers "
+              f"{cpu_two:.1f} ({cpu_two / two:.2f} of {cores}); the most speedup {cores} cores allow this work: "
+              f"{one:.1f} / ({cpu_two:.1f} / {cores}) = {one * cores / cpu_two:.2f} x", flush=True)
 
 
 def in_process_features(paths, radius, out):
