@@ -72,6 +72,10 @@ def test_chunked_read_equals_full_read(tmp_path):
     whole = io.read(path)
     assert np.array_equal(np.vstack([c.xyz for c in chunks]), whole.xyz)
     assert np.array_equal(np.concatenate([c["treeID"] for c in chunks]), whole["treeID"])
+    named = list(io.iter_chunks(path, chunk_size=300, fields=("classification",)))
+    assert all(set(c.attrs) == {"classification"} for c in named)
+    assert np.array_equal(np.vstack([c.xyz for c in named]), whole.xyz)
+    assert np.array_equal(np.concatenate([c["classification"] for c in named]), whole["classification"])
 
 
 def test_failed_write_leaves_no_file(tmp_path, monkeypatch):

@@ -60,4 +60,7 @@ def test_cells_by_size_equal_each_size_counted_on_the_points():
     xy[2100:2150] = lo - [3.0, 0.5]  # off the bounds: keys the bitmap leaves out, the same at every size
     cells = DENSITY_CELLS + (3.0,)  # 3 m is no power of two times 1 m: counted on the points
     for cell, keys in occupied_cells_by_size(xy, lo, hi, cells).items():
-        assert np.array_equal(keys, occupied_cells(xy, lo, hi, cell)), cell
+        index = np.floor((xy - lo) / cell).astype(np.int64)
+        expected = np.unique(index[:, 0] * (int((hi[1] - lo[1]) // cell) + 1) + index[:, 1])
+        assert np.array_equal(keys, expected), cell
+        assert np.array_equal(occupied_cells(xy, lo, hi, cell), expected), cell

@@ -368,7 +368,7 @@ class _Manifest:
 
     def save(self):
         with io.atomic_path(self.path) as tmp:
-            # no indent: json's C encoder (an indented dump is encoded in Python, ~15 ms for 150 tiles, at every task)
+            # no indent: json encodes an indented dump in Python, and the manifest is saved at every finished task
             Path(tmp).write_text(json.dumps({"config": self.config, "indexed": self.indexed, "done": self.done}))
 
 

@@ -27,12 +27,13 @@ def _las_error(path: Path, error: Exception) -> InputError:
     return InputError(f"{path}: not a readable LAS/LAZ file ({message})")
 
 
-def las_to_cloud(points, header, path: Path) -> PointCloud:
-    """A PointCloud from laspy point records (missing "no data" values as NaN), with `header` attached."""
+def las_to_cloud(points, header, path: Path, fields=None) -> PointCloud:
+    """A PointCloud from laspy point records (missing "no data" values as NaN), with `header` attached; only the
+    dimensions named in `fields` besides the coordinates, when given."""
     attrs = {}
     no_data = extra_no_data(header)
     for name in points.point_format.dimension_names:
-        if name not in _XYZ_RAW:
+        if name not in _XYZ_RAW and (fields is None or name in fields):
             values = np.asarray(points[name]).copy()
             if name in no_data:  # "no data" reads as missing: NaN (integers become float64 to hold it)
                 missing = values == no_data[name]
@@ -65,9 +66,11 @@ def read_las(path: Path) -> PointCloud:
     return las_to_cloud(las.points, las.header, path)
 
 
-def iter_chunks(path, chunk_size: int = 2_000_000, start: int = 0, stop: int | None = None) -> Iterator[PointCloud]:
+def iter_chunks(path, chunk_size: int = 2_000_000, start: int = 0, stop: int | None = None,
+                fields=None) -> Iterator[PointCloud]:
     """Read a LAS/LAZ file piece by piece, for files larger than memory: the points ``start:stop`` (a LAZ
-    file is entered at the compressed chunk holding `start`, through its chunk table)."""
+    file is entered at the compressed chunk holding `start`, through its chunk table); only the dimensions
+    named in `fields` besides the coordinates, when given."""
     import laspy
 
     path = Path(path)
@@ -86,7 +89,7 @@ def iter_chunks(path, chunk_size: int = 2_000_000, start: int = 0, stop: int | N
                 if len(points) == 0:
                     break
                 left -= len(points)
-                yield las_to_cloud(points, reader.header, path)
+                yield las_to_cloud(points, reader.header, path, fields)
     except InputError:
         raise
     except Exception as error:

@@ -95,7 +95,14 @@ def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
     """The keys (unique, sorted) of the `cell`-sized cells from `lo` that hold a point of `xy`; the keys of
     any part of a cloud whose bounds are `lo`, `hi` can be united."""
     cells = np.floor((xy - lo) / cell).astype(np.int64)
-    return np.unique(cells[:, 0] * _grid_shape(lo, hi, cell)[1] + cells[:, 1])
+    return _unique(cells[:, 0] * _grid_shape(lo, hi, cell)[1] + cells[:, 1])
+
+
+def _unique(keys: np.ndarray) -> np.ndarray:
+    """np.unique of integer keys by a sort (numpy sorts integers by radix; its unique hashes them, ~20 x slower
+    for a million keys)."""
+    keys = np.sort(keys)
+    return keys[np.r_[True, keys[1:] != keys[:-1]]] if len(keys) else keys
 
 
 def occupied_cells_by_size(xy: np.ndarray, lo, hi, cells) -> dict:
@@ -103,17 +110,22 @@ def occupied_cells_by_size(xy: np.ndarray, lo, hi, cells) -> dict:
     times a power of two gets its cells from the finest's occupied ones (floor division of their indices: a
     division by a power of two is exact in floating point, so the keys are those of the points themselves)."""
     fine = min(cells)
-    index = np.floor((xy - lo) / fine).astype(np.int64)
-    fine_rows = _grid_shape(lo, hi, fine)[1]
-    keys, first = np.unique(index[:, 0] * fine_rows + index[:, 1], return_index=True)
-    col, row = index[first].T  # not from the keys: a point off the bounds has a negative index
+    if not len(xy):
+        return {cell: np.zeros(0, np.int64) for cell in cells}
+    # columns apart: numpy reduces a contiguous column many times faster than an axis of (n, 2)
+    ix, iy = (np.floor((xy[:, a] - lo[a]) / fine).astype(np.int64) for a in (0, 1))
+    # the occupied fine cells as (column, row), counted on indices shifted to start at 0 (a point off the bounds
+    # has a negative index, which a key of the grid's own rows would mix with another cell's)
+    x0, y0 = ix.min(), iy.min()
+    span = int(iy.max() - y0) + 1
+    col, row = np.divmod(_unique((ix - x0) * span + (iy - y0)), span)
+    col, row = col + x0, row + y0
     out = {}
     for cell in cells:
         factor = cell / fine
-        if factor == 1.0:
-            out[cell] = keys
-        elif factor == int(factor) and int(factor) & (int(factor) - 1) == 0:
-            out[cell] = np.unique((col // int(factor)) * _grid_shape(lo, hi, cell)[1] + row // int(factor))
+        if factor == int(factor) and int(factor) & (int(factor) - 1) == 0:
+            step = int(factor)
+            out[cell] = _unique((col // step) * _grid_shape(lo, hi, cell)[1] + row // step)
         else:
             out[cell] = occupied_cells(xy, lo, hi, cell)
     return out

@@ -604,10 +604,13 @@ def scan_part(job: dict) -> dict:
     scan: the outliers are judged per chunk)."""
     scan = SurveyScan(job["lo"], job["hi"], job["n_inputs"])
     lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
-    for chunk in io.iter_chunks(job["path"], job["chunk_points"], job["start"], job["stop"]):
-        lo, hi = np.minimum(lo, chunk.xyz[:, :2].min(axis=0)), np.maximum(hi, chunk.xyz[:, :2].max(axis=0))
+    # the classes are all the scan reads of a point besides its coordinates
+    for chunk in io.iter_chunks(job["path"], job["chunk_points"], job["start"], job["stop"], ("classification",)):
+        if len(chunk):  # a column at a time: numpy reduces a contiguous column many times faster than an axis
+            x, y = np.ascontiguousarray(chunk.xyz[:, 0]), np.ascontiguousarray(chunk.xyz[:, 1])
+            lo, hi = np.minimum(lo, [x.min(), y.min()]), np.maximum(hi, [x.max(), y.max()])
         classes = np.asarray(chunk.attrs.get("classification", np.zeros(len(chunk), np.uint8)))
-        has_height = "HeightAboveGround" in chunk.attrs
+        has_height = "HeightAboveGround" in chunk.header.point_format.dimension_names
         found = None  # the lowest points are looked at only where the chunk has no ground and no heights
         if not (has_height or np.any(classes == GROUND)):
             found = _found_noise(chunk, flag_outliers(chunk, job["outliers"]))
