@@ -23,6 +23,13 @@ def cell_keys(coords: np.ndarray, size: float):
     return key, dims
 
 
+def unique_keys(keys: np.ndarray) -> np.ndarray:
+    """np.unique of integer keys, by a sort: numpy sorts integers by radix, and its unique hashes them, several
+    times slower for a million keys."""
+    keys = np.sort(keys)
+    return keys[np.r_[True, keys[1:] != keys[:-1]]] if len(keys) else keys
+
+
 def cell_components(key: np.ndarray, dims: np.ndarray, offsets) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Connected components of the occupied cells (keys) under the given neighbour offsets, numbered in the
     order of their first cell in key order.

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..core.errors import InvalidParameterError
 from ..core.params import AUTO
+from ..grid.cells import unique_keys
 from .classes import GROUND, NOISE_CLASSES
 from .ground import lowest_per_cell, terrain_plane
 
@@ -95,14 +96,7 @@ def occupied_cells(xy: np.ndarray, lo, hi, cell: float) -> np.ndarray:
     """The keys (unique, sorted) of the `cell`-sized cells from `lo` that hold a point of `xy`; the keys of
     any part of a cloud whose bounds are `lo`, `hi` can be united."""
     cells = np.floor((xy - lo) / cell).astype(np.int64)
-    return _unique(cells[:, 0] * _grid_shape(lo, hi, cell)[1] + cells[:, 1])
-
-
-def _unique(keys: np.ndarray) -> np.ndarray:
-    """np.unique of integer keys by a sort (numpy sorts integers by radix; its unique hashes them, ~20 x slower
-    for a million keys)."""
-    keys = np.sort(keys)
-    return keys[np.r_[True, keys[1:] != keys[:-1]]] if len(keys) else keys
+    return unique_keys(cells[:, 0] * _grid_shape(lo, hi, cell)[1] + cells[:, 1])
 
 
 def occupied_cells_by_size(xy: np.ndarray, lo, hi, cells) -> dict:
@@ -118,14 +112,14 @@ def occupied_cells_by_size(xy: np.ndarray, lo, hi, cells) -> dict:
     # has a negative index, which a key of the grid's own rows would mix with another cell's)
     x0, y0 = ix.min(), iy.min()
     span = int(iy.max() - y0) + 1
-    col, row = np.divmod(_unique((ix - x0) * span + (iy - y0)), span)
+    col, row = np.divmod(unique_keys((ix - x0) * span + (iy - y0)), span)
     col, row = col + x0, row + y0
     out = {}
     for cell in cells:
         factor = cell / fine
         if factor == int(factor) and int(factor) & (int(factor) - 1) == 0:
             step = int(factor)
-            out[cell] = _unique((col // step) * _grid_shape(lo, hi, cell)[1] + row // step)
+            out[cell] = unique_keys((col // step) * _grid_shape(lo, hi, cell)[1] + row // step)
         else:
             out[cell] = occupied_cells(xy, lo, hi, cell)
     return out

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..grid.cells import unique_keys
+
 #: Crown colours: qualitative and distinct side by side (neighbouring crowns never share one, see
 #: :func:`crown_colours`); Okabe-Ito and Tableau hues, no grey (grey is the CHM).
 CROWN_PALETTE = np.array([(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (148, 103, 189),
@@ -30,7 +32,7 @@ def crown_adjacency(cells: np.ndarray) -> np.ndarray:
         return pairs.reshape(0, 2)
     # one integer per pair: numpy's unique of rows sorts them as records, many times slower
     span = int(pairs[:, 1].max()) + 1
-    keys = np.unique(pairs[:, 0] * span + pairs[:, 1])
+    keys = unique_keys(pairs[:, 0] * span + pairs[:, 1])
     return np.column_stack([keys // span, keys % span])
 
 
@@ -40,7 +42,6 @@ def crown_colours(cells: np.ndarray, n_colours: int = len(CROWN_PALETTE)) -> dic
     a crown with `n_colours` or more coloured neighbours can repeat one of theirs."""
     ids = np.unique(cells[cells > 0])
     pairs = crown_adjacency(cells)
-    index = {int(t): i for i, t in enumerate(ids)}
     if len(pairs):
         both = np.vstack([pairs, pairs[:, ::-1]])
         both = both[np.argsort(both[:, 0], kind="stable")]
@@ -59,7 +60,7 @@ def crown_colours(cells: np.ndarray, n_colours: int = len(CROWN_PALETTE)) -> dic
         if free is None:  # every colour beside it: the one its neighbours use least
             free = min(range(n_colours), key=used.count)
         colour[node] = free
-    return {int(t): colour[index[int(t)]] for t in ids}
+    return dict(zip(ids.tolist(), colour))
 
 
 def crown_image(cells: np.ndarray, chm: np.ndarray | None) -> np.ndarray:
