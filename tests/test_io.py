@@ -58,6 +58,35 @@ def test_new_fields_keep_the_las_version_and_format_and_everything(tmp_path):
     assert any(v.user_id == "forestseg" and v.record_data == b"\x01\x02" for v in back.header.vlrs)
 
 
+@pytest.mark.parametrize("point_format, version", [(1, "1.2"), (3, "1.2"), (6, "1.4"), (8, "1.4")])
+def test_bit_fields_are_written_exactly_and_values_that_do_not_fit_refused(tmp_path, point_format, version):
+    from laspy.point.dims import DimensionKind
+
+    rng = np.random.default_rng(point_format)
+    n = 400
+    header = laspy.LasHeader(point_format=point_format, version=version)
+    header.add_extra_dim(laspy.ExtraBytesParams("amplitude", np.uint16, scales=np.array([0.5]), offsets=[1.0]))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = rng.uniform(0, 50, (3, n))
+    bits = {d.name: d.num_bits for d in las.point_format.dimensions if d.kind == DimensionKind.BitField}
+    assert {"return_number", "number_of_returns", "synthetic", "withheld"} <= set(bits)
+    for name, width in bits.items():  # every value a field can hold, so that one field's bits spill into none
+        las[name] = rng.integers(0, 2**width, n)
+    las.amplitude = rng.integers(0, 200, n) * 0.5 + 1.0
+    las.write(str(tmp_path / "in.las"))
+    cloud = io.read(tmp_path / "in.las")
+    back = laspy.read(str(io.write(cloud.with_fields(treeID=np.arange(n, dtype=np.int32)), tmp_path / "out.laz")))
+    source = laspy.read(str(tmp_path / "in.las"))
+    for name in [*bits, "classification", "amplitude"]:
+        np.testing.assert_array_equal(np.asarray(back[name]), np.asarray(source[name]), err_msg=name)
+    np.testing.assert_array_equal(back.treeID, np.arange(n))
+    for name, value in (("return_number", 2 ** bits["return_number"]), ("synthetic", 2), ("classification", 300),
+                        ("user_data", -1), ("classification", 2.5)):
+        with pytest.raises(InputError, match=f"{name}"):
+            io.write(cloud.with_fields(**{name: np.full(n, value)}), tmp_path / "bad.laz")
+    assert not (tmp_path / "bad.laz").exists()
+
+
 def test_existing_field_is_replaced_with_its_new_type(tmp_path):
     cloud = io.read(io.write(_cloud(), tmp_path / "a.laz"))
     cloud = cloud.with_fields(treeID=np.full(len(cloud), 7, dtype=np.int64))

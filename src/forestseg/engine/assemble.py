@@ -106,7 +106,7 @@ def write_file(job: dict) -> dict:
     ``job["dense"]``) into ``job["out"]``, through ``job["finish"]`` (None: the values added as they are).
     Returns the finish object's result for this file."""
     file_index, merged = job["file_index"], Path(job["merged_dir"])
-    dense = {n: np.asarray(ids, dtype=np.int64) for n, ids in job["dense"].items()}
+    new_ids = {n: _lookup(np.asarray(ids, dtype=np.int64)) for n, ids in job["dense"].items()}
     finish = job.get("finish")
 
     def read(name, start, stop):  # mapped for one chunk only: the file's arrays never all in memory
@@ -118,10 +118,9 @@ def write_file(job: dict) -> dict:
         for chunk in io.iter_chunks(job["path"], job["chunk_size"]):
             stop = start + len(chunk)
             part = {n: read(n, start, stop) for n in job["fields"]}
-            for field, ids in dense.items():
+            for field, lookup in new_ids.items():
                 if field in part:
-                    column = part[field]
-                    part[field] = np.where(column > 0, np.searchsorted(ids, column) + 1, 0).astype(column.dtype)
+                    part[field] = lookup[part[field]].astype(part[field].dtype)
             yield finish.chunk(file_index, chunk, part) if finish is not None else chunk.with_fields(**part)
             start = stop
 
@@ -130,6 +129,14 @@ def write_file(job: dict) -> dict:
         (merged / f"{file_index}.{n}.npy").unlink(missing_ok=True)
     return {"file": file_index, "result": finish.result() if finish is not None else None,
             "worker_peak_mb": peak_mb()}
+
+
+def _lookup(ids: np.ndarray) -> np.ndarray:
+    """The new id of every old id up to the largest of `ids` (sorted, without 0): ``ids[i]`` -> i + 1, others
+    (0 among them) -> 0; a gather per chunk instead of a binary search per point."""
+    lookup = np.zeros(int(ids[-1]) + 1 if len(ids) else 1, np.int32)
+    lookup[ids] = np.arange(1, len(ids) + 1)
+    return lookup
 
 
 def dense_ids(merged: list[dict]) -> dict:

@@ -159,15 +159,21 @@ def _las_header_for(cloud: PointCloud):
 
 
 def _las_record(cloud: PointCloud, header, where):
+    """The point record of `cloud` for `header`, written into laspy's structured array directly: a LAS bit
+    field (return number, classification flags...) is packed with the others of its byte at once, instead
+    of laspy's read-modify-write of the byte per field (a third of a tiled run's write phase)."""
     import laspy
 
     record = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=header)
+    array = record.array
     raw = np.round((cloud.xyz - header.offsets) / header.scales)
     if len(cloud) and (raw.min() < -(2**31) or raw.max() >= 2**31):
         raise InputError(f"{where}: coordinates do not fit the LAS scale/offset of the source file")
     for axis, name in enumerate(_XYZ_RAW):
-        record[name] = raw[:, axis].astype(np.int32)
+        array[name] = raw[:, axis]
     target = set(record.point_format.dimension_names)
+    bit_fields = record.sub_fields_dict  # name -> (the byte's field, SubField(name, mask))
+    packed: dict[str, np.ndarray] = {}
     no_data = extra_no_data(cloud.header)
     for name, values in cloud.attrs.items():
         if name in _XYZ_RAW:  # laspy's raw coordinates: written from cloud.xyz only
@@ -177,13 +183,25 @@ def _las_record(cloud: PointCloud, header, where):
         if name == "scan_angle_rank" and "scan_angle" in target and name not in target:
             # degrees to LAS 1.4 units of 0.006 degree, refused (not wrapped) outside int16
             steps = np.round(np.asarray(values, dtype=np.float64) / 0.006)
-            record["scan_angle"] = _fitting(steps, np.dtype(np.int16), name, where)
+            array["scan_angle"] = _fitting(steps, np.dtype(np.int16), name, where)
+        elif name in bit_fields:
+            byte, sub = bit_fields[name]
+            dtype = array.dtype[byte]
+            values = _fitting(values, dtype, name, where)
+            shift = (sub.mask & -sub.mask).bit_length() - 1
+            if len(values) and int(values.max()) > sub.mask >> shift:  # laspy's bound (classification 0-31 < 6)
+                raise InputError(f"{where}: field {name!r} does not fit LAS (value {int(values.max())} is greater "
+                                 f"than allowed (max: {sub.mask >> shift}))")
+            bits = values.astype(dtype, copy=False) << dtype.type(shift)
+            packed[byte] = packed[byte] | bits if byte in packed else bits
         elif name in target:
-            values = _fitting(values, np.asarray(record[name]).dtype, name, where)
-            try:
+            dim = record.point_format.dimension_by_name(name)
+            if not dim.is_standard and dim.is_scaled:  # extra bytes with a scale: laspy scales them
                 record[name] = values
-            except OverflowError as error:  # laspy's bound on bit fields (classification 0-31 in formats < 6)
-                raise InputError(f"{where}: field {name!r} does not fit LAS ({error})") from None
+                continue
+            array[name] = _fitting(values, array.dtype[name], name, where)
+    for byte, bits in packed.items():
+        array[byte] = bits
     return record
 
 
