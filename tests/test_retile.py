@@ -6,10 +6,11 @@ import pytest
 
 from forestseg import io
 from forestseg.cli.main import main
-from forestseg.engine.retile import file_parts, index_file, region_of, tiles_holding
+from forestseg.engine.retile import file_parts, index_file
+from forestseg.engine.tilegrid import TileGrid
 from forestseg.testing.synth import make_plot
 from forestseg.stages import FeaturesStage
-from forestseg.engine.tiling import read_region, read_tile, run_tiled, scan_inputs, tile_keys
+from forestseg.engine.tiling import read_region, read_tile, run_tiled, scan_inputs
 
 
 @pytest.fixture(scope="module")
@@ -20,18 +21,21 @@ def two_files(tmp_path_factory):
     return [io.write(cloud.subset(left), root / "a.laz"), io.write(cloud.subset(~left), root / "b.laz")]
 
 
-@pytest.mark.parametrize("tile_size, buffer", [(5.0, 1.0), (4.0, 9.0), (10.0, 0.0)])
-def test_tiles_holding_equals_the_region_test_of_every_tile(tile_size, buffer):
+@pytest.mark.parametrize("tile_size, buffer, origin", [(5.0, 1.0, (0.0, 0.0)), (4.0, 9.0, (-7.0, 3.0)),
+                                                       (10.0, 0.0, (2.0, -13.0))])
+def test_tiles_holding_equals_the_region_test_of_every_tile(tile_size, buffer, origin):
+    grid = TileGrid(tile_size, *origin)
     rng = np.random.default_rng(1)
-    x = np.r_[rng.uniform(-30, 30, 2000), np.arange(-20, 21) * tile_size, np.arange(-20, 21) * tile_size + buffer]
-    y = np.r_[rng.uniform(-30, 30, 2000), np.arange(-20, 21) * tile_size - buffer, np.zeros(41)]
-    got = set(zip(*(a.tolist() for a in tiles_holding(x, y, tile_size, buffer))))
+    borders = np.arange(-20, 21) * tile_size
+    x = np.r_[rng.uniform(-30, 30, 2000), borders + origin[0], borders + origin[0] + buffer]
+    y = np.r_[rng.uniform(-30, 30, 2000), borders + origin[1] - buffer, np.zeros(41)]
+    got = set(zip(*(a.tolist() for a in grid.holding(x, y, buffer))))
     expected = set()
-    span = range(int(np.floor((min(x.min(), y.min()) - buffer) / tile_size)) - 1,
-                 int(np.floor((max(x.max(), y.max()) + buffer) / tile_size)) + 2)
+    span = range(int(np.floor((min(x.min(), y.min()) - buffer - max(origin)) / tile_size)) - 1,
+                 int(np.floor((max(x.max(), y.max()) + buffer - min(origin)) / tile_size)) + 2)
     for ix in span:  # every tile around the points, by the region a scan would use
         for iy in span:
-            r = region_of((ix, iy), tile_size, buffer)
+            r = grid.region((ix, iy), buffer)
             hit = np.flatnonzero((x >= r[0]) & (x <= r[2]) & (y >= r[1]) & (y <= r[3]))
             expected |= {(int(p), ix, iy) for p in hit}
     assert got == expected
@@ -40,7 +44,8 @@ def test_tiles_holding_equals_the_region_test_of_every_tile(tile_size, buffer):
 def test_tile_regions_from_the_pieces_equal_a_scan_of_the_files(two_files, tmp_path):
     files = scan_inputs(two_files)
     tile_size, buffer, fields = 7.0, 2.5, ("classification", "treeID", "missing_field")
-    keys = tile_keys(files, tile_size)
+    grid = TileGrid.over(files, tile_size)
+    keys = grid.keys(files)
     digest = "d"
     n_parts = 3  # each file retiled by three tasks, over ranges of its points
     for i, item in enumerate(files):  # chunks far smaller than a file: pieces are appended chunk by chunk
@@ -49,13 +54,13 @@ def test_tile_regions_from_the_pieces_equal_a_scan_of_the_files(two_files, tmp_p
         decompressed = 0
         for part, (start, stop) in enumerate(ranges):
             info = index_file({"input": item, "file_index": i, "part": part, "start": start, "stop": stop,
-                               "tile_size": tile_size, "buffer": buffer, "fields": fields, "keys": keys,
+                               "grid": grid, "buffer": buffer, "fields": fields, "keys": keys,
                                "pieces_dir": str(tmp_path), "digest": digest, "chunk_size": 997})
             decompressed += info["decompressed"]
         assert decompressed == item.n_points
     for key in keys:
-        region = region_of(key, tile_size, buffer)
-        job = {"key": key, "tile_size": tile_size, "buffer": buffer, "stage": SimpleNamespace(fields=fields),
+        region = grid.region(key, buffer)
+        job = {"key": key, "grid": grid, "buffer": buffer, "stage": SimpleNamespace(fields=fields),
                "sources": [0, 1], "parts": {0: n_parts, 1: n_parts}, "pieces_dir": str(tmp_path), "inputs": files}
         cloud, file_index, point_index, _ = read_tile(job)
         ref, ref_file, ref_point = read_region(files, region, fields)

@@ -1,4 +1,4 @@
-"""`forestseg run` over tiles against the in-memory run on the same two files (two tiles)."""
+"""`forestseg run` over tiles against the in-memory run on the same two files (four tiles)."""
 import tomllib
 
 import laspy
@@ -15,7 +15,7 @@ from forestseg.evaluation.matching import match_instances
 from forestseg.products.run import run
 from forestseg.testing.synth import make_plot
 
-TILE = 40.0  # the plot spans x 23..57, y 3..37: tiles (0, 0) and (1, 0)
+TILE = 20.0  # the plot spans x 23..57, y 3..37: four tiles from its corner
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def _grid(path):
 
 def test_tiled_run_keeps_every_input_point_and_field(two_runs):
     root, paths, _, tiles = two_runs
-    assert tiles["tiling"]["tiles"] == 2
+    assert tiles["tiling"]["tiles"] == 4
     for path in paths:
         source, out = laspy.read(path), laspy.read(root / "tiles" / "clouds" / path.name)
         for name in source.point_format.dimension_names:  # vendor classes included, bit for bit
@@ -106,7 +106,7 @@ def test_tiled_run_writes_its_settings_report_and_gis_outputs(two_runs):
     out = root / "tiles"
     for name in ("trees.gpkg", "report.html", "chm.tif", "dtm.tif", "layers.csv", "summary.md", "config.toml"):
         assert (out / name).is_file(), name
-    assert settings["tiling"]["tile_size"] == TILE and settings["tiling"]["tiles"] == 2
+    assert settings["tiling"]["tile_size"] == TILE and settings["tiling"]["tiles"] == 4
     assert settings["trees"]["method"] == "chm"
     assert not list(root.glob(".tiles.forestseg-work"))  # the work folder is gone after success
     config, _ = load_config(out / "config.toml")  # a tiled run's settings reproduce it

@@ -16,7 +16,8 @@ from forestseg.core.errors import InputError
 from forestseg.testing.synth import make_plot
 from forestseg.core.params import Param
 from forestseg.stages import FeaturesStage
-from forestseg.engine.tiling import TileError, expand_inputs, run_tiled, scan_inputs, tile_keys
+from forestseg.engine.tilegrid import TileGrid
+from forestseg.engine.tiling import TileError, expand_inputs, run_tiled, scan_inputs
 
 RADIUS = 0.6
 
@@ -54,12 +55,20 @@ def _assert_equal_to_untiled(paths, outputs):
         assert np.allclose(got, expected, rtol=2.0 ** -13, atol=1e-9, equal_nan=True), name
 
 
-def test_grid_keys_are_aligned_multiples(four_files):
+def test_the_grid_starts_at_the_inputs_corner_and_its_tiles_own_every_point_once(four_files):
     inputs = scan_inputs(four_files)
-    keys = tile_keys(inputs, 10.0)
-    xmin = min(i.bounds[0] for i in inputs)
-    assert keys[0][0] == int(np.floor(xmin / 10.0))
-    assert tile_keys(inputs, 10.0) == keys  # stable
+    grid = TileGrid.over(inputs, 7.0)
+    assert (grid.x0, grid.y0) == (np.floor(min(i.bounds[0] for i in inputs)),
+                                  np.floor(min(i.bounds[1] for i in inputs)))
+    keys = grid.keys(inputs)
+    assert min(k[0] for k in keys) == 0 and min(k[1] for k in keys) == 0
+    assert grid.count(inputs) >= len(keys) and TileGrid.over(inputs, 7.0).keys(inputs) == keys  # stable
+    xyz = np.vstack([io.read(p).xyz for p in four_files])
+    owners = np.zeros(len(xyz), np.int64)
+    for key in keys:
+        x0, y0, x1, y1 = grid.core(key)
+        owners += (xyz[:, 0] >= x0) & (xyz[:, 0] < x1) & (xyz[:, 1] >= y0) & (xyz[:, 1] < y1)
+    assert np.all(owners == 1)
 
 
 def test_tiled_features_equal_untiled_on_two_local_workers(four_files, tmp_path):

@@ -16,7 +16,6 @@ COPC inputs need no pass (:mod:`forestseg.io.copc` reads their regions by bounds
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 from pathlib import Path
@@ -28,36 +27,6 @@ from ..core.cloud import PointCloud
 from ..core.errors import InputError
 
 INDEX = "index.json"
-
-
-def region_of(key, tile_size: float, buffer: float):
-    """The region (xmin, ymin, xmax, ymax, inclusive) that the tile `key` reads: its core and the buffer."""
-    ix, iy = key
-    return (ix * tile_size - buffer, iy * tile_size - buffer, (ix + 1) * tile_size + buffer,
-            (iy + 1) * tile_size + buffer)
-
-
-def tiles_holding(x: np.ndarray, y: np.ndarray, tile_size: float, buffer: float):
-    """(point index, ix, iy) of every pair where the tile's region holds the point.
-
-    The region test uses the same arithmetic as :func:`region_of`, so a point is in a piece exactly when a
-    scan with that region would find it (borders included)."""
-    if len(x) == 0:
-        empty = np.zeros(0, np.int64)
-        return empty, empty, empty
-    reach = math.ceil(buffer / tile_size) + 1  # the tiles, either side of the point's own, that may hold it
-    fx, fy = np.floor(x / tile_size).astype(np.int64), np.floor(y / tile_size).astype(np.int64)
-    steps = range(-reach, reach + 1)
-    in_x = [(fx + d, (x >= (fx + d) * tile_size - buffer) & (x <= (fx + d + 1) * tile_size + buffer)) for d in steps]
-    in_y = [(fy + d, (y >= (fy + d) * tile_size - buffer) & (y <= (fy + d + 1) * tile_size + buffer)) for d in steps]
-    points, txs, tys = [], [], []
-    for tx, mx in in_x:
-        for ty, my in in_y:
-            hit = np.flatnonzero(mx & my)
-            points.append(hit)
-            txs.append(tx[hit])
-            tys.append(ty[hit])
-    return np.concatenate(points), np.concatenate(txs), np.concatenate(tys)
 
 
 def _record_type(chunk: PointCloud, fields, no_data) -> np.dtype:
@@ -74,7 +43,7 @@ def index_file(job: dict) -> dict:
     import laspy
 
     item, file_index = job["input"], job["file_index"]
-    tile_size, buffer, fields = job["tile_size"], job["buffer"], tuple(job["fields"])
+    grid, buffer, fields = job["grid"], job["buffer"], tuple(job["fields"])
     first, stop = job["start"], job["stop"]
     wanted = {tuple(k) for k in job["keys"]}
     final = Path(job["pieces_dir"]) / part_name(file_index, job["part"])
@@ -88,7 +57,7 @@ def index_file(job: dict) -> dict:
     for chunk in io.iter_chunks(item.path, job["chunk_size"], first, stop):
         if dtype is None:
             dtype = _record_type(chunk, fields, no_data)
-        point, tx, ty = tiles_holding(chunk.xyz[:, 0], chunk.xyz[:, 1], tile_size, buffer)
+        point, tx, ty = grid.holding(chunk.xyz[:, 0], chunk.xyz[:, 1], buffer)
         records = np.empty(len(point), dtype)
         records["x"], records["y"], records["z"] = (chunk.xyz[point, i] for i in range(3))
         records["point_index"] = start + point

@@ -1,11 +1,11 @@
 """Whole forests: a grid of tiles with buffers, processed on Dask (a local cluster or any scheduler).
 
-Tiles are aligned to multiples of the tile size (stable keys ``"{ix}_{iy}"`` between runs) and own their
-points half-open (``x0 <= x < x1``, ``y0 <= y < y1``). A retiling task per input file (:mod:`forestseg.engine.retile`)
-decompresses it once, in chunks, into per-tile pieces of the work folder; each tile task reads its tile plus
-a buffer from those pieces (COPC files directly, by bounds: :mod:`forestseg.io.copc`), so every point is
-decompressed once per run and point arrays never travel through the scheduler; it writes the values of the
-points it owns to ``tiles/{key}.npz`` atomically. The summary counts the points decompressed
+Tiles start at the inputs' south-west corner (:class:`forestseg.engine.tilegrid.TileGrid`; keys ``"{ix}_{iy}"``,
+stable between runs on the same inputs) and own their points half-open (``x0 <= x < x1``, ``y0 <= y < y1``). A
+retiling task per input file (:mod:`forestseg.engine.retile`) decompresses it once, in chunks, into per-tile
+pieces of the work folder; each tile task reads its tile plus a buffer from those pieces (COPC files directly,
+by bounds: :mod:`forestseg.io.copc`), so every point is decompressed once per run and point arrays never travel
+through the scheduler; it writes the values of the points it owns to ``tiles/{key}.npz`` atomically. The summary counts the points decompressed
 (``read_amplification``: that count over the points of the inputs; writing the outputs streams each input once
 more). A manifest records the retiled files and the finished tiles, so a run that is interrupted resumes
 without redoing them. Assembly then streams every input file once and writes one output per input, with
@@ -43,6 +43,7 @@ from ..io import copc
 from .. import io
 from . import retile
 from .assemble import BadTile, dense_ids, merge_file, products_of, write_file
+from .tilegrid import TileGrid
 from ..core.cloud import PointCloud
 from ..core.params import Param, check_values
 from ..core.progress import bar as progress_bar
@@ -180,16 +181,6 @@ def default_tile_size(inputs, points_per_tile: int = DEFAULT_POINTS_PER_TILE) ->
     return float(max(10.0, round(math.sqrt(points_per_tile / density) / 10.0) * 10.0))
 
 
-def tile_keys(inputs, tile_size: float) -> list[tuple[int, int]]:
-    keys = set()
-    for item in inputs:
-        xmin, ymin, xmax, ymax = item.bounds
-        for ix in range(math.floor(xmin / tile_size), math.floor(xmax / tile_size) + 1):
-            for iy in range(math.floor(ymin / tile_size), math.floor(ymax / tile_size) + 1):
-                keys.add((ix, iy))
-    return sorted(keys)
-
-
 def _overlaps(bounds, region) -> bool:
     return not (bounds[2] < region[0] or bounds[0] > region[2] or bounds[3] < region[1] or bounds[1] > region[3])
 
@@ -228,16 +219,11 @@ def gather(parts, fields, name: str):
 
 
 # ----------------------------------------------------------------------------------------------- tasks
-def _tile_region(key, tile_size):
-    ix, iy = key
-    return (ix * tile_size, iy * tile_size, (ix + 1) * tile_size, (iy + 1) * tile_size)
-
-
 def read_tile(job: dict):
     """The region of a tile (core and buffer) from the retiled pieces of its files (COPC files by bounds):
     (cloud, file index, point index, points decompressed)."""
     key, stage = tuple(job["key"]), job["stage"]
-    region = retile.region_of(key, job["tile_size"], job["buffer"])
+    region = job["grid"].region(key, job["buffer"])
     parts, decompressed = [], 0
     for file_index in job["sources"]:
         path = job["inputs"][file_index].path
@@ -257,13 +243,13 @@ def read_tile(job: dict):
 
 def run_tile(job: dict) -> dict:
     """One task: read the tile and its buffer (its files retiled first), run the stage, save what it reports."""
-    key, tile_size = tuple(job["key"]), job["tile_size"]
+    key = tuple(job["key"])
     stage = job["stage"]
     out = Path(job["work_dir"]) / "tiles" / f"{key[0]}_{key[1]}.npz"
     done = _finished_tile(out, job.get("digest", ""))
     if done is not None:  # run again because the worker holding its result died: the file is already there
         return done
-    core = _tile_region(key, tile_size)
+    core = job["grid"].core(key)
     x0, y0, x1, y1 = core
     cloud, file_index, point_index, decompressed = read_tile(job)
     x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
@@ -448,16 +434,6 @@ def check_tiling(tile_size=None, buffer=None, workers=None, scheduler=None, work
         raise InvalidParameterError(f"tiling: scheduler must be an address like tcp://host:8786, got {scheduler!r}")
 
 
-def count_tiles(inputs, tile_size: float) -> int:
-    """How many tiles the inputs' bounds span (an upper bound of len(tile_keys)), without listing them."""
-    total = 0
-    for item in inputs:
-        xmin, ymin, xmax, ymax = item.bounds
-        total += ((math.floor(xmax / tile_size) - math.floor(xmin / tile_size) + 1)
-                  * (math.floor(ymax / tile_size) - math.floor(ymin / tile_size) + 1))
-    return total
-
-
 def default_work_dir(stage, outputs) -> Path:
     """``.forestseg-<stage>-<digest>`` in the first output's folder, one per set of outputs (absolute)."""
     outputs = [Path(os.path.abspath(p)) for p in outputs]
@@ -493,7 +469,7 @@ def lock_work_folder(work_dir: Path):
 
 def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=None, scheduler=None,
               work_dir=None, retries: int = 2, quiet: bool = False, worker_timeout=None, on_products=None,
-              finish=None, client=None) -> dict:
+              finish=None, client=None, while_writing=None) -> dict:
     """Run `stage` over the inputs tile by tile on Dask and write one output per input.
 
     Parameters
@@ -528,6 +504,9 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
         to write, ``result()`` what the caller gets back per input (``summary["finished"]``).
     client : distributed.Client, default=None
         A client to run on (the caller's cluster); None makes one from `workers` / `scheduler`.
+    while_writing : callable, default=None
+        ``while_writing(ids)`` (the dense ids, as ``summary["ids"]``) runs in this process while the workers write
+        the outputs; what it returns is ``summary["while_writing"]``.
     """
     paths = [Path(p) for p in inputs]
     outputs = [Path(os.path.abspath(p)) for p in outputs]
@@ -539,18 +518,18 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
     files = scan_inputs(paths)
     if tile_size is None:
         tile_size = default_tile_size(files)
-    n_tiles = count_tiles(files, tile_size)
+    n_tiles = TileGrid.over(files, tile_size).count(files)
     if n_tiles > MAX_TILES:
         raise InvalidParameterError(f"tiling: tile size {tile_size:g} m makes about {n_tiles:.3g} tiles over these "
                                     f"inputs (at most {MAX_TILES}); use larger tiles")
     work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
     with lock_work_folder(work_dir):
         return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
-                          float(worker_timeout), on_products, finish, client)
+                          float(worker_timeout), on_products, finish, client, while_writing)
 
 
 def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
-               worker_timeout, on_products, finish, client) -> dict:
+               worker_timeout, on_products, finish, client, while_writing) -> dict:
     from ..core.outputs import clean_stale
 
     need = stage.buffer
@@ -560,27 +539,28 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         warnings.warn(f"tiling: buffer {buffer} m is smaller than the {need} m the {stage.name} stage needs; "
                       f"using {need} m", stacklevel=2)
         buffer = need
-    config = {"inputs": [asdict(f) for f in files], "tile_size": tile_size, "buffer": buffer,
-              "stage": stage.settings()}
+    grid = TileGrid.over(files, tile_size)
+    config = {"inputs": [asdict(f) for f in files], "tile_size": tile_size, "origin": [grid.x0, grid.y0],
+              "buffer": buffer, "stage": stage.settings()}
     manifest = _Manifest(work_dir, config)
     for folder in (work_dir, work_dir / "tiles"):  # a killed run's half-written manifest, its workers' tiles
         clean_stale(folder)
-    keys = tile_keys(files, tile_size)
+    keys = grid.keys(files)
     pieces_dir = work_dir / "pieces"
     parts = {i: retile.file_parts(f.n_points, RETILE_POINTS) for i, f in enumerate(files)}
     todo = [k for k in keys if f"{k[0]}_{k[1]}" not in manifest.done]
     jobs = []
     for k in todo:
-        region = retile.region_of(k, tile_size, buffer)
+        region = grid.region(k, buffer)
         sources = [i for i, f in enumerate(files) if _overlaps(f.bounds, region)]
-        jobs.append({"key": k, "tile_size": tile_size, "buffer": buffer, "inputs": files, "stage": stage,
+        jobs.append({"key": k, "grid": grid, "buffer": buffer, "inputs": files, "stage": stage,
                      "sources": sources, "parts": {i: len(parts[i]) for i in sources}, "pieces_dir": str(pieces_dir),
                      "work_dir": str(work_dir), "digest": manifest.digest})
     ready = {retile.part_name(i, p) for i, f in enumerate(files) if copc.is_copc(f.path)
              for p in range(len(parts[i]))} | set(manifest.indexed)
     needed = sorted({i for job in jobs for i in job["sources"]})  # by the tiles left
     index_jobs = {retile.part_name(i, p): {
-        "input": files[i], "file_index": i, "part": p, "start": a, "stop": b, "tile_size": tile_size,
+        "input": files[i], "file_index": i, "part": p, "start": a, "stop": b, "grid": grid,
         "buffer": buffer, "fields": stage.fields, "keys": keys, "pieces_dir": str(pieces_dir),
         "digest": manifest.digest, "chunk_size": CHUNK_POINTS}
         for i in needed for p, (a, b) in enumerate(parts[i]) if retile.part_name(i, p) not in ready}
@@ -667,8 +647,9 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         fold_finished()
         if on_products is not None:
             phase("products")  # what was left to fold once the last tile was done
-        finished = _assemble(client, files, outputs, work_dir, keys, tile_size, buffer, stage, offsets,
-                             finish() if finish is not None else None, retries, scheduler, worker_timeout, quiet)
+        finished = _assemble(client, files, outputs, work_dir, keys, grid, buffer, stage, offsets,
+                             finish() if finish is not None else None, retries, scheduler, worker_timeout, quiet,
+                             while_writing)
     phase_peaks = {"retile": [t.get("worker_peak_mb", 0.0) for t in manifest.indexed.values()],
                    "tiles": [t.get("worker_peak_mb", 0.0) for t in manifest.done.values()], **finished["peaks"]}
     peaks = [p for values in phase_peaks.values() for p in values]
@@ -676,11 +657,13 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     manifest.save()
     shutil.rmtree(pieces_dir, ignore_errors=True)
     points = sum(f.n_points for f in files)
-    return {"tiles": len(keys), "tile_size": tile_size, "buffer": buffer, "work_dir": str(work_dir),
+    return {"tiles": len(keys), "tile_size": tile_size, "origin": [grid.x0, grid.y0], "buffer": buffer,
+            "work_dir": str(work_dir),
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
             "read_amplification": round(decompressed / points, 4), "region_points": region_points,
             "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0),
-            "finished": finished["results"], "ids": finished["ids"], "seconds": {**seconds, **finished["seconds"]},
+            "finished": finished["results"], "ids": finished["ids"], "while_writing": finished["while_writing"],
+            "seconds": {**seconds, **finished["seconds"]},
             "phase_peak_mb": {k: max(v, default=0.0) for k, v in phase_peaks.items()}}
 
 
@@ -720,15 +703,18 @@ def cluster(client, workers, scheduler, quiet):
 
 
 def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout, desc=None, quiet=True,
-                   fold=None) -> dict:
+                   fold=None, meanwhile=None) -> dict:
     """`func(job)` for every job (name -> job) as Dask tasks; their results by name, or with `fold` none:
-    ``fold(result)`` in the order of `jobs`, each result dropped once folded. The first failure stops the run
-    with its own exception (a killed worker's tasks are rerun elsewhere first)."""
+    ``fold(result)`` in the order of `jobs`, each result dropped once folded. ``meanwhile()`` runs here once the
+    tasks are submitted, while the workers run them. The first failure stops the run with its own exception (a
+    killed worker's tasks are rerun elsewhere first)."""
     pending = {client.submit(func, job, retries=retries, pure=False, key=f"{name}") for name, job in jobs.items()}
     results, names = {}, iter(jobs)
     following = next(names, None)
     bar = progress_bar(total=len(jobs), quiet=quiet or desc is None, desc=desc, unit="file")
     try:
+        if meanwhile is not None:
+            meanwhile()
         # only the unfinished futures are held: a worker forgets each result once it is here
         for future, result, error in _completed(client, pending, scheduler, worker_timeout):
             if error is not None:
@@ -743,10 +729,11 @@ def run_on_cluster(client, func, jobs: dict, retries, scheduler, worker_timeout,
     return results
 
 
-def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, stage, offsets: dict, finish, retries,
-              scheduler, worker_timeout, quiet) -> dict:
-    """Every input merged from its tiles, then written (one task per input file, on the workers); the
-    outputs put in place here (inside a CLI transaction they are staged with it)."""
+def _assemble(client, files, outputs, work_dir: Path, keys, grid, buffer, stage, offsets: dict, finish, retries,
+              scheduler, worker_timeout, quiet, while_writing=None) -> dict:
+    """Every input merged from its tiles, then written (one task per input file, on the workers), with
+    ``while_writing(ids)`` run here meanwhile; the outputs put in place here (inside a CLI transaction they are
+    staged with it)."""
     names = [f"{k[0]}_{k[1]}" for k in keys]
     merged_dir, written_dir = work_dir / "merged", work_dir / "written"
     written_dir.mkdir(exist_ok=True)
@@ -754,8 +741,7 @@ def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, s
     for file_index, item in enumerate(files):
         tiles = []
         for key, name in zip(keys, names):
-            x0, y0, x1, y1 = _tile_region(key, tile_size)
-            if _overlaps(item.bounds, (x0 - buffer, y0 - buffer, x1 + buffer, y1 + buffer)):
+            if _overlaps(item.bounds, grid.region(key, buffer)):
                 tiles.append((name, offsets[name]))
         merge_jobs[f"{stage.name}-merge-{file_index}"] = {
             "file_index": file_index, "path": item.path, "n_points": item.n_points, "tiles": tiles,
@@ -770,14 +756,20 @@ def _assemble(client, files, outputs, work_dir: Path, keys, tile_size, buffer, s
         "dense": dense, "finish": finish, "chunk_size": CHUNK_POINTS,
         "out": str(written_dir / f"{i}{Path(out).suffix}")} for i, (item, out) in enumerate(zip(files, outputs))}
     merge_s = round(time.perf_counter() - start, 2)
-    written = run_on_cluster(client, write_file, write_jobs, retries, scheduler, worker_timeout, "write", quiet)
+    alongside = {}
+
+    def meanwhile():
+        alongside["result"] = while_writing(dense)
+
+    written = run_on_cluster(client, write_file, write_jobs, retries, scheduler, worker_timeout, "write", quiet,
+                             meanwhile=None if while_writing is None else meanwhile)
     results = [written[f"{stage.name}-write-{i}"] for i in range(len(files))]
     for i, out in enumerate(outputs):
         with io.atomic_path(out) as tmp:
             shutil.move(write_jobs[f"{stage.name}-write-{i}"]["out"], tmp)
     shutil.rmtree(merged_dir, ignore_errors=True)
     shutil.rmtree(written_dir, ignore_errors=True)
-    return {"results": [r["result"] for r in results], "ids": dense,
+    return {"results": [r["result"] for r in results], "ids": dense, "while_writing": alongside.get("result"),
             "seconds": {"merge": merge_s, "write": round(time.perf_counter() - start - merge_s, 2)},
             "peaks": {"merge": [r["worker_peak_mb"] for r in merged], "write": [r["worker_peak_mb"] for r in results]}}
 

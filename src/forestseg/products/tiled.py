@@ -472,13 +472,17 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                  resolved["run"]["write_classes"], kept, max(1, scan["points"] // VIEW_POINTS),
                                  spec, profile_step, crown_grid)
 
+            def while_writing(ids):  # the rasters and the trees' files need no point of the outputs
+                return (gathered.chm.close(), gathered.dtm.close(),
+                        gathered.trees.write(work, ids.get("treeID", []), crs))
+
             bar.stage("tiles")
             if tile_size is None:
                 tile_size = default_tile_size(files, POINTS_PER_TILE)
             summary = run_tiled(stage, inputs, [work / TILED_CLOUDS / n for n in names], tile_size=tile_size,
                                 buffer=buffer, workers=workers, scheduler=scheduler, quiet=quiet,
                                 worker_timeout=worker_timeout, work_dir=work_root / "tiles",
-                                on_products=gathered.add, finish=finish, client=client)
+                                on_products=gathered.add, finish=finish, client=client, while_writing=while_writing)
             bar.stage("tables")
             finished = summary["finished"]
             counts = {k: sum(f["counts"][k] for f in finished) for k in ("points", "noise", "ground")}
@@ -492,9 +496,10 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                 (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
 
             bar.stage("write")
-            chm_path, dtm_path = gathered.chm.close(), gathered.dtm.close()
-            tiling = {"tile_size": summary["tile_size"], "buffer": summary["buffer"], "tiles": summary["tiles"],
-                      "workers": workers, "scheduler": scheduler, "worker_peak_mb": summary["worker_peak_mb"],
+            chm_path, dtm_path, table = summary["while_writing"]
+            tiling = {"tile_size": summary["tile_size"], "origin": summary["origin"], "buffer": summary["buffer"],
+                      "tiles": summary["tiles"], "workers": workers, "scheduler": scheduler,
+                      "worker_peak_mb": summary["worker_peak_mb"],
                       "read_amplification": summary["read_amplification"], "seconds": summary["seconds"],
                       "worker_peak_mb_by_phase": {"scan": scan["worker_peak_mb"], **summary["phase_peak_mb"]}}
             settings = {"inputs": [str(p) for p in inputs], **resolved,
@@ -502,7 +507,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                                           for p, f in zip(inputs, finished)]},
                         "tiling": {k: v for k, v in tiling.items() if v is not None},
                         **({"skipped": skipped} if skipped else {})}
-            table = gathered.trees.write(work, summary["ids"].get("treeID", []), crs)
             counts["trees"] = len(table["treeID"])
             stand = write_stand(work, table, area_of(settings["derived"]), tuple(gathered.cover))
             (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run",
