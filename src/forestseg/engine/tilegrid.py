@@ -2,9 +2,8 @@
 
 The grid starts at the inputs' south-west corner (floored to the metre), not at multiples of the tile size
 from zero: a survey that does not start on such a multiple would otherwise begin and end with thin tiles,
-each read with a full buffer around it (the four bcts files, a 208 x 1,062 m strip: 10 tiles of 270 m from
-zero read 1.64 x their points, 4 tiles from the corner 1.23 x). A tile owns its points half-open
-(``x0 <= x < x1``, ``y0 <= y < y1``); its region (core and buffer) is inclusive.
+each read with a whole buffer around it. A tile owns its points half-open (``x0 <= x < x1``,
+``y0 <= y < y1``); its region (core and buffer) is inclusive.
 """
 from __future__ import annotations
 

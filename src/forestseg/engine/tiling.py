@@ -5,11 +5,11 @@ stable between runs on the same inputs) and own their points half-open (``x0 <= 
 retiling task per input file (:mod:`forestseg.engine.retile`) decompresses it once, in chunks, into per-tile
 pieces of the work folder; each tile task reads its tile plus a buffer from those pieces (COPC files directly,
 by bounds: :mod:`forestseg.io.copc`), so every point is decompressed once per run and point arrays never travel
-through the scheduler; it writes the values of the points it owns to ``tiles/{key}.npz`` atomically. The summary counts the points decompressed
-(``read_amplification``: that count over the points of the inputs; writing the outputs streams each input once
-more). A manifest records the retiled files and the finished tiles, so a run that is interrupted resumes
-without redoing them. Assembly then streams every input file once and writes one output per input, with
-exactly that file's points and the new fields.
+through the scheduler; it writes the values of the points it owns to ``tiles/{key}.npz`` atomically. The
+summary counts the points decompressed (``read_amplification``: that count over the points of the inputs;
+writing the outputs streams each input once more). A manifest records the retiled files and the finished
+tiles, so a run that is interrupted resumes without redoing them. Assembly then streams every input file once
+and writes one output per input, with exactly that file's points and the new fields.
 
 Resuming is safe: the work folder (``.forestseg-<stage>-<digest of the outputs>`` in the output folder, one per
 output set) is locked for the whole run, so a second run on the same outputs stops with an error instead of
