@@ -591,13 +591,20 @@ def test_viewer_sample_is_bounded_in_bytes_and_legend_counts_every_point():
 
 
 def test_report_with_layers(plot, tmp_path):
-    from forestseg.layers.vegetation import vegetation_layers
+    from forestseg.layers.vegetation import vegetation_layers, write_outputs
 
     cloud = plot["cloud"]
     small = cloud.subset(np.random.default_rng(0).choice(len(cloud), 8000, replace=False))
     result = vegetation_layers(small, radius=1.0, min_points=50, quiet=True)
     page = report.write_report(tmp_path / "r.html", layers_result=result).read_text()
     assert '<section id="layers"><h2>Vegetation layers</h2><p>' in page and "detected borders" in page
+    # the figure profile.png holds, shown as drawn at the report's 90 dpi instead of drawn again
+    png = write_outputs(result, tmp_path / "layers")["profile.png"].read_bytes()
+    again = report.write_report(tmp_path / "r2.html", layers_result=result, profile_png=png).read_text()
+    layers = again[again.index('<section id="layers">'):]
+    drawn = page[page.index('<section id="layers">'):]
+    width = re.search(r'style="width:(\d+)px"', drawn).group(1)
+    assert f'style="width:{width}px" src="data:image/png;base64,{base64.b64encode(png).decode()}"' in layers
 
 
 # ------------------------------------------------------------------------------------- headless browser

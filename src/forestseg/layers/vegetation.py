@@ -647,6 +647,9 @@ def summary_markdown(result: LayersResult) -> str:
     return "\n".join(lines)
 
 
+PROFILE_DPI = 150  # profile.png's resolution
+
+
 def profile_figure(result: LayersResult):
     """Matplotlib figure: one panel per feature, slice mean vs height, fixed (solid) and detected (dashed)
     borders as horizontal lines (the paper's Fig. 5 / 6)."""
@@ -699,7 +702,7 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
     images = {}
     for fmt in ("png", "svg"):
         buffer = _io.BytesIO()
-        fig.savefig(buffer, format=fmt, dpi=150)
+        fig.savefig(buffer, format=fmt, dpi=PROFILE_DPI)
         images[f"profile.{fmt}"] = buffer.getvalue()
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {}

@@ -512,8 +512,10 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
         dtm = dtm_grid(cloud.xyz[ground], cell, extent=extent)
         write_geotiff(work / "dtm.tif", dtm[0], dtm[1], dtm[2], cell, crs)
     stand = write_stand(work, table, area_of(settings["derived"]), chm[0])
+    profile_png = None
     if layers is not None:
-        write_outputs(dataclasses.replace(layers, cloud=None), work)  # the points are in cloud.laz
+        written = write_outputs(dataclasses.replace(layers, cloud=None), work)  # the points are in cloud.laz
+        profile_png = written["profile.png"].read_bytes()
         (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
 
     (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
@@ -530,7 +532,7 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
                         evaluation=evaluation, cloud_view=(out_cloud.xyz, view_fields), stand=stand,
                         facts=run_facts(settings["derived"], config, layers, settings.get("skipped", {})),
                         dtm=(*dtm, cell) if dtm is not None else None, crown_cells=cells,
-                        profile={"slice": spec, **side})
+                        profile={"slice": spec, **side}, profile_png=profile_png)
 
 
 PROFILE_POINTS = 80_000  # the report's side profile strip draws at most this many points

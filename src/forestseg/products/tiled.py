@@ -487,12 +487,12 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             finished = summary["finished"]
             counts = {k: sum(f["counts"][k] for f in finished) for k in ("points", "noise", "ground")}
             cells = _crown_cells(finished, crown_grid)
-            layers_out = None
+            layers_out = profile_png = None
             if "layers" not in skipped:
                 for f in finished:
                     stats.dens.merge(f["density"].dens)
                 layers_out = layers_result(stats, tables, resolved, f"{len(inputs)} files")
-                write_outputs(layers_out, work)
+                profile_png = write_outputs(layers_out, work)["profile.png"].read_bytes()
                 (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
 
             bar.stage("write")
@@ -524,7 +524,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                 cloud_view=(np.concatenate([v[0] for v in view]),
                             {n: np.concatenate([v[1][n] for v in view]) for n in view[0][1]}),
                 stand=stand, facts=run_facts(derived, resolved, layers_out, skipped), dtm=dtm, crown_cells=cells,
-                profile={"slice": spec, "xyz": side[0][::thin], "class": side[1][::thin]})
+                profile={"slice": spec, "xyz": side[0][::thin], "class": side[1][::thin]}, profile_png=profile_png)
             finish_folder(work, out_dir, keep)
         finally:
             shutil.rmtree(work, ignore_errors=True)

@@ -27,7 +27,7 @@ from ..core.outputs import atomic_path
 from ..core.errors import InputError, InvalidParameterError, MissingDimensionError
 from ..core.version import __version__
 from ..gis.geotiff import NODATA
-from ..layers.vegetation import profile_figure
+from ..layers.vegetation import PROFILE_DPI, profile_figure
 
 __all__ = ["viewer_html", "write_viewer", "write_report", "viewer_payload", "category_rgb", "RAMP", "CSP"]
 
@@ -326,10 +326,14 @@ def _figure(width: float, height: float):
 def _img(fig, caption: str = "", dpi: int = 100) -> str:
     buf = _io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
-    data = base64.b64encode(buf.getvalue()).decode("ascii")
-    w = int(round(fig.get_figwidth() * dpi))
+    return _png(buf.getvalue(), int(round(fig.get_figwidth() * dpi)), caption)
+
+
+def _png(png: bytes, width: int, caption: str = "") -> str:
+    """A PNG shown `width` pixels wide."""
+    data = base64.b64encode(png).decode("ascii")
     cap = f"<figcaption>{_esc(caption)}</figcaption>" if caption else ""
-    return (f'<figure><img alt="{_esc(caption or "figure")}" style="width:{w}px" '
+    return (f'<figure><img alt="{_esc(caption or "figure")}" style="width:{width}px" '
             f'src="data:image/png;base64,{data}">{cap}</figure>')
 
 
@@ -635,7 +639,8 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
                  crowns=None, layers_result=None, loss_curve: Sequence[float] | None = None,
                  evaluation: Mapping | None = None, cloud_view=None, max_points: int = 150_000,
                  seed: int = 0, stand: Mapping | None = None, facts: Mapping | None = None, dtm=None,
-                 crown_cells=None, profile: Mapping | None = None, max_bytes: int = VIEW_BYTES) -> Path:
+                 crown_cells=None, profile: Mapping | None = None, max_bytes: int = VIEW_BYTES,
+                 profile_png: bytes | None = None) -> Path:
     """Write the one-page, self-contained HTML report of a run: results first, settings last.
 
     Sections, in order: the stand (`stand`: stand.csv's row, with `facts`: where the ground came from, the
@@ -664,6 +669,9 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
         ``class`` of the points in it.
     layers_result : LayersResult, optional
         Vegetation layers: height profiles with the layer borders (:func:`forestseg.layers.vegetation.profile_figure`).
+    profile_png : bytes, optional
+        That figure as ``profile.png`` holds it (:data:`~forestseg.layers.vegetation.PROFILE_DPI`), shown
+        instead of drawing it again.
     loss_curve : list of float, optional
         The autoencoder's training loss per epoch (its section only when given).
     evaluation : dict, optional
@@ -706,8 +714,11 @@ def write_report(path, *, title: str = "forestseg report", inputs=None, params: 
         parts.append(_section("trees", "Trees", '<p class="muted">no trees found</p>' if trees is not None else None))
 
     if layers_result is not None:
-        content = _img(profile_figure(layers_result), "Height profiles of the metrics; solid: fixed borders, "
-                       "dashed: detected borders.", dpi=90)
+        caption = "Height profiles of the metrics; solid: fixed borders, dashed: detected borders."
+        if profile_png is not None:  # PNG's IHDR: the width in pixels, big-endian, at bytes 16-20
+            content = _png(profile_png, round(int.from_bytes(profile_png[16:20], "big") * 90 / PROFILE_DPI), caption)
+        else:
+            content = _img(profile_figure(layers_result), caption, dpi=90)
         fixed = ", ".join(f"{b:g} m" for b in layers_result.borders_fixed)
         found = ", ".join(f"{b:.2f} m" for b in layers_result.borders_detected) or "none"
         content = f'<p><span class="pill">detected borders: {_esc(found)}</span><span class="pill">' \
