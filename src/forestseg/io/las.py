@@ -161,7 +161,7 @@ def _las_header_for(cloud: PointCloud):
 def _las_record(cloud: PointCloud, header, where):
     """The point record of `cloud` for `header`, written into laspy's structured array directly: a LAS bit
     field (return number, classification flags...) is packed with the others of its byte at once, instead
-    of laspy's read-modify-write of the byte per field (a third of a tiled run's write phase)."""
+    of laspy's read-modify-write of the byte per field."""
     import laspy
 
     record = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=header)
@@ -189,7 +189,7 @@ def _las_record(cloud: PointCloud, header, where):
             dtype = array.dtype[byte]
             values = _fitting(values, dtype, name, where)
             shift = (sub.mask & -sub.mask).bit_length() - 1
-            if len(values) and int(values.max()) > sub.mask >> shift:  # laspy's bound (classification 0-31 < 6)
+            if len(values) and int(values.max()) > sub.mask >> shift:  # classification 0-31 in formats < 6
                 raise InputError(f"{where}: field {name!r} does not fit LAS (value {int(values.max())} is greater "
                                  f"than allowed (max: {sub.mask >> shift}))")
             bits = values.astype(dtype, copy=False) << dtype.type(shift)
