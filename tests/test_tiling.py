@@ -58,8 +58,8 @@ def _assert_equal_to_untiled(paths, outputs):
 def test_the_grid_starts_at_the_inputs_corner_and_its_tiles_own_every_point_once(four_files):
     inputs = scan_inputs(four_files)
     grid = TileGrid.over(inputs, 7.0)
-    assert (grid.x0, grid.y0) == (np.floor(min(i.bounds[0] for i in inputs)),
-                                  np.floor(min(i.bounds[1] for i in inputs)))
+    assert (grid.x0, grid.y0) == (np.floor(min(i.bounds[0] for i in inputs)) - 1,
+                                  np.floor(min(i.bounds[1] for i in inputs)) - 1)
     keys = grid.keys(inputs)
     assert min(k[0] for k in keys) == 0 and min(k[1] for k in keys) == 0
     assert grid.count(inputs) >= len(keys) and TileGrid.over(inputs, 7.0).keys(inputs) == keys  # stable
@@ -69,6 +69,26 @@ def test_the_grid_starts_at_the_inputs_corner_and_its_tiles_own_every_point_once
         x0, y0, x1, y1 = grid.core(key)
         owners += (xyz[:, 0] >= x0) & (xyz[:, 0] < x1) & (xyz[:, 1] >= y0) & (xyz[:, 1] < y1)
     assert np.all(owners == 1)
+
+
+def test_a_point_a_rounding_below_the_header_minimum_still_gets_a_tile(tmp_path):
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform([23.0, 3.0, 0.0], [40.0, 20.0, 10.0], (3000, 3))
+    xyz[0, :2] = [22.9995, 2.9995]  # the header below says 23.0, 3.0: a writer rounding its bounds
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales, header.offsets = [0.0001] * 3, [0.0, 0.0, 0.0]
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz.T
+    path = tmp_path / "rounded.las"
+    las.write(str(path))
+    with open(path, "r+b") as handle:  # LAS 1.2 header: min x at byte 187, min y at 203
+        for offset, value in ((187, 23.0), (203, 3.0)):
+            handle.seek(offset)
+            handle.write(np.float64(value).tobytes())
+    assert scan_inputs([path])[0].bounds[:2] == (23.0, 3.0)
+    summary = run_tiled(FeaturesStage(RADIUS), [path], [tmp_path / "out.las"], tile_size=5.0, workers=1, quiet=True)
+    assert summary["tiles"] == len(TileGrid.over(scan_inputs([path]), 5.0).keys(scan_inputs([path])))
+    assert len(io.read(tmp_path / "out.las")) == len(xyz)
 
 
 def test_tiled_features_equal_untiled_on_two_local_workers(four_files, tmp_path):

@@ -1,8 +1,9 @@
 """The grid of square tiles a tiled run works on: keys, cores and buffered regions, one arithmetic for all.
 
-The grid starts at the inputs' south-west corner (floored to the metre), not at multiples of the tile size
-from zero: a survey that does not start on such a multiple would otherwise begin and end with thin tiles,
-each read with a whole buffer around it. A tile owns its points half-open (``x0 <= x < x1``,
+The grid starts at the inputs' south-west corner (a metre outside it, on whole metres: a point a rounding
+below a header's minimum still lies in the first tile), not at multiples of the tile size from zero: a survey
+that does not start on such a multiple would otherwise begin and end with thin tiles, each read with a whole
+buffer around it. A tile owns its points half-open (``x0 <= x < x1``,
 ``y0 <= y < y1``); its region (core and buffer) is inclusive.
 """
 from __future__ import annotations
@@ -24,8 +25,8 @@ class TileGrid:
     @classmethod
     def over(cls, inputs, size: float) -> "TileGrid":
         """The grid of `size` m tiles from the south-west corner of the inputs' bounds."""
-        return cls(float(size), float(math.floor(min(i.bounds[0] for i in inputs))),
-                   float(math.floor(min(i.bounds[1] for i in inputs))))
+        return cls(float(size), float(math.floor(min(i.bounds[0] for i in inputs)) - 1),
+                   float(math.floor(min(i.bounds[1] for i in inputs)) - 1))
 
     def core(self, key) -> tuple:
         """(xmin, ymin, xmax, ymax) of the tile `key`."""
