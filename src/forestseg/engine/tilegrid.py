@@ -3,8 +3,8 @@
 The grid starts at the inputs' south-west corner (a metre outside it, on whole metres: a point a rounding
 below a header's minimum still lies in the first tile), not at multiples of the tile size from zero: a survey
 that does not start on such a multiple would otherwise begin and end with thin tiles, each read with a whole
-buffer around it. A tile owns its points half-open (``x0 <= x < x1``,
-``y0 <= y < y1``); its region (core and buffer) is inclusive.
+buffer around it. A tile owns its points half-open (``x0 <= x < x1``, ``y0 <= y < y1``); its region (core and
+buffer) is inclusive.
 """
 from __future__ import annotations
 
