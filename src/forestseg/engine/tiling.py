@@ -518,17 +518,18 @@ def run_tiled(stage, inputs, outputs, *, tile_size=None, buffer=None, workers=No
     files = scan_inputs(paths)
     if tile_size is None:
         tile_size = default_tile_size(files)
-    n_tiles = TileGrid.over(files, tile_size).count(files)
+    grid = TileGrid.over(files, tile_size)
+    n_tiles = grid.count(files)
     if n_tiles > MAX_TILES:
         raise InvalidParameterError(f"tiling: tile size {tile_size:g} m makes about {n_tiles:.3g} tiles over these "
                                     f"inputs (at most {MAX_TILES}); use larger tiles")
     work_dir = Path(os.path.abspath(work_dir)) if work_dir else default_work_dir(stage, outputs)
     with lock_work_folder(work_dir):
-        return _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
+        return _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir, retries, quiet,
                           float(worker_timeout), on_products, finish, client, while_writing)
 
 
-def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, work_dir, retries, quiet,
+def _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir, retries, quiet,
                worker_timeout, on_products, finish, client, while_writing) -> dict:
     from ..core.outputs import clean_stale
 
@@ -539,8 +540,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
         warnings.warn(f"tiling: buffer {buffer} m is smaller than the {need} m the {stage.name} stage needs; "
                       f"using {need} m", stacklevel=2)
         buffer = need
-    grid = TileGrid.over(files, tile_size)
-    config = {"inputs": [asdict(f) for f in files], "tile_size": tile_size, "origin": [grid.x0, grid.y0],
+    config = {"inputs": [asdict(f) for f in files], "tile_size": grid.size, "origin": [grid.x0, grid.y0],
               "buffer": buffer, "stage": stage.settings()}
     manifest = _Manifest(work_dir, config)
     for folder in (work_dir, work_dir / "tiles"):  # a killed run's half-written manifest, its workers' tiles
@@ -657,7 +657,7 @@ def _run_tiled(stage, files, outputs, tile_size, buffer, workers, scheduler, wor
     manifest.save()
     shutil.rmtree(pieces_dir, ignore_errors=True)
     points = sum(f.n_points for f in files)
-    return {"tiles": len(keys), "tile_size": tile_size, "origin": [grid.x0, grid.y0], "buffer": buffer,
+    return {"tiles": len(keys), "tile_size": grid.size, "origin": [grid.x0, grid.y0], "buffer": buffer,
             "work_dir": str(work_dir),
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
             "read_amplification": round(decompressed / points, 4), "region_points": region_points,
