@@ -293,6 +293,22 @@ def test_locate_tops_points():
     assert locate_tops_points(np.array([[0, 0], [1, 0.0]]), np.array([5.0, 5.0])).tolist() == [0]
 
 
+@pytest.mark.parametrize("window", [None, 3.0])
+def test_locate_tops_points_equal_the_point_by_point_definition(window):
+    from scipy.spatial import cKDTree
+
+    from forestseg.trees import locate_tops_points
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0, 60, (6000, 2))
+    h = np.round(rng.uniform(0, 25, len(xy)), 1)  # rounded: ties within a window
+    radius = 0.5 * (np.full(len(xy), window) if window else 0.07 * h + 3.0)
+    tree = cKDTree(xy)
+    expected = [i for i in np.flatnonzero(h >= 2.0)
+                if all(h[j] < h[i] or (h[j] == h[i] and j >= i) for j in tree.query_ball_point(xy[i], radius[i]))]
+    assert locate_tops_points(xy, h, min_height=2.0, window=window).tolist() == expected
+
+
 def test_a_stemless_tree_above_the_stem_band_joins_the_tree_it_touches_most():
     from forestseg.trees.gae import join_floating
 

@@ -117,22 +117,33 @@ def locate_tops_points(xy: np.ndarray, height: np.ndarray, min_height: float = 2
     """Local maxima of the points themselves (lidR ``locate_trees(las, lmf(...))``): a point at least
     `min_height` high that is the highest of the points within a disc of diameter ``window`` (fixed, m) or
     ``ws_slope * h + ws_intercept`` around it. Of equal maxima within one window the first point is kept.
-    Returns the indices of the tops. Memory grows with the points per window: meant for airborne
-    densities (a few to tens of points per m²)."""
+    Returns the indices of the tops, ascending. Memory grows with the points per window (the pairs of a block
+    of points are held at once): meant for airborne densities (a few to tens of points per m²)."""
     xy = np.asarray(xy, dtype=np.float64)
     h = np.asarray(height, dtype=np.float64)
-    cand = np.flatnonzero(h >= min_height)
+    cand = np.flatnonzero(h >= min_height)  # a lower point beats no candidate
     if not len(cand):
         return np.zeros(0, dtype=np.int64)
     radius = 0.5 * (np.full(len(cand), float(window)) if window is not None else ws_slope * h[cand] + ws_intercept)
-    tree = cKDTree(xy)
-    tops = []
-    for i, nbrs in zip(cand.tolist(), tree.query_ball_point(xy[cand], radius).tolist()):
-        nbrs = np.asarray(nbrs, dtype=np.int64)
-        hn = h[nbrs]
-        if h[i] >= hn.max() and not np.any((hn == h[i]) & (nbrs < i)):
-            tops.append(i)
-    return np.asarray(tops, dtype=np.int64)
+    # blocks of neighbouring candidates (sorted by a coarse cell), so that each block's pairs stay few
+    block_cell = max(float(radius.max()), 1e-9) * 4.0
+    cell = np.floor((xy[cand] - xy[cand].min(axis=0)) / block_cell).astype(np.int64)
+    order = np.lexsort((cell[:, 0], cell[:, 1]))
+    tree = cKDTree(xy[cand])
+    beaten = np.zeros(len(cand), dtype=bool)
+    for start in range(0, len(order), TOPS_BLOCK):
+        block = order[start:start + TOPS_BLOCK]
+        pairs = cKDTree(xy[cand[block]]).sparse_distance_matrix(tree, float(radius[block].max()),
+                                                                output_type="ndarray")
+        a, b = block[pairs["i"]], pairs["j"]
+        # b beats a when it lies within a's disc and is higher, or as high and first
+        beats = (pairs["v"] <= radius[a]) & ((h[cand[b]] > h[cand[a]]) | ((h[cand[b]] == h[cand[a]]) & (b < a)))
+        beaten[a[beats]] = True
+    return cand[~beaten]
+
+
+#: locate_tops_points: candidates whose neighbour pairs are taken at once
+TOPS_BLOCK = 1 << 14
 
 
 def _grow_crowns(chm: np.ndarray, tops: np.ndarray, resolution: float, min_height: float, th_seed: float,
