@@ -294,10 +294,12 @@ def test_locate_tops_points():
 
 
 @pytest.mark.parametrize("window", [None, 3.0])
-def test_locate_tops_points_equal_the_point_by_point_definition(window):
+def test_locate_tops_points_equal_the_point_by_point_definition(window, monkeypatch):
     from scipy.spatial import cKDTree
 
-    from forestseg.trees import locate_tops_points
+    from forestseg.trees import chm, locate_tops_points
+
+    monkeypatch.setattr(chm, "TOPS_BLOCK", 1000)  # several blocks of candidates
 
     rng = np.random.default_rng(5)
     xy = rng.uniform(0, 60, (6000, 2))

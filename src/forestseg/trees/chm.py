@@ -125,19 +125,15 @@ def locate_tops_points(xy: np.ndarray, height: np.ndarray, min_height: float = 2
     if not len(cand):
         return np.zeros(0, dtype=np.int64)
     radius = 0.5 * (np.full(len(cand), float(window)) if window is not None else ws_slope * h[cand] + ws_intercept)
-    # blocks of neighbouring candidates (sorted by a coarse cell), so that each block's pairs stay few
-    block_cell = max(float(radius.max()), 1e-9) * 4.0
-    cell = np.floor((xy[cand] - xy[cand].min(axis=0)) / block_cell).astype(np.int64)
-    order = np.lexsort((cell[:, 0], cell[:, 1]))
-    tree = cKDTree(xy[cand])
+    hc, tree = h[cand], cKDTree(xy[cand])
     beaten = np.zeros(len(cand), dtype=bool)
-    for start in range(0, len(order), TOPS_BLOCK):
-        block = order[start:start + TOPS_BLOCK]
-        pairs = cKDTree(xy[cand[block]]).sparse_distance_matrix(tree, float(radius[block].max()),
-                                                                output_type="ndarray")
-        a, b = block[pairs["i"]], pairs["j"]
+    for start in range(0, len(cand), TOPS_BLOCK):  # a block's pairs at once: memory bounded by the block
+        stop = start + TOPS_BLOCK
+        pairs = cKDTree(xy[cand[start:stop]]).sparse_distance_matrix(tree, float(radius[start:stop].max()),
+                                                                     output_type="ndarray")
+        a, b = pairs["i"] + start, pairs["j"]
         # b beats a when it lies within a's disc and is higher, or as high and first
-        beats = (pairs["v"] <= radius[a]) & ((h[cand[b]] > h[cand[a]]) | ((h[cand[b]] == h[cand[a]]) & (b < a)))
+        beats = (pairs["v"] <= radius[a]) & ((hc[b] > hc[a]) | ((hc[b] == hc[a]) & (b < a)))
         beaten[a[beats]] = True
     return cand[~beaten]
 
