@@ -91,6 +91,37 @@ def test_a_point_a_rounding_below_the_header_minimum_still_gets_a_tile(tmp_path)
     assert len(io.read(tmp_path / "out.las")) == len(xyz)
 
 
+@pytest.mark.parametrize("size, east, north, columns, rows", [
+    (10.0, 1020.0, 2045.0, 2, 5),  # the grid spans 22 x 47 m: a last column of 2 m joins the one before
+    (10.0, 1024.0, 2040.0, 3, 4),  # 26 x 42 m: a 6 m column stays, a 2 m row joins
+    (20.0, 1008.0, 2008.0, 1, 1),  # 10 x 10 m: one tile, smaller than the size
+])
+def test_a_thin_last_column_or_row_joins_the_tile_before_it(size, east, north, columns, rows):
+    from forestseg.engine.tiling import InputFile
+
+    item = InputFile("a.las", 1, (1000.0, 2000.0, east, north), "")
+    grid = TileGrid.over([item], size)
+    assert (grid.x0, grid.y0, grid.x1, grid.y1) == (999.0, 1999.0, east + 1, north + 1)
+    assert (grid.nx, grid.ny) == (columns, rows)
+    keys = grid.keys([item])
+    assert keys == [(ix, iy) for ix in range(columns) for iy in range(rows)]
+    cores = np.array([grid.core(k) for k in keys])
+    for lo, hi, n, end in ((0, 2, columns, grid.x1), (1, 3, rows, grid.y1)):
+        last = end - (grid.x0 if lo == 0 else grid.y0) - (n - 1) * size
+        assert last < 1.25 * size
+        assert sorted(set(cores[:, hi] - cores[:, lo])) == sorted({size, last} if n > 1 else {last})
+    rng = np.random.default_rng(int(size))
+    x, y = rng.uniform(1000.0, east, 4000), rng.uniform(2000.0, north, 4000)
+    owners = [(x >= c[0]) & (x < c[2]) & (y >= c[1]) & (y < c[3]) for c in cores]
+    assert np.all(np.sum(owners, axis=0) == 1)  # the cores partition the inputs
+    point, tx, ty = grid.holding(x, y, 3.0)
+    assert set(zip(tx.tolist(), ty.tolist())) <= set(keys)
+    for key in keys:
+        x0, y0, x1, y1 = grid.region(key, 3.0)
+        expected = np.flatnonzero((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
+        assert np.array_equal(np.sort(point[(tx == key[0]) & (ty == key[1])]), expected)
+
+
 def test_tiled_features_equal_untiled_on_two_local_workers(four_files, tmp_path):
     outputs = [tmp_path / p.name for p in four_files]
     summary = run_tiled(FeaturesStage(RADIUS), four_files, outputs, tile_size=10.0, buffer=1.0, workers=2,

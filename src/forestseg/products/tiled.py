@@ -497,7 +497,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
             bar.stage("write")
             chm_path, dtm_path, table = summary["while_writing"]
-            tiling = {"tile_size": summary["tile_size"], "origin": summary["origin"], "buffer": summary["buffer"],
+            tiling = {"tile_size": summary["tile_size"], "origin": summary["origin"], "end": summary["end"],
+                      "buffer": summary["buffer"],
                       "tiles": summary["tiles"], "workers": workers, "scheduler": scheduler,
                       "worker_peak_mb": summary["worker_peak_mb"],
                       "read_amplification": summary["read_amplification"], "seconds": summary["seconds"],

@@ -19,6 +19,9 @@ from .protocol import ConfigurableStage, TileOutput
 _SURVEY = Param("survey", object, None, "the run's decisions (forestseg.preprocessing.survey); None: the region's own",
                 none_ok=True)
 _N_JOBS = Param("n_jobs", int, 1, "threads of the feature kernel", low=1)
+# A point this far inside a region has the k nearest neighbours it has in the whole cloud unless the k-th lies
+# farther: a point that alone is noise under the outlier filters' defaults (k-th beyond 2 m and 10 x the median)
+OUTLIERS_MARGIN = 5.0
 
 
 def _check_algorithm(stage, name: str, family: str) -> None:
@@ -48,7 +51,8 @@ class ClassifyStage(ConfigurableStage):
         Param("ground", object, None, "the ground filter (family ground) where CSF finds the ground; None: CSF()",
               none_ok=True),
         _SURVEY,
-        Param("margin", float, 10.0, "margin around a tile for its outliers and cloth", unit="m", low=0),
+        Param("margin", float, 10.0, "margin around a tile for its cloth (CSF); the outliers alone need at most "
+              f"{OUTLIERS_MARGIN:g} m", unit="m", low=0),
     )
     name = "classify"
     fields = ("classification",)
@@ -56,6 +60,8 @@ class ClassifyStage(ConfigurableStage):
 
     @property
     def buffer(self) -> float:
+        if self.survey is not None and "CSF" not in self.survey.ground:
+            return min(float(self.margin), OUTLIERS_MARGIN)
         return float(self.margin)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
@@ -94,6 +100,8 @@ class HeightStage(ConfigurableStage):
 
     @property
     def buffer(self) -> float:
+        if self.survey is not None and self.survey.ground == "HeightAboveGround field":
+            return 0.0  # the file's own heights
         return float(self.margin)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
@@ -155,7 +163,9 @@ class TreesStage(ConfigurableStage):
     @property
     def buffer(self) -> float:
         diameter = getattr(self.algorithm, "max_crown_diameter", 10.0) or 10.0
-        return 1.5 * float(diameter)  # the crown that leaves the core, and the neighbours that shape it
+        # a crown anchored in the core reaches half a diameter out of it, and the tops of the neighbours that
+        # shape its border lie within another half
+        return float(diameter)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
         if self.class_field != "classification" and self.class_field in cloud.attrs:
