@@ -55,3 +55,33 @@ def test_a_region_of_a_few_stray_points_gets_no_ground_and_no_height_instead_of_
     stray = PointCloud(np.array([[0.0, 0.0, 100.0], [50.0, 3.0, 140.0]]), {"classification": np.ones(2, np.uint8)})
     assert run_whole(ClassifyStage(), stray)["classification"].tolist() == [1, 1]  # CSF needs 3 points
     assert np.isnan(run_whole(Chain((ClassifyStage(), HeightStage())), stray)["HeightAboveGround"]).all()
+
+
+def test_the_classes_margin_is_the_cloths_only_where_csf_runs_and_five_metres_give_the_whole_clouds_outliers():
+    from dataclasses import replace
+
+    from forestseg.preprocessing import CSF, IsolatedOutliers, RadiusOutliers, survey
+
+    cloud, _ = make_plot(seed=5, size=40.0, density=20, platform="als")
+    rng = np.random.default_rng(5)
+    birds = np.column_stack([rng.uniform(0, 40, (30, 2)) + cloud.xyz[:, :2].min(axis=0),
+                             np.full(30, cloud.xyz[:, 2].max() + 30.0)])
+    cloud = PointCloud(np.vstack([cloud.xyz, birds]),
+                       {"classification": np.r_[np.asarray(cloud["classification"]), np.ones(30, np.uint8)]})
+    decided = survey([cloud])
+    assert decided.ground == "class 2"
+    stage = ClassifyStage(IsolatedOutliers(), CSF(), decided)
+    assert stage.buffer == 5.0
+    assert ClassifyStage(IsolatedOutliers(), CSF(), replace(decided, ground="CSF")).buffer == 10.0
+    assert ClassifyStage(RadiusOutliers(radius=8.0), CSF(), decided).buffer == 8.0
+    assert HeightStage(replace(decided, ground="HeightAboveGround field")).buffer == 0.0
+    whole = run_whole(stage, cloud)["classification"]
+    lo = cloud.xyz[:, :2].min(axis=0)
+    x0, y0, x1, y1 = lo[0] + 10.0, lo[1] + 10.0, lo[0] + 30.0, lo[1] + 30.0
+    x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
+    region = np.flatnonzero((x >= x0 - 5.0) & (x <= x1 + 5.0) & (y >= y0 - 5.0) & (y <= y1 + 5.0))
+    owned = (x[region] >= x0) & (x[region] < x1) & (y[region] >= y0) & (y[region] < y1)
+    tile = stage.run(cloud.subset(region), owned, (x0, y0, x1, y1))
+    expected = whole[region[owned]]
+    assert np.count_nonzero(expected == 7) >= 5  # the birds over the core
+    assert np.array_equal(tile.values["classification"], expected)

@@ -20,7 +20,8 @@ _SURVEY = Param("survey", object, None, "the run's decisions (forestseg.preproce
                 none_ok=True)
 _N_JOBS = Param("n_jobs", int, 1, "threads of the feature kernel", low=1)
 # A point this far inside a region has the k nearest neighbours it has in the whole cloud unless the k-th lies
-# farther: a point that alone is noise under the outlier filters' defaults (k-th beyond 2 m and 10 x the median)
+# farther, which alone makes it noise for the isolated filter (k-th beyond 2 m and 10 x the median); a radius
+# filter needs its radius
 OUTLIERS_MARGIN = 5.0
 
 
@@ -61,7 +62,7 @@ class ClassifyStage(ConfigurableStage):
     @property
     def buffer(self) -> float:
         if self.survey is not None and "CSF" not in self.survey.ground:
-            return min(float(self.margin), OUTLIERS_MARGIN)
+            return min(float(self.margin), max(OUTLIERS_MARGIN, float(getattr(self.outliers, "radius", 0.0))))
         return float(self.margin)
 
     def run(self, cloud: PointCloud, owned: np.ndarray, core) -> TileOutput:
