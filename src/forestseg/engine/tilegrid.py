@@ -36,6 +36,10 @@ class TileGrid:
                    float(math.ceil(max(i.bounds[2] for i in inputs)) + 1),
                    float(math.ceil(max(i.bounds[3] for i in inputs)) + 1))
 
+    def record(self) -> dict:
+        """The grid as the manifest and the summary record it."""
+        return {"tile_size": self.size, "origin": [self.x0, self.y0], "end": [self.x1, self.y1]}
+
     def _count(self, lo: float, hi: float):
         """Tiles along one axis from `lo` to `hi` (None when unbounded)."""
         if math.isinf(hi):

@@ -540,8 +540,7 @@ def _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir
         warnings.warn(f"tiling: buffer {buffer} m is smaller than the {need} m the {stage.name} stage needs; "
                       f"using {need} m", stacklevel=2)
         buffer = need
-    config = {"inputs": [asdict(f) for f in files], "tile_size": grid.size, "origin": [grid.x0, grid.y0],
-              "end": [grid.x1, grid.y1], "buffer": buffer, "stage": stage.settings()}
+    config = {"inputs": [asdict(f) for f in files], **grid.record(), "buffer": buffer, "stage": stage.settings()}
     manifest = _Manifest(work_dir, config)
     for folder in (work_dir, work_dir / "tiles"):  # a killed run's half-written manifest, its workers' tiles
         clean_stale(folder)
@@ -657,9 +656,7 @@ def _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir
     manifest.save()
     shutil.rmtree(pieces_dir, ignore_errors=True)
     points = sum(f.n_points for f in files)
-    return {"tiles": len(keys), "tile_size": grid.size, "origin": [grid.x0, grid.y0], "end": [grid.x1, grid.y1],
-            "buffer": buffer,
-            "work_dir": str(work_dir),
+    return {"tiles": len(keys), **grid.record(), "buffer": buffer, "work_dir": str(work_dir),
             "points": points, "worker_peak_mb": max(peaks, default=0.0), "decompressed": decompressed,
             "read_amplification": round(decompressed / points, 4), "region_points": region_points,
             "largest_tile": max((t.get("points", 0) for t in manifest.done.values()), default=0),
