@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from forestseg.grid.neighbours import knn_distances
+from forestseg.grid.neighbours import has_neighbours_within, knn_distances
 
 
 def _clouds():
@@ -50,3 +50,27 @@ def test_a_plot_with_points_far_off_gets_cells_of_its_own_density():
     # clumps so far apart that no dense grid fits: the k-d tree alone, the same values
     far = np.vstack([xyz[:2_000], xyz[:2_000] + [1e7, 1e7, 0]])
     assert np.array_equal(knn_distances(far, 3), cKDTree(far).query(far, k=4)[0][:, 1:])
+
+
+@pytest.mark.parametrize("k", [1, 3, 8])
+def test_neighbours_within_a_radius_agree_with_the_kd_trees_kth_distance(k):
+    for name, xyz in _clouds():
+        if len(xyz) <= k:
+            continue
+        kth = cKDTree(xyz).query(xyz, k=k + 1)[0][:, -1]
+        # radii at the cloud's own distances: a neighbour at the radius itself counts
+        for radius in (0.05, float(np.median(kth)), float(np.percentile(kth, 99)), 40.0):
+            assert np.array_equal(has_neighbours_within(xyz, k, radius), kth <= radius), (name, radius)
+
+
+def test_a_sample_of_the_distances_is_spread_over_the_cloud_and_exact():
+    rng = np.random.default_rng(5)
+    xyz = np.vstack([rng.random((40_000, 3)) * [50, 50, 20], rng.random((40_000, 3)) * [50, 50, 20] + [50, 0, 0]])
+    reference = cKDTree(xyz).query(xyz, k=4)[0][:, -1]
+    sample = knn_distances(xyz, 3, lambda d: d[:, -1], sample=1000)
+    assert 1000 <= len(sample) < 1100
+    # each sampled value is some point's exact distance, and the sample's quantiles are the cloud's
+    assert np.isin(sample, reference).all()
+    assert abs(np.median(sample) / np.median(reference) - 1) < 0.05
+    # clouds no larger than the sample: every point
+    assert np.array_equal(knn_distances(xyz[:500], 3, sample=1000), cKDTree(xyz[:500]).query(xyz[:500], k=4)[0][:, 1:])

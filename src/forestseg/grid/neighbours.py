@@ -20,55 +20,116 @@ FAR_RINGS = 48  # the points these leave search on to this many rings, then to t
 FAR_CELLS = 1 << 27  # ... while (points left) x (cells a search may visit) stays below this
 
 
-def knn_distances(xyz: np.ndarray, k: int, reduce=None, chunk: int = 2**22) -> np.ndarray:
+class Columns:
+    """The plan-view columns of a cloud for k-NN queries, built once: cells of about k + 1 points, the points
+    sorted by cell then z (or, where they lie in a few clumps so far apart that no dense grid fits them,
+    none: the queries go to a k-d tree). Needs more than k points."""
+
+    def __init__(self, xyz: np.ndarray, k: int, name: str = "knn_distances"):
+        self.xyz = xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+        self.k = k
+        n = len(xyz)
+        if n <= k:
+            raise ValueError(f"{name}: {n} point(s), more than k={k} needed")
+        self.grid = None
+        lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+        area = max(float(np.prod(np.maximum(hi - lo, 1e-9))), 1e-12)
+        cell = max(float(np.sqrt(area * (k + 1) / n)), 1e-6)  # about k + 1 points per column on average
+        for attempt in range(2):
+            nx, ny = int((hi[0] - lo[0]) // cell) + 1, int((hi[1] - lo[1]) // cell) + 1
+            if nx * ny > 8 * n + 1_000_000:
+                return
+            key = ((xyz[:, 0] - lo[0]) // cell).astype(np.int64) * ny + ((xyz[:, 1] - lo[1]) // cell).astype(np.int64)
+            counts = np.bincount(key, minlength=nx * ny)
+            occupied = int(np.count_nonzero(counts))
+            if attempt == 1 or n / occupied <= 4 * (k + 1):
+                break
+            # the points fill a small part of their bounding box (a plot and a few birds far off): cells of the
+            # size that holds about k + 1 points where there are points
+            cell = max(cell * float(np.sqrt((k + 1) * occupied / n)), 1e-6)
+        starts = np.zeros(nx * ny + 1, np.int64)
+        np.cumsum(counts, out=starts[1:])
+        self.order, self.sorted_xyz = _by_cell_then_z(xyz, key, starts)
+        self.grid = (starts, nx, ny, float(lo[0]), float(lo[1]), cell)
+
+    def _search(self, queries, rings, limit=np.inf, settle=False):
+        found = np.empty((len(queries), self.k))
+        done = _search(self.sorted_xyz, queries, *self.grid, found, self.k, rings, limit, settle)
+        return found, done
+
+    def distances(self, reduce=None, chunk: int = 2**22, sample: int | None = None) -> np.ndarray:
+        """:func:`knn_distances` of these points (`sample`: of every n-th point in the columns' order, a
+        spatially even sample of about that many, n = points // `sample`)."""
+        xyz, k = self.xyz, self.k
+        n = len(xyz)
+        step = max(1, n // sample) if sample else 1
+        out = np.empty((n, k)) if reduce is None else np.empty(n)
+        if self.grid is None:
+            rows = np.arange(0, n, step)
+            return _kd_tree(xyz, rows, k, reduce, chunk, out)[rows]
+        nx, ny = self.grid[1:3]
+        order = self.order
+        left = []
+        for begin in range(0, n, chunk):  # in cell order: the neighbours just read stay in the cache
+            queries = np.arange(begin + (-begin) % step, min(begin + chunk, n), step)
+            found, done = self._search(queries, RINGS)
+            out[order[queries[done]]] = found[done] if reduce is None else reduce(found[done])
+            left.append(queries[~done])
+        queries = np.concatenate(left)
+        # on to FAR_RINGS rings, then to the grid's edge, each only while its cells in all stay within FAR_CELLS
+        for rings in (FAR_RINGS, max(nx, ny)):
+            if not len(queries) or len(queries) * (2 * rings + 1) ** 2 > FAR_CELLS:  # rings visit cells off the grid
+                break
+            found, done = self._search(queries, rings)
+            out[order[queries[done]]] = found[done] if reduce is None else reduce(found[done])
+            queries = queries[~done]
+        if len(queries):
+            out = _kd_tree(xyz, order[queries], k, reduce, chunk, out)
+        return out if step == 1 else out[order[::step]]
+
+    def within(self, radius: float) -> np.ndarray:
+        """True where a point has at least k other points within `radius` (a point at the same place counts):
+        ``distances()[:, -1] <= radius``, without finding the nearest ones where k nearer than `radius` turn
+        up first (in a forest cloud, in a point's own column)."""
+        xyz, k = self.xyz, self.k
+        n = len(xyz)
+        within = np.zeros(n, dtype=bool)
+        # the search counts squared distances a little past the radius; a k-th one past the radius itself is
+        # checked again by the k-d tree, whose distances are the ones compared (as knn_distances')
+        limit = np.nextafter((float(radius) * (1 + 1e-9)) ** 2, np.inf)
+        queries = np.arange(n)
+        again = []
+        if self.grid is not None:
+            nx, ny, cell = self.grid[1], self.grid[2], self.grid[5]
+            rings = min(int(radius // cell) + 1, max(nx, ny))  # past the radius
+            for first, reach in ((True, min(rings, RINGS)), (False, rings)):
+                if not len(queries) or not first and len(queries) * (2 * reach + 1) ** 2 > FAR_CELLS:
+                    break
+                found, done = self._search(queries, reach, limit, True)
+                kth = found[done, -1]
+                within[self.order[queries[done]]] = kth <= radius
+                again.append(queries[done][np.isfinite(kth) & (kth > radius)])
+                queries = queries[~done]
+            queries = self.order[np.concatenate([queries, *again])]
+        if len(queries):
+            distance = cKDTree(xyz, balanced_tree=False).query(xyz[queries], k=k + 1,  # its bound is exclusive
+                                                               distance_upper_bound=np.nextafter(radius, np.inf))[0]
+            within[queries] = distance[:, -1] <= radius
+        return within
+
+
+def knn_distances(xyz: np.ndarray, k: int, reduce=None, chunk: int = 2**22, sample: int | None = None
+                  ) -> np.ndarray:
     """The Euclidean distances from every point to its k nearest other points, ascending (a point at the same
     place counts, at distance 0): (n, k) float64, or ``reduce`` of them, (m, k) -> (m,), per point, computed
     `chunk` points at a time so that only the reduced values are held. Equal to a k-d tree's. Needs more
-    than k points."""
-    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
-    n = len(xyz)
-    if n <= k:
-        raise ValueError(f"knn_distances: {n} point(s), more than k={k} needed")
-    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
-    area = max(float(np.prod(np.maximum(hi - lo, 1e-9))), 1e-12)
-    cell = max(float(np.sqrt(area * (k + 1) / n)), 1e-6)  # about k + 1 points per column on average
-    for attempt in range(2):
-        nx, ny = int((hi[0] - lo[0]) // cell) + 1, int((hi[1] - lo[1]) // cell) + 1
-        if nx * ny > 8 * n + 1_000_000:  # points in a few clumps far apart: no dense grid
-            return _kd_tree(xyz, np.arange(n), k, reduce, chunk, np.empty((n, k)) if reduce is None else np.empty(n))
-        key = ((xyz[:, 0] - lo[0]) // cell).astype(np.int64) * ny + ((xyz[:, 1] - lo[1]) // cell).astype(np.int64)
-        counts = np.bincount(key, minlength=nx * ny)
-        occupied = int(np.count_nonzero(counts))
-        if attempt == 1 or n / occupied <= 4 * (k + 1):
-            break
-        # the points fill a small part of their bounding box (a plot and a few birds far off): cells of the
-        # size that holds about k + 1 points where there are points
-        cell = max(cell * float(np.sqrt((k + 1) * occupied / n)), 1e-6)
-    starts = np.zeros(nx * ny + 1, np.int64)
-    np.cumsum(counts, out=starts[1:])
-    order, sorted_xyz = _by_cell_then_z(xyz, key, starts)
-    del key, counts
-    out = np.empty((n, k)) if reduce is None else np.empty(n)
-    left = []
-    for begin in range(0, n, chunk):  # in cell order: the neighbours just read stay in the cache
-        queries = np.arange(begin, min(begin + chunk, n))
-        found = np.empty((len(queries), k))
-        done = _search(sorted_xyz, queries, starts, nx, ny, lo[0], lo[1], cell, found, k, RINGS)
-        rows = order[queries]
-        out[rows[done]] = found[done] if reduce is None else reduce(found[done])
-        left.append(queries[~done])
-    queries = np.concatenate(left)
-    # on to FAR_RINGS rings, then to the grid's edge, each only while its cells in all stay within FAR_CELLS
-    for rings in (FAR_RINGS, max(nx, ny)):
-        if not len(queries):
-            return out
-        if len(queries) * (2 * rings + 1) ** 2 > FAR_CELLS:  # a ring visits its cells off the grid too
-            break
-        found = np.empty((len(queries), k))
-        done = _search(sorted_xyz, queries, starts, nx, ny, lo[0], lo[1], cell, found, k, rings)
-        out[order[queries[done]]] = found[done] if reduce is None else reduce(found[done])
-        queries = queries[~done]
-    return _kd_tree(xyz, order[queries], k, reduce, chunk, out) if len(queries) else out
+    than k points. `sample`: see :meth:`Columns.distances`."""
+    return Columns(xyz, k).distances(reduce, chunk, sample)
+
+
+def has_neighbours_within(xyz: np.ndarray, k: int, radius: float) -> np.ndarray:
+    """:meth:`Columns.within`."""
+    return Columns(xyz, k, "has_neighbours_within").within(radius)
 
 
 def _kd_tree(xyz, rows, k, reduce, chunk, out):
@@ -111,25 +172,28 @@ def _by_cell_then_z(xyz, key, starts):
 
 
 @njit(cache=True)
-def _search(pts, queries, starts, nx, ny, x0, y0, cell, out, k, rings):
+def _search(pts, queries, starts, nx, ny, x0, y0, cell, out, k, rings, limit, settle):
     """The k nearest distances of the points `queries` of `pts` (sorted by cell, then z) into the rows of
-    `out`; True where found within `rings` rings."""
+    `out`, counting only squared distances below `limit` (inf where fewer lie within); True where found within
+    `rings` rings. `settle`: done as soon as k points lie within `limit` (their distances then bound the
+    nearest ones from above)."""
     done = np.zeros(len(out), dtype=np.bool_)
     best = np.empty(k)
     for t in range(len(out)):
         i = queries[t]
         px, py, pz = pts[i, 0], pts[i, 1], pts[i, 2]
         cx, cy = int((px - x0) // cell), int((py - y0) // cell)
-        best[:] = np.inf
+        best[:] = limit
+        settled = False
         r = 0
-        while True:
+        while not settled:
             for gx in range(cx - r, cx + r + 1):
-                if gx < 0 or gx >= nx:
+                if gx < 0 or gx >= nx or settled:
                     continue
                 dx = max(0.0, x0 + gx * cell - px, px - (x0 + (gx + 1) * cell))
                 step = 1 if gx == cx - r or gx == cx + r else 2 * r  # inside the ring: its two end cells
                 gy = cy - r
-                while gy <= cy + r:
+                while gy <= cy + r and not settled:
                     if 0 <= gy < ny:
                         dy = max(0.0, y0 + gy * cell - py, py - (y0 + (gy + 1) * cell))
                         if dx * dx + dy * dy < best[k - 1]:
@@ -150,8 +214,14 @@ def _search(pts, queries, starts, nx, ny, x0, y0, cell, out, k, rings):
                                             m -= 1
                                         best[m] = d
                                         reach = np.sqrt(best[k - 1])
+                                        if settle and best[k - 1] < limit:
+                                            settled = True
+                                            break
                                 s += 1
                     gy += step
+            if settled:
+                done[t] = True
+                break
             # no cell beyond ring r is nearer than the ring's nearest outer edge
             bound = min(px - (x0 + (cx - r) * cell), x0 + (cx + r + 1) * cell - px,
                         py - (y0 + (cy - r) * cell), y0 + (cy + r + 1) * cell - py)
@@ -163,5 +233,5 @@ def _search(pts, queries, starts, nx, ny, x0, y0, cell, out, k, rings):
                 break
         if done[t]:
             for m in range(k):
-                out[t, m] = np.sqrt(best[m])
+                out[t, m] = np.sqrt(best[m]) if best[m] < limit else np.inf
     return done

@@ -8,11 +8,15 @@ from ..core.params import Configurable, Param, check_family
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..features.geometric import check_neighbor_work
-from ..grid.neighbours import knn_distances
+from ..grid.neighbours import Columns, knn_distances
 from .classes import NOISE, point_classes
 from ..core.lazy import lazy_import
 
 cKDTree = lazy_import("scipy.spatial", "cKDTree")
+
+#: The isolated filter's median k-th neighbour distance is that of an even sample of about this many points
+#: (about 0.4 % from the whole cloud's on the bcts files): the points whose flag it moves lie at the threshold
+MEDIAN_SAMPLE = 1 << 15
 
 
 def _chunks(n: int, size: int):
@@ -29,7 +33,8 @@ def _neighbour_distances(xyz: np.ndarray, k: int, reduce) -> np.ndarray:
 
 class IsolatedOutliers(Configurable):
     """Isolated points only: a point is noise when its `k`-th nearest neighbour is farther than both
-    `min_distance` and `spacing_factor` times the median `k`-th neighbour distance of the cloud.
+    `min_distance` and `spacing_factor` times the median `k`-th neighbour distance of the cloud (of an even
+    sample of :data:`MEDIAN_SAMPLE` points in a larger one).
 
     Birds, multipath returns far below ground and specks in the air are alone; canopy points, even at sparse
     crown tops, are not. The statistical filters of PDAL and lidR take the sparse tail of any cloud as noise,
@@ -47,8 +52,13 @@ class IsolatedOutliers(Configurable):
     family = "outliers"
 
     def mask(self, xyz: np.ndarray) -> np.ndarray:
-        kth = _neighbour_distances(xyz, self.k, lambda d: d[:, -1])
-        return kth > max(self.min_distance, self.spacing_factor * float(np.median(kth)))
+        # the median from an even sample of the points; then only whether k neighbours lie within the threshold,
+        # which most points show in their own column, without their nearest ones
+        if len(xyz) <= self.k:
+            raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={self.k} needed")
+        columns = Columns(xyz, self.k)
+        kth = columns.distances(lambda d: d[:, -1], sample=MEDIAN_SAMPLE)
+        return ~columns.within(max(self.min_distance, self.spacing_factor * float(np.median(kth))))
 
 
 class StatisticalOutliers(Configurable):

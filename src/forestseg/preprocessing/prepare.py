@@ -14,7 +14,7 @@ import numpy as np
 from ..core.cloud import PointCloud
 from .classes import GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, point_classes
 from .ground import CSF, lowest_per_cell
-from .height import ground_model, height_above_ground
+from .height import HEIGHT_PARAMS, ground_model
 from .outliers import IsolatedOutliers
 from .survey import ENVELOPE_CELL, Survey, raised_cells, survey
 
@@ -65,25 +65,31 @@ def working_classes(cloud: PointCloud, outliers, ground, decided: Survey) -> np.
     return add_ground(cloud, flag_outliers(cloud, outliers), ground, decided)
 
 
-def heights(cloud: PointCloud, classes: np.ndarray, decided: Survey, dtm_cell: float = 0.5) -> np.ndarray:
+def heights(cloud: PointCloud, classes: np.ndarray, decided: Survey, dtm_cell: float = 0.5,
+            at: np.ndarray | None = None) -> np.ndarray:
     """``HeightAboveGround`` of every point (float32) as `decided`: the cloud's own field; above the stem
     bases for trees alone (a TIN through the lowest points of the cells that are not raised, see
     :func:`~.survey.raised_cells`; never below 0 for points that are not noise); else a TIN over the ground
     points (`classes` 2). NaN everywhere where the cloud has no ground point: a region of a few stray points
-    gets no height rather than failing the run."""
+    gets no height rather than failing the run. `at`: the heights of these points only (indices), the ground
+    still that of the whole cloud."""
+    at = np.arange(len(cloud)) if at is None else np.asarray(at)
     if decided.ground == "HeightAboveGround field" and "HeightAboveGround" in cloud.attrs:
-        return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float32)
+        return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float32)[at]
+    xyz = cloud.xyz[at]
     if decided.ground == "trees alone":
         signal = ~np.isin(classes, NOISE_CLASSES)
         if signal.sum() < CSF_MIN_POINTS:
-            return np.full(len(cloud), np.nan, np.float32)
+            return np.full(len(at), np.nan, np.float32)
         lowest = lowest_per_cell(cloud.xyz[signal], ENVELOPE_CELL)
         base = ground_model(lowest[~raised_cells(lowest)], ENVELOPE_CELL)
-        h = cloud.xyz[:, 2] - base(cloud.xyz[:, :2])
-        return np.where(signal, np.maximum(h, 0.0), h).astype(np.float32)
-    if not np.any(classes == GROUND):
-        return np.full(len(cloud), np.nan, np.float32)
-    return height_above_ground(cloud.with_fields(classification=classes), dtm_cell)
+        h = xyz[:, 2] - base(xyz[:, :2])
+        return np.where(signal[at], np.maximum(h, 0.0), h).astype(np.float32)
+    ground = classes == GROUND
+    if not np.any(ground):
+        return np.full(len(at), np.nan, np.float32)
+    elevation = ground_model(cloud.xyz[ground], HEIGHT_PARAMS[0].check(dtm_cell, "heights"))
+    return (xyz[:, 2] - elevation(xyz[:, :2])).astype(np.float32)
 
 
 def prepare(cloud: PointCloud, decided: Survey | None = None, outliers=None, ground=None,

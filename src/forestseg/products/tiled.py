@@ -101,7 +101,10 @@ class RunTileStage:
         cloud = cloud.with_fields(**run_whole(self.classify, cloud))
         inner = np.flatnonzero(_within(cloud.xyz, core, self.height.buffer + self.after_height))
         region = cloud.subset(inner)
-        region = region.with_fields(**run_whole(self.height, region))
+        # the heights over the region's ground, of the points the later stages and the DTM's nodes look at
+        heights = self.height.run(region, _within(region.xyz, core, max(self.after_height, DTM_MARGIN)), core)
+        region = region.subset(heights.index).with_fields(**heights.values)
+        inner = inner[heights.index]
         owned = owned[inner]
         points = self.layers.run(region, owned, core)
         points.values["forestseg_class"] = points.values.pop("classification")

@@ -109,7 +109,7 @@ class HeightStage(ConfigurableStage):
         index = np.flatnonzero(owned)
         decided = self.survey or survey([cloud])
         return TileOutput(index, {"HeightAboveGround": heights(cloud, point_classes(cloud), decided,
-                                                               self.dtm_cell)[index]})
+                                                               self.dtm_cell, at=index)})
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
