@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from forestseg.grid.neighbours import has_neighbours_within, knn_distances
+from forestseg.grid.neighbours import Columns, knn_distances
 
 
 def _clouds():
@@ -60,7 +60,7 @@ def test_neighbours_within_a_radius_agree_with_the_kd_trees_kth_distance(k):
         kth = cKDTree(xyz).query(xyz, k=k + 1)[0][:, -1]
         # radii at the cloud's own distances: a neighbour at the radius itself counts
         for radius in (0.05, float(np.median(kth)), float(np.percentile(kth, 99)), 40.0):
-            assert np.array_equal(has_neighbours_within(xyz, k, radius), kth <= radius), (name, radius)
+            assert np.array_equal(Columns(xyz, k).within(radius), kth <= radius), (name, radius)
 
 
 def test_a_sample_of_the_distances_is_spread_over_the_cloud_and_exact():

@@ -25,12 +25,12 @@ class Columns:
     sorted by cell then z (or, where they lie in a few clumps so far apart that no dense grid fits them,
     none: the queries go to a k-d tree). Needs more than k points."""
 
-    def __init__(self, xyz: np.ndarray, k: int, name: str = "knn_distances"):
+    def __init__(self, xyz: np.ndarray, k: int):
         self.xyz = xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         self.k = k
         n = len(xyz)
         if n <= k:
-            raise ValueError(f"{name}: {n} point(s), more than k={k} needed")
+            raise ValueError(f"knn_distances: {n} point(s), more than k={k} needed")
         self.grid = None
         lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
         area = max(float(np.prod(np.maximum(hi - lo, 1e-9))), 1e-12)
@@ -67,7 +67,7 @@ class Columns:
         if self.grid is None:
             rows = np.arange(0, n, step)
             return _kd_tree(xyz, rows, k, reduce, chunk, out)[rows]
-        nx, ny = self.grid[1:3]
+        _, nx, ny, _, _, _ = self.grid
         order = self.order
         left = []
         for begin in range(0, n, chunk):  # in cell order: the neighbours just read stay in the cache
@@ -100,7 +100,7 @@ class Columns:
         queries = np.arange(n)
         again = []
         if self.grid is not None:
-            nx, ny, cell = self.grid[1], self.grid[2], self.grid[5]
+            _, nx, ny, _, _, cell = self.grid
             rings = min(int(radius // cell) + 1, max(nx, ny))  # past the radius
             for first, reach in ((True, min(rings, RINGS)), (False, rings)):
                 if not len(queries) or not first and len(queries) * (2 * reach + 1) ** 2 > FAR_CELLS:
@@ -125,11 +125,6 @@ def knn_distances(xyz: np.ndarray, k: int, reduce=None, chunk: int = 2**22, samp
     `chunk` points at a time so that only the reduced values are held. Equal to a k-d tree's. Needs more
     than k points. `sample`: see :meth:`Columns.distances`."""
     return Columns(xyz, k).distances(reduce, chunk, sample)
-
-
-def has_neighbours_within(xyz: np.ndarray, k: int, radius: float) -> np.ndarray:
-    """:meth:`Columns.within`."""
-    return Columns(xyz, k, "has_neighbours_within").within(radius)
 
 
 def _kd_tree(xyz, rows, k, reduce, chunk, out):

@@ -8,7 +8,7 @@ from ..core.params import Configurable, Param, check_family
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..features.geometric import check_neighbor_work
-from ..grid.neighbours import Columns, knn_distances
+from ..grid.neighbours import Columns
 from .classes import NOISE, point_classes
 from ..core.lazy import lazy_import
 
@@ -24,11 +24,16 @@ def _chunks(n: int, size: int):
         yield start, min(n, start + size)
 
 
-def _neighbour_distances(xyz: np.ndarray, k: int, reduce) -> np.ndarray:
-    """``reduce`` of each point's distances to its `k` nearest neighbours (itself excluded), (m, k) -> (m,)."""
+def _columns(xyz: np.ndarray, k: int) -> Columns:
+    """The k-NN columns of `xyz`; a cloud of no more than k points is an error of the input."""
     if len(xyz) <= k:
         raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={k} needed")
-    return knn_distances(xyz, k, reduce)
+    return Columns(xyz, k)
+
+
+def _neighbour_distances(xyz: np.ndarray, k: int, reduce) -> np.ndarray:
+    """``reduce`` of each point's distances to its `k` nearest neighbours (itself excluded), (m, k) -> (m,)."""
+    return _columns(xyz, k).distances(reduce)
 
 
 class IsolatedOutliers(Configurable):
@@ -54,9 +59,7 @@ class IsolatedOutliers(Configurable):
     def mask(self, xyz: np.ndarray) -> np.ndarray:
         # the median from an even sample of the points; then only whether k neighbours lie within the threshold,
         # which most points show in their own column, without their nearest ones
-        if len(xyz) <= self.k:
-            raise EmptyCloudError(f"outliers: {len(xyz)} point(s), more than k={self.k} needed")
-        columns = Columns(xyz, self.k)
+        columns = _columns(xyz, self.k)
         kth = columns.distances(lambda d: d[:, -1], sample=MEDIAN_SAMPLE)
         return ~columns.within(max(self.min_distance, self.spacing_factor * float(np.median(kth))))
 

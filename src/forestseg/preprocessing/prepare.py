@@ -73,21 +73,21 @@ def heights(cloud: PointCloud, classes: np.ndarray, decided: Survey, dtm_cell: f
     points (`classes` 2). NaN everywhere where the cloud has no ground point: a region of a few stray points
     gets no height rather than failing the run. `at`: the heights of these points only (indices), the ground
     still that of the whole cloud."""
-    at = np.arange(len(cloud)) if at is None else np.asarray(at)
+    pick = slice(None) if at is None else np.asarray(at)  # the whole cloud without a copy of it
+    xyz = cloud.xyz[pick]
     if decided.ground == "HeightAboveGround field" and "HeightAboveGround" in cloud.attrs:
-        return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float32)[at]
-    xyz = cloud.xyz[at]
+        return np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float32)[pick]
     if decided.ground == "trees alone":
         signal = ~np.isin(classes, NOISE_CLASSES)
         if signal.sum() < CSF_MIN_POINTS:
-            return np.full(len(at), np.nan, np.float32)
+            return np.full(len(xyz), np.nan, np.float32)
         lowest = lowest_per_cell(cloud.xyz[signal], ENVELOPE_CELL)
         base = ground_model(lowest[~raised_cells(lowest)], ENVELOPE_CELL)
         h = xyz[:, 2] - base(xyz[:, :2])
-        return np.where(signal[at], np.maximum(h, 0.0), h).astype(np.float32)
+        return np.where(signal[pick], np.maximum(h, 0.0), h).astype(np.float32)
     ground = classes == GROUND
     if not np.any(ground):
-        return np.full(len(at), np.nan, np.float32)
+        return np.full(len(xyz), np.nan, np.float32)
     elevation = ground_model(cloud.xyz[ground], HEIGHT_PARAMS[0].check(dtm_cell, "heights"))
     return (xyz[:, 2] - elevation(xyz[:, :2])).astype(np.float32)
 
