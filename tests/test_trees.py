@@ -408,6 +408,80 @@ def test_crown_points_nearer_another_top_go_to_that_tree():
         CHMSegmenter(crown_reassign=1.5)
 
 
+def _reassigned_by_brute_force(xy, height, labels, tops, ratio, k=8):
+    """Independent reference: every top's distance to every point; of the k nearest tops (ties by index), the
+    nearest not lower than the point, when nearer than ratio x the distance to its own top."""
+    out = labels.copy()
+    for i in np.flatnonzero(labels > 0):
+        d = np.sqrt(((tops[:, :2] - xy[i]) ** 2).sum(axis=1))
+        own = np.hypot(*(xy[i] - tops[labels[i] - 1, :2]))
+        nearest = np.lexsort((np.arange(len(tops)), d))[:k]
+        for j in nearest:
+            if tops[j, 2] >= height[i] and d[j] < ratio * own:
+                out[i] = j + 1
+                break
+    return out
+
+
+def test_crown_reassignment_agrees_with_a_brute_force_search():
+    from forestseg.trees.chm import reassign_to_nearer_tops
+
+    rng = np.random.default_rng(5)
+    for case in range(40):
+        n_tops, side = int(rng.integers(2, 40)), float(rng.uniform(5, 80))
+        squash = (1.0, 0.02, 0.0)[case % 3]  # a plot, a strip of tops, tops on a line
+        tops = np.column_stack([rng.uniform(0, side, n_tops), rng.uniform(0, side * squash, n_tops),
+                                rng.uniform(2, 30, n_tops)])
+        tops[:, :2] = np.round(tops[:, :2], 1)  # coordinates on a 0.1 m grid: ties in distance occur
+        tops[rng.integers(0, n_tops), 2] = np.inf  # a top without a point: above every point
+        xy = np.round(rng.uniform(-5, side + 5, (500, 2)), 1)
+        height = rng.uniform(0, 30, 500)
+        labels = rng.integers(0, n_tops + 1, 500)
+        for ratio in (0.3, 0.7, 0.95):
+            assert np.array_equal(reassign_to_nearer_tops(xy, height, labels, tops, ratio),
+                                  _reassigned_by_brute_force(xy, height, labels, tops, ratio))
+
+
+def _flooded_with_heapq(h, tops, floor, climb):
+    """Independent reference: the priority flood written with Python's heapq."""
+    import heapq
+
+    rows, cols = h.shape
+    labels = np.zeros(h.shape, np.int64)
+    heap, count = [], 0
+    ceiling = [0.0] + [climb * h[r, c] for r, c in tops]
+    for k, (r, c) in enumerate(tops):
+        if labels[r, c] == 0:
+            labels[r, c] = k + 1
+            heapq.heappush(heap, (-h[r, c], count, r, c))
+            count += 1
+    while heap:
+        _, _, r, c = heapq.heappop(heap)
+        for rr in range(max(r - 1, 0), min(r + 2, rows)):
+            for cc in range(max(c - 1, 0), min(c + 2, cols)):
+                if labels[rr, cc] == 0 and h[rr, cc] > floor and h[rr, cc] <= ceiling[labels[r, c]]:
+                    labels[rr, cc] = labels[r, c]
+                    heapq.heappush(heap, (-h[rr, cc], count, rr, cc))
+                    count += 1
+    return labels
+
+
+def test_the_crowns_flood_agrees_with_a_heapq_flood():
+    from scipy import ndimage
+
+    from forestseg.trees.chm import CLIMB, _flood_crowns
+
+    rng = np.random.default_rng(8)
+    for case in range(6):
+        h = ndimage.gaussian_filter(rng.normal(size=(40, 50)) * 6.0, 1.5) + 8.0
+        if case % 2:
+            h = np.round(h, 0)  # plateaus: ties decided by the order cells were reached
+        h[rng.uniform(size=h.shape) < 0.1] = -np.inf  # empty cells
+        tops = locate_tops(np.where(np.isinf(h), np.nan, h), 0.5, min_height=2.0, window=2.0)
+        assert len(tops) > 10
+        assert np.array_equal(_flood_crowns(h, tops, 2.0, CLIMB), _flooded_with_heapq(h, tops, 2.0, CLIMB))
+
+
 def test_crown_base_gaps_is_the_top_of_each_trees_highest_gap():
     from forestseg.trees.chm import crown_base_gaps
 

@@ -14,12 +14,13 @@ OFFSETS_2D = [(dx, dy) for dx in (-2, -1, 0, 1, 2) for dy in (-2, -1, 0, 1, 2) i
 def cell_keys(coords: np.ndarray, size: float):
     """Integer cell of every point and one int64 key per cell (a row-major index over the cells' box
     with a one-cell margin, so that neighbour keys are key + offset)."""
-    ijk = np.floor(coords / size).astype(np.int64)
-    ijk -= ijk.min(axis=0) - 1
-    dims = ijk.max(axis=0) + 2
-    key = ijk[:, 0]
-    for a in range(1, coords.shape[1]):
-        key = key * dims[a] + ijk[:, a]
+    # column by column: numpy reduces an (n, 3) array along its first axis several times slower
+    ijk = [np.floor(coords[:, a] / size).astype(np.int64) for a in range(coords.shape[1])]
+    low = [c.min() - 1 for c in ijk]
+    dims = np.array([c.max() - lo + 2 for c, lo in zip(ijk, low)], dtype=np.int64)
+    key = ijk[0] - low[0]
+    for a in range(1, len(ijk)):
+        key = key * dims[a] + (ijk[a] - low[a])
     return key, dims
 
 

@@ -1,7 +1,6 @@
 """The raster method: CHM tree tops (lidR ``lmf``) and seeded crown growing (lidR ``dalponte2016``)."""
 from __future__ import annotations
 
-import heapq
 import logging
 import math
 from typing import TYPE_CHECKING
@@ -59,19 +58,17 @@ def locate_tops(chm: np.ndarray, resolution: float, min_height: float = 2.0, win
 
 
 @njit(cache=True)
-def _peak_dynamics(h: np.ndarray) -> np.ndarray:
+def _peak_dynamics(h: np.ndarray, order: np.ndarray) -> np.ndarray:
     """The dynamic of every regional maximum of the grid `h` (-inf = no data): how far one descends from it
-    to the saddle where it meets a higher peak, flooding the cells from the highest down (union-find,
-    8-connected). Inf for the highest peak of a patch, 0 for cells that are no peak."""
+    to the saddle where it meets a higher peak, flooding the cells from the highest down (`order`: the cells
+    holding data, highest first; union-find, 8-connected). Inf for the highest peak of a patch, 0 for cells
+    that are no peak."""
     rows, cols = h.shape
     flat = h.ravel()
-    order = np.argsort(-flat, kind="mergesort")  # ties in raster order, as locate_tops keeps the first
     parent = np.full(flat.size, -1, np.int64)
     peak = np.zeros(flat.size, np.int64)  # per root: the cell of its highest peak
     dynamic = np.zeros(flat.size)
     for i in order:
-        if flat[i] == -np.inf:
-            break
         parent[i] = i
         peak[i] = i
         r, c = i // cols, i % cols
@@ -109,7 +106,9 @@ def top_dynamics(chm: np.ndarray, tops: np.ndarray) -> np.ndarray:
     if not len(tops):
         return np.zeros(0)
     h = np.where(np.isnan(chm), -np.inf, chm).astype(np.float64)
-    return _peak_dynamics(h)[tops[:, 0], tops[:, 1]]
+    filled = np.flatnonzero(h.ravel() > -np.inf)
+    order = filled[np.argsort(-h.ravel()[filled], kind="stable")]  # ties in raster order, as locate_tops keeps
+    return _peak_dynamics(h, order)[tops[:, 0], tops[:, 1]]
 
 
 def locate_tops_points(xy: np.ndarray, height: np.ndarray, min_height: float = 2.0, window=None,
@@ -199,8 +198,12 @@ def _flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) -
     rows, cols = h.shape
     flat = h.ravel()
     labels = np.zeros(flat.size, np.int64)
-    heap = [(0.0, 0, 0)]
-    heap.pop()
+    # a binary heap of the claimed cells not yet flooded from, highest first, then first claimed: a cell enters
+    # it once, when claimed
+    heap_h = np.empty(flat.size)
+    heap_n = np.empty(flat.size, np.int64)
+    heap_cell = np.empty(flat.size, np.int64)
+    size = 0
     count = 0
     ceiling = np.zeros(len(tops) + 1)
     for k in range(len(tops)):
@@ -208,10 +211,11 @@ def _flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) -
         ceiling[k + 1] = climb * flat[i]
         if labels[i] == 0:
             labels[i] = k + 1
-            heapq.heappush(heap, (-flat[i], count, i))
+            size = _heap_push(heap_h, heap_n, heap_cell, size, flat[i], count, i)
             count += 1
-    while len(heap):
-        _, _, i = heapq.heappop(heap)
+    while size:
+        i = heap_cell[0]
+        size = _heap_pop(heap_h, heap_n, heap_cell, size)
         r, c = i // cols, i % cols
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
@@ -222,9 +226,46 @@ def _flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) -
                 if labels[j] != 0 or not flat[j] > floor or flat[j] > ceiling[labels[i]]:
                     continue
                 labels[j] = labels[i]
-                heapq.heappush(heap, (-flat[j], count, j))
+                size = _heap_push(heap_h, heap_n, heap_cell, size, flat[j], count, j)
                 count += 1
     return labels.reshape(rows, cols)
+
+
+@njit(cache=True, inline="always")
+def _heap_before(h_a, n_a, h_b, n_b) -> bool:
+    return h_a > h_b or (h_a == h_b and n_a < n_b)
+
+
+@njit(cache=True, inline="always")
+def _heap_push(heap_h, heap_n, heap_cell, size, h, n, cell):
+    q = size
+    while q > 0:
+        p = (q - 1) >> 1
+        if _heap_before(heap_h[p], heap_n[p], h, n):
+            break
+        heap_h[q], heap_n[q], heap_cell[q] = heap_h[p], heap_n[p], heap_cell[p]
+        q = p
+    heap_h[q], heap_n[q], heap_cell[q] = h, n, cell
+    return size + 1
+
+
+@njit(cache=True, inline="always")
+def _heap_pop(heap_h, heap_n, heap_cell, size):
+    size -= 1
+    h, n, cell = heap_h[size], heap_n[size], heap_cell[size]
+    q = 0
+    while True:
+        c = 2 * q + 1
+        if c >= size:
+            break
+        if c + 1 < size and _heap_before(heap_h[c + 1], heap_n[c + 1], heap_h[c], heap_n[c]):
+            c += 1
+        if _heap_before(h, n, heap_h[c], heap_n[c]):
+            break
+        heap_h[q], heap_n[q], heap_cell[q] = heap_h[c], heap_n[c], heap_cell[c]
+        q = c
+    heap_h[q], heap_n[q], heap_cell[q] = h, n, cell
+    return size
 
 
 @njit(cache=True)
@@ -274,34 +315,62 @@ def reassign_to_nearer_tops(xy: np.ndarray, height: np.ndarray, labels: np.ndarr
     """Crown labels (top index + 1, 0 none) of points (`xy`, `height`) after each labelled point moved to the
     top nearest to it in plan among the :data:`REASSIGN_TOPS` nearest that are not lower than it, when that
     top lies closer than `ratio` x the distance to its own crown's top (`top_xyh`: (n, 3) x, y, height)."""
-    out = labels.copy()
-    idx = np.flatnonzero(labels > 0)
-    if not len(idx) or len(top_xyh) < 2:
+    out = np.array(labels, dtype=np.int64)
+    n = len(top_xyh)
+    if n < 2 or not out.any():
         return out
-    k = min(REASSIGN_TOPS, len(top_xyh))
-    tree = cKDTree(top_xyh[:, :2])
-    own = top_xyh[labels[idx] - 1, :2]
-    dist = np.hypot(xy[idx, 0] - own[:, 0], xy[idx, 1] - own[:, 1])
-    # a point D from its top, whose nearest other top lies s away, is at least s - D from any other top: it can
-    # move only where s - D < ratio x D, and the neighbour search runs on those points alone
-    apart = tree.query(top_xyh[:, :2], 2)[0][:, 1]
-    can = (1.0 + ratio) * dist >= apart[labels[idx] - 1] * (1.0 - 1e-9)
-    idx, dist = idx[can], dist[can]
-    if not len(idx):
-        return out
-    # ... nor where the nearest top of all lies farther than ratio x D: the k nearest only for the rest
-    near1 = tree.query(xy[idx], 1)[0]
-    can = near1 < ratio * dist * (1.0 + 1e-9)
-    idx, dist = idx[can], dist[can]
-    if not len(idx):
-        return out
-    d, j = tree.query(xy[idx], k)
-    d = np.where(top_xyh[j, 2] >= height[idx, None], d, np.inf)  # a top lower than the point is not its tree's
-    best = np.argmin(d, axis=1)
-    near = d[np.arange(len(idx)), best]
-    move = near < ratio * dist
-    out[idx[move]] = j[np.arange(len(idx)), best][move] + 1
+    # the tops in a plan grid of about one top per cell; a point looks only at the cells within ratio x the
+    # distance to its own top, since a top farther than that cannot take it
+    txy = np.ascontiguousarray(top_xyh[:, :2], dtype=np.float64)
+    lo, span = txy.min(axis=0), np.ptp(txy, axis=0)
+    cell = max(float(np.sqrt(max(span[0] * span[1], 0.0) / n)), float(span.max()) / (2.0 * np.sqrt(n)), 1e-9)
+    nx, ny = int(span[0] // cell) + 1, int(span[1] // cell) + 1
+    key = ((txy[:, 0] - lo[0]) // cell).astype(np.int64) * ny + ((txy[:, 1] - lo[1]) // cell).astype(np.int64)
+    order = np.argsort(key, kind="stable")
+    starts = np.zeros(nx * ny + 1, np.int64)
+    np.cumsum(np.bincount(key, minlength=nx * ny), out=starts[1:])
+    _reassign(np.asarray(xy, dtype=np.float64), np.asarray(height, dtype=np.float64), out, txy,
+              np.asarray(top_xyh[:, 2], dtype=np.float64), order, starts, nx, ny, float(lo[0]), float(lo[1]), cell,
+              min(REASSIGN_TOPS, n), float(ratio))
     return out
+
+
+@njit(cache=True)
+def _reassign(xy, height, out, txy, th, order, starts, nx, ny, x0, y0, cell, k, ratio):
+    """:func:`reassign_to_nearer_tops` in place on `out`: per labelled point, the k nearest tops within ratio x
+    its own top's distance, nearest first; the first of them not lower than the point takes it."""
+    near_d = np.empty(k)
+    near_j = np.empty(k, np.int64)
+    for i in range(len(out)):
+        lab = out[i]
+        if lab <= 0:
+            continue
+        px, py = xy[i, 0], xy[i, 1]
+        reach = ratio * math.hypot(px - txy[lab - 1, 0], py - txy[lab - 1, 1])
+        if not reach > 0:
+            continue
+        gx0, gx1 = max(int((px - reach - x0) // cell), 0), min(int((px + reach - x0) // cell), nx - 1)
+        gy0, gy1 = max(int((py - reach - y0) // cell), 0), min(int((py + reach - y0) // cell), ny - 1)
+        m = 0
+        for gx in range(gx0, gx1 + 1):
+            for gy in range(gy0, gy1 + 1):
+                c = gx * ny + gy
+                for s in range(starts[c], starts[c + 1]):
+                    j = order[s]
+                    dx, dy = txy[j, 0] - px, txy[j, 1] - py
+                    d = math.sqrt(dx * dx + dy * dy)
+                    if not d < reach or (m == k and (d > near_d[k - 1] or d == near_d[k - 1] and j > near_j[k - 1])):
+                        continue
+                    q = min(m, k - 1)  # insertion into the k nearest so far, by distance then top
+                    while q > 0 and (near_d[q - 1] > d or near_d[q - 1] == d and near_j[q - 1] > j):
+                        near_d[q], near_j[q] = near_d[q - 1], near_j[q - 1]
+                        q -= 1
+                    near_d[q], near_j[q] = d, j
+                    m = min(m + 1, k)
+        for q in range(m):
+            if th[near_j[q]] >= height[i]:  # a top lower than the point is not its tree's
+                out[i] = near_j[q] + 1
+                break
 
 
 class CHMSegmenter(Configurable):
