@@ -686,11 +686,22 @@ def profile_figure(result: LayersResult):
     return fig
 
 
-def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
+def profile_images(result: LayersResult) -> dict[str, bytes]:
+    """``profile.png`` and ``profile.svg`` of :func:`profile_figure`: name -> bytes."""
+    fig = profile_figure(result)
+    images = {}
+    for fmt in ("png", "svg"):
+        buffer = _io.BytesIO()
+        fig.savefig(buffer, format=fmt, dpi=PROFILE_DPI)
+        images[f"profile.{fmt}"] = buffer.getvalue()
+    return images
+
+
+def write_outputs(result: LayersResult, out_dir, images: dict[str, bytes] | None = None) -> dict[str, Path]:
     """Write every output file of :func:`vegetation_layers` into ``out_dir``; returns name -> path.
 
     ``layers.laz`` only when ``result.cloud`` is set (the tiled run leaves it None: its per-point fields are
-    in one output per input file instead).
+    in one output per input file instead). `images`: :func:`profile_images` of `result`, when drawn already.
     """
 
     out_dir = Path(out_dir)
@@ -698,12 +709,7 @@ def write_outputs(result: LayersResult, out_dir) -> dict[str, Path]:
     texts = {"height_slices.csv": table_csv(rounded(result.height_slices, TABLE_LENGTHS)),
              "vertical_slices.csv": table_csv(rounded(result.vertical_slices, TABLE_LENGTHS)),
              "layers.csv": table_csv(rounded(result.layers, TABLE_LENGTHS)), "summary.md": summary_markdown(result)}
-    fig = profile_figure(result)
-    images = {}
-    for fmt in ("png", "svg"):
-        buffer = _io.BytesIO()
-        fig.savefig(buffer, format=fmt, dpi=PROFILE_DPI)
-        images[f"profile.{fmt}"] = buffer.getvalue()
+    images = profile_images(result) if images is None else images
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {}
     if result.cloud is not None:  # the tiled run (forestseg.engine.tiling.tiled_layers) writes its points per input

@@ -33,7 +33,7 @@ from ..features.geometric import written_features
 from ..gis import BlockWriter, GeoPackageWriter, crs_wkt, read_coarse
 from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent, highest_of_each, highest_per_cell
 from ..io.settings import plain, to_toml
-from ..layers.vegetation import LayerStats, asprs_classification, vegetation_mask, write_outputs
+from ..layers.vegetation import LayerStats, asprs_classification, profile_images, vegetation_mask, write_outputs
 from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, dtm_grid, lowest_per_cell
 from ..preprocessing.height import cells_of
 from ..report.maps import in_slice, profile_slice
@@ -475,9 +475,14 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                  resolved["run"]["write_classes"], kept, max(1, scan["points"] // VIEW_POINTS),
                                  spec, profile_step, crown_grid)
 
-            def while_writing(ids):  # the rasters and the trees' files need no point of the outputs
-                return (gathered.chm.close(), gathered.dtm.close(),
-                        gathered.trees.write(work, ids.get("treeID", []), crs))
+            def while_writing(ids):  # the rasters, the trees' files and the height profiles need no point of the outputs
+                written = (gathered.chm.close(), gathered.dtm.close(),
+                           gathered.trees.write(work, ids.get("treeID", []), crs))
+                # the profiles are of the height slices, known once the tiles are: the density classes the
+                # outputs add change the layer tables' density table only
+                images = None if "layers" in skipped else profile_images(
+                    layers_result(stats, tables, resolved, f"{len(inputs)} files"))
+                return written, images
 
             bar.stage("tiles")
             if tile_size is None:
@@ -490,16 +495,16 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             finished = summary["finished"]
             counts = {k: sum(f["counts"][k] for f in finished) for k in ("points", "noise", "ground")}
             cells = _crown_cells(finished, crown_grid)
+            (chm_path, dtm_path, table), images = summary["while_writing"]
             layers_out = profile_png = None
             if "layers" not in skipped:
                 for f in finished:
                     stats.dens.merge(f["density"].dens)
                 layers_out = layers_result(stats, tables, resolved, f"{len(inputs)} files")
-                profile_png = write_outputs(layers_out, work)["profile.png"].read_bytes()
+                profile_png = write_outputs(layers_out, work, images)["profile.png"].read_bytes()
                 (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
 
             bar.stage("write")
-            chm_path, dtm_path, table = summary["while_writing"]
             tiling = {"tile_size": summary["tile_size"], "origin": summary["origin"], "end": summary["end"],
                       "buffer": summary["buffer"],
                       "tiles": summary["tiles"], "workers": workers, "scheduler": scheduler,
