@@ -181,6 +181,18 @@ def default_tile_size(inputs, points_per_tile: int = DEFAULT_POINTS_PER_TILE) ->
     return float(max(10.0, round(math.sqrt(points_per_tile / density) / 10.0) * 10.0))
 
 
+def _expected_points(files, rectangle) -> float:
+    """The points the rectangle should hold were every file's points spread evenly over its bounds."""
+    x0, y0, x1, y1 = rectangle
+    total = 0.0
+    for f in files:
+        fx0, fy0, fx1, fy1 = f.bounds
+        area = max(fx1 - fx0, 1e-9) * max(fy1 - fy0, 1e-9)
+        overlap = max(min(x1, fx1) - max(x0, fx0), 0.0) * max(min(y1, fy1) - max(y0, fy0), 0.0)
+        total += f.n_points * overlap / area
+    return total
+
+
 def _overlaps(bounds, region) -> bool:
     return not (bounds[2] < region[0] or bounds[0] > region[2] or bounds[3] < region[1] or bounds[1] > region[3])
 
@@ -596,8 +608,11 @@ def _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir
             waiting, tile_of = list(jobs), {}
 
             def submit_ready():
-                for job in [j for j in waiting if all(retile.part_name(i, p) in ready for i in j["sources"]
-                                                      for p in range(j["parts"][i]))]:
+                # the biggest tiles first (Dask runs tasks in the order they came): a big tile left for last
+                # would keep one worker busy while the others wait
+                batch = [j for j in waiting if all(retile.part_name(i, p) in ready for i in j["sources"]
+                                                   for p in range(j["parts"][i]))]
+                for job in sorted(batch, key=lambda j: -_expected_points(files, grid.region(j["key"], buffer))):
                     waiting.remove(job)
                     k = job["key"]
                     future = client.submit(run_tile, job, retries=retries, pure=False,
