@@ -52,7 +52,7 @@ STEPS = [
     ("forestseg.trees.chm.CHMSegmenter", "_crown_points", "point labels"),
     ("forestseg.trees.chm.CHMSegmenter", "_cut", "cut (rest)"),
     ("forestseg.trees.chm.CHMSegmenter", "_crowns", "th_seed cut"),
-    ("forestseg.trees.chm", "_flood_crowns", "flood"),
+    ("forestseg.trees.chm", "flood_crowns", "flood"),
     ("forestseg.trees.chm", "crown_base_gaps", "understorey cut"),
     ("forestseg.trees.chm", "reassign_to_nearer_tops", "crown_reassign"),
     ("forestseg.trees.chm.CHMSegmenter", "_top_points", "top points"),

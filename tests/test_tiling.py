@@ -439,9 +439,9 @@ def test_local_workers_share_the_cores_for_laz_unless_the_user_chose(monkeypatch
 
 
 def test_a_tiles_expected_points_spread_each_file_over_its_bounds():
-    from forestseg.engine.tiling import InputFile, _expected_points
+    from forestseg.engine.tiling import InputFile, expected_points
 
     files = [InputFile("a.laz", 100, (0.0, 0.0, 10.0, 10.0), ""), InputFile("b.laz", 40, (10.0, 0.0, 20.0, 10.0), "")]
-    assert _expected_points(files, (0.0, 0.0, 5.0, 5.0)) == pytest.approx(25.0)
-    assert _expected_points(files, (5.0, 0.0, 15.0, 10.0)) == pytest.approx(50.0 + 20.0)  # half of each
-    assert _expected_points(files, (30.0, 0.0, 40.0, 10.0)) == 0.0
+    assert expected_points(files, (0.0, 0.0, 5.0, 5.0)) == pytest.approx(25.0)
+    assert expected_points(files, (5.0, 0.0, 15.0, 10.0)) == pytest.approx(50.0 + 20.0)  # half of each
+    assert expected_points(files, (30.0, 0.0, 40.0, 10.0)) == 0.0

@@ -469,7 +469,7 @@ def _flooded_with_heapq(h, tops, floor, climb):
 def test_the_crowns_flood_agrees_with_a_heapq_flood():
     from scipy import ndimage
 
-    from forestseg.trees.chm import CLIMB, _flood_crowns
+    from forestseg.trees.chm import CLIMB, flood_crowns
 
     rng = np.random.default_rng(8)
     for case in range(6):
@@ -479,7 +479,7 @@ def test_the_crowns_flood_agrees_with_a_heapq_flood():
         h[rng.uniform(size=h.shape) < 0.1] = -np.inf  # empty cells
         tops = locate_tops(np.where(np.isinf(h), np.nan, h), 0.5, min_height=2.0, window=2.0)
         assert len(tops) > 10
-        assert np.array_equal(_flood_crowns(h, tops, 2.0, CLIMB), _flooded_with_heapq(h, tops, 2.0, CLIMB))
+        assert np.array_equal(flood_crowns(h, tops, 2.0, CLIMB), _flooded_with_heapq(h, tops, 2.0, CLIMB))
 
 
 def test_crown_base_gaps_is_the_top_of_each_trees_highest_gap():

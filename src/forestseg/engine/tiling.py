@@ -181,7 +181,7 @@ def default_tile_size(inputs, points_per_tile: int = DEFAULT_POINTS_PER_TILE) ->
     return float(max(10.0, round(math.sqrt(points_per_tile / density) / 10.0) * 10.0))
 
 
-def _expected_points(files, rectangle) -> float:
+def expected_points(files, rectangle) -> float:
     """The points the rectangle should hold were every file's points spread evenly over its bounds."""
     x0, y0, x1, y1 = rectangle
     total = 0.0
@@ -612,7 +612,7 @@ def _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir
                 # would keep one worker busy while the others wait
                 batch = [j for j in waiting if all(retile.part_name(i, p) in ready for i in j["sources"]
                                                    for p in range(j["parts"][i]))]
-                for job in sorted(batch, key=lambda j: -_expected_points(files, grid.region(j["key"], buffer))):
+                for job in sorted(batch, key=lambda j: -expected_points(files, grid.region(j["key"], buffer))):
                     waiting.remove(job)
                     k = job["key"]
                     future = client.submit(run_tile, job, retries=retries, pure=False,

@@ -475,7 +475,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                  resolved["run"]["write_classes"], kept, max(1, scan["points"] // VIEW_POINTS),
                                  spec, profile_step, crown_grid)
 
-            def while_writing(ids):  # the rasters, the trees' files and the height profiles need no point of the outputs
+            def while_writing(ids):  # the rasters, the trees' files and the height profiles need no output point
                 written = (gathered.chm.close(), gathered.dtm.close(),
                            gathered.trees.write(work, ids.get("treeID", []), crs))
                 # the profiles are of the height slices, known once the tiles are: the density classes the

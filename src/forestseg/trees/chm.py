@@ -190,7 +190,7 @@ def _grow_crowns(chm: np.ndarray, tops: np.ndarray, resolution: float, min_heigh
 
 
 @njit(cache=True)
-def _flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) -> np.ndarray:
+def flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) -> np.ndarray:
     """Marker-controlled watershed of the CHM `h` (-inf = no data): from the (row, col) `tops`, the highest
     unclaimed 8-neighbour above `floor` of any crown is claimed next (priority flood; ties by order of
     reaching); a crown does not claim cells higher than `climb` x its top. Label grid, 0 = no crown; top i
@@ -495,7 +495,7 @@ class CHMSegmenter(Configurable):
         """The crown label grid of the (row, col) `tops` (label = index + 1) on the CHM."""
         if self.crowns == "watershed":
             h = np.where(np.isnan(chm), -np.inf, chm)
-            crowns = _flood_crowns(h, tops.astype(np.int64), float(self.min_height), CLIMB)
+            crowns = flood_crowns(h, tops.astype(np.int64), float(self.min_height), CLIMB)
             if self.th_seed > 0 and len(tops):
                 # a crown's low cells are its neighbours' or the understorey's (measured on the CHM before
                 # smoothing, which lowers a crown's edge towards the empty cells beside it)
