@@ -480,6 +480,10 @@ def test_the_crowns_flood_agrees_with_a_heapq_flood():
         tops = locate_tops(np.where(np.isinf(h), np.nan, h), 0.5, min_height=2.0, window=2.0)
         assert len(tops) > 10
         assert np.array_equal(flood_crowns(h, tops, 2.0, CLIMB), _flooded_with_heapq(h, tops, 2.0, CLIMB))
+    # two tops on a plateau: their border is decided by the order of reaching alone
+    h = np.full((301, 301), 10.0)
+    tops = np.array([[100, 100], [200, 230]])
+    assert np.array_equal(flood_crowns(h, tops, 2.0, CLIMB), _flooded_with_heapq(h, tops, 2.0, CLIMB))
 
 
 def test_crown_base_gaps_is_the_top_of_each_trees_highest_gap():

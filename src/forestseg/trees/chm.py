@@ -199,10 +199,11 @@ def flood_crowns(h: np.ndarray, tops: np.ndarray, floor: float, climb: float) ->
     flat = h.ravel()
     labels = np.zeros(flat.size, np.int64)
     # a binary heap of the claimed cells not yet flooded from, highest first, then first claimed: a cell enters
-    # it once, when claimed
-    heap_h = np.empty(flat.size)
-    heap_n = np.empty(flat.size, np.int64)
-    heap_cell = np.empty(flat.size, np.int64)
+    # it once, when claimed (a top, or a cell above the floor)
+    capacity = len(tops) + np.count_nonzero(flat > floor)
+    heap_h = np.empty(capacity)
+    heap_n = np.empty(capacity, np.int64)
+    heap_cell = np.empty(capacity, np.int64)
     size = 0
     count = 0
     ceiling = np.zeros(len(tops) + 1)
