@@ -408,6 +408,37 @@ def test_crown_points_nearer_another_top_go_to_that_tree():
         CHMSegmenter(crown_reassign=1.5)
 
 
+def test_a_cells_own_window_decides_whether_it_is_a_top():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(4)
+    chm = ndimage.gaussian_filter(rng.normal(size=(60, 80)) * 5.0, 2.0) + 10.0
+    fixed = {w: {tuple(t) for t in locate_tops(chm, 0.5, 2.0, w)} for w in (1.5, 3.0)}
+    assert {tuple(t) for t in locate_tops(chm, 0.5, 2.0, 3.0, windows=np.full(chm.shape, 3.0))} == fixed[3.0]
+    windows = np.where(np.arange(80) < 40, 1.5, 3.0)[None, :].repeat(60, axis=0)  # west narrow, east wide
+    mixed = {tuple(t) for t in locate_tops(chm, 0.5, 2.0, 3.0, windows=windows)}
+    assert mixed == {t for t in fixed[1.5] if t[1] < 40} | {t for t in fixed[3.0] if t[1] >= 40}
+    assert len(fixed[1.5]) > len(fixed[3.0])
+
+
+def test_a_narrow_crown_shows_a_smaller_blob_than_a_broad_one():
+    from forestseg.trees.chm import BLOB_RADII, blob_radius
+
+    g = np.arange(-8.0, 8.0, 0.5) + 0.25
+    d = np.hypot(*np.meshgrid(g, g))
+    apex = np.unravel_index(np.argmin(d), d.shape)
+    found = []
+    for radius in (1.0, 3.0):
+        chm = 15.0 * np.maximum(0.0, 1.0 - d / radius)
+        chm[chm <= 0] = np.nan  # empty cells around the crown
+        found.append(blob_radius(chm, 0.5)[apex])
+    assert found[0] < found[1] and set(found) <= set(BLOB_RADII)
+    assert CHMSegmenter(blob_window=False).blob_window is False
+    with pytest.raises(InvalidParameterError):
+        CHMSegmenter(blob_window=0.0)
+    assert GAESegmenter(blob_window=0.5).airborne_segmenter().blob_window == 0.5
+
+
 def _reassigned_by_brute_force(xy, height, labels, tops, ratio, k=8):
     """Independent reference: every top's distance to every point; of the k nearest tops (ties by index), the
     nearest not lower than the point, when nearer than ratio x the distance to its own top."""

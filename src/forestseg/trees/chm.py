@@ -27,26 +27,34 @@ def _disk(radius_cells: float) -> np.ndarray:
 
 
 def locate_tops(chm: np.ndarray, resolution: float, min_height: float = 2.0, window=None,
-                ws_slope: float = 0.07, ws_intercept: float = 3.0) -> np.ndarray:
+                ws_slope: float = 0.07, ws_intercept: float = 3.0, windows=None) -> np.ndarray:
     """Local maxima of a CHM (lidR ``lmf`` on a raster): a cell at least `min_height` high that is the
-    highest within a disc of diameter ``window`` metres (fixed) or ``ws_slope * h + ws_intercept``
-    (variable, ``window=None``). Plateaus of equal maxima give one top (their first cell in raster order).
-    Returns (n, 2) int (row, col) of the tops."""
+    highest within a disc of diameter ``window`` metres (fixed), ``ws_slope * h + ws_intercept`` (variable,
+    ``window=None``) or, where `windows` is given, its own cell's diameter there (m). Plateaus of equal
+    maxima give one top (their first cell in raster order). Returns (n, 2) int (row, col) of the tops."""
     h = np.where(np.isnan(chm), -np.inf, chm)
-    is_max = np.zeros(chm.shape, dtype=bool)
-    if window is not None:
+    if windows is not None:
+        radii = 0.5 * np.asarray(windows, dtype=np.float64) / resolution
+    elif window is not None:
         radii = np.full(chm.shape, 0.5 * float(window) / resolution)
     else:
         radii = 0.5 * (ws_slope * np.maximum(h, 0.0) + ws_intercept) / resolution
     candidates = h >= min_height
     if not candidates.any():
         return np.zeros((0, 2), dtype=np.int64)
-    # one maximum filter per distinct disc (radii rounded to a tenth of a cell)
+    # discs rounded to a tenth of a cell; a cell highest in its own disc is highest in the smallest disc (one
+    # maximum filter), and the few cells that are get their own disc checked
     key = np.round(radii * 10.0).astype(np.int64)
-    for k in np.unique(key[candidates]):
-        sel = candidates & (key == k)
-        filtered = ndimage.maximum_filter(h, footprint=_disk(k / 10.0), mode="constant", cval=-np.inf)
-        is_max |= sel & (h >= filtered)
+    smallest = int(key[candidates].min())
+    filtered = ndimage.maximum_filter(h, footprint=_disk(smallest / 10.0), mode="constant", cval=-np.inf)
+    rows, cols = np.nonzero(candidates & (h >= filtered))
+    wide = key[rows, cols] > smallest
+    if wide.any():
+        keep = np.ones(len(rows), dtype=bool)
+        keep[wide] = _highest_in_disc(h, rows[wide], cols[wide], key[rows[wide], cols[wide]] / 10.0)
+        rows, cols = rows[keep], cols[keep]
+    is_max = np.zeros(chm.shape, dtype=bool)
+    is_max[rows, cols] = True
     labels, n = ndimage.label(is_max, structure=np.ones((3, 3)))
     if n == 0:
         return np.zeros((0, 2), dtype=np.int64)
@@ -55,6 +63,82 @@ def locate_tops(chm: np.ndarray, resolution: float, min_height: float = 2.0, win
     _, first = np.unique(lab, return_index=True)
     cells = flat[first]
     return np.column_stack(np.unravel_index(cells, chm.shape)).astype(np.int64)
+
+
+@njit(cache=True)
+def _highest_in_disc(h, rows, cols, radii):
+    """Per cell (rows[i], cols[i]): no cell of the disc of radius radii[i] (cells) around it is higher (the
+    disc of :func:`_disk`; outside the grid counts as lower)."""
+    out = np.ones(len(rows), dtype=np.bool_)
+    n_rows, n_cols = h.shape
+    for i in range(len(rows)):
+        r, c, radius = rows[i], cols[i], radii[i]
+        reach = int(np.floor(radius))
+        limit = radius * radius + 1e-9
+        v = h[r, c]
+        for dr in range(-reach, reach + 1):
+            rr = r + dr
+            if rr < 0 or rr >= n_rows:
+                continue
+            for dc in range(-reach, reach + 1):
+                cc = c + dc
+                if cc < 0 or cc >= n_cols or dr * dr + dc * dc > limit:
+                    continue
+                if h[rr, cc] > v:
+                    out[i] = False
+                    break
+            if not out[i]:
+                break
+    return out
+
+
+#: blob_window: the crown radii (m) among which each CHM cell's strongest blob is chosen, and the side (m) of the
+#: median that smooths the chosen radii (one bumpy crown shows blobs of several sizes)
+BLOB_RADII = (0.75, 1.0, 1.5, 2.0, 3.0)
+BLOB_MEDIAN = 2.5
+
+
+def blob_radius(chm: np.ndarray, resolution: float) -> np.ndarray:
+    """Per cell of a CHM (NaN: empty, counted as 0 m) the radius (m) of the strongest blob there: the radius r
+    of :data:`BLOB_RADII` whose scale-normalised Laplacian of Gaussian (sigma = r / sqrt 2 m, the scale at which
+    it answers most to a disc of radius r) is the largest, then the median of those radii over
+    :data:`BLOB_MEDIAN` m."""
+    h = np.nan_to_num(np.asarray(chm, dtype=np.float64), nan=0.0)
+    responses = np.stack([-(sigma * sigma) * ndimage.gaussian_laplace(h, sigma, mode="constant", truncate=3.0)
+                          for sigma in (radius / resolution / math.sqrt(2.0) for radius in BLOB_RADII)])
+    best = np.argmax(responses, axis=0)  # ties: the smaller radius
+    half = max(0, int(round((BLOB_MEDIAN / resolution - 1.0) / 2.0)))
+    if half:
+        best = _median_index(np.pad(best, half, mode="symmetric"), half, len(BLOB_RADII))
+    return np.asarray(BLOB_RADII)[best]
+
+
+@njit(cache=True)
+def _median_index(padded, half, n_values):
+    """The median of the (2 half + 1)² window around every cell of a grid of small integers 0..n_values - 1,
+    padded by `half` on each side: a histogram of the window, slid along each row."""
+    side = 2 * half + 1
+    rows, cols = padded.shape[0] - 2 * half, padded.shape[1] - 2 * half
+    out = np.empty((rows, cols), np.int64)
+    counts = np.zeros(n_values, np.int64)
+    middle = side * side // 2
+    for r in range(rows):
+        counts[:] = 0
+        for rr in range(r, r + side):
+            for cc in range(side):
+                counts[padded[rr, cc]] += 1
+        for c in range(cols):
+            if c:
+                for rr in range(r, r + side):
+                    counts[padded[rr, c - 1]] -= 1
+                    counts[padded[rr, c + side - 1]] += 1
+            seen = 0
+            for v in range(n_values):
+                seen += counts[v]
+                if seen > middle:
+                    out[r, c] = v
+                    break
+    return out
 
 
 @njit(cache=True)
@@ -399,6 +483,10 @@ class CHMSegmenter(Configurable):
               "(lidR hmin, th_tree)", unit="m", low=0),
         Param("window", float, 3.0, "fixed local-maximum window diameter; none: variable window "
               "ws_slope * h + ws_intercept", unit="m", low=0, low_open=True, none_ok=True),
+        Param("blob_window", float, 0.8, "with a fixed window, a cell's window shrinks to this share of the "
+              "diameter of the CHM's strongest blob there (the scale-normalised Laplacian of Gaussian over crown "
+              "radii of 0.75-3 m, their median over 2.5 m): narrow crowns get narrow windows; false: the fixed "
+              "window everywhere", low=0, low_open=True, off_ok=True),
         Param("ws_slope", float, 0.07, "slope of the variable window's diameter over the height", low=0),
         Param("ws_intercept", float, 3.0, "the variable window's diameter at height 0", unit="m", low=0),
         Param("crowns", str, "watershed", "how crowns claim their cells: watershed (flooding the CHM from the "
@@ -444,7 +532,11 @@ class CHMSegmenter(Configurable):
             sigma = self.smoothing / self.resolution
             # empty cells count as 0 m: they lower the cells beside them, and the pits part neighbouring crowns
             chm = np.where(empty, np.nan, ndimage.gaussian_filter(np.where(empty, 0.0, chm), sigma))
-        tops = locate_tops(chm, self.resolution, self.min_height, self.window, self.ws_slope, self.ws_intercept)
+        windows = None
+        if self.window is not None and self.blob_window is not False:
+            windows = np.minimum(float(self.window), self.blob_window * 2.0 * blob_radius(chm, self.resolution))
+        tops = locate_tops(chm, self.resolution, self.min_height, self.window, self.ws_slope, self.ws_intercept,
+                           windows)
         return (tops, chm, origin, cell, unsmoothed) if raw else (tops, chm, origin, cell)
 
     def lowest_tree_height(self) -> float:
