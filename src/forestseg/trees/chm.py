@@ -101,16 +101,23 @@ BLOB_MEDIAN = 2.5
 def blob_radius(chm: np.ndarray, resolution: float) -> np.ndarray:
     """Per cell of a CHM (NaN: empty, counted as 0 m) the radius (m) of the strongest blob there: the radius r
     of :data:`BLOB_RADII` whose scale-normalised Laplacian of Gaussian (sigma = r / sqrt 2 m, the scale at which
-    it answers most to a disc of radius r) is the largest, then the median of those radii over
-    :data:`BLOB_MEDIAN` m."""
+    it answers most to a disc of radius r; the 5-point Laplacian of the CHM smoothed by that gaussian, cut at 3
+    sigma) is the largest, then the median of those radii over :data:`BLOB_MEDIAN` m."""
     h = np.nan_to_num(np.asarray(chm, dtype=np.float64), nan=0.0)
-    responses = np.stack([-(sigma * sigma) * ndimage.gaussian_laplace(h, sigma, mode="constant", truncate=3.0)
-                          for sigma in (radius / resolution / math.sqrt(2.0) for radius in BLOB_RADII)])
+    sigmas = [radius / resolution / math.sqrt(2.0) for radius in BLOB_RADII]
+    responses = np.stack([-(s * s) * _laplacian(ndimage.gaussian_filter(h, s, mode="constant", truncate=3.0))
+                          for s in sigmas])
     best = np.argmax(responses, axis=0)  # ties: the smaller radius
     half = max(0, int(round((BLOB_MEDIAN / resolution - 1.0) / 2.0)))
     if half:
         best = _median_index(np.pad(best, half, mode="symmetric"), half, len(BLOB_RADII))
     return np.asarray(BLOB_RADII)[best]
+
+
+def _laplacian(g: np.ndarray) -> np.ndarray:
+    """The 5-point discrete Laplacian of a grid (cells outside count as 0)."""
+    p = np.pad(g, 1)
+    return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4.0 * g
 
 
 @njit(cache=True)
