@@ -9,10 +9,10 @@ Per file: :func:`forestseg.preprocessing.prepare` (classes and heights, outside 
 benchmarks/.cache/airborne_speed), then ``segment_trees(cloud, survey=...)`` on the cloud holding those classes
 and ``HeightAboveGround`` (the default GAESegmenter: the CHM crowns of CHMSegmenter on airborne data). Timed:
 ``segment_trees`` whole, best of --repeat runs; "detect+crowns" is it less the per-tree table (``tree_table``),
-i.e. noise masks and isolated points, CHM binning, smoothing, tops, dynamics, flood, understorey cut,
-crown_reassign, small crowns, renumbering. The breakdown is exclusive time per step (explicit timers around
-the functions named in STEPS) of the best run. Rows "bcts_1 x2 / x4": the file beside shifted copies of itself
-(cost linear in points: the same points/s).
+i.e. noise masks and isolated points, CHM binning, smoothing, the blobs of the windows, tops, dynamics, flood,
+understorey cut, crown_reassign, small crowns, renumbering. The breakdown is exclusive time per step (explicit
+timers around the functions named in STEPS) of the best run. Rows "bcts_1 x2 / x4": the file beside shifted copies
+of itself (cost linear in points: the same points/s).
 """
 from __future__ import annotations
 
@@ -46,6 +46,7 @@ STEPS = [
     ("forestseg.trees.chm.CHMSegmenter", "segment", "segment (rest)"),
     ("forestseg.trees.chm.CHMSegmenter", "tops", "smoothing"),
     ("forestseg.trees.chm", "canopy_height_model", "CHM binning"),
+    ("forestseg.trees.chm", "blob_radius", "blobs"),
     ("forestseg.trees.chm", "locate_tops", "tops"),
     ("forestseg.trees.chm", "top_dynamics", "dynamics"),
     ("forestseg.trees.chm.CHMSegmenter", "_labels", "point labels"),  # before the change: both passes whole
