@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from forestseg.grid.neighbours import Columns, knn_distances
+from forestseg.grid.neighbours import Columns
 
 
 def _clouds():
@@ -31,14 +31,14 @@ def test_equal_to_a_kd_tree(k):
         if len(xyz) <= k:
             continue
         reference = cKDTree(xyz).query(xyz, k=k + 1)[0][:, 1:]
-        assert np.array_equal(knn_distances(xyz, k), reference), name
+        assert np.array_equal(Columns(xyz, k).distances(), reference), name
         # chunked and reduced: the same values
-        assert np.array_equal(knn_distances(xyz, k, lambda d: d[:, -1], chunk=997), reference[:, -1]), name
+        assert np.array_equal(Columns(xyz, k).distances(lambda d: d[:, -1], chunk=997), reference[:, -1]), name
 
 
 def test_needs_more_than_k_points():
     with pytest.raises(ValueError, match="more than k=3"):
-        knn_distances(np.zeros((3, 3)), 3)
+        Columns(np.zeros((3, 3)), 3)
 
 
 def test_a_plot_with_points_far_off_gets_cells_of_its_own_density():
@@ -46,10 +46,10 @@ def test_a_plot_with_points_far_off_gets_cells_of_its_own_density():
     rng = np.random.default_rng(3)
     xyz = np.vstack([rng.random((30_000, 3)) * [20, 20, 15], [[2_000, 0, 0], [0, 2_000, 40]]])
     reference = cKDTree(xyz).query(xyz, k=4)[0][:, 1:]
-    assert np.array_equal(knn_distances(xyz, 3), reference)
+    assert np.array_equal(Columns(xyz, 3).distances(), reference)
     # clumps so far apart that no dense grid fits: the k-d tree alone, the same values
     far = np.vstack([xyz[:2_000], xyz[:2_000] + [1e7, 1e7, 0]])
-    assert np.array_equal(knn_distances(far, 3), cKDTree(far).query(far, k=4)[0][:, 1:])
+    assert np.array_equal(Columns(far, 3).distances(), cKDTree(far).query(far, k=4)[0][:, 1:])
 
 
 @pytest.mark.parametrize("k", [1, 3, 8])
@@ -67,10 +67,10 @@ def test_a_sample_of_the_distances_is_spread_over_the_cloud_and_exact():
     rng = np.random.default_rng(5)
     xyz = np.vstack([rng.random((40_000, 3)) * [50, 50, 20], rng.random((40_000, 3)) * [50, 50, 20] + [50, 0, 0]])
     reference = cKDTree(xyz).query(xyz, k=4)[0][:, -1]
-    sample = knn_distances(xyz, 3, lambda d: d[:, -1], sample=1000)
+    sample = Columns(xyz, 3).distances(lambda d: d[:, -1], sample=1000)
     assert 1000 <= len(sample) < 1100
     # each sampled value is some point's exact distance, and the sample's quantiles are the cloud's
     assert np.isin(sample, reference).all()
     assert abs(np.median(sample) / np.median(reference) - 1) < 0.05
     # clouds no larger than the sample: every point
-    assert np.array_equal(knn_distances(xyz[:500], 3, sample=1000), cKDTree(xyz[:500]).query(xyz[:500], k=4)[0][:, 1:])
+    assert np.array_equal(Columns(xyz[:500], 3).distances(sample=1000), cKDTree(xyz[:500]).query(xyz[:500], k=4)[0][:, 1:])

@@ -30,7 +30,7 @@ class Columns:
         self.k = k
         n = len(xyz)
         if n <= k:
-            raise ValueError(f"knn_distances: {n} point(s), more than k={k} needed")
+            raise ValueError(f"k nearest neighbours: {n} point(s), more than k={k} needed")
         self.grid = None
         lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
         area = max(float(np.prod(np.maximum(hi - lo, 1e-9))), 1e-12)
@@ -58,8 +58,11 @@ class Columns:
         return found, done
 
     def distances(self, reduce=None, chunk: int = 2**22, sample: int | None = None) -> np.ndarray:
-        """:func:`knn_distances` of these points (`sample`: of every n-th point in the columns' order, a
-        spatially even sample of about that many, n = points // `sample`)."""
+        """The Euclidean distances from every point to its k nearest other points, ascending (a point at the
+        same place counts, at distance 0): (n, k) float64, or ``reduce`` of them, (m, k) -> (m,), per point,
+        computed `chunk` points at a time so that only the reduced values are held. Equal to a k-d tree's.
+        `sample`: of every n-th point in the columns' order only, a spatially even sample of about that many
+        (n = points // `sample`)."""
         xyz, k = self.xyz, self.k
         n = len(xyz)
         step = max(1, n // sample) if sample else 1
@@ -95,7 +98,7 @@ class Columns:
         n = len(xyz)
         within = np.zeros(n, dtype=bool)
         # the search counts squared distances a little past the radius; a k-th one past the radius itself is
-        # checked again by the k-d tree, whose distances are the ones compared (as knn_distances')
+        # checked again by the k-d tree, whose distances are the ones compared (as distances')
         limit = np.nextafter((float(radius) * (1 + 1e-9)) ** 2, np.inf)
         queries = np.arange(n)
         again = []
@@ -116,15 +119,6 @@ class Columns:
                                                                distance_upper_bound=np.nextafter(radius, np.inf))[0]
             within[queries] = distance[:, -1] <= radius
         return within
-
-
-def knn_distances(xyz: np.ndarray, k: int, reduce=None, chunk: int = 2**22, sample: int | None = None
-                  ) -> np.ndarray:
-    """The Euclidean distances from every point to its k nearest other points, ascending (a point at the same
-    place counts, at distance 0): (n, k) float64, or ``reduce`` of them, (m, k) -> (m,), per point, computed
-    `chunk` points at a time so that only the reduced values are held. Equal to a k-d tree's. Needs more
-    than k points. `sample`: see :meth:`Columns.distances`."""
-    return Columns(xyz, k).distances(reduce, chunk, sample)
 
 
 def _kd_tree(xyz, rows, k, reduce, chunk, out):
