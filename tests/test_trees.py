@@ -439,6 +439,22 @@ def test_a_narrow_crown_shows_a_smaller_blob_than_a_broad_one():
     assert GAESegmenter(blob_window=0.5).airborne_segmenter().blob_window == 0.5
 
 
+def test_thestrongest_blob_agrees_with_scipys_laplacian_of_gaussian():
+    from scipy import ndimage
+
+    from forestseg.trees.chm import strongest_blob
+
+    rng = np.random.default_rng(3)
+    sigmas = np.array([1.0, 1.5, 2.5, 4.0])
+    for shape in ((1, 1), (1, 7), (40, 3), (37, 52)):
+        h = ndimage.gaussian_filter(rng.uniform(0, 25, shape), 2.0)
+        smoothed = np.stack([ndimage.gaussian_filter(h, s, mode="constant") for s in sigmas])
+        # the same 5-point Laplacian, by scipy's own filter on the smoothed grids (cells outside count as 0)
+        laplace = np.stack([ndimage.laplace(g, mode="constant") for g in smoothed])
+        expected = np.argmax(-(sigmas ** 2)[:, None, None] * laplace, axis=0)
+        assert np.array_equal(strongest_blob(smoothed, sigmas), expected)
+
+
 def _reassigned_by_brute_force(xy, height, labels, tops, ratio, k=8):
     """Independent reference: every top's distance to every point; of the k nearest tops (ties by index), the
     nearest not lower than the point, when nearer than ratio x the distance to its own top."""

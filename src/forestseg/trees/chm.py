@@ -104,20 +104,37 @@ def blob_radius(chm: np.ndarray, resolution: float) -> np.ndarray:
     it answers most to a disc of radius r; the 5-point Laplacian of the CHM smoothed by that gaussian, cut at 3
     sigma) is the largest, then the median of those radii over :data:`BLOB_MEDIAN` m."""
     h = np.nan_to_num(np.asarray(chm, dtype=np.float64), nan=0.0)
-    sigmas = [radius / resolution / math.sqrt(2.0) for radius in BLOB_RADII]
-    responses = np.stack([-(s * s) * _laplacian(ndimage.gaussian_filter(h, s, mode="constant", truncate=3.0))
-                          for s in sigmas])
-    best = np.argmax(responses, axis=0)  # ties: the smaller radius
+    sigmas = np.array([radius / resolution / math.sqrt(2.0) for radius in BLOB_RADII])
+    smoothed = np.empty((len(sigmas),) + h.shape)
+    for k, sigma in enumerate(sigmas):
+        ndimage.gaussian_filter(h, sigma, output=smoothed[k], mode="constant", truncate=3.0)
+    best = strongest_blob(smoothed, sigmas)
     half = max(0, int(round((BLOB_MEDIAN / resolution - 1.0) / 2.0)))
     if half:
         best = _median_index(np.pad(best, half, mode="symmetric"), half, len(BLOB_RADII))
     return np.asarray(BLOB_RADII)[best]
 
 
-def _laplacian(g: np.ndarray) -> np.ndarray:
-    """The 5-point discrete Laplacian of a grid (cells outside count as 0)."""
-    p = np.pad(g, 1)
-    return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4.0 * g
+@njit(cache=True)
+def strongest_blob(smoothed, sigmas):
+    """Per cell, the index k of the largest -sigma_k² x the 5-point Laplacian of smoothed[k] (cells outside the
+    grid count as 0; ties: the smaller k), in one pass instead of a Laplacian grid per scale."""
+    n, rows, cols = smoothed.shape
+    out = np.zeros((rows, cols), np.int64)
+    for r in range(rows):
+        for c in range(cols):
+            best = -np.inf
+            for k in range(n):
+                g = smoothed[k]
+                up = g[r - 1, c] if r > 0 else 0.0
+                down = g[r + 1, c] if r + 1 < rows else 0.0
+                left = g[r, c - 1] if c > 0 else 0.0
+                right = g[r, c + 1] if c + 1 < cols else 0.0
+                response = -(sigmas[k] * sigmas[k]) * (up + down + left + right - 4.0 * g[r, c])
+                if response > best:
+                    best = response
+                    out[r, c] = k
+    return out
 
 
 @njit(cache=True)
@@ -600,8 +617,8 @@ class CHMSegmenter(Configurable):
             if self.th_seed > 0 and len(tops):
                 # a crown's low cells are its neighbours' or the understorey's (measured on the CHM before
                 # smoothing, which lowers a crown's edge towards the empty cells beside it)
-                top_h = np.concatenate([[0.0], np.nan_to_num(raw, nan=0.0)[tops[:, 0], tops[:, 1]]])
-                crowns[np.nan_to_num(raw, nan=-np.inf) < self.th_seed * top_h[crowns]] = 0
+                top_h = np.concatenate([[0.0], np.nan_to_num(raw[tops[:, 0], tops[:, 1]], nan=0.0)])
+                crowns[~(raw >= self.th_seed * top_h[crowns])] = 0  # empty cells too
             return crowns
         crowns = _grow_crowns(chm, tops, self.resolution, self.min_height, self.th_seed, self.th_crown,
                               self.max_crown_diameter)
