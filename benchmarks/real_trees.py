@@ -19,7 +19,7 @@ Data (../shared/data, or $FORESTSEG_SHARED_DATA), scorer in the `scorer` column:
                         a segment counts against precision only when most of its points are on them. IoU.
   mixedconifer          lidR/MixedConifer.laz against lidR's own treeID: agreement, not accuracy. IoU.
   lpine, pine-plot, spanner-{ALS,UAS,MLS,TLS}, megaplot, topography, pyfor, bcts-1   no reference:
-                        counts, and the share of vegetation points above 2 m in a tree (ALS: >= 0.95).
+                        counts, and the share of vegetation points above 2 m in a tree.
 Every row: trees found / reference, precision, recall, F1, coverage (mean best IoU per reference tree),
 share of the vegetation points above 2 m that belong to a tree, wall time and peak memory of the run (a
 child process per row; the peers in their own venvs, see benchmarks/peers/).
