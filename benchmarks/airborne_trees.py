@@ -15,6 +15,9 @@ Data (../shared/data, or $FORESTSEG_SHARED_DATA):
         the two mapped 20 x 20 m quadrants; a tree is its apex (highest point), scored when >= 5 m above the
         ground and inside a mapped quadrant; one to one (Hungarian) within 3 m. Summary: micro F1 (TP, trees
         and stems summed over the plots).
+The artemis plots are also scored as stem maps, as issue 18's held-out stem-map plot is: each reference tree's
+apex (its highest point) and each tree found's, both of 10 m or more, one to one (Hungarian) within 3 m ("apex
+F1", reported beside the IoU F1; not in the objective).
 Every method gets the cloud without its reference fields; the heights of the scoring (apex heights) are
 forestseg's (`segment_context`) for every method, and the peers get them as their heights above ground. The defaults
 are chosen on the mean of the three summaries (artemis mean, flanders mean, NEON micro F1).
@@ -60,6 +63,7 @@ LMF_DALPONTE = dict(window=None, smoothing=0.0, fill_passes=2, min_dynamic=0.0, 
                     crowns="dalponte", crown_gap=False, min_crown_area=0.0, join_distance=0.0,
                     crown_reassign=False)
 
+STEM_MAP_MIN_HEIGHT = 10.0  # the held-out stem-map plot's scorer: trees of 10 m or more, apex within 3 m
 NEON_MIN_HEIGHT = 5.0  # stems of the map are >= 15 cm DBH: trees of 5 m and more are scored
 NEON_MAX_DISTANCE = 3.0  # apex to mapped stem: a leaning crown's apex lies metres from its stem
 NEON_QUADRANTS = {"21": (0, 0), "23": (1, 0), "39": (0, 1), "41": (1, 1)}  # subplot id -> (column, row)
@@ -113,7 +117,8 @@ def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
 
     ids, inv = np.unique(pred, return_inverse=True)
     row = {"trees": int((ids > 0).sum())}
-    if isinstance(ref, dict) and "single_trees" in ref:
+    single_trees = isinstance(ref, dict) and "single_trees" in ref
+    if single_trees:
         # the reference holds the single trees of the farmland only (hedges, groups and woody edges are other
         # elements): a segment counts against precision only when most of its points are on single trees
         ref = ref["single_trees"]
@@ -123,6 +128,10 @@ def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
         m = match_instances(pred, ref)
         row.update(ref=int(m["n_ref"]), tp=int(m["tp"]), n_pred=int(m["n_pred"]), precision=m["precision"],
                    recall=m["recall"], f1=m["f1"], coverage=m["coverage"])
+        if not single_trees:
+            found, mapped = _apexes(pred, xyz, hag), _apexes(ref, xyz, hag)
+            a = match_positions(found, None, mapped, max_distance=NEON_MAX_DISTANCE)
+            row.update(apex_f1=a["f1"], apex_tp=int(a["tp"]), apex_pred=len(found), apex_ref=len(mapped))
         return row
     apex = argmax_per_group(inv.ravel(), hag, len(ids))[ids > 0]
     axy = xyz[apex, :2]
@@ -131,6 +140,15 @@ def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
     row.update(ref=len(ref["xy"]), tp=int(m["tp"]), n_pred=int(keep.sum()), precision=m["precision"],
                recall=m["recall"], f1=m["f1"])
     return row
+
+
+def _apexes(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
+    """(x, y) of the highest point of every tree of `labels` (0: none) of STEM_MAP_MIN_HEIGHT or more."""
+    from forestseg.grid.cells import argmax_per_group
+
+    ids, inv = np.unique(labels, return_inverse=True)
+    apex = argmax_per_group(inv.ravel(), hag, len(ids))[ids > 0]
+    return xyz[apex[hag[apex] >= STEM_MAP_MIN_HEIGHT], :2]
 
 
 def segment(method: str, cloud, ctx, settings=None):
@@ -182,7 +200,9 @@ def summary(rows) -> dict:
         neon = [r for r in rows if r["method"] == m and r["dataset"].startswith("neon")]
         tp, npred, nref = (sum(r[k] for r in neon) for k in ("tp", "n_pred", "ref"))
         p, rc = tp / max(npred, 1), tp / max(nref, 1)
+        apex = [r["apex_f1"] for r in rows if r["method"] == m and "apex_f1" in r]
         out[m] = dict(artemis_mean_f1=float(np.mean(art)) if art else None,
+                      artemis_mean_apex_f1=float(np.mean(apex)) if apex else None,
                       flanders_mean_f1=float(np.mean(fla)) if fla else None,
                       neon_micro_f1=(2 * p * rc / (p + rc) if p + rc else 0.0) if neon else None, neon_tp=tp,
                       neon_pred=npred, neon_ref=nref)
@@ -201,15 +221,22 @@ def table(rows) -> str:
         parts = []
         for m in methods:
             r = cell.get((d, m))
-            parts.append("-" if r is None else
-                         f"{r['f1']:.2f} ({r['n_pred']}/{r['ref']}, {r['time_s']:.1f} s, {r['peak_mb']:.0f} MB)")
+            apex = "" if r is None or "apex_f1" not in r else \
+                f"; apex {r['apex_f1']:.2f} ({r['apex_pred']}/{r['apex_ref']})"
+            parts.append("-" if r is None else f"{r['f1']:.2f} ({r['n_pred']}/{r['ref']}{apex}, {r['time_s']:.1f} s, "
+                         f"{r['peak_mb']:.0f} MB)")
         out.append(f"| {d} | " + " | ".join(parts) + " |")
     s = summary(rows)
     out.append("| **artemis mean F1** | " + " | ".join(
         "-" if s[m]["artemis_mean_f1"] is None else f"**{s[m]['artemis_mean_f1']:.3f}**" for m in methods) + " |")
+    if any(s[m]["artemis_mean_apex_f1"] is not None for m in methods):
+        out.append("| **artemis mean apex F1** (trees >= 10 m, apex within 3 m) | " + " | ".join(
+            "-" if s[m]["artemis_mean_apex_f1"] is None else f"**{s[m]['artemis_mean_apex_f1']:.3f}**"
+            for m in methods) + " |")
     out.append("| **flanders mean F1** | " + " | ".join(
         "-" if s[m]["flanders_mean_f1"] is None else f"**{s[m]['flanders_mean_f1']:.3f}**" for m in methods) + " |")
     out.append("| **NEON micro F1** (TP/trees/stems) | " + " | ".join(
+        "-" if s[m]["neon_micro_f1"] is None else
         f"**{s[m]['neon_micro_f1']:.3f}** ({s[m]['neon_tp']}/{s[m]['neon_pred']}/{s[m]['neon_ref']})"
         for m in methods) + " |")
     out.append("| **mean of the three** | " + " | ".join(f"**{s[m]['objective']:.3f}**" for m in methods) + " |")
@@ -225,7 +252,8 @@ def sweep(settings_list, datasets) -> None:
         cloud, ref = load(d)
         data[d] = (cloud, ref, segment_context(cloud))
     short = [d.split("-", 1)[1] for d in datasets]
-    print("| settings | " + " | ".join(short) + " | artemis mean | flanders mean | NEON micro | mean of 3 | s |")
+    print("| settings | " + " | ".join(short) + " | artemis mean | flanders mean | NEON micro | mean of 3 | artemis apex "
+          "| s |")
     for settings in settings_list:
         rows, t0 = [], time.perf_counter()
         for d, (cloud, ref, ctx) in data.items():
@@ -236,7 +264,7 @@ def sweep(settings_list, datasets) -> None:
         f3 = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         print(f"| {name} | " + " | ".join(f"{r['f1']:.2f}" for r in rows) +
               f" | {f3(s['artemis_mean_f1'])} | {f3(s['flanders_mean_f1'])} | {f3(s['neon_micro_f1'])} | "
-              f"{f3(s['objective'])} | {time.perf_counter() - t0:.1f} |", flush=True)
+              f"{f3(s['objective'])} | {f3(s['artemis_mean_apex_f1'])} | {time.perf_counter() - t0:.1f} |", flush=True)
 
 
 def main(argv=None):
