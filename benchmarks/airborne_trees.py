@@ -252,8 +252,8 @@ def sweep(settings_list, datasets) -> None:
         cloud, ref = load(d)
         data[d] = (cloud, ref, segment_context(cloud))
     short = [d.split("-", 1)[1] for d in datasets]
-    print("| settings | " + " | ".join(short) + " | artemis mean | flanders mean | NEON micro | mean of 3 | artemis apex "
-          "| s |")
+    print("| settings | " + " | ".join(short) +
+          " | artemis mean | flanders mean | NEON micro | mean of 3 | artemis apex | s |")
     for settings in settings_list:
         rows, t0 = [], time.perf_counter()
         for d, (cloud, ref, ctx) in data.items():
