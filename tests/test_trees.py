@@ -439,7 +439,7 @@ def test_a_narrow_crown_shows_a_smaller_blob_than_a_broad_one():
     assert GAESegmenter(blob_window=0.5).airborne_segmenter().blob_window == 0.5
 
 
-def test_thestrongest_blob_agrees_with_scipys_laplacian_of_gaussian():
+def test_the_strongest_blob_agrees_with_scipys_laplacian_of_gaussian():
     from scipy import ndimage
 
     from forestseg.trees.chm import strongest_blob
