@@ -612,7 +612,8 @@ def _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir
                 # would keep one worker busy while the others wait
                 batch = [j for j in waiting if all(retile.part_name(i, p) in ready for i in j["sources"]
                                                    for p in range(j["parts"][i]))]
-                for job in sorted(batch, key=lambda j: -expected_points(files, grid.region(j["key"], buffer))):
+                for job in sorted(batch, key=lambda j: -expected_points([files[i] for i in j["sources"]],
+                                                                       grid.region(j["key"], buffer))):
                     waiting.remove(job)
                     k = job["key"]
                     future = client.submit(run_tile, job, retries=retries, pure=False,
