@@ -113,7 +113,6 @@ def _in_quadrants(xy, stems) -> np.ndarray:
 
 def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
     from forestseg.evaluation import match_instances, match_positions
-    from forestseg.grid.cells import argmax_per_group
 
     ids, inv = np.unique(pred, return_inverse=True)
     row = {"trees": int((ids > 0).sum())}
@@ -129,11 +128,12 @@ def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
         row.update(ref=int(m["n_ref"]), tp=int(m["tp"]), n_pred=int(m["n_pred"]), precision=m["precision"],
                    recall=m["recall"], f1=m["f1"], coverage=m["coverage"])
         if not single_trees:
-            found, mapped = _apexes(pred, xyz, hag), _apexes(ref, xyz, hag)
+            found, mapped = _apexes(ids, inv, hag), _apexes(*np.unique(ref, return_inverse=True), hag)
+            found, mapped = (xyz[a[hag[a] >= STEM_MAP_MIN_HEIGHT], :2] for a in (found, mapped))
             a = match_positions(found, None, mapped, max_distance=NEON_MAX_DISTANCE)
             row.update(apex_f1=a["f1"], apex_tp=int(a["tp"]), apex_pred=len(found), apex_ref=len(mapped))
         return row
-    apex = argmax_per_group(inv.ravel(), hag, len(ids))[ids > 0]
+    apex = _apexes(ids, inv, hag)
     axy = xyz[apex, :2]
     keep = (hag[apex] >= NEON_MIN_HEIGHT) & _in_quadrants(axy, ref)
     m = match_positions(axy[keep], None, ref["xy"], max_distance=NEON_MAX_DISTANCE)
@@ -142,13 +142,11 @@ def score(pred: np.ndarray, ref, xyz: np.ndarray, hag: np.ndarray) -> dict:
     return row
 
 
-def _apexes(labels: np.ndarray, xyz: np.ndarray, hag: np.ndarray) -> np.ndarray:
-    """(x, y) of the highest point of every tree of `labels` (0: none) of STEM_MAP_MIN_HEIGHT or more."""
+def _apexes(ids: np.ndarray, inv: np.ndarray, hag: np.ndarray) -> np.ndarray:
+    """The index of the highest point of every tree (`ids`, `inv`: np.unique of the labels, 0 none)."""
     from forestseg.grid.cells import argmax_per_group
 
-    ids, inv = np.unique(labels, return_inverse=True)
-    apex = argmax_per_group(inv.ravel(), hag, len(ids))[ids > 0]
-    return xyz[apex[hag[apex] >= STEM_MAP_MIN_HEIGHT], :2]
+    return argmax_per_group(inv.ravel(), hag, len(ids))[ids > 0]
 
 
 def segment(method: str, cloud, ctx, settings=None):
