@@ -421,3 +421,44 @@ def test_layer_stats_in_pieces_equal_the_whole(make, mode):
             else:
                 np.testing.assert_array_equal(got[key], expected[key])
     assert total.n_valid == res.params["n_valid"] and total.n_vegetation == res.params["n_vegetation"]
+
+
+def test_slice_min_points_is_a_tenth_of_an_average_slice_within_10_and_1000():
+    from forestseg.layers.vegetation import slice_min_points
+
+    assert slice_min_points(20_000, 0.0, 10.0, 0.5) == 100  # 20 slices of 1000 points
+    assert slice_min_points(500, 0.0, 10.0, 0.5) == 10
+    assert slice_min_points(10_000_000, 0.0, 10.0, 0.5) == 1000
+    assert slice_min_points(300, 2.0, 2.0, 0.5) == 30  # one slice at least
+
+
+def test_feature_radius_follows_the_platform_and_the_spacing():
+    from forestseg.features.geometric import feature_radius
+
+    assert feature_radius(True, 0.3) == 1.0 and feature_radius(False, 0.05) == 0.5
+    assert feature_radius(False, 0.3) == 1.5  # 0.5 m holds too few points 0.3 m apart
+    assert feature_radius(True, 0.8) == 2.0 and feature_radius(True, 4.0) == 5.0
+
+
+def _vegetation_range(cloud):
+    from forestseg.preprocessing import vegetation_mask
+
+    h = np.asarray(cloud["HeightAboveGround"], dtype=np.float64)
+    h = h[vegetation_mask(np.asarray(cloud["classification"]), h)]
+    return float(h.min()), float(h.max())
+
+
+def test_auto_radius_and_min_points_equal_their_values_given():
+    from forestseg.features.geometric import feature_radius
+    from forestseg.layers.vegetation import slice_min_points
+    from forestseg.preprocessing.survey import survey
+
+    cloud = height_cloud()
+    auto = vegetation_layers(cloud)
+    decided = survey([cloud])
+    assert auto.params["radius"] == feature_radius(decided.airborne, decided.spacing_m)
+    assert auto.params["min_points"] == slice_min_points(auto.params["n_vegetation"], *_vegetation_range(cloud), 0.5)
+    given = vegetation_layers(cloud, auto.params["radius"], min_points=auto.params["min_points"])
+    for name in auto.height_slices:
+        np.testing.assert_array_equal(auto.height_slices[name], given.height_slices[name])
+    assert auto.params["derived"]["layers.min_points"] == auto.params["min_points"] and "derived" not in given.params

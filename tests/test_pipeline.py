@@ -221,6 +221,29 @@ def test_the_platform_decides_how_run_finds_trees(tmp_path):
     assert not np.array_equal(ids["tls"], ids["als"])
 
 
+def test_the_layer_and_feature_commands_derive_what_run_derives(tmp_path):
+    """An airborne-density plot, sparser than the radius of dense data and too small for the paper's 1000
+    points per slice: `layers` and `features` without --radius / --min-points take the values `run` derives."""
+    cloud, _ = make_plot(seed=5, size=20.0, density=3, platform="als")
+    plot = io.write(PointCloud(cloud.xyz, {"classification": cloud["classification"]}), tmp_path / "plot.laz")
+    assert main(["run", str(plot), "-o", str(tmp_path / "run"), "--set", "trees.method=chm", "-q"]) == 0
+    derived = tomllib.loads((tmp_path / "run" / "config.toml").read_text())["derived"]
+    assert derived["features.radius"] > 1.0 and derived["layers.min_points"] < 1000  # neither the fixed default
+    assert main(["layers", str(plot), "-o", str(tmp_path / "layers"), "-q"]) == 0
+    layers = tomllib.loads((tmp_path / "layers" / "layers.config.toml").read_text())
+    assert layers["features"]["radius"] == derived["features.radius"]
+    assert layers["layers"]["min_points"] == derived["layers.min_points"]
+    assert layers["derived"]["features.radius"] == derived["features.radius"]  # and says it derived them
+    assert main(["features", str(plot), "-o", str(tmp_path / "f.laz"), "-q"]) == 0
+    features = tomllib.loads((tmp_path / "f.config.toml").read_text())
+    assert features["features"]["radius"] == derived["features.radius"]
+    tiled = tmp_path / "tiled"
+    assert main(["layers", str(plot), "-o", str(tiled), "--tile-size", "10", "-q"]) == 0
+    settings = tomllib.loads((tiled / "layers.config.toml").read_text())
+    assert settings["features"]["radius"] == derived["features.radius"]
+    assert settings["layers"]["min_points"] == derived["layers.min_points"]
+
+
 def test_a_tiled_run_takes_one_platform_for_every_tile(tmp_path):
     """A dense patch beside a sparse one, over tiles that alone would measure different platforms: the run
     measures the platform once, on both, and each tile's trees are the trees of that platform."""

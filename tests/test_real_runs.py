@@ -121,9 +121,10 @@ def test_run_with_the_default_tree_method(parts, tmp_path):
     by_trees = io.read(tmp_path / "trees.laz")
     np.testing.assert_array_equal(by_trees["treeID"], by_run["treeID"])
     np.testing.assert_array_equal(by_trees["HeightAboveGround"], by_run["HeightAboveGround"])
-    radius, min_points = settings["features"]["radius"], settings["layers"]["min_points"]
-    assert main(["layers", str(source), "-o", str(tmp_path / "layers"), "--radius", str(radius),
-                 "--min-points", str(min_points), "-q"]) == 0
+    assert main(["layers", str(source), "-o", str(tmp_path / "layers"), "-q"]) == 0  # radius, min_points: auto
+    derived = tomllib.loads((tmp_path / "layers" / "layers.config.toml").read_text())
+    assert derived["features"]["radius"] == settings["features"]["radius"]
+    assert derived["layers"]["min_points"] == settings["layers"]["min_points"]
     by_layers = io.read(tmp_path / "layers" / "layers.laz")
     np.testing.assert_array_equal(by_layers["layer"], by_run["layer"])
     np.testing.assert_array_equal(by_layers["HeightAboveGround"], by_run["HeightAboveGround"])

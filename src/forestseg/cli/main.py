@@ -13,7 +13,7 @@ import numpy as np
 
 from ..core import outputs as output_files
 from .. import io
-from ..core.params import add_arguments, given_arguments, params_of
+from ..core.params import AUTO, add_arguments, given_arguments, params_of
 from ..core.cloud import PointCloud
 from ..core.fields import settle_inputs, stash_inputs
 from ..core.errors import ForestsegError, InvalidParameterError
@@ -149,11 +149,32 @@ def _tiled_outputs(args) -> tuple[list[Path], list[Path]]:
     return inputs, [out_dir / name for name in names]
 
 
-def cmd_features(args):
-    from ..features.geometric import FEATURE_DTYPE, FEATURES_PARAMS, PAPER_FEATURES
+def _command_features():
+    from ..features.geometric import COMMAND_RADIUS, FEATURES_PARAMS
 
-    given = given_arguments(args, (*FEATURES_PARAMS, FEATURE_DTYPE), "features")
-    names, args.radius = given.get("features", list(PAPER_FEATURES)), given["radius"]
+    return (COMMAND_RADIUS, *FEATURES_PARAMS[1:])
+
+
+def _take_radius(args, decided) -> None:
+    """args.radius "auto" in metres from the survey `decided`, as ``forestseg run`` derives it."""
+    from ..features.geometric import feature_radius
+
+    args.radius = feature_radius(decided.airborne, decided.spacing_m)
+    _say(args, f"radius auto: {args.radius:g} m ({decided.points_per_m2:.3g} points/m², {decided.platform})")
+
+
+def _files_radius(args, inputs) -> None:
+    if args.radius == AUTO:
+        from ..products.run import survey_files
+
+        _take_radius(args, survey_files(inputs))
+
+
+def cmd_features(args):
+    from ..features.geometric import FEATURE_DTYPE, PAPER_FEATURES
+
+    given = given_arguments(args, (*_command_features(), FEATURE_DTYPE), "features")
+    names, args.radius = given.get("features", list(PAPER_FEATURES)), given.get("radius", AUTO)
     args.dtype = given.get("dtype", FEATURE_DTYPE.default)
     if _tiling_requested(args):
         from ..stages import FeaturesStage
@@ -162,6 +183,7 @@ def cmd_features(args):
         inputs, outputs = _tiled_outputs(args)
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
+            _files_radius(args, inputs)
             summary = run_tiled(FeaturesStage(args.radius, tuple(names), dtype=args.dtype), inputs, outputs,
                                 tile_size=args.tile_size,
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
@@ -184,6 +206,10 @@ def _features(args, out, names):
     progress = Progress(["read", "features", "write"], args.quiet)
     progress.step("read")
     cloud, copies = stash_inputs(_read(args.input), names)
+    if args.radius == AUTO:
+        from ..preprocessing.survey import survey
+
+        _take_radius(args, survey([cloud]))
     progress.step("features")
     # written as tiled runs write them (FeaturesStage): float32 unless --dtype float64
     fields = written_features(compute_features(cloud.xyz, args.radius, names), args.dtype)
@@ -198,12 +224,11 @@ def _features(args, out, names):
 
 def cmd_layers(args):
     from ..core.params import check_values
-    from ..features.geometric import FEATURES_PARAMS
     from ..layers.vegetation import LAYERS_PARAMS, OUTPUT_FILES, vegetation_layers
 
     v = check_values("layers", LAYERS_PARAMS, given_arguments(args, LAYERS_PARAMS, "layers"))
-    f = given_arguments(args, FEATURES_PARAMS, "layers")
-    heights, names, args.radius = tuple(v["heights"]), f.get("features"), f["radius"]
+    f = given_arguments(args, _command_features(), "layers")
+    heights, names, args.radius = tuple(v["heights"]), f.get("features"), f.get("radius", AUTO)
     args.width, args.min_points, args.height_ref = v["width"], v["min_points"], v["height_ref"]
     if _tiling_requested(args):
         from ..engine.tiling import tiled_layers
@@ -211,6 +236,7 @@ def cmd_layers(args):
         inputs, outputs = _tiled_outputs(args)
         tables = [Path(args.output) / n for n in OUTPUT_FILES if n != "layers.laz"]
         with _writing([*outputs, *tables], inputs):
+            _files_radius(args, inputs)
             result = tiled_layers(inputs, outputs, Path(args.output), args.radius, width=args.width,
                                   min_points=args.min_points, heights=heights, height_ref=args.height_ref,
                                   features=names, asprs_classes=args.asprs_classes, tile_size=args.tile_size,
@@ -229,6 +255,10 @@ def cmd_layers(args):
 
 
 def _report_layers(args, result):
+    derived = result.params.get("derived", {})
+    if "layers.min_points" in derived or "features.radius" in derived:
+        _say(args, "auto: " + ", ".join(f"{k.split('.')[1]} {derived[k]:g}" for k in ("features.radius",
+                                                                                    "layers.min_points") if k in derived))
     fixed = ", ".join(f"{h:g}" for h in result.borders_fixed)
     found = ", ".join(f"{h:g}" for h in result.borders_detected) or "none"
     _say(args, f"{args.output}: {len(result.height_slices['z_min'])} height slices; layer borders {fixed} m "
@@ -766,7 +796,7 @@ def _method_flags(p, registry: dict, title: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from ..core.version import __version__
     from ..products.config import OUTLIER_METHODS, RUN_PARAMS, TREE_METHODS
-    from ..features.geometric import FEATURE_DTYPE, FEATURES_PARAMS
+    from ..features.geometric import FEATURE_DTYPE
     from ..layers.vegetation import LAYERS_PARAMS
     from ..preprocessing import CSF, HEIGHT_PARAMS, VOXEL_PARAMS
 
@@ -806,18 +836,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(p, HEIGHT_PARAMS)
 
     p = command("features", cmd_features, "Per-point geometric features in a radius (CloudCompare definitions).",
+                "forestseg features plot.laz -o features.laz",
                 "forestseg features plot.laz -o features.laz --radius 0.5 --features planarity,linearity")
     p.add_argument("input", nargs="+", help=_INPUTS_HELP)
     output(p, "output file (one input) or folder (several inputs)")
-    add_arguments(p, (*FEATURES_PARAMS, FEATURE_DTYPE))
+    add_arguments(p, (*_command_features(), FEATURE_DTYPE))
     _tiling_options(p)
 
     p = command("layers", cmd_layers, "Vegetation layers: mean features per height and vertical slice, "
                                       "low / medium / high layers, profiles and tables in a directory.",
+                "forestseg layers plot.laz -o layers",
                 "forestseg layers plot.laz -o layers --radius 1 --min-points 200")
     p.add_argument("input", nargs="+", help=_INPUTS_HELP)
     output(p, "output folder (tables, profiles, layers.laz, summary.md)")
-    add_arguments(p, FEATURES_PARAMS + LAYERS_PARAMS)
+    add_arguments(p, _command_features() + LAYERS_PARAMS)
     p.add_argument("--asprs-classes", action="store_true", help="set Classification 3/4/5 for low/medium/high")
     _tiling_options(p)
 

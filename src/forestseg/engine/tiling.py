@@ -878,7 +878,7 @@ def _layer_chunk(chunk: PointCloud, names, height_ref: str, lowest: float):
     return cls, height, valid_idx, values
 
 
-def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, heights=(0.5, 2.0),
+def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points="auto", heights=(0.5, 2.0),
                  height_ref="ground", features=None, asprs_classes=False, *, tile_size=None, buffer=None,
                  workers=None, scheduler=None, work_dir=None, dtm_margin=5.0, n_jobs=1, retries=2,
                  quiet=True, worker_timeout=None):
@@ -904,7 +904,8 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
     out_dir : path or None
         Where the tables, figures, summary and config go (None: nothing but the per-input outputs).
     radius, width, min_points, heights, height_ref, features, asprs_classes
-        As :func:`forestseg.layers.vegetation.vegetation_layers`.
+        As :func:`forestseg.layers.vegetation.vegetation_layers`; the radius in metres (the commands derive
+        "auto" from the files' survey), min_points "auto" from the vegetation of every input.
     tile_size, buffer, workers, scheduler, work_dir, retries, quiet, worker_timeout
         As :func:`run_tiled`; the buffer is at least the stage's (``max(radius, dtm_margin)`` when heights
         come from ground points, else ``radius``).
@@ -922,9 +923,11 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
     from ..core.errors import EmptyCloudError
     from ..features.geometric import feature_names
     from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
-                         check_params, profile_borders, write_outputs)
+                         check_params, profile_borders, slice_min_points, vegetation_mask, write_outputs)
 
     radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
+    if radius == "auto":
+        raise InvalidParameterError("tiled_layers: radius auto is derived by the commands; give it in metres")
     names = tuple(feature_names(features))
     check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)  # before the first pass over the data
     paths = [Path(p) for p in inputs]
@@ -942,13 +945,20 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
     stats = LayerStats(names, width, heights, extent["origin"])
     from ..core.outputs import staged
 
+    h_lo, h_hi = np.inf, -np.inf  # of the vegetation, for min_points "auto"
     for out in outputs:  # inside a CLI transaction the outputs are still temporaries: read those
         for chunk in io.iter_chunks(staged(out), CHUNK_POINTS):
             cls, height, valid_idx, values = _layer_chunk(chunk, names, height_ref, extent["lowest"])
             stats.add(chunk.xyz, cls, height, valid_idx, values)
+            veg = height[vegetation_mask(cls, height)]
+            if len(veg):
+                h_lo, h_hi = min(h_lo, float(veg.min())), max(h_hi, float(veg.max()))
     source = f"{len(paths)} files" if len(paths) > 1 else str(paths[0])
     if stats.n_vegetation == 0:
         raise EmptyCloudError(f"{source}: no vegetation points (every point is ground or noise)")
+    derived = {}
+    if min_points == "auto":
+        min_points = derived["layers.min_points"] = slice_min_points(stats.n_vegetation, h_lo, h_hi, width)
     height_slices, layers_table, vertical_slices = stats.tables(min_points, source)
 
     for out in outputs:
@@ -971,6 +981,8 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=1000, h
               "source": source, "n_points": stats.n_points, "n_vegetation": stats.n_vegetation,
               "n_valid": stats.n_valid, "inputs": [str(p) for p in paths], "outputs": [str(p) for p in outputs],
               "tiling": {k: v for k, v in summary.items() if v is not None}}
+    if derived:
+        params["derived"] = derived
     result = LayersResult(height_slices, vertical_slices, layers_table, density, tuple(heights), borders_detected,
                           None, names, params)
     if out_dir is not None:

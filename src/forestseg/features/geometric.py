@@ -32,6 +32,7 @@ neighbours, the sums to about 1e-9 of the walk's.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from collections.abc import Iterable
@@ -39,7 +40,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from ..core import limits
-from ..core.params import REQUIRED, Param
+from ..core.params import AUTO, REQUIRED, Param
 from ..core.errors import EmptyCloudError, InputError, InvalidParameterError
 from ..core.lazy import lazy_import, njit, prange
 from ..core.progress import bar as progress_bar
@@ -65,12 +66,33 @@ FEATURE_NAMES = (
 )
 PAPER_FEATURES = FEATURE_NAMES[:8]
 
-#: Options of the features stage (``forestseg features``, ``[features]`` of ``forestseg run``).
+#: Options of the features stage and of :func:`compute_features` (a radius in metres).
 FEATURES_PARAMS = (
     Param("radius", float, REQUIRED, "neighbourhood radius of the features", unit="m", low=0, low_open=True),
     Param("features", list, list(PAPER_FEATURES), "feature names (default: the paper's eight)",
           choices=FEATURE_NAMES),
 )
+
+SPARSE_RADII = (1.5, 2.0, 3.0, 5.0)  # feature radii for clouds sparser than the paper's ALS
+
+
+def feature_radius(airborne: bool, spacing: float) -> float:
+    """The radius "auto" stands for: 1 m for airborne data, 0.5 m for dense data (the vegetation-layer paper's
+    choice for ALS and for MLS / ULS), raised to the first of :data:`SPARSE_RADII` that is at least twice the
+    mean point `spacing` (m) where the points are sparser still (a sphere must hold a few points for the
+    eigen features)."""
+    radius = 1.0 if airborne else 0.5
+    if radius < 2.0 * spacing:
+        radius = next((r for r in SPARSE_RADII if r >= 2.0 * spacing), SPARSE_RADII[-1])
+    return radius
+
+
+#: The radius of the commands (``forestseg features``, ``forestseg layers``, ``[features]`` of ``forestseg run``),
+#: "auto" by default: :func:`feature_radius` of the cloud's survey.
+COMMAND_RADIUS = dataclasses.replace(FEATURES_PARAMS[0], default=AUTO, auto=True,
+                                     help="neighbourhood radius of the features; auto: 1 m for airborne data, 0.5 m "
+                                          "for dense data, larger where the points are more than half of it apart")
+
 
 #: The type of the feature fields written to point files (``forestseg features``, ``[features]`` of ``forestseg
 #: run``). float32 keeps :data:`FEATURE_BITS` mantissa bits (relative error under 2^-13 = 1.2e-4: about 4

@@ -50,12 +50,13 @@ import numpy as np
 from ..core import limits
 from ..core.cloud import PointCloud
 from ..core.errors import EmptyCloudError, InvalidParameterError
-from ..core.params import Param, check_values
-from ..features.geometric import FEATURES_PARAMS, compute_features, feature_names
+from ..core.params import AUTO, Param, check_values
+from ..features.geometric import COMMAND_RADIUS, compute_features, feature_names, feature_radius
 from ..io.settings import write_config
 from ..io import atomic_path, table_csv, write
 from ..io.tables import rounded
 from ..preprocessing import NOISE_CLASSES, ensure_height, lowest_z, point_classes, vegetation_mask
+from ..preprocessing.survey import survey
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
 DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``density_class``
@@ -65,15 +66,25 @@ MIN_NEIGHBORS = 3  # number_of_neighbors (the point itself included) needed to b
 MAX_SLICES = limits.MAX_SLICES
 
 #: Options of the layers stage (``forestseg layers``, ``[layers]`` of ``forestseg run``); the feature radius
-#: and names are :data:`forestseg.features.geometric.FEATURES_PARAMS`.
+#: and names are :data:`forestseg.features.geometric.COMMAND_RADIUS` and ``FEATURES_PARAMS``.
 LAYERS_PARAMS = (
     Param("width", float, 0.5, "slice width, horizontal and vertical", unit="m", low=0, low_open=True),
-    Param("min_points", int, 1000, "slices with fewer points are dropped (the paper's 1000)", low=1),
+    Param("min_points", int, AUTO, "slices with fewer points are dropped (the paper's 1000); auto: 10 % of an "
+          "average height slice's vegetation points, within 10-1000", low=1, auto=True),
     Param("heights", list, [0.5, 2.0], "low|medium and medium|high layer borders", unit="m", item=float,
           length=2, increasing=True),
     Param("height_ref", str, "ground", "ground: height above ground; lowest: above the lowest point (the paper)",
           choices=("ground", "lowest")),
 )
+
+
+def slice_min_points(n_vegetation: int, h_min: float, h_max: float, width: float) -> int:
+    """The min_points "auto" stands for: 10 % of the vegetation points of an average height slice (the
+    vegetation's `h_min`..`h_max` in slices of `width`), within [10, 1000]. The paper's 1000 suits its dense
+    scans; a sparse or small cloud would keep no slice."""
+    slices = max(1.0, (h_max - h_min) / width) if n_vegetation else 1.0
+    return int(np.clip(round(0.1 * n_vegetation / slices), 10, 1000))
+
 
 #: the columns of the written tables that are lengths (m: to the centimetre, :func:`forestseg.io.tables.rounded`);
 #: the features, roughness (m) included, are measures: 4 decimals (a mean roughness of 0.0099 m is no 0.01)
@@ -103,8 +114,9 @@ class LayersResult:
 
 # ----------------------------------------------------------------------------------------------- checks
 def check_params(radius, width, min_points, heights, height_ref):
-    """(radius, width, min_points, heights as a tuple) checked against FEATURES_PARAMS and LAYERS_PARAMS."""
-    radius = FEATURES_PARAMS[0].check(radius, "layers")
+    """(radius, width, min_points, heights as a tuple) checked against COMMAND_RADIUS and LAYERS_PARAMS ("auto"
+    stays "auto")."""
+    radius = COMMAND_RADIUS.check(radius, "layers")
     v = check_values("layers", LAYERS_PARAMS, dict(width=width, min_points=min_points,
                                                    heights=list(heights) if isinstance(heights, tuple) else heights,
                                                    height_ref=height_ref))
@@ -464,7 +476,7 @@ def point_layers(xyz: np.ndarray, cls: np.ndarray, height: np.ndarray, radius: f
 
 
 # ----------------------------------------------------------------------------------------------- main
-def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, heights=(0.5, 2.0),
+def vegetation_layers(cloud: PointCloud, radius=AUTO, width=0.5, min_points=AUTO, heights=(0.5, 2.0),
                       height_ref="ground", features=None, out_dir=None, asprs_classes=False,
                       quiet=True) -> LayersResult:
     """Slice a cloud into height / vertical slices, average geometric features, and label vegetation layers.
@@ -472,12 +484,14 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     Parameters
     ----------
     cloud : PointCloud
-    radius : float
-        Neighbourhood radius of the features (m); the paper uses 0.5 m for MLS / ULS and 1 m for ALS.
+    radius : float or "auto", default="auto"
+        Neighbourhood radius of the features (m); the paper uses 0.5 m for MLS / ULS and 1 m for ALS. "auto":
+        :func:`forestseg.features.geometric.feature_radius` of the cloud's survey, as ``forestseg run`` takes it.
     width : float, default=0.5
         Slice width (m), horizontal and vertical.
-    min_points : int, default=1000
-        Slices with fewer points are dropped (the paper's 1 000).
+    min_points : int or "auto", default="auto"
+        Slices with fewer points are dropped (the paper's 1 000). "auto": :func:`slice_min_points` of the
+        vegetation points, as ``forestseg run`` takes it.
     heights : (float, float), default=(0.5, 2.0)
         Fixed layer borders: low ``h <= heights[0]``, medium in between, high ``h >= heights[1]``.
     height_ref : {"ground", "lowest"}
@@ -519,9 +533,21 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
     n = len(cloud)
 
     cloud, height, height_field, cls = _heights(cloud, height_ref, quiet)
-    n_veg = int(vegetation_mask(cls, height).sum())
+    vegetation = vegetation_mask(cls, height)
+    n_veg = int(vegetation.sum())
     if n_veg == 0:
         raise EmptyCloudError(f"{cloud.source}: no vegetation points (every point is ground or noise)")
+    derived = {}
+    if radius == AUTO:
+        decided = survey([cloud])
+        radius = derived["features.radius"] = feature_radius(decided.airborne, decided.spacing_m)
+        derived.update(density_per_m2=round(decided.points_per_m2, 3), spacing_m=round(decided.spacing_m, 3),
+                       platform=decided.platform)
+    if min_points == AUTO:
+        h = height[vegetation]
+        min_points = derived["layers.min_points"] = slice_min_points(n_veg, float(h.min()), float(h.max()), width)
+    if derived:
+        _log(quiet, "derived: " + ", ".join(f"{k} {v}" for k, v in derived.items()))
 
     # --- features on the vegetation points, layer codes
     _log(quiet, f"features {', '.join(names)} on {n_veg} vegetation points, r = {radius:g}")
@@ -562,6 +588,8 @@ def vegetation_layers(cloud: PointCloud, radius, width=0.5, min_points=1000, hei
               "height_ref": height_ref, "features": list(names), "asprs_classes": bool(asprs_classes),
               "min_neighbors": MIN_NEIGHBORS, "density_thresholds": list(DENSITY_THRESHOLDS),
               "source": cloud.source, "n_points": n, "n_vegetation": n_veg, "n_valid": int(len(valid_idx))}
+    if derived:
+        params["derived"] = derived
     result = LayersResult(height_slices, vertical_slices, layers, density, tuple(heights), borders_detected,
                           out_cloud, tuple(names), params)
     _log(quiet, f"{len(height_slices['z_min'])} height slices, {len(vertical_slices['axis'])} vertical slices kept; "
@@ -731,7 +759,9 @@ def write_outputs(result: LayersResult, out_dir, images: dict[str, bytes] | None
               "features": {"radius": p["radius"], "features": list(p["features"])},
               "layers": {k: p[k] for k in ("width", "min_points", "heights", "height_ref") if k in p},
               "results": {**{k: v for k, v in p.items() if k not in ("radius", "features", "width", "min_points",
-                                                                     "heights", "height_ref", "source")},
+                                                                     "heights", "height_ref", "source", "derived")},
                           "borders_detected": list(result.borders_detected)}}
+    if p.get("derived"):
+        config["derived"] = p["derived"]
     files["layers.config.toml"] = write_config(out_dir / "layers.config.toml", "layers", config)
     return files

@@ -7,7 +7,6 @@ is TOML; ``--set section.key=value`` overrides it; every error names the file an
 """
 from __future__ import annotations
 
-import dataclasses
 import importlib
 from pathlib import Path
 
@@ -18,7 +17,7 @@ except ModuleNotFoundError:  # Python 3.10: tomli is the same parser (a dependen
 
 from ..core.params import AUTO, REQUIRED, Param, markdown_table, params_of, parse_text
 from ..core.errors import InvalidParameterError
-from ..features.geometric import FEATURE_DTYPE, FEATURES_PARAMS
+from ..features.geometric import COMMAND_RADIUS, FEATURE_DTYPE, FEATURES_PARAMS
 from ..layers.vegetation import LAYERS_PARAMS
 from ..preprocessing import CSF, HEIGHT_PARAMS, PLATFORMS
 
@@ -57,10 +56,6 @@ def method_class(registry: dict, method: str):
     return getattr(importlib.import_module(module), name)
 
 
-def _with(param: Param, **changes) -> Param:
-    return dataclasses.replace(param, **changes)
-
-
 def section_params(section: str, method: str | None = None) -> tuple:
     """The declared Params of a section (for ``[outliers]`` / ``[trees]``: those of `method`)."""
     if section == "run":
@@ -78,12 +73,9 @@ def section_params(section: str, method: str | None = None) -> tuple:
                 Param("preset", str, "default", "CSF parameter set; the keys below override it",
                       choices=tuple(CSF.PRESETS))) + CSF.PARAMS + HEIGHT_PARAMS
     if section == "features":
-        return (_with(FEATURES_PARAMS[0], default=AUTO, auto=True,
-                      help="feature radius; auto: 1 m for sparse airborne data, 0.5 m for dense data"),
-                *FEATURES_PARAMS[1:], FEATURE_DTYPE)
+        return (COMMAND_RADIUS, *FEATURES_PARAMS[1:], FEATURE_DTYPE)
     if section == "layers":
-        return tuple(_with(p, default=AUTO, auto=True, help=p.help + "; auto: scaled to the point density")
-                     if p.name == "min_points" else p for p in LAYERS_PARAMS)
+        return LAYERS_PARAMS
     if section == "trees":
         head = (Param("method", str, "gae", "gae: graph autoencoder; chm: CHM local maxima + region growing",
                       choices=tuple(TREE_METHODS)),)

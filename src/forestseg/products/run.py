@@ -33,7 +33,7 @@ from ..core import outputs as output_files
 from ..core.cloud import PointCloud
 from ..core.fields import INPUT_SUFFIX, settle_inputs, stash_inputs
 from ..core.progress import Progress
-from ..features.geometric import kernel_threads, written_features
+from ..features.geometric import feature_radius, kernel_threads, written_features
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
 from ..core.version import __version__
 from ..engine.retile import peak_mb
@@ -43,7 +43,7 @@ from ..gis.crs import crs_mismatch
 from ..grid.raster import chm_grid, crown_cells, crown_polygons, grid_extent
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayersResult, LayerStats, asprs_classification,
-                                 profile_borders, write_outputs)
+                                 profile_borders, slice_min_points, write_outputs)
 from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for,
                              dtm_grid, flag_outliers, lowest_z, survey, vegetation_classes)
 from ..preprocessing.survey import SurveyScan
@@ -60,7 +60,6 @@ log = logging.getLogger(__name__)
 OUTPUT_FILES = ("cloud.laz", "trees.csv", "trees.gpkg", "chm.tif", "dtm.tif", "report.html", "config.toml")
 RUN_MARKER = ".forestseg-run.json"  # the files an earlier run wrote in its folder
 RASTER_CELLS = (0.25, 0.5, 1.0, 2.0)
-SPARSE_RADII = (1.5, 2.0, 3.0, 5.0)  # feature radii for clouds sparser than the paper's ALS
 def _merge(clouds: list[PointCloud]) -> PointCloud:
     if len(clouds) == 1:
         return clouds[0]
@@ -117,11 +116,8 @@ def derive_defaults(decided: Survey, n_points: int, height: np.ndarray, vegetati
     """The values of every "auto" key, from the run's survey and heights, and the measurements behind them.
 
     * platform: the survey's (:mod:`forestseg.preprocessing.survey`: "als" below 100 points per m², else dense);
-    * features.radius: 1 m for sparse airborne data, 0.5 m for dense data (the vegetation-layer paper's
-      choice for ALS and for MLS / ULS), raised to the first of 1.5, 2, 3, 5 m that is at least twice the point
-      spacing where the points are sparser still (a sphere must hold a few points for the eigen features);
-    * layers.min_points: 10 % of the vegetation points of an average height slice, within [10, 1000] (the
-      paper's 1000 suits its dense scans; a sparse or small cloud would keep no slice);
+    * features.radius: :func:`forestseg.features.geometric.feature_radius` of the survey;
+    * layers.min_points: :func:`forestseg.layers.vegetation.slice_min_points` of the vegetation's heights;
     * raster.cell: the smallest of 0.25, 0.5, 1, 2 m that is at least twice the point spacing (fewer
       empty cells: a pit-free CHM).
     """
@@ -140,10 +136,7 @@ def derive_from_survey(decided: Survey, n_points: int, config: dict) -> dict:
     if decided.area_m2 is not None:
         derived["area_m2"] = decided.area_m2  # the stand's area
     if config["features"]["radius"] == AUTO:
-        radius = 1.0 if decided.airborne else 0.5
-        if radius < 2.0 * spacing:
-            radius = next((r for r in SPARSE_RADII if r >= 2.0 * spacing), SPARSE_RADII[-1])
-        derived["features.radius"] = radius
+        derived["features.radius"] = feature_radius(decided.airborne, spacing)
     if config["raster"]["cell"] == AUTO:
         derived["raster.cell"] = next((c for c in RASTER_CELLS if c >= 2.0 * spacing), RASTER_CELLS[-1])
     return derived
@@ -153,8 +146,7 @@ def derive_min_points(n_vegetation: int, h_min: float, h_max: float, config: dic
     """layers.min_points when "auto", from the count and height range of the vegetation points."""
     if config["layers"]["min_points"] != AUTO:
         return {}
-    slices = max(1.0, (h_max - h_min) / config["layers"]["width"]) if n_vegetation else 1.0
-    return {"layers.min_points": int(np.clip(round(0.1 * n_vegetation / slices), 10, 1000))}
+    return {"layers.min_points": slice_min_points(n_vegetation, h_min, h_max, config["layers"]["width"])}
 
 
 def apply_derived(config: dict, derived: dict) -> dict:
