@@ -45,7 +45,7 @@ from . import retile
 from .assemble import BadTile, dense_ids, merge_file, products_of, write_file
 from .tilegrid import TileGrid
 from ..core.cloud import PointCloud
-from ..core.params import Param, check_values
+from ..core.params import AUTO, Param, check_values
 from ..core.progress import bar as progress_bar
 from ..core.errors import ForestsegError, InputError, InvalidParameterError
 from ..gis.crs import crs_key, crs_mismatch
@@ -878,7 +878,7 @@ def _layer_chunk(chunk: PointCloud, names, height_ref: str, lowest: float):
     return cls, height, valid_idx, values
 
 
-def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points="auto", heights=(0.5, 2.0),
+def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, heights=(0.5, 2.0),
                  height_ref="ground", features=None, asprs_classes=False, *, tile_size=None, buffer=None,
                  workers=None, scheduler=None, work_dir=None, dtm_margin=5.0, n_jobs=1, retries=2,
                  quiet=True, worker_timeout=None):
@@ -926,7 +926,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points="auto",
                          check_params, profile_borders, slice_min_points, vegetation_mask, write_outputs)
 
     radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
-    if radius == "auto":
+    if radius == AUTO:
         raise InvalidParameterError("tiled_layers: radius auto is derived by the commands; give it in metres")
     names = tuple(feature_names(features))
     check_tiling(tile_size, buffer, workers, scheduler, worker_timeout)  # before the first pass over the data
@@ -957,7 +957,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points="auto",
     if stats.n_vegetation == 0:
         raise EmptyCloudError(f"{source}: no vegetation points (every point is ground or noise)")
     derived = {}
-    if min_points == "auto":
+    if min_points == AUTO:
         min_points = derived["layers.min_points"] = slice_min_points(stats.n_vegetation, h_lo, h_hi, width)
     height_slices, layers_table, vertical_slices = stats.tables(min_points, source)
 
