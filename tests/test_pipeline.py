@@ -234,6 +234,7 @@ def test_the_layer_and_feature_commands_derive_what_run_derives(tmp_path):
     assert layers["features"]["radius"] == derived["features.radius"]
     assert layers["layers"]["min_points"] == derived["layers.min_points"]
     assert layers["derived"]["features.radius"] == derived["features.radius"]  # and says it derived them
+    assert layers["derived"]["density_per_m2"] == pytest.approx(derived["density_per_m2"], abs=1e-3)  # one survey
     assert main(["features", str(plot), "-o", str(tmp_path / "f.laz"), "-q"]) == 0
     features = tomllib.loads((tmp_path / "f.config.toml").read_text())
     assert features["features"]["radius"] == derived["features.radius"]

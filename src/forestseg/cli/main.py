@@ -207,9 +207,9 @@ def _features(args, out, names):
     progress.step("read")
     cloud, copies = stash_inputs(_read(args.input), names)
     if args.radius == AUTO:
-        from ..preprocessing.survey import survey
+        from ..preprocessing import flagged_survey
 
-        _take_radius(args, survey([cloud]))
+        _take_radius(args, flagged_survey(cloud))
     progress.step("features")
     # written as tiled runs write them (FeaturesStage): float32 unless --dtype float64
     fields = written_features(compute_features(cloud.xyz, args.radius, names), args.dtype)

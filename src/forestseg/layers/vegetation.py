@@ -55,8 +55,7 @@ from ..features.geometric import COMMAND_RADIUS, compute_features, feature_names
 from ..io.settings import write_config
 from ..io import atomic_path, table_csv, write
 from ..io.tables import rounded
-from ..preprocessing import NOISE_CLASSES, ensure_height, lowest_z, point_classes, vegetation_mask
-from ..preprocessing.survey import survey
+from ..preprocessing import NOISE_CLASSES, ensure_height, flagged_survey, lowest_z, point_classes, vegetation_mask
 
 LAYER_NAMES = ("low", "medium", "high")  # codes 1, 2, 3 in the per-point field ``layer``
 DENSITY_NAMES = ("meadow", "medium-dense", "dense")  # codes 1, 2, 3 in ``density_class``
@@ -133,14 +132,15 @@ def _log(quiet: bool, message: str) -> None:
 
 
 def _heights(cloud: PointCloud, height_ref: str, quiet: bool):
-    """(cloud, height, name of the height field, working classes); the cloud may have gained
-    ``HeightAboveGround``, its Classification is left as it is."""
+    """(cloud, height, name of the height field, working classes, whether they hold the noise of the run's
+    outlier filter); the cloud may have gained ``HeightAboveGround``, its Classification is left as it is."""
     if height_ref == "lowest":
         cls = point_classes(cloud)
-        return cloud, cloud.xyz[:, 2] - lowest_z(cloud.xyz[:, 2], cls), "HeightAboveLowest", cls
+        return cloud, cloud.xyz[:, 2] - lowest_z(cloud.xyz[:, 2], cls), "HeightAboveLowest", cls, False
+    prepared = "HeightAboveGround" not in cloud.attrs  # else the file's heights and classes are taken as they are
     cloud, cls, source = ensure_height(cloud)
     _log(quiet, f"height above ground from: {source}")
-    return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround", cls
+    return cloud, np.asarray(cloud.attrs["HeightAboveGround"], dtype=np.float64), "HeightAboveGround", cls, prepared
 
 
 def _counted(cls, height) -> np.ndarray:
@@ -532,14 +532,14 @@ def vegetation_layers(cloud: PointCloud, radius=AUTO, width=0.5, min_points=AUTO
     cloud.check()
     n = len(cloud)
 
-    cloud, height, height_field, cls = _heights(cloud, height_ref, quiet)
+    cloud, height, height_field, cls, flagged = _heights(cloud, height_ref, quiet)
     vegetation = vegetation_mask(cls, height)
     n_veg = int(vegetation.sum())
     if n_veg == 0:
         raise EmptyCloudError(f"{cloud.source}: no vegetation points (every point is ground or noise)")
     derived = {}
     if radius == AUTO:
-        decided = survey([cloud])
+        decided = flagged_survey(cloud, cls if flagged else None)  # the survey of forestseg run
         radius = derived["features.radius"] = feature_radius(decided.airborne, decided.spacing_m)
         derived.update(density_per_m2=round(decided.points_per_m2, 3), spacing_m=round(decided.spacing_m, 3),
                        platform=decided.platform)

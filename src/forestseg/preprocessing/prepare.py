@@ -101,9 +101,17 @@ def prepare(cloud: PointCloud, decided: Survey | None = None, outliers=None, gro
     ground = cloth_for(CSF() if ground is None else ground, [cloud])
     classes = flag_outliers(cloud, outliers)
     if decided is None:
-        decided = survey([cloud], outliers=[(classes == NOISE) & ~np.isin(point_classes(cloud), NOISE_CLASSES)])
+        decided = flagged_survey(cloud, classes)
     classes = add_ground(cloud, classes, ground, decided)
     return classes, heights(cloud, classes, decided, dtm_cell), decided
+
+
+def flagged_survey(cloud: PointCloud, classes: np.ndarray | None = None) -> Survey:
+    """The survey of a cloud as ``forestseg run`` measures it: without the noise that its outlier filter found
+    (`classes`: the cloud's classes with those flagged as 7; None: :class:`IsolatedOutliers`, the run's
+    default, flags them here)."""
+    classes = flag_outliers(cloud, IsolatedOutliers()) if classes is None else classes
+    return survey([cloud], outliers=[(classes == NOISE) & ~np.isin(point_classes(cloud), NOISE_CLASSES)])
 
 
 def ensure_height(cloud: PointCloud, ground=None, dtm_cell: float = 0.5,
