@@ -421,6 +421,8 @@ def test_layer_stats_in_pieces_equal_the_whole(make, mode):
             else:
                 np.testing.assert_array_equal(got[key], expected[key])
     assert total.n_valid == res.params["n_valid"] and total.n_vegetation == res.params["n_vegetation"]
+    veg = h[forestseg.preprocessing.vegetation_mask(cls, h)]  # the vegetation's height range too, the whole's min_points "auto"
+    assert (total.vegetation_lo, total.vegetation_hi) == (veg.min(), veg.max())
 
 
 def test_slice_min_points_is_a_tenth_of_an_average_slice_within_10_and_1000():

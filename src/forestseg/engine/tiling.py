@@ -923,7 +923,7 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
     from ..core.errors import EmptyCloudError
     from ..features.geometric import feature_names
     from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
-                         check_params, profile_borders, slice_min_points, vegetation_mask, write_outputs)
+                         check_params, profile_borders, write_outputs)
 
     radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
     if radius == AUTO:
@@ -945,20 +945,16 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
     stats = LayerStats(names, width, heights, extent["origin"])
     from ..core.outputs import staged
 
-    h_lo, h_hi = np.inf, -np.inf  # of the vegetation, for min_points "auto"
     for out in outputs:  # inside a CLI transaction the outputs are still temporaries: read those
         for chunk in io.iter_chunks(staged(out), CHUNK_POINTS):
             cls, height, valid_idx, values = _layer_chunk(chunk, names, height_ref, extent["lowest"])
             stats.add(chunk.xyz, cls, height, valid_idx, values)
-            veg = height[vegetation_mask(cls, height)]
-            if len(veg):
-                h_lo, h_hi = min(h_lo, float(veg.min())), max(h_hi, float(veg.max()))
     source = f"{len(paths)} files" if len(paths) > 1 else str(paths[0])
     if stats.n_vegetation == 0:
         raise EmptyCloudError(f"{source}: no vegetation points (every point is ground or noise)")
     derived = {}
     if min_points == AUTO:
-        min_points = derived["layers.min_points"] = slice_min_points(stats.n_vegetation, h_lo, h_hi, width)
+        min_points = derived["layers.min_points"] = stats.min_points()
     height_slices, layers_table, vertical_slices = stats.tables(min_points, source)
 
     for out in outputs:

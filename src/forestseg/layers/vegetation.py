@@ -327,7 +327,12 @@ class LayerStats:
         self.v = [_GroupSums(axis, self.width) for axis in "xy"]
         self.dens = _GroupSums("density", self.width, fixed=4)
         self.n_points = self.n_vegetation = self.n_valid = 0
+        self.vegetation_lo, self.vegetation_hi = np.inf, -np.inf  # the vegetation's heights: min_points auto
         self.classes = None  # per axis: (k0, density class per vertical slice, 0 = dropped)
+
+    def min_points(self) -> int:
+        """What min_points "auto" stands for on the points added: :func:`slice_min_points` of their vegetation."""
+        return slice_min_points(self.n_vegetation, self.vegetation_lo, self.vegetation_hi, self.width)
 
     def merge(self, other: "LayerStats") -> None:
         for a, b in [(self.h, other.h), (self.lay, other.lay), (self.v[0], other.v[0]), (self.v[1], other.v[1]),
@@ -336,6 +341,8 @@ class LayerStats:
         self.n_points += other.n_points
         self.n_vegetation += other.n_vegetation
         self.n_valid += other.n_valid
+        self.vegetation_lo = min(self.vegetation_lo, other.vegetation_lo)
+        self.vegetation_hi = max(self.vegetation_hi, other.vegetation_hi)
 
     def add(self, xyz, cls, height, valid_idx, values) -> None:
         """Add points: coordinates, classification, height (float64, NaN allowed), the indices of the valid
@@ -345,6 +352,9 @@ class LayerStats:
         self.n_points += len(xyz)
         self.n_vegetation += int(veg.sum())
         self.n_valid += len(valid_idx)
+        if veg.any():
+            self.vegetation_lo = min(self.vegetation_lo, float(height[veg].min()))
+            self.vegetation_hi = max(self.vegetation_hi, float(height[veg].max()))
         h_valid = height[valid_idx]
         # horizontal slices
         rows = self.h.ensure(np.floor(h_valid / self.width).astype(np.int64))
@@ -533,8 +543,7 @@ def vegetation_layers(cloud: PointCloud, radius=AUTO, width=0.5, min_points=AUTO
     n = len(cloud)
 
     cloud, height, height_field, cls, flagged = _heights(cloud, height_ref, quiet)
-    vegetation = vegetation_mask(cls, height)
-    n_veg = int(vegetation.sum())
+    n_veg = int(vegetation_mask(cls, height).sum())
     if n_veg == 0:
         raise EmptyCloudError(f"{cloud.source}: no vegetation points (every point is ground or noise)")
     derived = {}
@@ -543,11 +552,6 @@ def vegetation_layers(cloud: PointCloud, radius=AUTO, width=0.5, min_points=AUTO
         radius = derived["features.radius"] = feature_radius(decided.airborne, decided.spacing_m)
         derived.update(density_per_m2=round(decided.points_per_m2, 3), spacing_m=round(decided.spacing_m, 3),
                        platform=decided.platform)
-    if min_points == AUTO:
-        h = height[vegetation]
-        min_points = derived["layers.min_points"] = slice_min_points(n_veg, float(h.min()), float(h.max()), width)
-    if derived:
-        _log(quiet, "derived: " + ", ".join(f"{k} {v}" for k, v in derived.items()))
 
     # --- features on the vegetation points, layer codes
     _log(quiet, f"features {', '.join(names)} on {n_veg} vegetation points, r = {radius:g}")
@@ -560,6 +564,10 @@ def vegetation_layers(cloud: PointCloud, radius=AUTO, width=0.5, min_points=AUTO
     origin = (float(cloud.xyz[:, 0].min()), float(cloud.xyz[:, 1].min()))
     stats = LayerStats(names, width, heights, origin)
     stats.add(cloud.xyz, cls, height, valid_idx, values)
+    if min_points == AUTO:
+        min_points = derived["layers.min_points"] = stats.min_points()
+    if derived:
+        _log(quiet, "derived: " + ", ".join(f"{k} {v}" for k, v in derived.items()))
     height_slices, layers, vertical_slices = stats.tables(min_points, cloud.source)
     density_class = stats.point_density(cloud.xyz, cls, height)
     stats.add_density(density_class, cls, height, valid_idx, values)

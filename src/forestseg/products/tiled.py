@@ -33,7 +33,7 @@ from ..features.geometric import written_features
 from ..gis import BlockWriter, GeoPackageWriter, crs_wkt, read_coarse
 from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent, highest_of_each, highest_per_cell
 from ..io.settings import plain, to_toml
-from ..layers.vegetation import LayerStats, asprs_classification, profile_images, vegetation_mask, write_outputs
+from ..layers.vegetation import LayerStats, asprs_classification, profile_images, write_outputs
 from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, dtm_grid, lowest_per_cell
 from ..preprocessing.height import cells_of
 from ..report.maps import in_slice, profile_slice
@@ -125,13 +125,10 @@ class RunTileStage:
         valid = np.flatnonzero(np.asarray(v["layer"]) > 0)
         stats = LayerStats(self.feature_names(), self.width, self.layers.heights, self.origin)
         stats.add(cloud.xyz[points.index], cls, height, valid, {f: v[f][valid] for f in stats.names})
-        veg = height[vegetation_mask(cls, height)]
         chm, dtm, at = self._rasters(cloud, core)
         tree = trees.values["treeID"]
         mine = tree > 0
-        return {"stats": stats, "vegetation": (len(veg), float(veg.min()) if len(veg) else np.inf,
-                                               float(veg.max()) if len(veg) else -np.inf),
-                "chm": chm, "dtm": dtm, "at": at, "cover": cover_cells(chm),
+        return {"stats": stats, "chm": chm, "dtm": dtm, "at": at, "cover": cover_cells(chm),
                 "trees": trees.products["trees"] if trees.products else None,
                 "crowns": crown_polygons(cloud.xyz[trees.index[mine], :2], tree[mine])}
 
@@ -355,21 +352,18 @@ class TreeSpool:
 
 
 class _Products:
-    """What the submitting process gathers from the tiles, one tile at a time: the layer accumulators, the
-    vegetation's height range, the canopy cover counts; the CHM and DTM blocks go straight into their
-    GeoTIFFs, the tree rows (ids made unique by the tile's offset) and crowns into the spool."""
+    """What the submitting process gathers from the tiles, one tile at a time: the layer accumulators (the
+    vegetation's height range among them), the canopy cover counts; the CHM and DTM blocks go straight into
+    their GeoTIFFs, the tree rows (ids made unique by the tile's offset) and crowns into the spool."""
 
     def __init__(self, stats, chm_writer, dtm_writer, trees: TreeSpool):
         self.stats, self.chm, self.dtm, self.trees = stats, chm_writer, dtm_writer, trees
-        self.vegetation = [0, np.inf, -np.inf]
         self.cover = [0, 0]
 
     def add(self, name, products, offset) -> None:
         if products is None:
             return
         self.stats.merge(products["stats"])
-        n, lo, hi = products["vegetation"]
-        self.vegetation = [self.vegetation[0] + n, min(self.vegetation[1], lo), max(self.vegetation[2], hi)]
         row, col = products["at"]
         self.chm.write(products["chm"], row, col)
         self.dtm.write(products["dtm"], row, col)
@@ -463,8 +457,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
 
             def finish():
                 nonlocal resolved, tables
-                n, lo, hi = gathered.vegetation
-                derived.update(derive_min_points(n, lo, hi, config))
+                derived.update(derive_min_points(stats.n_vegetation, stats.vegetation_lo, stats.vegetation_hi, config))
                 resolved = apply_derived(config, derived)
                 try:
                     tables = layer_tables(stats, resolved["layers"]["min_points"], f"{len(inputs)} files")
