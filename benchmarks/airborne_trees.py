@@ -243,23 +243,37 @@ def table(rows) -> str:
     return "\n".join(out)
 
 
-def sweep(settings_list, datasets) -> None:
-    """CHMSegmenter settings on contexts prepared once (what segment_trees does after preparing)."""
-    from forestseg.trees import CHMSegmenter, segment_context
+def prepare(datasets) -> dict:
+    """Per dataset (cloud, reference, context): what segment_trees prepares before its segmenter runs."""
+    from forestseg.trees import segment_context
 
     data = {}
     for d in datasets:
         cloud, ref = load(d)
         data[d] = (cloud, ref, segment_context(cloud))
+    return data
+
+
+def score_settings(data: dict, settings: dict) -> tuple[list, dict]:
+    """CHMSegmenter(**settings) on prepared contexts: the rows per dataset and their summary."""
+    from forestseg.trees import CHMSegmenter
+
+    rows = []
+    for d, (cloud, ref, ctx) in data.items():
+        pred = CHMSegmenter(**settings).segment(ctx)
+        rows.append({"method": "x", "dataset": d, "time_s": 0.0, **score(pred, ref, cloud.xyz, ctx.hag)})
+    return rows, summary(rows)["x"]
+
+
+def sweep(settings_list, datasets) -> None:
+    """CHMSegmenter settings on contexts prepared once (what segment_trees does after preparing)."""
+    data = prepare(datasets)
     short = [d.split("-", 1)[1] for d in datasets]
     print("| settings | " + " | ".join(short) +
           " | artemis mean | flanders mean | NEON micro | mean of 3 | artemis apex | s |")
     for settings in settings_list:
-        rows, t0 = [], time.perf_counter()
-        for d, (cloud, ref, ctx) in data.items():
-            pred = CHMSegmenter(**settings).segment(ctx)
-            rows.append({"method": "x", "dataset": d, "time_s": 0.0, **score(pred, ref, cloud.xyz, ctx.hag)})
-        s = summary(rows)["x"]
+        t0 = time.perf_counter()
+        rows, s = score_settings(data, settings)
         name = ", ".join(f"{k}={v}" for k, v in settings.items()) or "defaults"
         f3 = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         print(f"| {name} | " + " | ".join(f"{r['f1']:.2f}" for r in rows) +
