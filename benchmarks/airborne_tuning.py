@@ -1,9 +1,9 @@
 """How far tuning the CHM settings goes on the real airborne references, and whether it carries to a plot it did
 not see.
 
-    PYTHONPATH=src python benchmarks/airborne_tuning.py --random 400      # random joint settings (~8 min)
-    PYTHONPATH=src python benchmarks/airborne_tuning.py --climb           # coordinate search, the objective (~3 min)
-    PYTHONPATH=src python benchmarks/airborne_tuning.py --climb --target artemis --floor neon=0.62 --leave-one-out
+    PYTHONPATH=src python benchmarks/airborne_tuning.py --random 400      # random joint settings (~6 min)
+    PYTHONPATH=src python benchmarks/airborne_tuning.py --climb           # coordinate search, the objective (~2 min)
+    PYTHONPATH=src python benchmarks/airborne_tuning.py --climb --target artemis --leave-one-out   # ~10 min
 
 Every setting is scored on the 18 plots of `airborne_trees.py` (its loaders, scorers and summaries, on contexts
 prepared once, as its --sweep). --random draws joint settings from GRID. --climb moves one setting at a time from
