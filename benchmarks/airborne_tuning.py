@@ -124,11 +124,11 @@ def main(argv=None):
         print("|---|---|---|---|---|")
         left = []
         for held in ARTEMIS:
-            train = [d for d in ARTEMIS if d != held]
-            best = climb(score, target_of("artemis", train), floors)
+            fit = target_of("artemis", [d for d in ARTEMIS if d != held])
+            best = climb(score, fit, floors)
             left.append((best["per"][held], default["per"][held]))
             print(f"| {held} | {best['per'][held]:.3f} | {default['per'][held]:.3f} | "
-                  f"{target_of('artemis', train)(best):.3f} / {target_of('artemis', train)(default):.3f} | "
+                  f"{fit(best):.3f} / {fit(default):.3f} | "
                   f"{best['settings'] or 'defaults'} |", flush=True)
         print(f"| **mean** | **{np.mean([a for a, _ in left]):.3f}** | **{np.mean([b for _, b in left]):.3f}** | | |")
     print(f"{len(score.cache)} settings scored in {time.perf_counter() - t0:.0f} s")
