@@ -77,12 +77,6 @@ class CanopyAccumulator:
         limits.check_grid(self.shape[0], self.shape[1], self.resolution, "CHM")
         self.top = np.full(self.shape[0] * self.shape[1], -np.inf)
 
-    def add(self, xy: np.ndarray, height: np.ndarray) -> np.ndarray:
-        """Bin the points; returns the (row, col) of every point."""
-        rows, cols = grid_cells(np.asarray(xy, dtype=np.float64), self.origin, self.resolution)
-        self.add_cells(rows, cols, height)
-        return np.column_stack([rows, cols])
-
     def add_cells(self, rows: np.ndarray, cols: np.ndarray, height: np.ndarray) -> None:
         """Bin points already placed in cells (row = y index; those outside the grid are left out)."""
         np.maximum.at(self.top, *self.binned(rows, cols, height))
@@ -119,28 +113,29 @@ def canopy_height_model(xy: np.ndarray, height: np.ndarray, resolution: float = 
     if origin is None:  # cells on multiples of the resolution: the same grid in every tile
         origin = np.floor(xy.min(axis=0) / resolution) * resolution
     origin = np.asarray(origin, dtype=np.float64)
+    rows, cols = grid_cells(xy, origin, resolution)
     if shape is None:
-        rows, cols = grid_cells(xy, origin, resolution)
         shape = (int(rows.max()) + 1, int(cols.max()) + 1)
     canopy = CanopyAccumulator(origin, shape, resolution)
-    rc = canopy.add(xy, height)
     if keep < 1.0:
-        canopy.top = expected_highest(*canopy.binned(rc[:, 0], rc[:, 1], height), keep, canopy.top)
-    return canopy.grid(fill_passes), origin, rc
+        canopy.top = expected_highest(*canopy.binned(rows, cols, height), keep, canopy.top.size)
+    else:
+        canopy.add_cells(rows, cols, height)
+    return canopy.grid(fill_passes), origin, np.column_stack([rows, cols])
 
 
-def expected_highest(cells: np.ndarray, height: np.ndarray, keep: float, top: np.ndarray) -> np.ndarray:
-    """Per cell of `top` (the highest height per flat cell index, -inf where empty) the expected highest height
-    of its points (`cells`, `height`) when each is kept with probability `keep`: the k-th highest weighs keep x
-    (1 - keep)^(k - 1), a cell left empty 0 m. Cells without points stay as they are."""
+def expected_highest(cells: np.ndarray, height: np.ndarray, keep: float, n_cells: int) -> np.ndarray:
+    """Per flat cell index below `n_cells` the expected highest height of its points (`cells`, `height`) when
+    each is kept with probability `keep`: the k-th highest weighs keep x (1 - keep)^(k - 1), a cell left empty
+    0 m. Cells without points are -inf, as the unthinned CHM's."""
     order = np.lexsort((-height, cells))
     flat = cells[order]
     first = np.r_[True, flat[1:] != flat[:-1]]
     position = np.arange(len(flat))
     rank = position - np.maximum.accumulate(np.where(first, position, 0))
     weight = keep * (1.0 - keep) ** rank
-    expected = np.bincount(flat, weights=weight * height[order], minlength=len(top))
-    return np.where(np.isfinite(top), expected, top)
+    expected = np.bincount(flat, weights=weight * height[order], minlength=n_cells)
+    return np.where(np.bincount(flat, minlength=n_cells) > 0, expected, -np.inf)
 
 
 def fill_gaps(chm: np.ndarray, passes: int = 2) -> np.ndarray:
