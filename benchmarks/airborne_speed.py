@@ -51,7 +51,8 @@ STEPS = [
     ("forestseg.trees.chm", "top_dynamics", "dynamics"),
     ("forestseg.trees.chm.CHMSegmenter", "_labels", "point labels"),  # before the change: both passes whole
     ("forestseg.trees.chm.CHMSegmenter", "_crown_points", "point labels"),
-    ("forestseg.trees.chm.CHMSegmenter", "_cut", "cut (rest)"),
+    ("forestseg.trees.chm.CHMSegmenter", "_cut", "cut (rest)"),  # before the change: the cut and crown_reassign
+    ("forestseg.trees.chm.CHMSegmenter", "_cut_understorey", "cut (rest)"),
     ("forestseg.trees.chm.CHMSegmenter", "_crowns", "th_seed cut"),
     ("forestseg.trees.chm", "flood_crowns", "flood"),
     ("forestseg.trees.chm", "crown_base_gaps", "understorey cut"),

@@ -402,6 +402,28 @@ def test_chm_crowns_of_a_handful_of_points_are_no_trees():
     assert len(segment_trees(cloud, CHMSegmenter(min_crown_area=0))[1]["treeID"]) == 2
 
 
+def test_chm_tree_left_with_a_handful_of_points_above_its_understorey_is_no_tree():
+    g = np.arange(-6.0, 6.0, 0.25)
+    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
+    height = 15.0 - 0.2 * (xy ** 2).sum(axis=1)
+    keep = height > 2.5
+    # a dozen returns at 20 m over shrubs at 3 m in the same cells: the crown holds enough points only with the
+    # shrubs, and the crown gap leaves them out of the tree
+    top = np.column_stack([8.0 + 0.1 * (np.arange(12) % 4), 8.0 + 0.1 * (np.arange(12) // 4), np.full(12, 20.0)])
+    shrub = np.column_stack([8.0 + 0.05 * (np.arange(40) % 8), 8.0 + 0.05 * (np.arange(40) // 8),
+                             3.0 + 0.01 * np.arange(40)])
+    ground = np.column_stack([xy, np.zeros(len(xy))])
+    xyz = np.vstack([np.column_stack([xy[keep], height[keep]]), top, shrub, ground])
+    cls = np.r_[np.ones(keep.sum() + 52, np.uint8), np.full(len(ground), 2, np.uint8)]
+    cloud = PointCloud(xyz, {"classification": cls})
+    out, table, info = segment_trees(cloud, CHMSegmenter(), return_info=True)
+    tree = np.asarray(out["treeID"])
+    assert 12 < info["min_tree_points"] < 52 and info["n_small_crowns"] == 0
+    assert len(table["treeID"]) == 1 and (tree[keep.sum():keep.sum() + 52] == 0).all()
+    assert info["n_small_crown_points_dropped"] == 12
+    assert len(segment_trees(cloud, CHMSegmenter(crown_gap=False))[1]["treeID"]) == 2
+
+
 def test_sparse_cloud_gets_chm_cells_of_its_point_spacing(caplog):
     rng = np.random.default_rng(4)
     xy = rng.uniform(0, 60, (3000, 2))  # under one point per m²

@@ -610,11 +610,25 @@ class CHMSegmenter(Configurable):
             tops = tops[~small]
             top_xyh = None if top_xyh is None else top_xyh[~small]
             crown_of = self._crown_points(ctx, veg, tops, chm, raw, origin, cell)
-        labels, n_under = self._cut(ctx, crown_of, top_xyh)
-        left = np.bincount(crown_of)[crown_of] < min_points  # crowns still too small once their neighbours grew again
-        left &= labels > 0
-        n_dropped = int(left.sum())
+        cut, n_under = self._cut_understorey(ctx, crown_of)
+        labels = cut if top_xyh is None else reassign_to_nearer_tops(ctx.xyz[:, :2], ctx.hag, cut, top_xyh,
+                                                                       self.crown_reassign)
+        # crowns still too small once their neighbours grew again, their understorey was cut and their points
+        # went to nearer tops are no trees: the points they took go to the next nearer top or back
+        too_few = np.bincount(labels, minlength=len(tops) + 1) < min_points
+        too_few[0] = False
+        if top_xyh is not None and too_few.any():
+            top_xyh[too_few[1:], 2] = -np.inf  # a top lower than every point takes none
+            # only the points these tops took can move: to every other point they were out of reach or lower
+            moved = np.flatnonzero(too_few[labels])
+            labels[moved] = reassign_to_nearer_tops(ctx.xyz[moved, :2], ctx.hag[moved], cut[moved], top_xyh,
+                                                    self.crown_reassign)
+        left = too_few[labels]
         labels[left] = 0
+        n_dropped = int(left.sum())
+        if n_dropped:
+            log.info("trees: %d points in crowns of fewer than %d points (%g m² at %.3g points per m²) are no tree",
+                     n_dropped, min_points, self.min_crown_area, ctx.info.get("points_per_m2", 0.0))
         ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops) - n_small, n_understorey_points=n_under,
                         min_tree_points=min_points, n_small_crowns=n_small, n_small_crown_points_dropped=n_dropped)
         return labels
@@ -655,9 +669,8 @@ class CHMSegmenter(Configurable):
             labels[low[inside]] = crowns[rows[inside], cols[inside]]
         return labels
 
-    def _cut(self, ctx, crown_of, top_xyh):
-        """The crown labels of the points after the understorey cut and crown_reassign (`top_xyh`: the tops'
-        :meth:`_top_points`, None: no reassignment), and how many points fell below a crown gap."""
+    def _cut_understorey(self, ctx, crown_of):
+        """The crown labels of the points after the understorey cut, and how many points fell below a crown gap."""
         labels, n_under = crown_of.copy(), 0
         if self.crown_gap is not False:
             held = np.flatnonzero(labels > 0)
@@ -665,8 +678,6 @@ class CHMSegmenter(Configurable):
             below = held[ctx.hag[held] < base[labels[held]]]
             labels[below] = 0
             n_under = len(below)
-        if top_xyh is not None:
-            labels = reassign_to_nearer_tops(ctx.xyz[:, :2], ctx.hag, labels, top_xyh, self.crown_reassign)
         return labels, n_under
 
     def _top_points(self, ctx, veg, tops, cell, origin, shape) -> np.ndarray:
