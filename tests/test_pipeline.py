@@ -178,6 +178,18 @@ def test_a_stage_that_cannot_run_is_skipped_with_a_warning(small_plot, tmp_path,
     assert (out / "report.html").exists() and (out / "cloud.laz").exists() and (out / "trees.csv").exists()
 
 
+@pytest.mark.parametrize("tiles", [[], ["--tile-size", "50"]], ids=["in-memory", "tiled"])
+def test_run_on_noise_only_is_one_line_and_writes_nothing(tiles, tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(0, 30, 2000), rng.uniform(0, 30, 2000), rng.uniform(0, 20, 2000)])
+    noise = io.write(PointCloud(xyz, {"classification": np.full(2000, 7, np.uint8)}), tmp_path / "noise.laz")
+    out = tmp_path / "out"
+    assert main(["run", str(noise), "-o", str(out), "-q", *tiles]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("forestseg")]
+    assert err == [f"forestseg run: error: {noise}: every point is noise"]
+    assert not out.exists()
+
+
 def test_outputs_one_cloud_chm_not_negative_table_to_the_cm_and_reproducible(small_plot, tmp_path):
     import rasterio
 

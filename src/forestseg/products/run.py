@@ -179,6 +179,12 @@ def _prepare_input(cloud: PointCloud, flagged_classes: np.ndarray, stage, action
 MAX_RASTER_CELLS = limits.MAX_RASTER_CELLS
 
 
+def check_not_all_noise(all_noise: bool, inputs) -> None:
+    """Inputs of noise only have nothing to measure: an error (exit 2), not a run of empty products."""
+    if all_noise:
+        raise EmptyCloudError(f"{inputs[0] if len(inputs) == 1 else f'{len(inputs)} inputs'}: every point is noise")
+
+
 def _check_raster(clouds, cell) -> None:
     """Refuse a raster cell that makes the CHM / DTM grids too large, before the stages run."""
     check_raster_bounds(np.min([c.xyz[:, :2].min(axis=0) for c in clouds], axis=0),
@@ -345,6 +351,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
             prepared.append(work)
             originals.append(original)
             per_input.append({"input": str(cloud.source), **facts})
+        check_not_all_noise(all(np.isin(work["classification"], NOISE_CLASSES).all() for work in prepared), inputs)
         bar.stage("height")
         cloud = _merge(prepared)
         # one TIN over the ground of every input: an input's own TIN would extrapolate at its seams

@@ -41,10 +41,10 @@ from ..stages import TreesStage, run_whole
 from ..trees import empty_tree_table
 from ..trees.columns import stem_positions, written_trees
 from .config import build
-from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_raster_bounds, finish_folder,
-                  kept_fields, rounded_table, scan_files, check_out_dir, classify_stage, derive_from_survey,
-                  derive_min_points, height_stage, layer_tables, layers_result, layers_stage, work_folder,
-                  written_fields)
+from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_not_all_noise,
+                  check_out_dir, check_raster_bounds, classify_stage, derive_from_survey, derive_min_points,
+                  finish_folder, height_stage, kept_fields, layer_tables, layers_result, layers_stage, rounded_table,
+                  scan_files, work_folder, written_fields)
 from .stand import area_of, cover_cells, internal_columns, write_stand
 from .summary import closing_summary, run_facts
 
@@ -421,6 +421,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         scan = scan_files(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers,
                           client, scheduler=scheduler, worker_timeout=worker_timeout)
         decided = scan["survey"]
+        check_not_all_noise(decided.points_per_m2 <= 0, inputs)
         check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
         derived = derive_from_survey(decided, scan["points"], config)
         resolved = apply_derived(config, derived)
