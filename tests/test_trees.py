@@ -384,42 +384,40 @@ def test_airborne_tree_table_measures_no_dbh_and_only_a_seen_crown_base():
     assert np.isnan(t["crown_base_height"][0]) and t["crown_base_height"][1] == 6.5
 
 
-def test_chm_crowns_of_a_handful_of_points_are_no_trees():
+def dome_with(extra: np.ndarray) -> tuple[PointCloud, int]:
+    """A 15 m crown over classified ground, with the vegetation points `extra` beside it; and where they start."""
     g = np.arange(-6.0, 6.0, 0.25)
     xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
     height = 15.0 - 0.2 * (xy ** 2).sum(axis=1)
-    keep = height > 2.5
+    crown = np.column_stack([xy, height])[height > 2.5]
+    ground = np.column_stack([xy, np.zeros(len(xy))])
+    cls = np.r_[np.ones(len(crown) + len(extra), np.uint8), np.full(len(ground), 2, np.uint8)]
+    return PointCloud(np.vstack([crown, extra, ground]), {"classification": cls}), len(crown)
+
+
+def test_chm_crowns_of_a_handful_of_points_are_no_trees():
     # a dozen returns of something small apart from the crown (too many for isolated noise)
     stray = np.column_stack([8.0 + 0.1 * (np.arange(12) % 4), 8.0 + 0.1 * (np.arange(12) // 4), np.full(12, 6.0)])
-    ground = np.column_stack([xy, np.zeros(len(xy))])
-    xyz = np.vstack([np.column_stack([xy[keep], height[keep]]), stray, ground])
-    cls = np.r_[np.ones(keep.sum() + 12, np.uint8), np.full(len(ground), 2, np.uint8)]
-    cloud = PointCloud(xyz, {"classification": cls})
+    cloud, start = dome_with(stray)
     out, table, info = segment_trees(cloud, CHMSegmenter(), return_info=True)
     assert len(table["treeID"]) == 1 and info["min_tree_points"] > 12
-    assert (np.asarray(out["treeID"])[keep.sum():keep.sum() + 12] == 0).all()
+    assert (np.asarray(out["treeID"])[start:start + 12] == 0).all()
     assert info["n_small_crowns"] == 1
     assert len(segment_trees(cloud, CHMSegmenter(min_crown_area=0))[1]["treeID"]) == 2
 
 
 def test_chm_tree_left_with_a_handful_of_points_above_its_understorey_is_no_tree():
-    g = np.arange(-6.0, 6.0, 0.25)
-    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
-    height = 15.0 - 0.2 * (xy ** 2).sum(axis=1)
-    keep = height > 2.5
     # a dozen returns at 20 m over shrubs at 3 m in the same cells: the crown holds enough points only with the
     # shrubs, and the crown gap leaves them out of the tree
     top = np.column_stack([8.0 + 0.1 * (np.arange(12) % 4), 8.0 + 0.1 * (np.arange(12) // 4), np.full(12, 20.0)])
     shrub = np.column_stack([8.0 + 0.05 * (np.arange(40) % 8), 8.0 + 0.05 * (np.arange(40) // 8),
                              3.0 + 0.01 * np.arange(40)])
-    ground = np.column_stack([xy, np.zeros(len(xy))])
-    xyz = np.vstack([np.column_stack([xy[keep], height[keep]]), top, shrub, ground])
-    cls = np.r_[np.ones(keep.sum() + 52, np.uint8), np.full(len(ground), 2, np.uint8)]
-    cloud = PointCloud(xyz, {"classification": cls})
+    cloud, start = dome_with(np.vstack([top, shrub]))
     out, table, info = segment_trees(cloud, CHMSegmenter(), return_info=True)
     tree = np.asarray(out["treeID"])
     assert 12 < info["min_tree_points"] < 52 and info["n_small_crowns"] == 0
-    assert len(table["treeID"]) == 1 and (tree[keep.sum():keep.sum() + 52] == 0).all()
+    assert len(table["treeID"]) == 1 and (tree[start:start + 52] == 0).all()
+    # the three crown points the high top took by crown_reassign went back to their crown
     assert info["n_small_crown_points_dropped"] == 12
     assert len(segment_trees(cloud, CHMSegmenter(crown_gap=False))[1]["treeID"]) == 2
 
