@@ -190,6 +190,14 @@ def test_run_on_noise_only_is_one_line_and_writes_nothing(tiles, tmp_path, capsy
     assert not out.exists()
 
 
+def test_tiled_run_on_a_stand_too_sparse_for_its_density_to_round_above_zero_runs(tmp_path):
+    rng = np.random.default_rng(1)
+    xyz = np.column_stack([rng.uniform(0, 4000, 400), rng.uniform(0, 4000, 400), rng.uniform(0, 20, 400)])
+    cls = np.where(xyz[:, 2] < 2, 2, 1).astype(np.uint8)  # under 0.005 points per m²: 0.0 to two decimals
+    sparse = io.write(PointCloud(xyz, {"classification": cls}), tmp_path / "sparse.laz")
+    assert main(["run", str(sparse), "-o", str(tmp_path / "out"), "-q", "--tile-size", "2000"]) == 0
+
+
 def test_outputs_one_cloud_chm_not_negative_table_to_the_cm_and_reproducible(small_plot, tmp_path):
     import rasterio
 

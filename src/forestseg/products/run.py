@@ -554,11 +554,11 @@ CHM_FILL_PASSES = 2  # chm.tif's gap filling (forestseg.grid.raster.chm_grid), i
 
 def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=None, client=None,
                retries: int = 2, scheduler=None, worker_timeout: float = 120.0) -> dict:
-    """The inputs' exact bounds and the run's survey (:class:`~forestseg.preprocessing.survey.SurveyScan`, as
-    the in-memory run measures it, the outliers flagged chunk by chunk where the test of trees alone needs the
-    lowest points), streamed: one pass over the points, on the workers of `client` (ranges of each file) or
-    here. The density grid is laid on the headers' bounds; a header whose bounds are not the points' exact
-    ones costs a second pass."""
+    """The inputs' exact bounds, their points and those the files do not call noise (``signal_points``), and the
+    run's survey (:class:`~forestseg.preprocessing.survey.SurveyScan`, as the in-memory run measures it, the
+    outliers flagged chunk by chunk where the test of trees alone needs the lowest points), streamed: one pass
+    over the points, on the workers of `client` (ranges of each file) or here. The density grid is laid on the
+    headers' bounds; a header whose bounds are not the points' exact ones costs a second pass."""
     lo = np.min([f.bounds[:2] for f in files], axis=0).astype(np.float64)
     hi = np.max([f.bounds[2:] for f in files], axis=0).astype(np.float64)
     jobs = {f"scan-{i}-{a}": {"file": i, "path": item.path, "start": a, "stop": b, "n_inputs": len(files),
@@ -588,8 +588,8 @@ def scan_files(files, chunk_points: int, platform, use_existing: bool, outliers=
         for job in jobs.values():
             job.update(lo=lo, hi=hi)
     n = sum(item.n_points for item in files)
-    return {"lo": lo, "hi": hi, "points": n, "survey": merged["scan"].survey(platform, use_existing),
-            "worker_peak_mb": merged["worker_peak_mb"]}
+    return {"lo": lo, "hi": hi, "points": n, "signal_points": merged["scan"].n_signal,
+            "survey": merged["scan"].survey(platform, use_existing), "worker_peak_mb": merged["worker_peak_mb"]}
 
 
 SCAN_CHUNKS = 4  # chunks of a file per scanning task

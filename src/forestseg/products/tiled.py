@@ -421,7 +421,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         scan = scan_files(files, chunk_points, config["run"]["platform"], config["ground"]["use_existing"], outliers,
                           client, scheduler=scheduler, worker_timeout=worker_timeout)
         decided = scan["survey"]
-        check_not_all_noise(decided.points_per_m2 <= 0, inputs)
+        check_not_all_noise(scan["signal_points"] == 0, inputs)
         check_raster_bounds(scan["lo"], scan["hi"], config["raster"]["cell"])
         derived = derive_from_survey(decided, scan["points"], config)
         resolved = apply_derived(config, derived)
