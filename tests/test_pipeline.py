@@ -198,6 +198,20 @@ def test_tiled_run_on_a_stand_too_sparse_for_its_density_to_round_above_zero_run
     assert main(["run", str(sparse), "-o", str(tmp_path / "out"), "-q", "--tile-size", "2000"]) == 0
 
 
+@pytest.mark.parametrize("tiles", [[], ["--tile-size", "30"]], ids=["in-memory", "tiled"])
+def test_run_on_a_stand_too_sparse_for_the_chm_says_so_once(tiles, tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 60, (3000, 2))  # under one point per m²: CHM cells of 0.5 m would be mostly empty
+    height = np.maximum(12.0 - 0.5 * np.hypot(*(xy - 30.0).T), 0.0)
+    cls = np.where(height > 0, 1, 2).astype(np.uint8)
+    sparse = io.write(PointCloud(np.column_stack([xy, height]), {"classification": cls}), tmp_path / "sparse.laz")
+    assert main(["run", str(sparse), "-o", str(tmp_path / "out"), "-q", "--set", "run.platform=als", *tiles]) == 0
+    said = [line for line in capsys.readouterr().err.splitlines() if "sparse for a 0.5 m CHM" in line]
+    # the tiles' workers log nowhere: their warning comes back with the tiles, and is said once for all four
+    assert len(said) == 1 and "points per m²" in said[0] and "CHM cells of" in said[0]
+    assert said[0].endswith("(every tile)") == bool(tiles)
+
+
 def test_outputs_one_cloud_chm_not_negative_table_to_the_cm_and_reproducible(small_plot, tmp_path):
     import rasterio
 

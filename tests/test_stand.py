@@ -67,3 +67,13 @@ def test_the_written_column_names_give_the_same_stand():
     trees = _trees()
     written = {"treeID": trees["treeID"], "height_m": trees["height"], "dbh_cm": trees["dbh"] * 100.0}
     assert stand_row(written, 400.0, None) == pytest.approx(stand_row(trees, 400.0, None), nan_ok=True)
+
+
+@pytest.mark.parametrize("density, said", [(13.46, "als (13.5 points/m²)"), (0.12, "als (0.1 points/m²)"),
+                                           (0.006, "als (0.006 points/m²)")])
+def test_the_run_facts_give_a_sparse_stand_its_density_not_zero(density, said):
+    from forestseg.products.summary import run_facts
+
+    facts = run_facts({"platform": "als", "density_per_m2": density}, {"ground": {"use_existing": True},
+                                                                        "raster": {"cell": 2.0}}, None, {})
+    assert facts["platform"] == said

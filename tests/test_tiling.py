@@ -445,3 +445,36 @@ def test_a_tiles_expected_points_spread_each_file_over_its_bounds():
     assert expected_points(files, (0.0, 0.0, 5.0, 5.0)) == pytest.approx(25.0)
     assert expected_points(files, (5.0, 0.0, 15.0, 10.0)) == pytest.approx(50.0 + 20.0)  # half of each
     assert expected_points(files, (30.0, 0.0, 40.0, 10.0)) == 0.0
+
+
+def test_tile_warnings_are_said_once_with_the_tiles_that_gave_them(caplog):
+    import logging
+    import threading
+
+    from forestseg.engine import tile_warnings
+
+    tile_log = logging.getLogger("forestseg.trees.chm")
+    with tile_warnings.recorded() as first:
+        tile_log.warning("trees: %.2g points per m² is sparse", 0.8)
+        tile_log.warning("trees: %.2g points per m² is sparse", 0.8)  # twice in one tile: one tile
+        tile_log.warning("trees: %s: no canopy", "region (0, 0, 10, 10)")
+        tile_log.info("trees: %d points dropped", 3)  # information, not a warning
+        other = threading.Thread(target=tile_log.warning, args=("another tile's thread",))
+        other.start()
+        other.join()
+    with tile_warnings.recorded() as second:
+        tile_log.warning("trees: %.2g points per m² is sparse", 0.8)
+        tile_log.warning("trees: %s: no canopy", "region (10, 0, 20, 10)")
+    assert [m for _, _, m in first] == ["trees: 0.8 points per m² is sparse"] * 2 + \
+        ["trees: region (0, 0, 10, 10): no canopy"]
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        tile_warnings.say_once([first, second, []], 3)
+    assert [r.getMessage() for r in caplog.records] == [
+        "trees: 0.8 points per m² is sparse (2 of 3 tiles)",
+        "trees: region (0, 0, 10, 10): no canopy (and 1 more tile alike)"]
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        tile_warnings.say_once([second], 1)  # a run of one tile says it as the in-memory run does
+    assert [r.getMessage() for r in caplog.records] == ["trees: 0.8 points per m² is sparse",
+                                                        "trees: region (10, 0, 20, 10): no canopy"]

@@ -41,7 +41,7 @@ import numpy as np
 from ..core import limits
 from ..io import copc
 from .. import io
-from . import retile
+from . import retile, tile_warnings
 from .assemble import BadTile, dense_ids, merge_file, products_of, write_file
 from .tilegrid import TileGrid
 from ..core.cloud import PointCloud
@@ -267,8 +267,10 @@ def run_tile(job: dict) -> dict:
     x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
     owned = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
     arrays, n_ids = {"g0_file_index": np.zeros(0, np.int32), "g0_point_index": np.zeros(0, np.int64)}, 0
+    warned = []
     if owned.any():
-        result = stage.run(cloud, owned, core)
+        with tile_warnings.recorded() as warned:
+            result = stage.run(cloud, owned, core)
         groups = result if isinstance(result, tuple) else (result,)
         arrays, products = {}, {}
         for g, part in enumerate(groups):
@@ -283,7 +285,7 @@ def run_tile(job: dict) -> dict:
             arrays["products"] = np.frombuffer(pickle.dumps(products, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
     arrays["digest"] = np.frombuffer(job.get("digest", "").encode(), np.uint8)  # settings + inputs it came from
     summary = {"key": f"{key[0]}_{key[1]}", "points": int(owned.sum()), "read": len(cloud), "n_ids": n_ids,
-               "decompressed": decompressed, "worker_peak_mb": retile.peak_mb()}
+               "decompressed": decompressed, "worker_peak_mb": retile.peak_mb(), "warnings": warned}
     arrays["summary"] = np.frombuffer(json.dumps(summary).encode(), np.uint8)
     with io.atomic_path(out) as tmp:
         with open(tmp, "wb") as handle:
@@ -648,6 +650,8 @@ def _run_tiled(stage, files, outputs, grid, buffer, workers, scheduler, work_dir
                 bar.update(1)
             bar.close()
         phase("tiles")
+        tile_warnings.say_once([manifest.done[n].get("warnings", []) for n in names if n in manifest.done],
+                               len(keys))
         for error in failed_files.values():  # the work folder could not be written (a full disk): not the input's fault
             if isinstance(error, OSError):
                 raise error

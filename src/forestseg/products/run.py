@@ -436,8 +436,6 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
     elapsed = round(time.perf_counter() - start, 1)
     for line in closing_summary(out_dir, counts, run_facts(settings["derived"], resolved, layers, skipped), elapsed):
         log.info("%s", line)
-    for stage, why in skipped.items():
-        log.warning("skipped %s: %s", stage, why)
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed}
 

@@ -34,7 +34,9 @@ def layer_borders(layers, skipped: dict) -> str:
 
 def run_facts(derived: dict, resolved: dict, layers, skipped: dict) -> dict[str, str]:
     """The facts that say how to read a run's results: platform, ground, detected layer borders, cell."""
-    facts = {"platform": f"{derived.get('platform', '?')} ({float(derived.get('density_per_m2', 0.0)):,.1f} points/m²)",
+    density = float(derived.get("density_per_m2", 0.0))
+    density = f"{density:,.1f}" if density >= 0.1 or density == 0 else f"{density:.1g}"  # a sparse stand is not 0.0
+    facts = {"platform": f"{derived.get('platform', '?')} ({density} points/m²)",
              "ground": ground_source(derived, bool(resolved["ground"]["use_existing"])),
              "layer borders from the profiles": layer_borders(layers, skipped),
              "raster cell": f"{resolved['raster']['cell']:g} m"}

@@ -405,6 +405,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                                   build(config, "trees"))
     inputs = [Path(p).resolve() for p in inputs]
     names = [p.name for p in inputs]
+    source = str(inputs[0]) if len(inputs) == 1 else f"{len(inputs)} files"  # what the layers' messages name
     if len(set(names)) != len(names):
         raise InvalidParameterError("run over tiles: inputs with the same file name would write the same "
                                     f"{TILED_CLOUDS}/NAME")
@@ -461,7 +462,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                 derived.update(derive_min_points(stats.n_vegetation, stats.vegetation_lo, stats.vegetation_hi, config))
                 resolved = apply_derived(config, derived)
                 try:
-                    tables = layer_tables(stats, resolved["layers"]["min_points"], f"{len(inputs)} files")
+                    tables = layer_tables(stats, resolved["layers"]["min_points"], source)
                 except ForestsegError as error:
                     skipped["layers"] = str(error)
                     log.warning("layers skipped: %s", error)
@@ -475,7 +476,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                 # the profiles are of the height slices, known once the tiles are: the density classes the
                 # outputs add change the layer tables' density table only
                 images = None if "layers" in skipped else profile_images(
-                    layers_result(stats, tables, resolved, f"{len(inputs)} files"))
+                    layers_result(stats, tables, resolved, source))
                 return written, images
 
             bar.stage("tiles")
@@ -494,7 +495,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             if "layers" not in skipped:
                 for f in finished:
                     stats.dens.merge(f["density"].dens)
-                layers_out = layers_result(stats, tables, resolved, f"{len(inputs)} files")
+                layers_out = layers_result(stats, tables, resolved, source)
                 profile_png = write_outputs(layers_out, work, images)["profile.png"].read_bytes()
                 (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
 
@@ -539,8 +540,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     where = f" in {summary['tiles']} tiles of {summary['tile_size']:g} m"
     for line in closing_summary(out_dir, counts, run_facts(derived, resolved, layers_out, skipped), elapsed, where):
         log.info("%s", line)
-    for name, why in skipped.items():
-        log.warning("skipped %s: %s", name, why)
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed,
             "tiling": settings["tiling"]}
