@@ -112,6 +112,19 @@ def test_config_errors_name_file_line_and_key(tmp_path, text, where, words):
         assert word in message
 
 
+@pytest.mark.parametrize("sets, hint", [
+    (["trees.min_height=5"], "unknown key 'min_height' in trees.method=gae; did you mean 'min_tree_height'?"),
+    (["trees.method=chm", "trees.epochs=5"], "unknown key 'epochs' in trees.method=chm; it is a key of "
+                                             "trees.method=gae (known: "),
+    (["layers.widht=1"], "unknown key 'widht' in [layers]; did you mean 'width'? (known: "),
+    (["trees.foo=1"], "unknown key 'foo' in trees.method=gae (known: "),
+])
+def test_an_unknown_key_says_what_it_was_likely_meant_to_be(sets, hint):
+    with pytest.raises(InvalidParameterError) as info:
+        load_config(sets=sets)
+    assert hint in str(info.value)
+
+
 def test_set_overrides_the_file_and_names_itself(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text("[layers]\nmin_points = 50\n")

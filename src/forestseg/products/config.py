@@ -7,6 +7,7 @@ is TOML; ``--set section.key=value`` overrides it; every error names the file an
 """
 from __future__ import annotations
 
+import difflib
 import importlib
 from pathlib import Path
 
@@ -212,14 +213,24 @@ def load_config(path=None, sets=()) -> tuple[dict, set]:
         for key in values:
             if key not in by_name:
                 owner = f"{section}.method={method or by_name['method'].default}" if "method" in by_name else f"[{section}]"
-                raise InvalidParameterError(f"{where(section, key)} unknown key {key!r} in {owner} "
-                                            f"(known: {', '.join(by_name)})")
+                raise InvalidParameterError(f"{where(section, key)} unknown key {key!r} in {owner}"
+                                            f"{_unknown_key_hint(section, key, by_name)} (known: {', '.join(by_name)})")
             resolved[key] = _checked(by_name[key], values, section, key, texts, where)
             given.add((section, key))
         config[section] = resolved
     _resolve_ground_preset(config, given)
     _check_classes(config, given, where)
     return config, given
+
+
+def _unknown_key_hint(section: str, key: str, known) -> str:
+    """What an unknown key was likely meant to be: a known key spelled alike, or the method it belongs to."""
+    close = difflib.get_close_matches(key, list(known), n=1)
+    if close:
+        return f"; did you mean {close[0]!r}?"
+    methods = section_params(section)[0].choices if "method" in known else ()
+    owners = [m for m in methods or () if key in {p.name for p in section_params(section, m)}]
+    return f"; it is a key of {section}.method={owners[0]}" if owners else ""
 
 
 def _checked(param: Param, values: dict, section: str, key: str, texts: dict, where) -> object:
