@@ -229,7 +229,7 @@ def _unknown_key_hint(section: str, key: str, known) -> str:
     if close:
         return f"; did you mean {close[0]!r}?"
     methods = section_params(section)[0].choices if "method" in known else ()
-    owners = [m for m in methods or () if key in {p.name for p in section_params(section, m)}]
+    owners = [m for m in methods if key in {p.name for p in section_params(section, m)}]
     return f"; it is a key of {section}.method={owners[0]}" if owners else ""
 
 

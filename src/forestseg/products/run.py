@@ -179,10 +179,15 @@ def _prepare_input(cloud: PointCloud, flagged_classes: np.ndarray, stage, action
 MAX_RASTER_CELLS = limits.MAX_RASTER_CELLS
 
 
+def inputs_name(inputs) -> str:
+    """How a message names a run's inputs: the file, or how many there are."""
+    return str(inputs[0]) if len(inputs) == 1 else f"{len(inputs)} inputs"
+
+
 def check_not_all_noise(all_noise: bool, inputs) -> None:
     """Inputs of noise only have nothing to measure: an error (exit 2), not a run of empty products."""
     if all_noise:
-        raise EmptyCloudError(f"{inputs[0] if len(inputs) == 1 else f'{len(inputs)} inputs'}: every point is noise")
+        raise EmptyCloudError(f"{inputs_name(inputs)}: every point is noise")
 
 
 def _check_raster(clouds, cell) -> None:

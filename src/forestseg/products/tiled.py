@@ -43,8 +43,8 @@ from ..trees.columns import stem_positions, written_trees
 from .config import build
 from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_not_all_noise,
                   check_out_dir, check_raster_bounds, classify_stage, derive_from_survey, derive_min_points,
-                  finish_folder, height_stage, kept_fields, layer_tables, layers_result, layers_stage, rounded_table,
-                  scan_files, work_folder, written_fields)
+                  finish_folder, height_stage, inputs_name, kept_fields, layer_tables, layers_result, layers_stage,
+                  rounded_table, scan_files, work_folder, written_fields)
 from .stand import area_of, cover_cells, internal_columns, write_stand
 from .summary import closing_summary, run_facts
 
@@ -405,7 +405,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                                                   build(config, "trees"))
     inputs = [Path(p).resolve() for p in inputs]
     names = [p.name for p in inputs]
-    source = str(inputs[0]) if len(inputs) == 1 else f"{len(inputs)} files"  # what the layers' messages name
+    source = inputs_name(inputs)  # what the layers' messages name
     if len(set(names)) != len(names):
         raise InvalidParameterError("run over tiles: inputs with the same file name would write the same "
                                     f"{TILED_CLOUDS}/NAME")
