@@ -212,6 +212,28 @@ def test_run_on_a_stand_too_sparse_for_the_chm_says_so_once(tiles, tmp_path, cap
     assert said[0].endswith("(every tile)") == bool(tiles)
 
 
+@pytest.mark.parametrize("tiles", [[], ["--tile-size", "10"]], ids=["in-memory", "tiled"])
+def test_the_points_of_crowns_too_small_for_a_tree_are_reported_once(tiles, tmp_path, capsys):
+    # a 15 m crown, and a dozen returns of something small 11 m from its top, in a tile of their own
+    g = np.arange(-6.0, 6.0, 0.25)
+    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
+    height = 15.0 - 0.2 * (xy ** 2).sum(axis=1)
+    crown = np.column_stack([xy, height])[height > 2.5]
+    stray = np.column_stack([8.0 + 0.1 * (np.arange(12) % 4), 8.0 + 0.1 * (np.arange(12) // 4), np.full(12, 6.0)])
+    ground = np.column_stack([xy, np.zeros(len(xy))])
+    cls = np.r_[np.ones(len(crown) + 12, np.uint8), np.full(len(ground), 2, np.uint8)]
+    stand = io.write(PointCloud(np.vstack([crown, stray, ground]), {"classification": cls}), tmp_path / "stand.laz")
+    out = tmp_path / "out"
+    assert main(["run", str(stand), "-o", str(out), "--set", "run.platform=als", *tiles]) == 0
+    results = tomllib.loads((out / "config.toml").read_text())["results"]
+    assert results["trees"] == 1 and results["small_crown_points"] == 12
+    said = [line for line in capsys.readouterr().err.splitlines() if "crowns too small for a tree" in line]
+    assert len(said) == 1 and said[0].startswith("forestseg: small crowns: 12 points")
+    assert main(["trees", str(stand), "-o", str(tmp_path / "trees.laz"), "-q", "--platform", "als", *tiles]) == 0
+    results = tomllib.loads((tmp_path / "trees.config.toml").read_text())["results"]
+    assert results["n_small_crown_points_dropped"] == 12
+
+
 def test_outputs_one_cloud_chm_not_negative_table_to_the_cm_and_reproducible(small_plot, tmp_path):
     import rasterio
 

@@ -403,6 +403,8 @@ def test_chm_crowns_of_a_handful_of_points_are_no_trees():
     assert len(table["treeID"]) == 1 and info["min_tree_points"] > 12
     assert (np.asarray(out["treeID"])[start:start + 12] == 0).all()
     assert info["n_small_crowns"] == 1
+    # no crown takes their cells once their top is gone: they are counted among the points dropped
+    assert info["n_small_crown_points_dropped"] == 12
     assert len(segment_trees(cloud, CHMSegmenter(min_crown_area=0))[1]["treeID"]) == 2
 
 

@@ -278,11 +278,18 @@ def cmd_trees(args):
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
             decided = survey_files(inputs, args.platform or "auto")  # one platform for every tile
+            small = [0]
+
+            def count_small(name, products, offset):
+                small[0] += (products or {}).get("small_crown_points", 0)
+
             summary = run_tiled(TreesStage(algorithm, decided), inputs, outputs, tile_size=args.tile_size,
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
-                                quiet=args.quiet, worker_timeout=args.worker_timeout)
+                                quiet=args.quiet, worker_timeout=args.worker_timeout, on_products=count_small)
+            if small[0]:
+                log.info("trees: %d points in crowns too small for a tree are in none", small[0])
             _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},
-                                summary)
+                                summary, {"n_small_crown_points_dropped": small[0]})
         _done_tiles(args, summary)
         ids = set()
         for path in outputs:  # tree ids are unique across the tiles and the files
@@ -662,15 +669,16 @@ def _write_params(out: Path, args, config: dict, results: dict, progress: Progre
                                                    "timings_s": progress.timings})
 
 
-def _write_tiled_params(args, inputs, outputs, config: dict, summary: dict) -> None:
-    """One settings file per output of a tiled run: what was computed, from which input, over which tiles."""
+def _write_tiled_params(args, inputs, outputs, config: dict, summary: dict, results: dict | None = None) -> None:
+    """One settings file per output of a tiled run: what was computed, from which input, over which tiles,
+    and the run's `results` (of all its inputs)."""
     from ..io.settings import write_config
 
     tiling = {k: v for k, v in summary.items() if v is not None}
     for path, out in zip(inputs, outputs):
         write_config(_params_path(out), args.command, {"input": str(Path(path).resolve()),
                                                       "output": str(Path(out).resolve()), **config,
-                                                      "tiling": tiling})
+                                                      "tiling": tiling, **({"results": results} if results else {})})
 
 
 def _say(args, message: str) -> None:

@@ -404,6 +404,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
             skipped["trees"] = str(error)
             log.warning("trees skipped: %s", error)
         counts["trees"] = 0 if table is None else len(table["treeID"])
+        counts["small_crown_points"] = int(info.get("n_small_crown_points_dropped", 0))
 
         evaluation = None
         if reference:
@@ -439,7 +440,8 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
     finally:
         bar.close()
     elapsed = round(time.perf_counter() - start, 1)
-    for line in closing_summary(out_dir, counts, run_facts(settings["derived"], resolved, layers, skipped), elapsed):
+    for line in closing_summary(out_dir, counts, run_facts(settings["derived"], resolved, layers, skipped, counts),
+                                elapsed):
         log.info("%s", line)
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed}
@@ -520,7 +522,8 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
         profile_png = written["profile.png"].read_bytes()
         (work / "layers.config.toml").unlink(missing_ok=True)  # config.toml holds the layer settings
 
-    (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings}))
+    (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run", **settings,
+                                               "results": counts}))
     view_fields = {n: out_cloud[n] for n in ("treeID", "layer", "HeightAboveGround", "forestseg_class",
                                             "classification", *config["features"]["features"])
                    if n in out_cloud.attrs}
@@ -532,7 +535,7 @@ def _write_products(out_cloud, cloud, table, info, layers, evaluation, work: Pat
                         trees=internal_columns(table),
                         crowns=crowns, layers_result=layers, loss_curve=info.get("loss_history"),
                         evaluation=evaluation, cloud_view=(out_cloud.xyz, view_fields), stand=stand,
-                        facts=run_facts(settings["derived"], config, layers, settings.get("skipped", {})),
+                        facts=run_facts(settings["derived"], config, layers, settings.get("skipped", {}), counts),
                         dtm=(*dtm, cell) if dtm is not None else None, crown_cells=cells,
                         profile={"slice": spec, **side}, profile_png=profile_png)
 

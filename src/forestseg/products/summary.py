@@ -32,14 +32,20 @@ def layer_borders(layers, skipped: dict) -> str:
     return f"{found} m" if found else "none detected"
 
 
-def run_facts(derived: dict, resolved: dict, layers, skipped: dict) -> dict[str, str]:
-    """The facts that say how to read a run's results: platform, ground, detected layer borders, cell."""
+def run_facts(derived: dict, resolved: dict, layers, skipped: dict, counts: dict | None = None) -> dict[str, str]:
+    """The facts that say how to read a run's results: platform, ground, detected layer borders, cell, and the
+    points left out of every tree for the smallness of their crowns (`counts`' ``small_crown_points``)."""
     density = float(derived.get("density_per_m2", 0.0))
     density = f"{density:,.1f}" if density >= 0.1 or density == 0 else f"{density:.1g}"  # a sparse stand is not 0.0
     facts = {"platform": f"{derived.get('platform', '?')} ({density} points/m²)",
              "ground": ground_source(derived, bool(resolved["ground"]["use_existing"])),
              "layer borders from the profiles": layer_borders(layers, skipped),
              "raster cell": f"{resolved['raster']['cell']:g} m"}
+    small = int((counts or {}).get("small_crown_points", 0))
+    if small:
+        area = resolved["trees"].get("min_crown_area")
+        facts["small crowns"] = (f"{small:,} points in crowns too small for a tree (fewer points than "
+                                 f"trees.min_crown_area = {area:g} m² at {density} points/m²) are in no tree")
     for stage, why in skipped.items():
         if stage != "layers":
             facts[f"{stage} skipped"] = why

@@ -130,6 +130,7 @@ class RunTileStage:
         mine = tree > 0
         return {"stats": stats, "chm": chm, "dtm": dtm, "at": at, "cover": cover_cells(chm),
                 "trees": trees.products["trees"] if trees.products else None,
+                "small_crown_points": trees.products["small_crown_points"] if trees.products else 0,
                 "crowns": crown_polygons(cloud.xyz[trees.index[mine], :2], tree[mine])}
 
     def feature_names(self):
@@ -353,17 +354,20 @@ class TreeSpool:
 
 class _Products:
     """What the submitting process gathers from the tiles, one tile at a time: the layer accumulators (the
-    vegetation's height range among them), the canopy cover counts; the CHM and DTM blocks go straight into
+    vegetation's height range among them), the canopy cover counts, the points of crowns too small for a tree
+    (each counted by the tile that owns it); the CHM and DTM blocks go straight into
     their GeoTIFFs, the tree rows (ids made unique by the tile's offset) and crowns into the spool."""
 
     def __init__(self, stats, chm_writer, dtm_writer, trees: TreeSpool):
         self.stats, self.chm, self.dtm, self.trees = stats, chm_writer, dtm_writer, trees
         self.cover = [0, 0]
+        self.small_crown_points = 0
 
     def add(self, name, products, offset) -> None:
         if products is None:
             return
         self.stats.merge(products["stats"])
+        self.small_crown_points += products["small_crown_points"]
         row, col = products["at"]
         self.chm.write(products["chm"], row, col)
         self.dtm.write(products["dtm"], row, col)
@@ -512,9 +516,10 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                         "tiling": {k: v for k, v in tiling.items() if v is not None},
                         **({"skipped": skipped} if skipped else {})}
             counts["trees"] = len(table["treeID"])
+            counts["small_crown_points"] = gathered.small_crown_points
             stand = write_stand(work, table, area_of(settings["derived"]), tuple(gathered.cover))
             (work / "config.toml").write_text(to_toml({"forestseg_version": __version__, "command": "run",
-                                                       **settings}))
+                                                       **settings, "results": counts}))
             chm = read_coarse(chm_path, report_step) if chm_path else None
             dtm = read_coarse(dtm_path, report_step) if dtm_path else None
             view = [v for f in finished for v in f["view"]]
@@ -527,7 +532,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                 layers_result=layers_out,
                 cloud_view=(np.concatenate([v[0] for v in view]),
                             {n: np.concatenate([v[1][n] for v in view]) for n in view[0][1]}),
-                stand=stand, facts=run_facts(derived, resolved, layers_out, skipped), dtm=dtm, crown_cells=cells,
+                stand=stand, facts=run_facts(derived, resolved, layers_out, skipped, counts), dtm=dtm,
+                crown_cells=cells,
                 profile={"slice": spec, "xyz": side[0][::thin], "class": side[1][::thin]}, profile_png=profile_png)
             finish_folder(work, out_dir, keep)
         finally:
@@ -538,7 +544,8 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         shutil.rmtree(work_root / "tiles", ignore_errors=True)
     elapsed = round(time.perf_counter() - start, 1)
     where = f" in {summary['tiles']} tiles of {summary['tile_size']:g} m"
-    for line in closing_summary(out_dir, counts, run_facts(derived, resolved, layers_out, skipped), elapsed, where):
+    for line in closing_summary(out_dir, counts, run_facts(derived, resolved, layers_out, skipped, counts), elapsed,
+                                where):
         log.info("%s", line)
     return {"out_dir": str(out_dir), "timings": bar.timings, "counts": counts, "derived": derived,
             "skipped": skipped, "report": str(out_dir / "report.html"), "time_s": elapsed,

@@ -146,7 +146,8 @@ class TreesStage(ConfigurableStage):
     A tree belongs to the tile whose core holds its apex; the tile reports all the points of its trees,
     buffer included, so a tree that crosses a tile border stays whole. Where two tiles claim a point, a claim
     by a tree wins over "no tree", and the tile that owns the point wins among trees. Its products: the
-    table rows of its trees (``"trees"``, ids 1..n as in the values), measured on the points the tile sees.
+    table rows of its trees (``"trees"``, ids 1..n as in the values), measured on the points the tile sees, and
+    how many of its owned points were in crowns too small for a tree (``"small_crown_points"``).
     """
 
     PARAMS = (
@@ -172,10 +173,11 @@ class TreesStage(ConfigurableStage):
         if self.class_field != "classification" and self.class_field in cloud.attrs:
             cloud = cloud.with_fields(classification=cloud.attrs[self.class_field])
         try:
-            labelled, table = segment_trees(cloud, self.algorithm, survey=self.survey)
+            labelled, table, info = segment_trees(cloud, self.algorithm, return_info=True, survey=self.survey)
         except EmptyCloudError:  # a tile with no vegetation
             index = np.flatnonzero(owned)
-            return TileOutput(index, {"treeID": np.zeros(len(index), np.int32)}, np.full(len(index), 2, np.uint8))
+            return TileOutput(index, {"treeID": np.zeros(len(index), np.int32)}, np.full(len(index), 2, np.uint8),
+                              products={"trees": None, "small_crown_points": 0})
         label = labelled["treeID"]
         x0, y0, x1, y1 = core
         ax, ay = table["apex_x"], table["apex_y"]
@@ -188,7 +190,9 @@ class TreesStage(ConfigurableStage):
         priority = np.where(tree > 0, np.where(owned[index], 0, 1), 2).astype(np.uint8)
         rows = {k: np.asarray(v)[anchored] for k, v in table.items()}
         rows["treeID"] = np.arange(1, int(anchored.sum()) + 1, dtype=np.asarray(table["treeID"]).dtype)
-        return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()), {"trees": rows})
+        small = int(np.count_nonzero(owned[info.get("small_crown_points", [])]))
+        return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()),
+                          {"trees": rows, "small_crown_points": small})
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)

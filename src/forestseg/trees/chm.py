@@ -604,12 +604,15 @@ class CHMSegmenter(Configurable):
         n_small = int(small.sum())
         top_xyh = self._top_points(ctx, veg, tops, cell, origin, chm.shape) \
             if self.crown_reassign is not False and len(tops) > 1 else None
+        unclaimed = np.zeros(len(crown_of), dtype=bool)  # points of small crowns that no other crown takes
         if n_small:
             # a crown of a handful of points is a bump of its neighbour's or a stray return: without its top
             # its cells go to the crowns around it
+            in_small = np.r_[False, small][crown_of]
             tops = tops[~small]
             top_xyh = None if top_xyh is None else top_xyh[~small]
             crown_of = self._crown_points(ctx, veg, tops, chm, raw, origin, cell)
+            unclaimed = in_small & (crown_of == 0)
         cut, n_under = self._cut_understorey(ctx, crown_of)
         labels = cut if top_xyh is None else reassign_to_nearer_tops(ctx.xyz[:, :2], ctx.hag, cut, top_xyh,
                                                                        self.crown_reassign)
@@ -625,12 +628,14 @@ class CHMSegmenter(Configurable):
                                                     self.crown_reassign)
         left = too_few[labels]
         labels[left] = 0
+        left |= unclaimed & (labels == 0)
         n_dropped = int(left.sum())
         if n_dropped:
             log.info("trees: %d points in crowns of fewer than %d points (%g m² at %.3g points per m²) are no tree",
                      n_dropped, min_points, self.min_crown_area, ctx.info.get("points_per_m2", 0.0))
         ctx.info.update(n_tops=len(tops), n_second_tops=n_maxima - len(tops) - n_small, n_understorey_points=n_under,
-                        min_tree_points=min_points, n_small_crowns=n_small, n_small_crown_points_dropped=n_dropped)
+                        min_tree_points=min_points, n_small_crowns=n_small, n_small_crown_points_dropped=n_dropped,
+                        small_crown_points=np.flatnonzero(left))  # a tile counts those it owns
         return labels
 
     def _crowns(self, tops, chm, raw):
