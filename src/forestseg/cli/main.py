@@ -18,6 +18,7 @@ from ..core.cloud import PointCloud
 from ..core.fields import settle_inputs, stash_inputs
 from ..core.errors import ForestsegError, InvalidParameterError
 from ..core.progress import Progress
+from ..products.summary import counted
 
 log = logging.getLogger("forestseg")
 
@@ -191,8 +192,8 @@ def cmd_features(args):
             _write_tiled_params(args, inputs, outputs, {"features": {"radius": args.radius, "features": names,
                                                                       "dtype": args.dtype}}, summary)
         _done_tiles(args, summary)
-        _say(args, f"{len(outputs)} file(s), {summary['points']} points, {summary['tiles']} tiles of "
-                   f"{summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
+        _say(args, f"{counted(len(outputs), 'file')}, {counted(summary['points'], 'point')}, "
+                   f"{counted(summary['tiles'], 'tile')} of {summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
         return
     args.input = args.input[0]
     out = _check_output(args.output)
@@ -295,9 +296,9 @@ def cmd_trees(args):
         for path in outputs:  # tree ids are unique across the tiles and the files
             ids.update(np.unique(np.asarray(io.read(path)["treeID"])).tolist())
         n_trees = len(ids - {0})
-        _say(args, f"{len(outputs)} file(s), {summary['points']} points, "
-                   f"{'' if n_trees is None else f'{n_trees} trees, '}{summary['tiles']} tiles of "
-                   f"{summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
+        _say(args, f"{counted(len(outputs), 'file')}, {counted(summary['points'], 'point')}, "
+                   f"{counted(n_trees, 'tree')}, {counted(summary['tiles'], 'tile')} of {summary['tile_size']:g} m "
+                   f"(buffer {summary['buffer']:g} m)")
         return
     args.input = args.input[0]
     out = _check_output(args.output)

@@ -52,6 +52,11 @@ def run_facts(derived: dict, resolved: dict, layers, skipped: dict, counts: dict
     return facts
 
 
+def counted(n: int, noun: str) -> str:
+    """``1 tree``, ``2,070 trees``."""
+    return f"{n:,} {noun}{'' if n == 1 else 's'}"
+
+
 def closing_summary(out_dir, counts: dict, facts: dict, elapsed: float, tiles: str = "") -> list[str]:
     """The lines ``forestseg run`` ends with: what was found, how to read it, and every file written."""
     from pathlib import Path
@@ -59,7 +64,8 @@ def closing_summary(out_dir, counts: dict, facts: dict, elapsed: float, tiles: s
     out_dir = Path(out_dir)
     written = sorted((p.name + "/" if p.is_dir() else p.name) for p in out_dir.iterdir()
                      if not p.name.startswith(".")) if out_dir.is_dir() else []
-    lines = [f"{counts.get('points', 0):,} points, {counts.get('trees', 0):,} trees{tiles}; {elapsed:.1f} s"]
+    lines = [f"{counted(counts.get('points', 0), 'point')}, {counted(counts.get('trees', 0), 'tree')}{tiles}; "
+             f"{elapsed:.1f} s"]
     lines += [f"{key}: {value}" for key, value in facts.items() if not key.endswith(" skipped")]  # warned apart
     lines.append(f"wrote {len(written)} files in {out_dir}: {', '.join(written)}")
     lines.append(f"report: {out_dir / 'report.html'}")

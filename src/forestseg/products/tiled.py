@@ -46,7 +46,7 @@ from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, app
                   finish_folder, height_stage, inputs_name, kept_fields, layer_tables, layers_result, layers_stage,
                   rounded_table, scan_files, work_folder, written_fields)
 from .stand import area_of, cover_cells, internal_columns, write_stand
-from .summary import closing_summary, run_facts
+from .summary import closing_summary, counted, run_facts
 
 log = logging.getLogger(__name__)
 
@@ -543,7 +543,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     else:
         shutil.rmtree(work_root / "tiles", ignore_errors=True)
     elapsed = round(time.perf_counter() - start, 1)
-    where = f" in {summary['tiles']} tiles of {summary['tile_size']:g} m"
+    where = f" in {counted(summary['tiles'], 'tile')} of {summary['tile_size']:g} m"
     for line in closing_summary(out_dir, counts, run_facts(derived, resolved, layers_out, skipped, counts), elapsed,
                                 where):
         log.info("%s", line)
