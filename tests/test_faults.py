@@ -690,3 +690,19 @@ def test_parser_failures_are_one_line(case, user_file, tmp_path, capsys):
         argv = ["run", str(user_file), "-o", str(tmp_path / "out"), "--config", str(config)]
     assert main([*argv, "-q"]) == 2
     _one_error_line(capsys)
+
+
+def test_an_interrupt_that_lands_in_a_finaliser_is_raised_again(capsys):
+    from forestseg.core.outputs import Terminated, signals_as_interrupts
+
+    class Finalised:  # as a Dask future dropped while the run waits for its tiles
+        def __del__(self):
+            signal.raise_signal(signal.SIGTERM)  # its handler raises in here, where Python drops exceptions
+
+    with pytest.raises(Terminated):
+        with signals_as_interrupts():
+            Finalised()
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                time.sleep(0.01)
+    assert "Exception ignored" not in capsys.readouterr().err

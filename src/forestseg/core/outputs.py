@@ -19,7 +19,9 @@ import os
 import re
 import secrets
 import shutil
+import _thread
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -353,7 +355,8 @@ def received_signal() -> int | None:
 @contextlib.contextmanager
 def signals_as_interrupts():
     """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) in the main thread for the block, so that it
-    cleans up exactly like Ctrl-C; both are recorded (:func:`received_signal`)."""
+    cleans up exactly like Ctrl-C; both are recorded (:func:`received_signal`). An interrupt that lands while
+    Python runs a finaliser (a Dask future's ``__del__``) would be printed and dropped: it is raised again."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -364,13 +367,22 @@ def signals_as_interrupts():
             raise KeyboardInterrupt
         raise Terminated(signum)
 
+    def unraisable(hook_args):
+        if isinstance(hook_args.exc_value, KeyboardInterrupt) and _RECEIVED:
+            # from another thread, so that it lands once the finaliser has returned
+            threading.Timer(0.05, _thread.interrupt_main, (_RECEIVED[-1],)).start()
+        else:
+            default_hook(hook_args)
+
     _RECEIVED.clear()
     previous = signal.signal(signal.SIGTERM, handler)
     previous_int = signal.signal(signal.SIGINT, handler) if signal.getsignal(signal.SIGINT) is \
         signal.default_int_handler else None
+    default_hook, sys.unraisablehook = sys.unraisablehook, unraisable
     try:
         yield
     finally:
+        sys.unraisablehook = default_hook
         signal.signal(signal.SIGTERM, previous)
         if previous_int is not None:
             signal.signal(signal.SIGINT, previous_int)
