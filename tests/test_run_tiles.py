@@ -196,3 +196,25 @@ def test_no_tree_in_any_tile_writes_empty_tree_files(tmp_path):
     assert len(summary["treeID"]) == 0
     assert (tmp_path / "trees.csv").read_text().splitlines()[0].startswith("treeID,stem_x,stem_y")
     assert _gpkg_rows(tmp_path / "trees.gpkg")["trees"] == ([], (None, None, None, None))
+
+
+def test_a_tiled_run_gets_the_cloth_of_its_tiles_as_the_in_memory_run_gets_its_inputs(tmp_path):
+    # a sparse unclassified stand wider than CSF's cloth of 1 m covers quickly: both runs make it coarser
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 400, (8000, 2))
+    z = np.where(rng.random(8000) < 0.5, 0.0, rng.uniform(2, 20, 8000))
+    stand = io.write(PointCloud(np.column_stack([xy, z]), {}), tmp_path / "stand.laz")
+
+    def cloth(*tiles):
+        out = tmp_path / f"out{len(tiles)}"
+        assert main(["run", str(stand), "-o", str(out), "-q", *tiles]) == 0
+        settings = tomllib.loads((out / "config.toml").read_text())
+        assert settings["derived"]["ground.cloth_resolution"] == settings["ground"]["cloth_resolution"]
+        return settings["ground"]["cloth_resolution"], settings.get("tiling")
+
+    whole, _ = cloth()
+    tiled, tiling = cloth("--tile-size", "200")
+    side = min(400.0, 200.0 + 2 * tiling["buffer"])
+    # the coarsest cloth of 0.5 m steps that keeps the region CSF sees within 40,000 nodes, no coarser
+    assert (side / tiled) ** 2 <= 40_000 < (side / (tiled - 0.5)) ** 2
+    assert (400.0 / whole) ** 2 <= 40_000 < (400.0 / (whole - 0.5)) ** 2 and tiled < whole

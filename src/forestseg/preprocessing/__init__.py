@@ -12,8 +12,8 @@ from .classes import (GROUND, NOISE, NOISE_CLASSES, NOT_VEGETATION, UNCLASSIFIED
 from .ground import CSF, classify_ground, lowest_per_cell
 from .height import HEIGHT_PARAMS, dtm_grid, ground_model, height_above_ground, normalize_height
 from .outliers import IsolatedOutliers, RadiusOutliers, StatisticalOutliers, classify_outliers
-from .prepare import (add_ground, cloth_for, ensure_height, flag_outliers, flagged_survey, heights, prepare,
-                      working_classes)
+from .prepare import (add_ground, cloth_for, cloth_for_area, ensure_height, flag_outliers, flagged_survey, heights,
+                      prepare, working_classes)
 from .survey import GROUND_SOURCES, PLATFORMS, Survey, point_density, survey
 from .voxels import VOXEL_PARAMS, voxel_downsample, voxelize
 
@@ -22,4 +22,4 @@ __all__ = ["classify_outliers", "IsolatedOutliers", "StatisticalOutliers", "Radi
            "HEIGHT_PARAMS", "voxel_downsample", "voxelize", "VOXEL_PARAMS", "point_classes", "vegetation_mask",
            "vegetation_classes", "lowest_z", "NOISE", "GROUND", "UNCLASSIFIED", "NOISE_CLASSES", "NOT_VEGETATION",
            "Survey", "survey", "PLATFORMS", "GROUND_SOURCES", "point_density", "prepare", "working_classes",
-           "flag_outliers", "flagged_survey", "add_ground", "heights", "cloth_for"]
+           "flag_outliers", "flagged_survey", "add_ground", "heights", "cloth_for", "cloth_for_area"]

@@ -28,7 +28,13 @@ CSF_MIN_POINTS = 3
 def cloth_for(ground: CSF, clouds) -> CSF:
     """`ground`, or the same with the coarser multiple of 0.5 m that keeps the cloth of the largest input's
     bounding box within :data:`CLOTH_NODES` nodes."""
-    area = max((float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds if len(c)), default=0.0)
+    return cloth_for_area(ground, max((float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds if len(c)),
+                                      default=0.0))
+
+
+def cloth_for_area(ground: CSF, area: float) -> CSF:
+    """`ground`, or the same with the coarser multiple of 0.5 m that keeps a cloth over `area` m² within
+    :data:`CLOTH_NODES` nodes."""
     needed = math.ceil(2.0 * math.sqrt(area / CLOTH_NODES)) / 2.0
     return ground if needed <= ground.cloth_resolution else ground.replace(cloth_resolution=needed)
 

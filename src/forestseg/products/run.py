@@ -44,7 +44,7 @@ from ..grid.raster import chm_grid, crown_cells, crown_polygons, grid_extent
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayersResult, LayerStats, asprs_classification,
                                  profile_borders, slice_min_points, write_outputs)
-from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for,
+from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for_area,
                              dtm_grid, flag_outliers, lowest_z, survey, vegetation_classes)
 from ..preprocessing.survey import SurveyScan
 from ..stages import ClassifyStage, HeightStage, LayersStage, run_whole
@@ -211,9 +211,10 @@ def _found_noise(cloud: PointCloud, classes: np.ndarray) -> np.ndarray:
     return (classes == NOISE) & ~np.isin(original, NOISE_CLASSES)
 
 
-def _coarse_cloth(ground, clouds) -> tuple:
-    """(the CSF of the run, the derived key when its cloth was made coarser for a large area)"""
-    coarse = cloth_for(ground, clouds)
+def coarse_cloth(ground, area: float) -> tuple:
+    """(the CSF of a run whose cloth covers `area` m² at a time, the derived key when its cloth was made coarser
+    for that area)"""
+    coarse = cloth_for_area(ground, area)
     changed = coarse.cloth_resolution != ground.cloth_resolution
     return coarse, ({"ground.cloth_resolution": coarse.cloth_resolution} if changed else {})
 
@@ -348,7 +349,8 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
                          [_found_noise(c, f) for c, f in zip(clouds, flagged)])
         coarse = {}
         if ("ground", "cloth_resolution") not in given:
-            ground_algorithm, coarse = _coarse_cloth(ground_algorithm, clouds)
+            largest = max(float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds)  # CSF runs on each input
+            ground_algorithm, coarse = coarse_cloth(ground_algorithm, largest)
         classify = classify_stage(None, ground_algorithm, decided)  # the outliers are flagged already
         prepared, originals, per_input = [], [], []
         for cloud, classes in zip(clouds, flagged):

@@ -13,6 +13,7 @@ holds is the tables, bounded samples and :data:`SUMMARY_COLUMNS` of each tree, w
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import shutil
@@ -42,9 +43,9 @@ from ..trees import empty_tree_table
 from ..trees.columns import stem_positions, written_trees
 from .config import build
 from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_not_all_noise,
-                  check_out_dir, check_raster_bounds, classify_stage, derive_from_survey, derive_min_points,
-                  finish_folder, height_stage, inputs_name, kept_fields, layer_tables, layers_result, layers_stage,
-                  rounded_table, scan_files, work_folder, written_fields)
+                  check_out_dir, check_raster_bounds, classify_stage, coarse_cloth, derive_from_survey,
+                  derive_min_points, finish_folder, height_stage, inputs_name, kept_fields, layer_tables,
+                  layers_result, layers_stage, rounded_table, scan_files, work_folder, written_fields)
 from .stand import area_of, cover_cells, internal_columns, write_stand
 from .summary import closing_summary, counted, run_facts
 
@@ -439,6 +440,18 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
         stage = RunTileStage(classify_stage(outliers, ground_algorithm, decided), height_stage(config, decided),
                              layers, TreesStage(tree_algorithm, decided), (xmin, ymax, rows, cols, cell),
                              tuple(scan["lo"]), float(lc["width"]))
+        if tile_size is None:
+            tile_size = default_tile_size(files, POINTS_PER_TILE)
+        if ("ground", "cloth_resolution") not in given:
+            # CSF runs on a tile and its buffer at a time: the cloth of such a region, as the in-memory run's
+            # of its largest input
+            side = tile_size + 2.0 * max(stage.buffer, buffer or 0.0)
+            region = float(np.prod(np.minimum(side, np.subtract(scan["hi"], scan["lo"])[:2])))
+            ground_algorithm, coarse = coarse_cloth(ground_algorithm, region)
+            if coarse:
+                derived.update(coarse)
+                resolved = apply_derived(config, derived)
+                stage = dataclasses.replace(stage, classify=classify_stage(outliers, ground_algorithm, decided))
         with laspy.open(files[0].path) as reader:
             crs = crs_wkt(reader.header)
         work = output_files.temp_dir(out_dir)
@@ -484,8 +497,6 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
                 return written, images
 
             bar.stage("tiles")
-            if tile_size is None:
-                tile_size = default_tile_size(files, POINTS_PER_TILE)
             summary = run_tiled(stage, inputs, [work / TILED_CLOUDS / n for n in names], tile_size=tile_size,
                                 buffer=buffer, workers=workers, scheduler=scheduler, quiet=quiet,
                                 worker_timeout=worker_timeout, work_dir=work_root / "tiles",
