@@ -10,6 +10,7 @@ from forestseg.products.config import default_config, load_config
 from forestseg.cli.main import main
 from forestseg.products.run import OUTPUT_FILES
 from forestseg.testing.synth import make_plot
+from _stands import STRAY, dome_with
 
 
 def test_default_config_round_trips(capsys):
@@ -215,14 +216,7 @@ def test_run_on_a_stand_too_sparse_for_the_chm_says_so_once(tiles, tmp_path, cap
 @pytest.mark.parametrize("tiles", [[], ["--tile-size", "10"]], ids=["in-memory", "tiled"])
 def test_the_points_of_crowns_too_small_for_a_tree_are_reported_once(tiles, tmp_path, capsys):
     # a 15 m crown, and a dozen returns of something small 11 m from its top, in a tile of their own
-    g = np.arange(-6.0, 6.0, 0.25)
-    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
-    height = 15.0 - 0.2 * (xy ** 2).sum(axis=1)
-    crown = np.column_stack([xy, height])[height > 2.5]
-    stray = np.column_stack([8.0 + 0.1 * (np.arange(12) % 4), 8.0 + 0.1 * (np.arange(12) // 4), np.full(12, 6.0)])
-    ground = np.column_stack([xy, np.zeros(len(xy))])
-    cls = np.r_[np.ones(len(crown) + 12, np.uint8), np.full(len(ground), 2, np.uint8)]
-    stand = io.write(PointCloud(np.vstack([crown, stray, ground]), {"classification": cls}), tmp_path / "stand.laz")
+    stand = io.write(dome_with(STRAY)[0], tmp_path / "stand.laz")
     out = tmp_path / "out"
     assert main(["run", str(stand), "-o", str(out), "--set", "run.platform=als", *tiles]) == 0
     results = tomllib.loads((out / "config.toml").read_text())["results"]

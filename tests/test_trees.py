@@ -6,6 +6,7 @@ pytest.importorskip("torch")
 pytest.importorskip("torch_geometric")
 
 from forestseg import PointCloud, make_plot  # noqa: E402
+from _stands import STRAY, dome_with  # noqa: E402
 from forestseg.core.errors import EmptyCloudError, InvalidParameterError  # noqa: E402
 from forestseg.evaluation.matching import match_instances, match_positions  # noqa: E402
 from forestseg.trees import (TABLE_FIELDS, CHMSegmenter, GAESegmenter, canopy_height_model, locate_tops,  # noqa: E402
@@ -384,21 +385,8 @@ def test_airborne_tree_table_measures_no_dbh_and_only_a_seen_crown_base():
     assert np.isnan(t["crown_base_height"][0]) and t["crown_base_height"][1] == 6.5
 
 
-def dome_with(extra: np.ndarray) -> tuple[PointCloud, int]:
-    """A 15 m crown over classified ground, with the vegetation points `extra` beside it; and where they start."""
-    g = np.arange(-6.0, 6.0, 0.25)
-    xy = np.column_stack([a.ravel() for a in np.meshgrid(g, g)])
-    height = 15.0 - 0.2 * (xy ** 2).sum(axis=1)
-    crown = np.column_stack([xy, height])[height > 2.5]
-    ground = np.column_stack([xy, np.zeros(len(xy))])
-    cls = np.r_[np.ones(len(crown) + len(extra), np.uint8), np.full(len(ground), 2, np.uint8)]
-    return PointCloud(np.vstack([crown, extra, ground]), {"classification": cls}), len(crown)
-
-
 def test_chm_crowns_of_a_handful_of_points_are_no_trees():
-    # a dozen returns of something small apart from the crown (too many for isolated noise)
-    stray = np.column_stack([8.0 + 0.1 * (np.arange(12) % 4), 8.0 + 0.1 * (np.arange(12) // 4), np.full(12, 6.0)])
-    cloud, start = dome_with(stray)
+    cloud, start = dome_with(STRAY)
     out, table, info = segment_trees(cloud, CHMSegmenter(), return_info=True)
     assert len(table["treeID"]) == 1 and info["min_tree_points"] > 12
     assert (np.asarray(out["treeID"])[start:start + 12] == 0).all()

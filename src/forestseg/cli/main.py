@@ -193,7 +193,8 @@ def cmd_features(args):
                                                                       "dtype": args.dtype}}, summary)
         _done_tiles(args, summary)
         _say(args, f"{counted(len(outputs), 'file')}, {counted(summary['points'], 'point')}, "
-                   f"{counted(summary['tiles'], 'tile')} of {summary['tile_size']:g} m (buffer {summary['buffer']:g} m)")
+                   f"{counted(summary['tiles'], 'tile')} of {summary['tile_size']:g} m "
+                   f"(buffer {summary['buffer']:g} m)")
         return
     args.input = args.input[0]
     out = _check_output(args.output)

@@ -356,8 +356,8 @@ class TreeSpool:
 class _Products:
     """What the submitting process gathers from the tiles, one tile at a time: the layer accumulators (the
     vegetation's height range among them), the canopy cover counts, the points of crowns too small for a tree
-    (each counted by the tile that owns it); the CHM and DTM blocks go straight into
-    their GeoTIFFs, the tree rows (ids made unique by the tile's offset) and crowns into the spool."""
+    (each counted by the tile that owns it); the CHM and DTM blocks go straight into their GeoTIFFs, the tree
+    rows (ids made unique by the tile's offset) and crowns into the spool."""
 
     def __init__(self, stats, chm_writer, dtm_writer, trees: TreeSpool):
         self.stats, self.chm, self.dtm, self.trees = stats, chm_writer, dtm_writer, trees
