@@ -32,6 +32,18 @@ def test_off_a_terminal_steps_are_one_log_line_each(caplog, monkeypatch):
     assert steps.bar is None
 
 
+@pytest.mark.parametrize("tiles", [[], ["--tile-size", "30"]], ids=["in-memory", "tiled"])
+def test_a_run_that_fails_in_its_first_step_prints_its_error_alone(tiles, tmp_path, capsys):
+    from forestseg.cli.main import main
+
+    damaged = tmp_path / "damaged.laz"
+    plot, _ = make_plot(seed=1, size=10.0, density=20)
+    damaged.write_bytes(io.write(plot, tmp_path / "plot.laz").read_bytes()[:500])
+    assert main(["run", str(damaged), "-o", str(tmp_path / "out"), *tiles]) == 2
+    said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("forestseg")]
+    assert len(said) == 1 and said[0].startswith("forestseg run: error: ") and str(damaged) in said[0]
+
+
 def test_off_a_terminal_a_long_loop_logs_at_most_every_30_s(caplog, monkeypatch):
     monkeypatch.setattr(progress, "on_terminal", lambda stream=None: False)
     clock = iter(range(0, 10_000, 4))  # each tick 4 s later: 100 items over ~400 s

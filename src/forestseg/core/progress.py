@@ -39,8 +39,9 @@ def _duration(seconds: float) -> str:
 
 class Progress:
     """The named steps of a command: ``step(name)`` starts one (and ends the one before), ``close()`` ends the
-    last; ``timings`` holds each step's seconds (a step started twice adds up). `total`: the number of
-    steps, when it is not ``len(steps)``. Silent with `quiet`."""
+    last (as a context, the last did not finish when an exception leaves it); ``timings`` holds each step's
+    seconds (a step started twice adds up). `total`: the number of steps, when it is not ``len(steps)``.
+    Silent with `quiet`."""
 
     def __init__(self, steps=(), quiet: bool = False, label: str = "", total: int | None = None):
         self.quiet, self.label = quiet, label
@@ -85,10 +86,19 @@ class Progress:
 
     stage = step  # the run's word for it
 
-    def close(self) -> None:
+    def close(self, failed: bool = False) -> None:
+        """End the last step; `failed`: it did not finish (no "done" line, no timing)."""
+        if failed:
+            self._current = None
         self.step(None)
         if self.bar is not None:
             self.bar.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, traceback):
+        self.close(failed=exc_type is not None)
 
 
 class _LogBar:

@@ -336,7 +336,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
     skipped: dict[str, str] = {}
     # read, classes per input, height, layers, trees, write
     bar = Progress(quiet=quiet, label="run", total=len(inputs) + 5)
-    try:
+    with bar:
         bar.stage("read")
         clouds = [io.read(p).check(min_points=3) for p in inputs]
         # an input field forestseg writes too (lidR's treeID) is kept as NAME_input where the run changes it
@@ -439,8 +439,6 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
             finish_folder(work, out_dir, keep)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-    finally:
-        bar.close()
     elapsed = round(time.perf_counter() - start, 1)
     for line in closing_summary(out_dir, counts, run_facts(settings["derived"], resolved, layers, skipped, counts),
                                 elapsed):

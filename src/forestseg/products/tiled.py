@@ -420,7 +420,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
     if worker_timeout is None:
         worker_timeout = next(p.default for p in TILING_PARAMS if p.name == "worker_timeout")
     with contextlib.ExitStack() as stack:
-        stack.callback(bar.close)
+        stack.enter_context(bar)
         bar.stage("scan")
         files = scan_inputs(inputs)
         client = stack.enter_context(cluster(None, workers, scheduler, quiet))
