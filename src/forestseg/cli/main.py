@@ -280,18 +280,19 @@ def cmd_trees(args):
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
             decided = survey_files(inputs, args.platform or "auto")  # one platform for every tile
-            small = [0]
+            small = 0
 
             def count_small(name, products, offset):
-                small[0] += (products or {}).get("small_crown_points", 0)
+                nonlocal small
+                small += (products or {}).get("small_crown_points", 0)
 
             summary = run_tiled(TreesStage(algorithm, decided), inputs, outputs, tile_size=args.tile_size,
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
                                 quiet=args.quiet, worker_timeout=args.worker_timeout, on_products=count_small)
-            if small[0]:
-                log.info("trees: %d points in crowns too small for a tree are in none", small[0])
+            if small:
+                log.info("trees: %d points in crowns too small for a tree are in none", small)
             _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},
-                                summary, {"n_small_crown_points_dropped": small[0]})
+                                summary, {"n_small_crown_points_dropped": small})
         _done_tiles(args, summary)
         ids = set()
         for path in outputs:  # tree ids are unique across the tiles and the files

@@ -44,7 +44,7 @@ from ..grid.raster import chm_grid, crown_cells, crown_polygons, grid_extent
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayersResult, LayerStats, asprs_classification,
                                  profile_borders, slice_min_points, write_outputs)
-from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for_area,
+from ..preprocessing import (GROUND, NOISE, NOISE_CLASSES, UNCLASSIFIED, IsolatedOutliers, Survey, cloth_for,
                              dtm_grid, flag_outliers, lowest_z, survey, vegetation_classes)
 from ..preprocessing.survey import SurveyScan
 from ..stages import ClassifyStage, HeightStage, LayersStage, run_whole
@@ -211,10 +211,9 @@ def _found_noise(cloud: PointCloud, classes: np.ndarray) -> np.ndarray:
     return (classes == NOISE) & ~np.isin(original, NOISE_CLASSES)
 
 
-def coarse_cloth(ground, area: float) -> tuple:
-    """(the CSF of a run whose cloth covers `area` m² at a time, the derived key when its cloth was made coarser
-    for that area)"""
-    coarse = cloth_for_area(ground, area)
+def coarse_cloth(ground, coarse) -> tuple:
+    """(`coarse`, the run's CSF with the cloth of the area it covers at a time, and the derived key when that
+    cloth is coarser than `ground`'s)"""
     changed = coarse.cloth_resolution != ground.cloth_resolution
     return coarse, ({"ground.cloth_resolution": coarse.cloth_resolution} if changed else {})
 
@@ -349,8 +348,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
                          [_found_noise(c, f) for c, f in zip(clouds, flagged)])
         coarse = {}
         if ("ground", "cloth_resolution") not in given:
-            largest = max(float(np.prod(np.ptp(c.xyz[:, :2], axis=0))) for c in clouds)  # CSF runs on each input
-            ground_algorithm, coarse = coarse_cloth(ground_algorithm, largest)
+            ground_algorithm, coarse = coarse_cloth(ground_algorithm, cloth_for(ground_algorithm, clouds))
         classify = classify_stage(None, ground_algorithm, decided)  # the outliers are flagged already
         prepared, originals, per_input = [], [], []
         for cloud, classes in zip(clouds, flagged):

@@ -35,7 +35,7 @@ from ..gis import BlockWriter, GeoPackageWriter, crs_wkt, read_coarse
 from ..grid.raster import CanopyAccumulator, crown_polygons, grid_extent, highest_of_each, highest_per_cell
 from ..io.settings import plain, to_toml
 from ..layers.vegetation import LayerStats, asprs_classification, profile_images, write_outputs
-from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, dtm_grid, lowest_per_cell
+from ..preprocessing import GROUND, NOISE, NOISE_CLASSES, cloth_for_area, dtm_grid, lowest_per_cell
 from ..preprocessing.height import cells_of
 from ..report.maps import in_slice, profile_slice
 from ..stages import TreesStage, run_whole
@@ -447,7 +447,7 @@ def run_tiles(inputs, out_dir, config: dict, given: set = frozenset(), reference
             # of its largest input
             side = tile_size + 2.0 * max(stage.buffer, buffer or 0.0)
             region = float(np.prod(np.minimum(side, np.subtract(scan["hi"], scan["lo"])[:2])))
-            ground_algorithm, coarse = coarse_cloth(ground_algorithm, region)
+            ground_algorithm, coarse = coarse_cloth(ground_algorithm, cloth_for_area(ground_algorithm, region))
             if coarse:
                 derived.update(coarse)
                 resolved = apply_derived(config, derived)

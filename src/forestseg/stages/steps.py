@@ -176,8 +176,7 @@ class TreesStage(ConfigurableStage):
             labelled, table, info = segment_trees(cloud, self.algorithm, return_info=True, survey=self.survey)
         except EmptyCloudError:  # a tile with no vegetation
             index = np.flatnonzero(owned)
-            return TileOutput(index, {"treeID": np.zeros(len(index), np.int32)}, np.full(len(index), 2, np.uint8),
-                              products={"trees": None, "small_crown_points": 0})
+            return TileOutput(index, {"treeID": np.zeros(len(index), np.int32)}, np.full(len(index), 2, np.uint8))
         label = labelled["treeID"]
         x0, y0, x1, y1 = core
         ax, ay = table["apex_x"], table["apex_y"]
