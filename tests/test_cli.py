@@ -158,8 +158,22 @@ def test_trees_and_evaluate_commands(tmp_path, capsys):
     assert main(["evaluate", str(out), "--reference", str(stems_csv)]) == 0
     by_position = json.loads(capsys.readouterr().out)
     assert by_position["method"] == "positions" and by_position["tp"] + by_position["fn"] == len(stems["treeID"])
+    assert main(["evaluate", str(table), "--reference", str(stems_csv)]) == 0  # the tree table the command wrote
+    by_table = json.loads(capsys.readouterr().out)
+    assert {k: by_table[k] for k in ("tp", "fp", "fn")} == {k: by_position[k] for k in ("tp", "fp", "fn")}
+    assert main(["evaluate", str(table), "--reference", str(source), "--reference-field", "treeID"]) == 2
+    assert "a list of trees is scored against stem positions" in capsys.readouterr().err
     assert main(["evaluate", str(out), "--reference", str(source), "--reference-field", "nope"]) == 2
     assert "no field 'nope'" in capsys.readouterr().err
+
+
+def test_evaluate_checks_its_plot_circle_before_reading(tmp_path, capsys):
+    missing = str(tmp_path / "missing.laz")
+    assert main(["evaluate", missing, "--reference", str(tmp_path / "stems.csv"), "--plot-radius", "10"]) == 2
+    assert "needs both --plot-center and --plot-radius" in capsys.readouterr().err
+    assert main(["evaluate", missing, "--reference", missing, "--reference-field", "treeID", "--plot-center", "0,0",
+                 "--plot-radius", "10"]) == 2
+    assert "apply to position matching" in capsys.readouterr().err
 
 
 def test_global_options_anywhere_and_python_dash_m(plot, tmp_path):

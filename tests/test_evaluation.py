@@ -47,6 +47,13 @@ def test_positions_distance_inclusive_and_height_tolerance():
     assert r["pairs"].tolist() == [[0, 1]]
 
 
+def test_positions_a_missing_height_rules_no_pair_out():
+    r = match_positions([[0, 0], [5, 0]], [20.0, np.nan], [[0.5, 0], [5.5, 0]], [np.nan, 30.0], max_distance=2.0)
+    assert r["pairs"].tolist() == [[0, 0], [1, 1]]
+    r = match_positions([[0, 0]], [20.0], [[0.5, 0]], [30.0], max_distance=2.0)
+    assert r["tp"] == 0
+
+
 def test_positions_empty_and_errors():
     r = match_positions(np.zeros((0, 2)), None, [[0, 0]])
     assert (r["tp"], r["fp"], r["fn"], r["precision"], r["recall"], r["f1"]) == (0, 0, 1, 0.0, 0.0, 0.0)
@@ -209,3 +216,66 @@ def test_read_positions_errors_name_the_file(tmp_path, text, message):
     assert str(path) in str(error.value) and "\n" not in str(error.value)
     with pytest.raises(InputError, match="cannot read"):
         read_positions(tmp_path / "missing.csv")
+
+
+# ------------------------------------------------------------------------------------------ tree lists
+@pytest.mark.parametrize("header, expected", [
+    ("treeID,stem_x,stem_y,apex_x,apex_y,apex_z,height_m", True),  # forestseg's trees.csv
+    ("treeID,plotID,TH,DBH,X,Y,Z", True),  # a tree map with the ground elevation beside the height
+    ("Plot,Tree,Field_Xpj,Field_Ypj", True),  # positions only, no z: not a cloud
+    ("x,y,z", False),
+    ("x,y,z,intensity,treeID", False),
+    ("a,b,c", False),
+])
+def test_a_tree_list_is_told_from_a_cloud_as_text(tmp_path, header, expected):
+    from forestseg.evaluation.matching import is_tree_list
+
+    path = tmp_path / "f.csv"
+    path.write_text(header + "\n" + ",".join("1" for _ in header.split(",")) + "\n")
+    assert is_tree_list(path) is expected
+
+
+def test_a_tree_list_counts_only_the_trees_inside_the_plot(tmp_path):
+    from forestseg.evaluation.matching import evaluate_tree_list
+
+    pred, ref = tmp_path / "pred.csv", tmp_path / "field.csv"
+    pred.write_text("x,y,height\n0,0,20\n5,0,18\n20,0,25\n")  # the third lies outside the plot
+    ref.write_text("Tree,Field_Xpj,Field_Ypj,Ht\n1,0.5,0,21\n2,19,0,25\n3,-3,4,\n")  # tree 3: no height
+    out = evaluate_tree_list(pred, ref, plot=(0.0, 0.0, 10.0))
+    table = out["table"]
+    assert (table["tp"], table["fp"], table["fn"]) == (1, 1, 1)
+    assert (table["n_pred_outside"], table["n_ref_outside"]) == (1, 1)
+    np.testing.assert_allclose(out["false_xy"], [[5, 0]])
+    np.testing.assert_allclose(out["missed_xy"], [[-3, 4]])
+    whole = evaluate_tree_list(pred, ref)["table"]
+    assert (whole["tp"], whole["fp"], whole["fn"]) == (2, 1, 1)
+    ref.write_text("x,y\n1,\n")
+    with pytest.raises(InputError, match="field.csv: line 2 has no y value"):
+        evaluate_tree_list(pred, ref)
+
+
+def test_a_real_tree_map_matches_as_many_trees_as_a_matching_can():
+    """PRF025 (TreeMatching's example): a lidar tree map against the field plot of 11.28 m radius. The count of
+    pairs is checked against scipy's maximum bipartite matching of the same feasible pairs."""
+    import csv
+
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import maximum_bipartite_matching
+
+    from _data import shared_data
+    from forestseg.evaluation.matching import evaluate_tree_list, read_positions
+
+    field, lidar = shared_data("tree_matching", "PRF025_Field.csv"), shared_data("tree_matching", "PRF025_Lidar.csv")
+    with open(field, newline="") as handle:
+        first = next(csv.DictReader(handle))
+    centre = (float(first["Easting"]), float(first["Northing"]))  # the plot centre, repeated on every row
+    table = evaluate_tree_list(lidar, field, plot=(*centre, 11.28))["table"]
+    f, m = read_positions(field), read_positions(lidar)
+    inside = np.hypot(m["x"] - centre[0], m["y"] - centre[1]) <= 11.28
+    assert (table["n_pred_outside"], table["n_ref_outside"]) == (int((~inside).sum()), 0) == (20, 0)
+    gap = np.hypot(m["x"][inside, None] - f["x"], m["y"][inside, None] - f["y"])
+    feasible = (gap <= 2.0) & (np.abs(m["height"][inside, None] - f["height"]) <= 3.0)
+    most = int((maximum_bipartite_matching(csr_matrix(feasible), perm_type="column") >= 0).sum())
+    assert table["tp"] == most
+    assert table["tp"] + table["fn"] == 62 and table["tp"] + table["fp"] == 73
+    assert table["mean_distance"] < 1.0

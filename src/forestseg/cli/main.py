@@ -333,13 +333,28 @@ def _trees(args, out, trees_csv, algorithm):
 def cmd_evaluate(args):
     import json
 
-    from ..evaluation.matching import evaluate_cloud
+    from ..evaluation.matching import evaluate_cloud, evaluate_tree_list, is_tree_list
 
     positions = args.positions or (Path(args.reference).suffix.lower() == ".csv" and not args.reference_field)
-    report = evaluate_cloud(io.read(args.prediction), args.reference, field=args.field,
-                            reference_field=args.reference_field or "treeID", positions=positions,
-                            max_distance=args.max_distance, max_height_diff=args.max_height_diff,
-                            min_iou=args.min_iou)["table"]
+    plot = None
+    if args.plot_radius is not None or args.plot_center is not None:
+        if args.plot_radius is None or args.plot_center is None:
+            raise InvalidParameterError("evaluate: a plot circle needs both --plot-center and --plot-radius")
+        if not positions:
+            raise InvalidParameterError("evaluate: --plot-center and --plot-radius apply to position matching "
+                                        "(a stem CSV reference), not to point IoU")
+        plot = (*args.plot_center, args.plot_radius)
+    tree_list = Path(args.prediction).suffix.lower() == ".csv" and is_tree_list(args.prediction)
+    if tree_list and not positions:
+        raise InvalidParameterError(f"{args.prediction}: a list of trees is scored against stem positions "
+                                    "(a CSV reference), not against the points of a reference cloud")
+    matching = dict(max_distance=args.max_distance, max_height_diff=args.max_height_diff, plot=plot)
+    if tree_list:
+        report = evaluate_tree_list(args.prediction, args.reference, **matching)["table"]
+    else:
+        report = evaluate_cloud(io.read(args.prediction), args.reference, field=args.field,
+                                reference_field=args.reference_field or "treeID", positions=positions,
+                                min_iou=args.min_iou, **matching)["table"]
     if args.table:
         width = max(len(k) for k in report)
         print("\n".join(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}"
@@ -735,6 +750,17 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _point(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    try:
+        x, y = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be two numbers X,Y, got {text}") from None
+    if not np.isfinite([x, y]).all():
+        raise argparse.ArgumentTypeError(f"must be two finite numbers X,Y, got {text}")
+    return x, y
+
+
 def _fraction(text: str) -> float:
     value = float(text)
     if not 0 < value <= 1:
@@ -878,7 +904,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("evaluate", cmd_evaluate, "Score a segmentation against a reference (JSON on stdout).",
                 "forestseg evaluate trees.laz --reference stems.csv --table")
-    p.add_argument("prediction", help="segmented cloud (treeID)")
+    p.add_argument("prediction", help="segmented cloud (treeID), or a CSV list of trees (x, y[, height] columns, "
+                                      "as in trees.csv) to match to a stem CSV")
     p.add_argument("--reference", required=True, help="reference cloud (with --reference-field) or stem CSV")
     p.add_argument("--field", default="treeID", help="tree id field of the prediction [treeID]")
     p.add_argument("--reference-field", help="tree id field of the reference cloud (FOR-instance, point IoU)")
@@ -887,6 +914,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-distance", type=_positive_float, default=2.0, help="position matching: max distance, m [2]")
     p.add_argument("--max-height-diff", type=_positive_float, default=3.0,
                    help="position matching: max height difference, m [3]")
+    p.add_argument("--plot-center", type=_point, metavar="X,Y",
+                   help="position matching: centre of a circular field plot; trees outside it are not counted")
+    p.add_argument("--plot-radius", type=_positive_float, metavar="R", help="position matching: its radius, m")
     p.add_argument("--min-iou", type=_fraction, default=0.5, help="instance matching: IoU threshold, 0 < t <= 1 [0.5]")
     p.add_argument("--table", action="store_true", help="a readable table instead of JSON")
 

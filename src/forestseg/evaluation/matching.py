@@ -32,8 +32,8 @@ linear_sum_assignment = lazy_import("scipy.optimize", "linear_sum_assignment")
 coo_matrix = lazy_import("scipy.sparse", "coo_matrix")
 cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
-__all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "pair_points",
-           "read_positions", "tree_ids"]
+__all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "evaluate_tree_list",
+           "is_tree_list", "pair_points", "read_positions", "tree_ids"]
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def match_positions(pred_xy, pred_h=None, ref_xy=None, ref_h=None, max_distance:
     pred_xy : (n, 2) array_like
         Predicted tree positions (m).
     pred_h : (n,) array_like or None, default=None
-        Predicted tree heights (m); None skips the height test.
+        Predicted tree heights (m); None skips the height test, and so does a NaN for the pairs of that tree.
     ref_xy : (m, 2) array_like
         Reference (field) tree positions.
     ref_h : (m,) array_like or None, default=None
@@ -140,7 +140,7 @@ def match_positions(pred_xy, pred_h=None, ref_xy=None, ref_h=None, max_distance:
         pairs = cKDTree(pxy).sparse_distance_matrix(cKDTree(rxy), max_distance, output_type="ndarray")
         rows, cols, dist = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64), pairs["v"]
         if ph is not None and rh is not None and max_height_diff is not None:
-            ok = np.abs(ph[rows] - rh[cols]) <= max_height_diff
+            ok = ~(np.abs(ph[rows] - rh[cols]) > max_height_diff)  # a missing height (NaN) rules no pair out
             rows, cols, dist = rows[ok], cols[ok], dist[ok]
     chosen = _assign(rows, cols, dist)
     tp = len(chosen)
@@ -259,7 +259,26 @@ def read_positions(path) -> dict:
                 found[name] = np.array([float(r[column]) if r[column].strip() else np.nan for r in rows])  # empty: missing
             except ValueError:
                 raise InputError(f"{path}: column {column!r} is not numeric") from None
+            if name != "height" and not np.isfinite(found[name]).all():
+                row = int(np.flatnonzero(~np.isfinite(found[name]))[0]) + 2  # the header is line 1
+                raise InputError(f"{path}: line {row} has no {column} value")
     return found
+
+
+def is_tree_list(path) -> bool:
+    """Whether a CSV is a list of trees (one row per tree) rather than a point cloud as text: its header names
+    x and y columns that :func:`read_positions` knows, and a tree height or no z column (forestseg's
+    ``trees.csv``, a field inventory, another program's tree map)."""
+    import csv
+
+    try:
+        with open(path, newline="") as handle:
+            header = next(csv.reader(handle), [])
+    except (OSError, UnicodeDecodeError):
+        return False
+    names = {c.strip().lower() for c in header}
+    has = {key: any(a in names for a in aliases) for key, aliases in _POSITION_COLUMNS.items()}
+    return has["x"] and has["y"] and (has["height"] or "z" not in names)
 
 
 def tree_ids(values) -> np.ndarray:
@@ -318,15 +337,18 @@ def _tree_heights(cloud) -> np.ndarray:
 
 def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: str = "treeID",
                    positions: bool = False, max_distance: float = 2.0, max_height_diff: float | None = 3.0,
-                   min_iou: float = 0.5) -> dict:
+                   min_iou: float = 0.5, plot: tuple[float, float, float] | None = None) -> dict:
     """Score the trees of a segmented cloud against a reference file.
 
     `reference` is a stem CSV (``positions=True``: the GAE paper's matching) or a cloud of the same points,
     in any order, with a `reference_field` of tree ids (point IoU matching; points are paired by their
     coordinates, :func:`pair_points`). Tree heights are each cloud's ``HeightAboveGround``, else computed
-    from its ground points (class 2), else after CSF. Returns ``table`` (the scalar scores and the method)
-    and the positions of the matched and missed reference trees and of the false predicted ones.
+    from its ground points (class 2), else after CSF. With positions, `plot` (centre x, centre y, radius)
+    leaves out the trees outside that circle on both sides. Returns ``table`` (the scalar scores and the
+    method) and the positions of the matched and missed reference trees and of the false predicted ones.
     """
+    if plot is not None and not positions:
+        raise InvalidParameterError("evaluate: a plot circle applies to position matching, not to point IoU")
     predicted = tree_ids(cloud[field])
     if not positions:  # the cheap checks of the reference before any height is computed
         ref_cloud = io.read(reference)
@@ -336,23 +358,49 @@ def evaluate_cloud(cloud, reference, *, field: str = "treeID", reference_field: 
         same = pair_points(cloud, ref_cloud, str(reference), labels=(predicted, ref_ids))
     # the positions a run's tree table gives: crown centroids on airborne data, stems on dense data
     pred = tree_table(cloud.xyz, _tree_heights(cloud), predicted, airborne=survey([cloud]).airborne)
-    pred_xy = np.column_stack([pred["x"], pred["y"]])
     if positions:
-        ref = read_positions(reference)
-        ref_xy = np.column_stack([ref["x"], ref["y"]])
-        result = match_positions(pred_xy, pred["height"], ref_xy, ref.get("height"), max_distance=max_distance,
-                                 max_height_diff=max_height_diff)
-        pred_rows, ref_rows = result["pairs"][:, 0], result["pairs"][:, 1]  # row indices
-        method = "positions"
-    else:
-        result = match_instances(predicted, ref_ids[same], min_iou=min_iou)
-        ref_table = tree_table(ref_cloud.xyz, _tree_heights(ref_cloud), ref_ids,
-                               airborne=survey([ref_cloud]).airborne)
-        ref_xy = np.column_stack([ref_table["x"], ref_table["y"]])
-        # pairs hold tree ids; table rows are in increasing id order
-        pred_rows = np.searchsorted(pred["treeID"], result["pairs"][:, 0])
-        ref_rows = np.searchsorted(ref_table["treeID"], result["pairs"][:, 1])
-        method = "instances"
+        return _match_lists(pred, read_positions(reference), max_distance, max_height_diff, plot)
+    pred_xy = np.column_stack([pred["x"], pred["y"]])
+    result = match_instances(predicted, ref_ids[same], min_iou=min_iou)
+    ref_table = tree_table(ref_cloud.xyz, _tree_heights(ref_cloud), ref_ids, airborne=survey([ref_cloud]).airborne)
+    ref_xy = np.column_stack([ref_table["x"], ref_table["y"]])
+    # pairs hold tree ids; table rows are in increasing id order
+    pred_rows = np.searchsorted(pred["treeID"], result["pairs"][:, 0])
+    ref_rows = np.searchsorted(ref_table["treeID"], result["pairs"][:, 1])
+    return _report("instances", result, pred_xy, ref_xy, pred_rows, ref_rows)
+
+
+def evaluate_tree_list(prediction, reference, *, max_distance: float = 2.0, max_height_diff: float | None = 3.0,
+                       plot: tuple[float, float, float] | None = None) -> dict:
+    """Score a list of trees (a CSV, :func:`is_tree_list`) against a reference list of stem positions.
+
+    The lists are matched as :func:`evaluate_cloud` matches positions; `plot` (centre x, centre y, radius)
+    leaves out the trees of either list outside that circle, as a fixed-area field plot counts them.
+    """
+    return _match_lists(read_positions(prediction), read_positions(reference), max_distance, max_height_diff, plot)
+
+
+def _match_lists(pred: dict, ref: dict, max_distance, max_height_diff, plot) -> dict:
+    pred_xy, ref_xy = (np.column_stack([t["x"], t["y"]]) for t in (pred, ref))
+    pred_h, ref_h = pred.get("height"), ref.get("height")
+    extra = {}
+    if plot is not None:
+        cx, cy, radius = plot
+        if not (np.isfinite([cx, cy]).all() and np.isfinite(radius) and radius > 0):
+            raise InvalidParameterError(f"evaluate: the plot needs a finite centre and a radius > 0, got {plot}")
+        inside = [np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) <= radius for xy in (pred_xy, ref_xy)]
+        extra = {"plot_radius": float(radius), "n_pred_outside": int((~inside[0]).sum()),
+                 "n_ref_outside": int((~inside[1]).sum())}
+        pred_xy, ref_xy = pred_xy[inside[0]], ref_xy[inside[1]]
+        pred_h = None if pred_h is None else pred_h[inside[0]]
+        ref_h = None if ref_h is None else ref_h[inside[1]]
+    result = match_positions(pred_xy, pred_h, ref_xy, ref_h, max_distance=max_distance,
+                             max_height_diff=max_height_diff)
+    result.update(extra)
+    return _report("positions", result, pred_xy, ref_xy, result["pairs"][:, 0], result["pairs"][:, 1])
+
+
+def _report(method: str, result: dict, pred_xy, ref_xy, pred_rows, ref_rows) -> dict:
     matched_pred = np.zeros(len(pred_xy), bool)
     matched_pred[pred_rows] = True
     matched_ref = np.zeros(len(ref_xy), bool)
