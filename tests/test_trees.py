@@ -425,6 +425,19 @@ def test_sparse_cloud_gets_chm_cells_of_its_point_spacing(caplog):
     assert len(warned) == 1 and "points per m²" in warned[0] and "CHM cells of" in warned[0]
 
 
+def test_a_tree_of_a_sparse_cloud_holds_three_points_or_more():
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 60, (3000, 2))  # 0.83 points per m²: 1 m² of crown would ask for 1 point
+    height = np.maximum(12.0 - 0.5 * np.hypot(*(xy - 30.0).T), 0.0)
+    cloud = PointCloud(np.column_stack([xy, height]), {"classification": np.where(height > 0, 1, 2).astype(np.uint8)})
+    _, table, info = segment_trees(cloud, CHMSegmenter(), return_info=True)
+    assert info["min_tree_points"] == 3 and np.min(table["n_points"]) >= 3
+    _, every, _ = segment_trees(cloud, CHMSegmenter(min_crown_area=0), return_info=True)
+    assert np.min(every["n_points"]) < 3  # the crowns the floor leaves out
+    dropped = info["n_small_crown_points_dropped"]
+    assert dropped > 0 and np.sum(every["n_points"]) - np.sum(table["n_points"]) == dropped
+
+
 def test_airborne_crown_settings_are_reachable_under_the_default_method():
     from forestseg.products.config import load_config
 

@@ -43,9 +43,14 @@ def run_facts(derived: dict, resolved: dict, layers, skipped: dict, counts: dict
              "raster cell": f"{resolved['raster']['cell']:g} m"}
     small = int((counts or {}).get("small_crown_points", 0))
     if small:
+        from ..trees.chm import MIN_TREE_POINTS, min_tree_points
+
         area = resolved["trees"].get("min_crown_area")
-        facts["small crowns"] = (f"{small:,} points in crowns too small for a tree (fewer points than "
-                                 f"trees.min_crown_area = {area:g} m² at {density} points/m²) are in no tree")
+        fewest = min_tree_points(area, float(derived.get("density_per_m2", 0.0)))
+        why = (f"trees.min_crown_area = {area:g} m² at {density} points/m²" if fewest > MIN_TREE_POINTS
+               else "the fewest that outline a crown")
+        facts["small crowns"] = (f"{small:,} points in crowns too small for a tree (fewer than {fewest:,} points: "
+                                 f"{why}) are in no tree")
     for stage, why in skipped.items():
         if stage != "layers":
             facts[f"{stage} skipped"] = why

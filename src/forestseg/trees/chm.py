@@ -419,6 +419,18 @@ DENSE_SETTINGS = dict(window=None, smoothing=0.0, fill_passes=2, min_dynamic=0.7
 #: crown_reassign: a point weighs this many of the tops nearest to it in plan
 REASSIGN_TOPS = 8
 
+#: The fewest points of a tree when min_crown_area is set: one or two returns have no crown outline (area and
+#: diameter 0), which the area's own count allows below 2 points per m².
+MIN_TREE_POINTS = 3
+
+
+def min_tree_points(min_crown_area: float, points_per_m2: float) -> int:
+    """The fewest points a tree holds: `min_crown_area` (m²) at the cloud's density, at least
+    :data:`MIN_TREE_POINTS`; every crown (1) when `min_crown_area` is 0."""
+    if min_crown_area <= 0:
+        return 1
+    return max(int(np.ceil(min_crown_area * points_per_m2)), MIN_TREE_POINTS)
+
 
 def reassign_to_nearer_tops(xy: np.ndarray, height: np.ndarray, labels: np.ndarray, top_xyh: np.ndarray,
                             ratio: float) -> np.ndarray:
@@ -540,7 +552,7 @@ class CHMSegmenter(Configurable):
               "not noise) belong to the crown above them: its stem and low branches (grass below it does not); "
               "false: they stay no tree", unit="m", low=0, off_ok=True),
         Param("min_crown_area", float, 1.0, "a tree holding fewer points than the cloud's points per m² times "
-              "this area is no tree (its points stay no tree); 0: every crown", unit="m²", low=0),
+              "this area, or fewer than 3, is no tree (its points stay no tree); 0: every crown", unit="m²", low=0),
         Param("crown_gap", float, 2.5, "a crown's points below a vertical gap of more than this are the "
               "understorey under it, not the tree; false: every point of its cells", unit="m", low=0,
               low_open=True, off_ok=True),
@@ -598,7 +610,7 @@ class CHMSegmenter(Configurable):
             top_h = chm[tops[:, 0], tops[:, 1]]
             tops = tops[top_dynamics(chm, tops) >= np.maximum(self.min_dynamic, self.relative_dynamic * top_h)]
         crown_of = self._crown_points(ctx, veg, tops, chm, raw, origin, cell)
-        min_points = max(int(np.ceil(self.min_crown_area * ctx.info.get("points_per_m2", 0.0))), 1)
+        min_points = min_tree_points(self.min_crown_area, ctx.info.get("points_per_m2", 0.0))
         # per top, its understorey included
         small = np.bincount(crown_of, minlength=len(tops) + 1)[1:len(tops) + 1] < min_points
         n_small = int(small.sum())
