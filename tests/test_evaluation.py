@@ -196,6 +196,23 @@ def test_read_positions_aliases_case_and_optional_height(tmp_path):
     np.testing.assert_array_equal(read_positions(path)["height"], [17.5])
 
 
+@pytest.mark.parametrize("text", [
+    "\ufeffTree;X;Y;Ht\n1;500010,5;4000020,25;17,5\n2;500011;4000021;\n",  # a spreadsheet's export: BOM, ; and ,
+    "Tree\tX\tY\tHt\n1\t500010.5\t4000020.25\t17.5\n\n2\t500011\t4000021\t\n",
+    "tree x y ht\n1 500010.5 4000020.25 17.5\n2 500011 4000021 nan\n",
+])
+def test_read_positions_as_spreadsheets_and_field_software_write_them(tmp_path, text):
+    from forestseg.evaluation.matching import is_tree_list, read_positions
+
+    path = tmp_path / "field.csv"
+    path.write_text(text, encoding="utf-8")
+    found = read_positions(path)
+    np.testing.assert_array_equal(found["x"], [500010.5, 500011.0])
+    np.testing.assert_array_equal(found["y"], [4000020.25, 4000021.0])
+    np.testing.assert_array_equal(found["height"], [17.5, np.nan])
+    assert is_tree_list(path)
+
+
 @pytest.mark.parametrize("text, message", [
     ("", "no rows"),
     ("x,y\n", "no rows"),

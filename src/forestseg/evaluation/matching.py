@@ -235,28 +235,47 @@ _POSITION_COLUMNS = {"x": ("x", "stem_x", "field_xpj", "easting"), "y": ("y", "s
                      "height": ("height", "height_m", "ht", "h", "th", "tree_height")}  # stem_*, height_m: trees.csv
 
 
+def _csv_rows(path, header_only: bool = False) -> tuple[list[str], list[list[str]]]:
+    """The header (names stripped) and rows of a CSV as spreadsheets write them: comma, semicolon (then a
+    decimal comma is read as a point), tab or blank separated, with or without a UTF-8 byte order mark."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8-sig") as handle:
+        first = handle.readline()
+        delimiter = next((d for d in (",", ";", "\t") if d in first), None)
+        rest = [] if header_only else handle.read().splitlines()
+    lines = [first.rstrip("\r\n")] + [line for line in rest if line.strip()]
+    if delimiter is None:
+        table = [line.split() for line in lines]
+    else:
+        table = list(csv.reader(lines, delimiter=delimiter))
+    if delimiter == ";":
+        table = [table[0]] + [[v.replace(",", ".") for v in row] for row in table[1:]]
+    return [c.strip() for c in table[0]], table[1:]
+
+
 def read_positions(path) -> dict:
     """Stem positions from a CSV with x, y (or Field_Xpj/Easting...) and optionally height columns."""
-    import csv
     from pathlib import Path
 
     path = Path(path)
     try:
-        with open(path, newline="") as handle:
-            rows = list(csv.DictReader(handle))
+        header, rows = _csv_rows(path)
     except (OSError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: cannot read the positions CSV ({error})") from None
     if not rows:
         raise InputError(f"{path}: the positions CSV has no rows")
-    columns = {c.lower(): c for c in rows[0]}
+    columns = {c.lower(): i for i, c in enumerate(header)}
     found = {}
     for name, aliases in _POSITION_COLUMNS.items():
-        column = next((columns[a] for a in aliases if a in columns), None)
-        if column is None and name != "height":
+        key = next((a for a in aliases if a in columns), None)
+        if key is None and name != "height":
             raise InputError(f"{path}: no {name} column (looked for {', '.join(aliases)})")
-        if column is not None:
+        if key is not None:
+            column, at = header[columns[key]], columns[key]
+            cells = [row[at].strip() if at < len(row) else "" for row in rows]
             try:
-                found[name] = np.array([float(r[column]) if r[column].strip() else np.nan for r in rows])  # empty: missing
+                found[name] = np.array([float(v) if v else np.nan for v in cells])  # empty: missing
             except ValueError:
                 raise InputError(f"{path}: column {column!r} is not numeric") from None
             if name != "height" and not np.isfinite(found[name]).all():
@@ -269,14 +288,11 @@ def is_tree_list(path) -> bool:
     """Whether a CSV is a list of trees (one row per tree) rather than a point cloud as text: its header names
     x and y columns that :func:`read_positions` knows, and a tree height or no z column (forestseg's
     ``trees.csv``, a field inventory, another program's tree map)."""
-    import csv
-
     try:
-        with open(path, newline="") as handle:
-            header = next(csv.reader(handle), [])
+        header, _ = _csv_rows(path, header_only=True)
     except (OSError, UnicodeDecodeError):
         return False
-    names = {c.strip().lower() for c in header}
+    names = {c.lower() for c in header}
     has = {key: any(a in names for a in aliases) for key, aliases in _POSITION_COLUMNS.items()}
     return has["x"] and has["y"] and (has["height"] or "z" not in names)
 
