@@ -157,6 +157,20 @@ def test_text_with_header_and_ascii_ply(tmp_path):
     assert ply.xyz.tolist() == [[0, 1, 2], [3, 4, 5]] and ply["label"].tolist() == [5, 6]
 
 
+@pytest.mark.parametrize("name, text, fields", [
+    ("cc.txt", "//X,Y,Z,Intensity\n1,2,3,10\n4,5,6,20\n", {"Intensity": [10, 20]}),  # CloudCompare's titles
+    ("excel.csv", "\ufeffx;y;z;treeID\n1;2;3;7\n4;5;6;8\n", {"treeID": [7, 8]}),  # a byte order mark
+    ("scan.pts", "2\n1 2 3 -5 10 20 30\n4 5 6 7 40 50 60\n",  # Leica PTS: the count, then x y z i r g b
+     {"intensity": [-5, 7], "red": [10, 40], "green": [20, 50], "blue": [30, 60]}),
+    ("plain.pts", "2\n1 2 3\n4 5 6\n", {}),
+])
+def test_text_as_other_programs_write_it(tmp_path, name, text, fields):
+    (tmp_path / name).write_text(text, encoding="utf-8")
+    cloud = io.read(tmp_path / name)
+    assert cloud.xyz.tolist() == [[1, 2, 3], [4, 5, 6]]
+    assert {k: cloud[k].tolist() for k in cloud.attrs} == fields
+
+
 def _las_files():
     root = shared_data()
     return sorted(glob.glob(str(root / "**" / "*.la[sz]"), recursive=True))

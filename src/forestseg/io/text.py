@@ -36,14 +36,26 @@ def _unique(names: list[str], path) -> list[str]:
     return out
 
 
+#: Leica PTS columns after x y z (CloudCompare reads them so): intensity, then the colour when present.
+PTS_FIELDS = {4: ["intensity"], 7: ["intensity", "red", "green", "blue"]}
+
+
 def read_text(path: Path) -> PointCloud:
-    with open(path, "r", errors="replace") as handle:
+    with open(path, "r", errors="replace", encoding="utf-8-sig") as handle:  # a spreadsheet's byte order mark
         first = handle.readline()
+        second = handle.readline() if len(first.split()) == 1 else ""
     delimiter = "," if "," in first else (";" if ";" in first else None)
     tokens = [t.strip() for t in (first.split(delimiter) if delimiter else first.split())]
-    has_names = bool(tokens) and not all(_is_number(t) for t in tokens if t)
+    if tokens and tokens[0].startswith(("//", "#")):  # CloudCompare's "//X,Y,Z,..." column titles
+        tokens[0] = tokens[0].lstrip("/#").strip()
+    # a PTS file opens with its point count on a line of its own
+    count_line = len(tokens) == 1 and tokens[0].isdigit() and len(second.split()) >= 3
+    has_names = bool(tokens) and not count_line and not all(_is_number(t) for t in tokens if t)
+    if count_line:
+        delimiter = "," if "," in second else (";" if ";" in second else None)
     try:
-        data = np.loadtxt(path, delimiter=delimiter, skiprows=int(has_names), ndmin=2, dtype=np.float64)
+        data = np.loadtxt(path, delimiter=delimiter, skiprows=int(has_names or count_line), ndmin=2,
+                          dtype=np.float64, encoding="utf-8-sig")
     except ValueError as error:
         raise InputError(f"{path}: not a point-cloud text file ({str(error).splitlines()[0]})") from None
     if data.size == 0:
@@ -57,6 +69,8 @@ def read_text(path: Path) -> PointCloud:
         if len(names) != data.shape[1]:  # a column without a name, or a name without a column
             raise InputError(f"{path}: the header names {len(names)} columns, the rows have {data.shape[1]}")
         names = _unique(names, path)
+    elif Path(path).suffix.lower() == ".pts" and data.shape[1] in PTS_FIELDS:
+        names = ["x", "y", "z"] + PTS_FIELDS[data.shape[1]]
     else:
         names = ["x", "y", "z"] + [f"field_{i}" for i in range(3, data.shape[1])]
     attrs = {name: data[:, i].copy() for i, name in enumerate(names) if i >= 3}
