@@ -256,6 +256,23 @@ def test_tiled_work_folder_removed_after_success_unless_kept(plot, tmp_path, cap
     assert len(list(kept.glob(".forestseg-features-*/manifest.json"))) == 1
 
 
+def test_tiled_trees_command_writes_the_table_of_the_trees_in_its_clouds(plot, tmp_path, capsys):
+    import csv
+
+    out, table = tmp_path / "t.laz", tmp_path / "t.csv"
+    assert main(["trees", str(plot), "-o", str(out), "--method", "chm", "--tile-size", "15", "--workers", "1",
+                 "--trees-csv", str(table), "-q"]) == 0
+    las = laspy.read(out)
+    ids, height = np.asarray(las["treeID"]), np.asarray(las["HeightAboveGround"], np.float64)
+    found, counts = np.unique(ids[ids > 0], return_counts=True)
+    rows = list(csv.DictReader(table.open()))
+    assert [int(r["treeID"]) for r in rows] == found.tolist()  # every tree of the clouds, once, in id order
+    assert [int(r["n_points"]) for r in rows] == counts.tolist()
+    tallest = np.maximum.reduceat(height[ids > 0][np.argsort(ids[ids > 0], kind="stable")],
+                                  np.r_[0, np.cumsum(counts)[:-1]])
+    np.testing.assert_allclose([float(r["height_m"]) for r in rows], tallest, atol=0.006)
+
+
 def test_every_command_writes_settings_that_run_accepts(plot, tmp_path):
     import tomllib
 

@@ -128,15 +128,31 @@ def test_a_tiled_run_keeps_lidrs_tree_ids(lidr_plot, tmp_path, capsys):
     assert (str(las.header.version), las.point_format.id) == ("1.2", 1) and las["treeID"].dtype == np.int32
 
 
-def test_trees_keeps_the_input_field_with_one_warning(lidr_plot, tmp_path, capsys):
+@pytest.mark.parametrize("tiles", [[], ["--tile-size", "20", "--workers", "1"]], ids=["in-memory", "tiled"])
+def test_trees_keeps_the_input_field_with_one_warning(lidr_plot, tmp_path, capsys, tiles):
     path, tree_id, _ = lidr_plot
     out = tmp_path / "trees.laz"
-    assert main(["trees", str(path), "-o", str(out), "--method", "chm", "-q"]) == 0
+    assert main(["trees", str(path), "-o", str(out), "--method", "chm", "-q", *tiles]) == 0
     warnings = [line for line in capsys.readouterr().err.splitlines() if "treeID_input" in line]
     assert len(warnings) == 1
     las = laspy.read(out)
     np.testing.assert_array_equal(las["treeID_input"], tree_id)
     assert (str(las.header.version), las.point_format.id) == ("1.2", 1)
+
+
+def test_tiled_features_keep_the_input_fields_of_their_names_with_one_warning(tmp_path, capsys):
+    cloud, _ = make_plot(seed=4, density=40)
+    user = np.arange(len(cloud), dtype=np.float64) % 5  # another program's "linearity" and "planarity"
+    path = io.write(cloud.with_fields(linearity=user, planarity=-user), tmp_path / "plot.laz")
+    out = tmp_path / "f.laz"
+    assert main(["features", str(path), "-o", str(out), "--radius", "0.7", "--tile-size", "15", "--workers", "1",
+                 "-q"]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "_input" in line]
+    assert len(warnings) == 1 and "fields planarity, linearity are kept" in warnings[0]
+    las = laspy.read(out)
+    np.testing.assert_array_equal(las["linearity_input"], user)
+    np.testing.assert_array_equal(las["planarity_input"], -user)
+    assert np.nanmax(np.asarray(las["linearity"])) <= 1.0  # forestseg's own, in [0, 1]
 
 
 def test_a_field_forestseg_leaves_as_it_was_is_not_doubled(tmp_path):

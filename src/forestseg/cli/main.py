@@ -178,17 +178,20 @@ def cmd_features(args):
     names, args.radius = given.get("features", list(PAPER_FEATURES)), given.get("radius", AUTO)
     args.dtype = given.get("dtype", FEATURE_DTYPE.default)
     if _tiling_requested(args):
-        from ..stages import FeaturesStage
+        from ..core.fields import InputFieldsKept
         from ..engine.tiling import run_tiled
+        from ..products.run import kept_fields
+        from ..stages import FeaturesStage
 
         inputs, outputs = _tiled_outputs(args)
         settings = [_params_path(o) for o in outputs]
         with _writing([*outputs, *settings], inputs):
             _files_radius(args, inputs)
+            kept = InputFieldsKept(kept_fields(inputs, names, "features"))
             summary = run_tiled(FeaturesStage(args.radius, tuple(names), dtype=args.dtype), inputs, outputs,
                                 tile_size=args.tile_size,
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
-                                worker_timeout=args.worker_timeout)
+                                worker_timeout=args.worker_timeout, finish=lambda: kept)
             _write_tiled_params(args, inputs, outputs, {"features": {"radius": args.radius, "features": names,
                                                                       "dtype": args.dtype}}, summary)
         _done_tiles(args, summary)
@@ -270,25 +273,37 @@ def _report_layers(args, result):
 def cmd_trees(args):
     algorithm = _method_algorithm(args, "trees")
     if _tiling_requested(args):
+        import tempfile
+
+        from ..core.fields import InputFieldsKept
         from ..engine.tiling import run_tiled
-        from ..products.run import survey_files
+        from ..products.run import kept_fields, survey_files
+        from ..products.tiled import TreeSpool
         from ..stages import TreesStage
 
         inputs, outputs = _tiled_outputs(args)
-        if args.trees_csv:
-            raise InvalidParameterError("trees: --trees-csv is not available for tiled runs yet")
+        trees_csv = Path(args.trees_csv) if args.trees_csv else None
         settings = [_params_path(o) for o in outputs]
-        with _writing([*outputs, *settings], inputs):
+        with _writing([*outputs, *settings, trees_csv], inputs), tempfile.TemporaryDirectory() as spooled:
             decided = survey_files(inputs, args.platform or "auto")  # one platform for every tile
-            small = 0
+            small, spool = 0, TreeSpool(Path(spooled))
+            # the input's heights are the ones the trees use: only its tree ids need a copy
+            kept = InputFieldsKept(kept_fields(inputs, ["treeID"], "trees"))
 
-            def count_small(name, products, offset):
+            def gather(name, products, offset):
                 nonlocal small
-                small += (products or {}).get("small_crown_points", 0)
+                products = products or {}
+                small += products.get("small_crown_points", 0)
+                rows = products.get("trees")
+                if trees_csv is not None and rows is not None and len(rows["treeID"]):
+                    spool.add({**rows, "treeID": np.asarray(rows["treeID"], np.int64) + offset}, {})
 
             summary = run_tiled(TreesStage(algorithm, decided), inputs, outputs, tile_size=args.tile_size,
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
-                                quiet=args.quiet, worker_timeout=args.worker_timeout, on_products=count_small)
+                                quiet=args.quiet, worker_timeout=args.worker_timeout, on_products=gather,
+                                finish=lambda: kept)
+            if trees_csv is not None:
+                spool.write_csv(trees_csv, summary["ids"].get("treeID", []))
             if small:
                 log.info("trees: %d points in crowns too small for a tree are in none", small)
             _write_tiled_params(args, inputs, outputs, {"trees": {"method": args.method, **algorithm.params()}},

@@ -52,3 +52,22 @@ def settle_inputs(cloud: PointCloud, copies: dict, command: str) -> PointCloud:
             continue
         log.warning("%s: the input's field %s is kept as %s (forestseg writes its own %s)", command, name, kept, name)
     return PointCloud(cloud.xyz, attrs, cloud.header, cloud.source)
+
+
+class InputFieldsKept:
+    """How a tiled command writes its outputs (``finish`` of :func:`forestseg.engine.tiling.run_tiled`): per
+    input file, {field: NAME_input} of its fields the command writes too, kept before the command's values go
+    on the chunk, as :func:`stash_inputs` keeps them in memory. A tile sees only its part of a file, so the
+    copy is kept whether or not the values change."""
+
+    def __init__(self, kept: list[dict]):
+        self.kept = kept
+
+    def chunk(self, file_index: int, chunk: PointCloud, values: dict) -> PointCloud:
+        kept = self.kept[file_index]
+        if kept:
+            chunk = chunk.with_fields(**{new: np.asarray(chunk.attrs[old]) for old, new in kept.items()})
+        return chunk.with_fields(**values)
+
+    def result(self) -> None:
+        return None

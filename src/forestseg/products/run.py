@@ -629,9 +629,9 @@ def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: 
                  IsolatedOutliers())["survey"]
 
 
-def kept_fields(paths, names) -> list[dict]:
-    """Per LAS file of `paths`, {field: NAME_input} for its fields among `names`; one warning line per such
-    field, naming the files (or how many) that hold it."""
+def kept_fields(paths, names, command: str = "run") -> list[dict]:
+    """Per LAS file of `paths`, {field: NAME_input} for its fields among `names`; one warning line per set of
+    files holding such fields, naming the fields and the files (or how many)."""
     import laspy
 
     kept = []
@@ -639,10 +639,16 @@ def kept_fields(paths, names) -> list[dict]:
         with laspy.open(path) as reader:
             present = set(reader.header.point_format.dimension_names)
         kept.append({n: n + INPUT_SUFFIX for n in names if n in present})
+    by_files: dict[tuple, list] = {}
     for name in names:
-        holding = [Path(p).name for p, k in zip(paths, kept) if name in k]
+        holding = tuple(Path(p).name for p, k in zip(paths, kept) if name in k)
         if holding:
-            where = ", ".join(holding) if len(holding) <= 3 else f"{len(holding)} of {len(paths)} inputs"
-            log.warning("run: the input's field %s is kept as %s%s (forestseg writes its own %s): %s", name, name,
-                        INPUT_SUFFIX, name, where)
+            by_files.setdefault(holding, []).append(name)
+    for holding, fields in by_files.items():
+        where = ", ".join(holding) if len(holding) <= 3 else f"{len(holding)} of {len(paths)} inputs"
+        if len(fields) == 1:
+            what = f"field {fields[0]} is kept as {fields[0]}{INPUT_SUFFIX} (forestseg writes its own {fields[0]})"
+        else:
+            what = f"fields {', '.join(fields)} are kept as NAME{INPUT_SUFFIX} (forestseg writes its own)"
+        log.warning("%s: the input's %s: %s", command, what, where)
     return kept

@@ -328,29 +328,34 @@ class TreeSpool:
             return empty_tree_table(SUMMARY_COLUMNS)
         return _made_dense({k: np.concatenate([s[k] for s in self.summary]) for k in self.summary[0]}, dense)
 
+    def written(self, dense):
+        """(the written columns, the crowns) of each tile's trees with the dense ids; one empty part when no
+        tile holds a tree."""
+        empty = True
+        for rows, crowns in self.parts(np.asarray(dense, dtype=np.int64)):
+            if len(rows["treeID"]) or crowns:
+                empty = False
+                yield written_trees(rounded_table(rows)), crowns
+        if empty:
+            yield written_trees(empty_tree_table()), {}
+
     def write(self, work: Path, dense, crs) -> dict:
         """trees.csv and trees.gpkg, a tile at a time, as :func:`forestseg.products.run.write_trees` writes
         them; returns the summary columns of the trees written (ids 1..N, rounded like the files)."""
-        dense = np.asarray(dense, dtype=np.int64)
         with GeoPackageWriter(work / "trees.gpkg", crs) as gpkg:
             def written_parts():
-                empty = True
-                for rows, crowns in self.parts(dense):
-                    if not len(rows["treeID"]) and not crowns:
-                        continue
-                    written = written_trees(rounded_table(rows))
+                for written, crowns in self.written(dense):
                     gpkg.append("trees", {"geometry": stem_positions(written), **written})
                     if crowns:
                         gpkg.append("crowns", crowns)
-                    empty = False
-                    yield written
-                if empty:
-                    written = written_trees(empty_tree_table())
-                    gpkg.append("trees", {"geometry": stem_positions(written), **written})
                     yield written
 
             io.write_table_parts_csv(written_parts(), work / "trees.csv")
-        return rounded_table(self.summary_table(dense))
+        return rounded_table(self.summary_table(np.asarray(dense, dtype=np.int64)))
+
+    def write_csv(self, path: Path, dense) -> None:
+        """The tree table alone (``forestseg trees --trees-csv`` over tiles), a tile at a time."""
+        io.write_table_parts_csv((written for written, _ in self.written(dense)), path)
 
 
 class _Products:

@@ -174,9 +174,11 @@ class TreesStage(ConfigurableStage):
             cloud = cloud.with_fields(classification=cloud.attrs[self.class_field])
         try:
             labelled, table, info = segment_trees(cloud, self.algorithm, return_info=True, survey=self.survey)
-        except EmptyCloudError:  # a tile with no vegetation
+        except EmptyCloudError:  # a tile of noise alone: no tree, and no ground to measure heights from
             index = np.flatnonzero(owned)
-            return TileOutput(index, {"treeID": np.zeros(len(index), np.int32)}, np.full(len(index), 2, np.uint8))
+            return TileOutput(index, {"treeID": np.zeros(len(index), np.int32),
+                                      "HeightAboveGround": np.full(len(index), np.nan, np.float32)},
+                              np.full(len(index), 2, np.uint8))
         label = labelled["treeID"]
         x0, y0, x1, y1 = core
         ax, ay = table["apex_x"], table["apex_y"]
@@ -190,7 +192,8 @@ class TreesStage(ConfigurableStage):
         rows = {k: np.asarray(v)[anchored] for k, v in table.items()}
         rows["treeID"] = np.arange(1, int(anchored.sum()) + 1, dtype=np.asarray(table["treeID"]).dtype)
         small = int(np.count_nonzero(owned[info.get("small_crown_points", [])]))
-        return TileOutput(index, {"treeID": tree}, priority, int(anchored.sum()),
+        height = np.asarray(labelled["HeightAboveGround"], np.float32)[index]  # written as the in-memory verb does
+        return TileOutput(index, {"treeID": tree, "HeightAboveGround": height}, priority, int(anchored.sum()),
                           {"trees": rows, "small_crown_points": small})
 
     def __init__(self, *args, **kwargs):
