@@ -155,6 +155,22 @@ def test_tiled_features_keep_the_input_fields_of_their_names_with_one_warning(tm
     assert np.nanmax(np.asarray(las["linearity"])) <= 1.0  # forestseg's own, in [0, 1]
 
 
+@pytest.mark.parametrize("tiles", [[], ["--tile-size", "15", "--workers", "1"]], ids=["in-memory", "tiled"])
+def test_layers_keep_the_files_classes_and_fields(tmp_path, capsys, tiles):
+    cloud, _ = make_plot(seed=4, density=40)
+    vendor = np.where(np.asarray(cloud["classification"]) == 2, 0, 5).astype(np.uint8)  # no class 2: CSF runs
+    user = np.arange(len(cloud), dtype=np.float64) % 5  # another program's "linearity"
+    path = io.write(cloud.with_fields(classification=vendor, linearity=user), tmp_path / "plot.laz")
+    out = tmp_path / "layers"
+    assert main(["layers", str(path), "-o", str(out), "--radius", "0.7", "-q", *tiles]) == 0
+    assert sum("linearity_input" in line for line in capsys.readouterr().err.splitlines()) == 1
+    las = laspy.read(out / "layers.laz")  # the same file in memory and over tiles
+    np.testing.assert_array_equal(las.classification, vendor)
+    np.testing.assert_array_equal(las["linearity_input"], user)
+    working = np.asarray(las["forestseg_class"])
+    assert (working == 2).mean() > 0.1 and set(np.unique(working[np.asarray(las["layer"]) > 0])) <= {3, 4, 5}
+
+
 def test_a_field_forestseg_leaves_as_it_was_is_not_doubled(tmp_path):
     from forestseg.core.cloud import PointCloud
     from forestseg.core.fields import settle_inputs, stash_inputs

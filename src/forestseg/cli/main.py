@@ -178,9 +178,8 @@ def cmd_features(args):
     names, args.radius = given.get("features", list(PAPER_FEATURES)), given.get("radius", AUTO)
     args.dtype = given.get("dtype", FEATURE_DTYPE.default)
     if _tiling_requested(args):
-        from ..core.fields import InputFieldsKept
+        from ..core.fields import InputFieldsKept, kept_fields
         from ..engine.tiling import run_tiled
-        from ..products.run import kept_fields
         from ..stages import FeaturesStage
 
         inputs, outputs = _tiled_outputs(args)
@@ -239,6 +238,8 @@ def cmd_layers(args):
         from ..engine.tiling import tiled_layers
 
         inputs, outputs = _tiled_outputs(args)
+        if len(inputs) == 1:  # the file of the in-memory command
+            outputs = [Path(args.output) / "layers.laz"]
         tables = [Path(args.output) / n for n in OUTPUT_FILES if n != "layers.laz"]
         with _writing([*outputs, *tables], inputs):
             _files_radius(args, inputs)
@@ -275,9 +276,9 @@ def cmd_trees(args):
     if _tiling_requested(args):
         import tempfile
 
-        from ..core.fields import InputFieldsKept
+        from ..core.fields import InputFieldsKept, kept_fields
         from ..engine.tiling import run_tiled
-        from ..products.run import kept_fields, survey_files
+        from ..products.run import survey_files
         from ..products.tiled import TreeSpool
         from ..stages import TreesStage
 

@@ -4,6 +4,7 @@ another tool's ``HeightAboveGround``) is kept as ``NAME_input`` when the command
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 
@@ -52,6 +53,31 @@ def settle_inputs(cloud: PointCloud, copies: dict, command: str) -> PointCloud:
             continue
         log.warning("%s: the input's field %s is kept as %s (forestseg writes its own %s)", command, name, kept, name)
     return PointCloud(cloud.xyz, attrs, cloud.header, cloud.source)
+
+
+def kept_fields(paths, names, command: str = "run") -> list[dict]:
+    """Per LAS file of `paths`, {field: NAME_input} for its fields among `names`; one warning line per set of
+    files holding such fields, naming the fields and the files (or how many)."""
+    import laspy
+
+    kept = []
+    for path in paths:
+        with laspy.open(path) as reader:
+            present = set(reader.header.point_format.dimension_names)
+        kept.append({n: n + INPUT_SUFFIX for n in names if n in present})
+    by_files: dict[tuple, list] = {}
+    for name in names:
+        holding = tuple(Path(p).name for p, k in zip(paths, kept) if name in k)
+        if holding:
+            by_files.setdefault(holding, []).append(name)
+    for holding, fields in by_files.items():
+        where = ", ".join(holding) if len(holding) <= 3 else f"{len(holding)} of {len(paths)} inputs"
+        if len(fields) == 1:
+            what = f"field {fields[0]} is kept as {fields[0]}{INPUT_SUFFIX} (forestseg writes its own {fields[0]})"
+        else:
+            what = f"fields {', '.join(fields)} are kept as NAME{INPUT_SUFFIX} (forestseg writes its own)"
+        log.warning("%s: the input's %s: %s", command, what, where)
+    return kept
 
 
 class InputFieldsKept:

@@ -869,10 +869,8 @@ def _scan_extent(files, chunk_size: int = CHUNK_POINTS) -> dict:
 
 
 def _layer_chunk(chunk: PointCloud, names, height_ref: str, lowest: float):
-    """(classification, height as float64, valid point indices, feature values on them) of an output chunk."""
-    from ..preprocessing import point_classes
-
-    cls = point_classes(chunk)
+    """(the working classes, height as float64, valid point indices, feature values on them) of an output chunk."""
+    cls = np.asarray(chunk.attrs["forestseg_class"])
     if height_ref == "lowest":
         height = chunk.xyz[:, 2] - lowest
     else:
@@ -895,10 +893,11 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
 
     Steps: one streaming pass over the inputs (exact minimum x / y, the vertical slices' origin; the lowest
     non-noise z; whether the files have ``HeightAboveGround``); :func:`run_tiled` with :class:`LayersStage`
-    writes one output per input with ``layer``, the height, the features, ``number_of_neighbors`` and
-    ``classification``; a streaming pass over the outputs sums the tables' accumulators
+    writes one output per input with ``layer``, the height, the features, ``number_of_neighbors`` and the
+    working classes (``forestseg_class``, the file's ``classification`` untouched); a streaming pass over the outputs sums the tables' accumulators
     (:class:`forestseg.layers.vegetation.LayerStats`, the code path of the untiled run); a last pass rewrites every
-    output (atomically) with ``density_class`` (and ASPRS classes 3 / 4 / 5 with ``asprs_classes``) while
+    output (atomically) with ``density_class`` and ``forestseg_class`` with its layers as ASPRS classes 3 / 4 / 5
+    (and the file's classification so with ``asprs_classes``) while
     summing the density table. ``out_dir`` (optional) receives the tables, figures, summary and config of
     :func:`forestseg.layers.vegetation.write_outputs`, without ``layers.laz`` (the outputs replace it).
 
@@ -926,8 +925,10 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
     """
     from ..core.errors import EmptyCloudError
     from ..features.geometric import feature_names
-    from ..layers.vegetation import (DENSITY_THRESHOLDS, MIN_NEIGHBORS, LayerStats, LayersResult, asprs_classification,
-                         check_params, profile_borders, write_outputs)
+    from ..preprocessing import point_classes
+    from ..core.fields import InputFieldsKept, kept_fields
+    from ..layers.vegetation import (DENSITY_THRESHOLDS, LAYER_FIELDS, MIN_NEIGHBORS, LayerStats, LayersResult,
+                                     asprs_classification, check_params, profile_borders, write_outputs)
 
     radius, width, min_points, heights = check_params(radius, width, min_points, heights, height_ref)
     if radius == AUTO:
@@ -942,9 +943,12 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
     extent = _scan_extent(files)
     margin = 0.0 if extent["all_hag"] else float(dtm_margin)
     stage = LayersStage(float(radius), names, tuple(heights), height_ref, float(extent["lowest"]), margin, n_jobs)
+    # a file's own heights are the ones used: only the other fields written need a copy
+    written = [*LAYER_FIELDS, *(["HeightAboveLowest"] if height_ref == "lowest" else []), *names]
+    kept = InputFieldsKept(kept_fields(paths, written, "layers"))
     summary = run_tiled(stage, paths, outputs, tile_size=tile_size, buffer=buffer, workers=workers,
                         scheduler=scheduler, work_dir=work_dir, retries=retries, quiet=quiet,
-                        worker_timeout=worker_timeout)
+                        worker_timeout=worker_timeout, finish=lambda: kept)
 
     stats = LayerStats(names, width, heights, extent["origin"])
     from ..core.outputs import staged
@@ -967,9 +971,10 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
                 cls, height, valid_idx, values = _layer_chunk(chunk, names, height_ref, extent["lowest"])
                 density_class = stats.point_density(chunk.xyz, cls, height)
                 stats.add_density(density_class, cls, height, valid_idx, values)
-                new = {"density_class": density_class}
-                if asprs_classes:
-                    new["classification"] = asprs_classification(cls, np.asarray(chunk.attrs["layer"]))
+                layer = np.asarray(chunk.attrs["layer"])
+                new = {"density_class": density_class, "forestseg_class": asprs_classification(cls, layer)}
+                if asprs_classes:  # the file's classes, not the working ones
+                    new["classification"] = asprs_classification(point_classes(chunk), layer)
                 yield chunk.with_fields(**new)
 
         io.write_las_chunks(chunks(), out)

@@ -49,6 +49,7 @@ import numpy as np
 
 from ..core import limits
 from ..core.cloud import PointCloud
+from ..core.fields import settle_inputs, stash_inputs
 from ..core.errors import EmptyCloudError, InvalidParameterError
 from ..core.params import AUTO, Param, check_values
 from ..features.geometric import COMMAND_RADIUS, compute_features, feature_names, feature_radius
@@ -129,6 +130,10 @@ log = logging.getLogger(__name__)
 def _log(quiet: bool, message: str) -> None:
     if not quiet:
         log.info("layers: %s", message)
+
+
+#: The per-point fields the layers add, beside the height and the features.
+LAYER_FIELDS = ("layer", "density_class", "forestseg_class")
 
 
 def _heights(cloud: PointCloud, height_ref: str, quiet: bool):
@@ -541,6 +546,8 @@ def vegetation_layers(cloud: PointCloud, radius=AUTO, width=0.5, min_points=AUTO
     names = feature_names(features)
     cloud.check()
     n = len(cloud)
+    # an input field of a name written here (another program's linearity) is kept as NAME_input
+    cloud, copies = stash_inputs(cloud, (*LAYER_FIELDS, "HeightAboveGround", "HeightAboveLowest", *names))
 
     cloud, height, height_field, cls, flagged = _heights(cloud, height_ref, quiet)
     n_veg = int(vegetation_mask(cls, height).sum())
@@ -590,7 +597,7 @@ def vegetation_layers(cloud: PointCloud, radius=AUTO, width=0.5, min_points=AUTO
         new[f] = full
     if asprs_classes:
         new["classification"] = asprs_classification(point_classes(cloud), layer)  # the file's, not the working ones
-    out_cloud = cloud.with_fields(**new)
+    out_cloud = settle_inputs(cloud.with_fields(**new), copies, "layers")
 
     params = {"radius": radius, "width": width, "min_points": min_points, "heights": list(heights),
               "height_ref": height_ref, "features": list(names), "asprs_classes": bool(asprs_classes),

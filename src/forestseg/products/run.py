@@ -31,7 +31,7 @@ from .. import io, report
 from ..core import limits
 from ..core import outputs as output_files
 from ..core.cloud import PointCloud
-from ..core.fields import INPUT_SUFFIX, settle_inputs, stash_inputs
+from ..core.fields import settle_inputs, stash_inputs
 from ..core.progress import Progress
 from ..features.geometric import feature_radius, kernel_threads, written_features
 from ..core.errors import EmptyCloudError, ForestsegError, InputError, InvalidParameterError
@@ -377,7 +377,7 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
         # the layers stage on the whole cloud as one region, the tables from its accumulators (as over tiles)
         lowest = lowest_z(cloud.xyz[:, 2], cls) if lc["height_ref"] == "lowest" else 0.0
         values = run_whole(layers_stage(resolved, lowest, kernel_threads()), cloud)
-        values.pop("classification")  # unchanged: the cloud has ground classes and heights
+        values.pop("forestseg_class")  # unchanged: the cloud has ground classes and heights
         cloud = cloud.with_fields(**values)
         stats = LayerStats(fc["features"], lc["width"], lc["heights"], tuple(cloud.xyz[:, :2].min(axis=0)))
         height = cloud.xyz[:, 2] - lowest if lc["height_ref"] == "lowest" else height
@@ -627,28 +627,3 @@ def survey_files(paths, platform=AUTO, use_existing: bool = True, chunk_points: 
     """The survey of LAS/LAZ files, streamed (as :func:`run_tiles` makes it before any tile runs)."""
     return scan_files(scan_inputs([Path(p) for p in paths]), chunk_points, platform, use_existing,
                  IsolatedOutliers())["survey"]
-
-
-def kept_fields(paths, names, command: str = "run") -> list[dict]:
-    """Per LAS file of `paths`, {field: NAME_input} for its fields among `names`; one warning line per set of
-    files holding such fields, naming the fields and the files (or how many)."""
-    import laspy
-
-    kept = []
-    for path in paths:
-        with laspy.open(path) as reader:
-            present = set(reader.header.point_format.dimension_names)
-        kept.append({n: n + INPUT_SUFFIX for n in names if n in present})
-    by_files: dict[tuple, list] = {}
-    for name in names:
-        holding = tuple(Path(p).name for p, k in zip(paths, kept) if name in k)
-        if holding:
-            by_files.setdefault(holding, []).append(name)
-    for holding, fields in by_files.items():
-        where = ", ".join(holding) if len(holding) <= 3 else f"{len(holding)} of {len(paths)} inputs"
-        if len(fields) == 1:
-            what = f"field {fields[0]} is kept as {fields[0]}{INPUT_SUFFIX} (forestseg writes its own {fields[0]})"
-        else:
-            what = f"fields {', '.join(fields)} are kept as NAME{INPUT_SUFFIX} (forestseg writes its own)"
-        log.warning("%s: the input's %s: %s", command, what, where)
-    return kept

@@ -27,6 +27,7 @@ import numpy as np
 from .. import io, report
 from ..core import outputs as output_files
 from ..core.errors import ForestsegError, InvalidParameterError
+from ..core.fields import kept_fields
 from ..core.progress import Progress
 from ..core.version import __version__
 from ..engine.tiling import TILING_PARAMS, check_tiling, cluster, default_tile_size, run_tiled, scan_inputs
@@ -44,7 +45,7 @@ from ..trees.columns import stem_positions, written_trees
 from .config import build
 from .run import (CHM_FILL_PASSES, DTM_MARGIN, PROFILE_POINTS, TILED_CLOUDS, apply_derived, check_not_all_noise,
                   check_out_dir, check_raster_bounds, classify_stage, coarse_cloth, derive_from_survey,
-                  derive_min_points, finish_folder, height_stage, inputs_name, kept_fields, layer_tables,
+                  derive_min_points, finish_folder, height_stage, inputs_name, layer_tables,
                   layers_result, layers_stage, rounded_table, scan_files, work_folder, written_fields)
 from .stand import area_of, cover_cells, internal_columns, write_stand
 from .summary import closing_summary, counted, run_facts
@@ -108,7 +109,6 @@ class RunTileStage:
         inner = inner[heights.index]
         owned = owned[inner]
         points = self.layers.run(region, owned, core)
-        points.values["forestseg_class"] = points.values.pop("classification")
         near = np.flatnonzero(_within(region.xyz, core, self.trees.buffer))
         trees = self.trees.run(region.subset(near), owned[near], core)
         trees.index = near[trees.index]

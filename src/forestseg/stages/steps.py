@@ -207,7 +207,7 @@ class LayersStage(ConfigurableStage):
 
     Per tile (and its buffer) it computes the height, the features on the vegetation points (neither ground,
     class 2, nor noise, 7 / 18), ``number_of_neighbors`` and the per-point ``layer``, and reports them for the
-    points the tile owns (with the working classes). The tables are summed from the assembled outputs by
+    points the tile owns (with the working classes, ``forestseg_class``). The tables are summed from the outputs by
     :func:`forestseg.engine.tiling.tiled_layers`.
 
     Height: ``height_ref="lowest"``: ``z - lowest`` (``lowest``: the lowest non-noise z of all inputs, found
@@ -274,8 +274,9 @@ class LayersStage(ConfigurableStage):
         index = np.flatnonzero(owned)
         layer = np.zeros(n, np.uint8)
         layer[near] = points.layer
+        # the working classes (ground, noise) apart from the file's classification, which stays the user's
         values = {"layer": layer[index], height_field: reported[index],
-                  "classification": np.asarray(cls)[index].astype(np.uint8)}
+                  "forestseg_class": np.asarray(cls)[index].astype(np.uint8)}
         for f in names:
             full = np.zeros(n, np.int32) if f == "number_of_neighbors" else np.full(n, np.nan)
             full[near[points.veg_idx]] = points.features[f]
