@@ -896,9 +896,8 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
     writes one output per input with ``layer``, the height, the features, ``number_of_neighbors`` and the
     working classes (``forestseg_class``, the file's ``classification`` untouched); a streaming pass over the
     outputs sums the tables' accumulators (:class:`forestseg.layers.vegetation.LayerStats`, the code path of the
-    untiled run); a last pass rewrites every
-    output (atomically) with ``density_class`` and ``forestseg_class`` with its layers as ASPRS classes 3 / 4 / 5
-    (and the file's classification so with ``asprs_classes``) while
+    untiled run); a last pass rewrites every output (atomically) with ``density_class`` and ``forestseg_class``
+    with its layers as ASPRS classes 3 / 4 / 5 (and the file's classification so with ``asprs_classes``) while
     summing the density table. ``out_dir`` (optional) receives the tables, figures, summary and config of
     :func:`forestseg.layers.vegetation.write_outputs`, without ``layers.laz`` (the outputs replace it).
 
