@@ -285,9 +285,11 @@ def cmd_trees(args):
         inputs, outputs = _tiled_outputs(args)
         trees_csv = Path(args.trees_csv) if args.trees_csv else None
         settings = [_params_path(o) for o in outputs]
-        with _writing([*outputs, *settings, trees_csv], inputs), tempfile.TemporaryDirectory() as spooled:
+        with _writing([*outputs, *settings, trees_csv], inputs), contextlib.ExitStack() as stack:
             decided = survey_files(inputs, args.platform or "auto")  # one platform for every tile
-            small, spool = 0, TreeSpool(Path(spooled))
+            small = 0
+            # the tiles' tree rows wait on disk, a tile at a time in memory
+            spool = TreeSpool(Path(stack.enter_context(tempfile.TemporaryDirectory()))) if trees_csv else None
             # the input's heights are the ones the trees use: only its tree ids need a copy
             kept = InputFieldsKept(kept_fields(inputs, ["treeID"], "trees"))
 
@@ -296,14 +298,14 @@ def cmd_trees(args):
                 products = products or {}
                 small += products.get("small_crown_points", 0)
                 rows = products.get("trees")
-                if trees_csv is not None and rows is not None and len(rows["treeID"]):
+                if spool is not None and rows is not None and len(rows["treeID"]):
                     spool.add({**rows, "treeID": np.asarray(rows["treeID"], np.int64) + offset}, {})
 
             summary = run_tiled(TreesStage(algorithm, decided), inputs, outputs, tile_size=args.tile_size,
                                 buffer=args.buffer, workers=args.workers, scheduler=args.scheduler,
                                 quiet=args.quiet, worker_timeout=args.worker_timeout, on_products=gather,
                                 finish=lambda: kept)
-            if trees_csv is not None:
+            if spool is not None:
                 spool.write_csv(trees_csv, summary["ids"].get("treeID", []))
             if small:
                 log.info("trees: %d points in crowns too small for a tree are in none", small)

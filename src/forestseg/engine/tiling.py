@@ -925,8 +925,8 @@ def tiled_layers(inputs, outputs, out_dir, radius, width=0.5, min_points=AUTO, h
     """
     from ..core.errors import EmptyCloudError
     from ..features.geometric import feature_names
-    from ..preprocessing import point_classes
     from ..core.fields import InputFieldsKept, kept_fields
+    from ..preprocessing import point_classes
     from ..layers.vegetation import (DENSITY_THRESHOLDS, LAYER_FIELDS, MIN_NEIGHBORS, LayerStats, LayersResult,
                                      asprs_classification, check_params, profile_borders, write_outputs)
 
