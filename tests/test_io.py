@@ -150,7 +150,7 @@ def test_nan_coordinates_and_unknown_fields(tmp_path):
 def test_text_with_header_and_ascii_ply(tmp_path):
     (tmp_path / "pts.csv").write_text("X,Y,Z,Intensity\n1,2,3,10\n4,5,6,20\n")
     cloud = io.read(tmp_path / "pts.csv")
-    assert cloud.xyz.tolist() == [[1, 2, 3], [4, 5, 6]] and cloud["Intensity"].tolist() == [10, 20]
+    assert cloud.xyz.tolist() == [[1, 2, 3], [4, 5, 6]] and cloud["intensity"].tolist() == [10, 20]
     (tmp_path / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
                                     "property float z\nproperty uchar label\nend_header\n0 1 2 5\n3 4 5 6\n")
     ply = io.read(tmp_path / "a.ply")
@@ -158,7 +158,7 @@ def test_text_with_header_and_ascii_ply(tmp_path):
 
 
 @pytest.mark.parametrize("name, text, fields", [
-    ("cc.txt", "//X,Y,Z,Intensity\n1,2,3,10\n4,5,6,20\n", {"Intensity": [10, 20]}),  # CloudCompare's titles
+    ("cc.txt", "//X,Y,Z,Intensity\n1,2,3,10\n4,5,6,20\n", {"intensity": [10, 20]}),  # CloudCompare's titles
     ("excel.csv", "\ufeffx;y;z;treeID\n1;2;3;7\n4;5;6;8\n", {"treeID": [7, 8]}),  # a byte order mark
     ("scan.pts", "2\n1 2 3 -5 10 20 30\n4 5 6 7 40 50 60\n",  # Leica PTS: the count, then x y z i r g b
      {"intensity": [-5, 7], "red": [10, 40], "green": [20, 50], "blue": [30, 60]}),
@@ -169,6 +169,25 @@ def test_text_as_other_programs_write_it(tmp_path, name, text, fields):
     cloud = io.read(tmp_path / name)
     assert cloud.xyz.tolist() == [[1, 2, 3], [4, 5, 6]]
     assert {k: cloud[k].tolist() for k in cloud.attrs} == fields
+
+
+def test_las_fields_under_other_programs_titles_are_read_as_las_fields(tmp_path):
+    # CloudCompare's ASCII export titles LAS's fields; its PLY export prefixes them with scalar_
+    (tmp_path / "cc.txt").write_text("//X,Y,Z,R,G,B,Classification,Return Number,Radius\n"
+                                     "1,2,3,10,20,30,2,1,0.5\n4,5,6,40,50,60,5,2,0.7\n")
+    cloud = io.read(tmp_path / "cc.txt")
+    assert {k: (v.dtype.name, v.tolist()) for k, v in cloud.attrs.items()} == {
+        "red": ("uint16", [10, 40]), "green": ("uint16", [20, 50]), "blue": ("uint16", [30, 60]),
+        "classification": ("uint8", [2, 5]), "return_number": ("uint8", [1, 2]), "Radius": ("float64", [0.5, 0.7])}
+    (tmp_path / "cc.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+                                     "property float z\nproperty float scalar_Classification\n"
+                                     "property float scalar_Intensity\nend_header\n0 1 2 2 100\n3 4 5 5 7.5\n")
+    ply = io.read(tmp_path / "cc.ply")
+    assert ply["classification"].dtype == np.uint8 and ply["classification"].tolist() == [2, 5]
+    assert ply["intensity"].tolist() == [100, 7.5]  # not whole: left as it is, for the writer to refuse
+    # a file holding both a field and another title of it keeps each
+    (tmp_path / "both.csv").write_text("x,y,z,classification,Classification\n1,2,3,2,5\n")
+    assert set(io.read(tmp_path / "both.csv").attrs) == {"classification", "Classification"}
 
 
 def _las_files():

@@ -7,6 +7,7 @@ import numpy as np
 
 from ..core.cloud import PointCloud
 from ..core.errors import InputError
+from .names import standard_fields
 
 
 _PLY_TYPES = {
@@ -83,7 +84,7 @@ def _parse_ply(path: Path) -> PointCloud:
     if not all(n in columns for n in "xyz"):
         raise InputError(f"{path}: PLY vertices lack x, y, z")
     xyz = np.column_stack([columns[n].astype(np.float64) for n in "xyz"])
-    attrs = {n: np.ascontiguousarray(v) for n, v in columns.items() if n not in ("x", "y", "z")}
+    attrs = standard_fields({n: np.ascontiguousarray(v) for n, v in columns.items() if n not in ("x", "y", "z")})
     return PointCloud(xyz, attrs, None, str(path))
 
 

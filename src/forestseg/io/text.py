@@ -8,6 +8,7 @@ import numpy as np
 
 from ..core.cloud import PointCloud
 from ..core.errors import InputError
+from .names import standard_fields
 
 
 def _is_number(token: str) -> bool:
@@ -73,7 +74,7 @@ def read_text(path: Path) -> PointCloud:
         names = ["x", "y", "z"] + PTS_FIELDS[data.shape[1]]
     else:
         names = ["x", "y", "z"] + [f"field_{i}" for i in range(3, data.shape[1])]
-    attrs = {name: data[:, i].copy() for i, name in enumerate(names) if i >= 3}
+    attrs = standard_fields({name: data[:, i].copy() for i, name in enumerate(names) if i >= 3})
     return PointCloud(data[:, :3], attrs, None, str(path))
 
 
