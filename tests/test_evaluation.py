@@ -296,3 +296,33 @@ def test_a_real_tree_map_matches_as_many_trees_as_a_matching_can():
     assert table["tp"] == most
     assert table["tp"] + table["fn"] == 62 and table["tp"] + table["fp"] == 73
     assert table["mean_distance"] < 1.0
+
+
+def test_a_stem_map_in_a_geopackage_reads_as_gdal_wrote_it(tmp_path):
+    import struct
+
+    raw = pytest.importorskip("pyogrio.raw")
+    from forestseg.evaluation.matching import evaluate_tree_list, is_tree_list, read_positions
+    from forestseg.gis.gpkg_points import read_gpkg_points
+
+    xs, ys = np.array([500010.5, 500011.0, 500020.0]), np.array([4000020.25, 4000021.0, 4000030.0])
+    wkb = np.array([struct.pack("<BI2d", 1, 1, x, y) for x, y in zip(xs, ys)], dtype=object)
+    path = tmp_path / "field.gpkg"
+    raw.write(path, wkb, [np.array([17.5, np.nan, 20.0]), np.array(["pine", "fir", "oak"], dtype=object)],
+              ["Ht", "species"], geometry_type="Point", crs="EPSG:32612", driver="GPKG", layer="stems")
+    layer = read_gpkg_points(path)
+    assert layer["species"].tolist() == ["pine", "fir", "oak"]
+    found = read_positions(path)
+    np.testing.assert_array_equal(found["x"], xs)
+    np.testing.assert_array_equal(found["y"], ys)
+    np.testing.assert_array_equal(found["height"], [17.5, np.nan, 20.0])
+    assert is_tree_list(path)
+    listed = tmp_path / "found.csv"
+    listed.write_text("x,y,height\n500010.6,4000020.2,17\n500025,4000030,20\n")
+    table = evaluate_tree_list(listed, path)["table"]
+    assert (table["tp"], table["fp"], table["fn"]) == (1, 1, 2)
+    raw.write(path, wkb, [np.arange(3.0)], ["n"], geometry_type="Point", crs="EPSG:32612", driver="GPKG", layer="other",
+              append=True)
+    with pytest.raises(InputError, match="several point layers"):
+        read_gpkg_points(path)
+    assert read_gpkg_points(path, "other")["n"].tolist() == [0, 1, 2]

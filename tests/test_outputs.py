@@ -90,6 +90,11 @@ def test_trees_csv_reads_back_as_positions(run_out, capsys):
     assert set(found) == {"x", "y", "height"} and len(found["x"]) >= 3
     assert main(["evaluate", str(run_out / "cloud.laz"), "--reference", str(run_out / "trees.csv")]) == 0
     assert '"f1": 1.0' in capsys.readouterr().out  # the run's own trees, found where the table says
+    # the GeoPackage's points are the same trees, as a prediction and as a reference
+    assert main(["evaluate", str(run_out / "trees.gpkg"), "--reference", str(run_out / "trees.csv")]) == 0
+    assert '"f1": 1.0' in capsys.readouterr().out
+    assert main(["evaluate", str(run_out / "cloud.laz"), "--reference", str(run_out / "trees.gpkg")]) == 0
+    assert '"f1": 1.0' in capsys.readouterr().out
 
 
 def test_every_written_table_follows_one_rounding_rule(run_out):

@@ -351,9 +351,9 @@ def _trees(args, out, trees_csv, algorithm):
 def cmd_evaluate(args):
     import json
 
-    from ..evaluation.matching import evaluate_cloud, evaluate_tree_list, is_tree_list
+    from ..evaluation.matching import TREE_LISTS, evaluate_cloud, evaluate_tree_list, is_tree_list
 
-    positions = args.positions or (Path(args.reference).suffix.lower() == ".csv" and not args.reference_field)
+    positions = args.positions or (Path(args.reference).suffix.lower() in TREE_LISTS and not args.reference_field)
     plot = None
     if args.plot_radius is not None or args.plot_center is not None:
         if args.plot_radius is None or args.plot_center is None:
@@ -362,7 +362,7 @@ def cmd_evaluate(args):
             raise InvalidParameterError("evaluate: --plot-center and --plot-radius apply to position matching "
                                         "(a stem CSV reference), not to point IoU")
         plot = (*args.plot_center, args.plot_radius)
-    tree_list = Path(args.prediction).suffix.lower() == ".csv" and is_tree_list(args.prediction)
+    tree_list = Path(args.prediction).suffix.lower() in TREE_LISTS and is_tree_list(args.prediction)
     if tree_list and not positions:
         raise InvalidParameterError(f"{args.prediction}: a list of trees is scored against stem positions "
                                     "(a CSV reference), not against the points of a reference cloud")
@@ -922,9 +922,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("evaluate", cmd_evaluate, "Score a segmentation against a reference (JSON on stdout).",
                 "forestseg evaluate trees.laz --reference stems.csv --table")
-    p.add_argument("prediction", help="segmented cloud (treeID), or a CSV list of trees (x, y[, height] columns, "
-                                      "as in trees.csv) to match to a stem CSV")
-    p.add_argument("--reference", required=True, help="reference cloud (with --reference-field) or stem CSV")
+    p.add_argument("prediction", help="segmented cloud (treeID), or a list of trees (a CSV of x, y[, height] "
+                                      "columns as trees.csv, or a GeoPackage of points) to match to stem positions")
+    p.add_argument("--reference", required=True,
+                   help="reference cloud (with --reference-field), or stem positions (a CSV, a GeoPackage of points)")
     p.add_argument("--field", default="treeID", help="tree id field of the prediction [treeID]")
     p.add_argument("--reference-field", help="tree id field of the reference cloud (FOR-instance, point IoU)")
     p.add_argument("--positions", action="store_true",

@@ -18,6 +18,7 @@ Undefined ratios (0 / 0, e.g. precision with no prediction) are reported as 0.0.
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 
@@ -33,7 +34,7 @@ coo_matrix = lazy_import("scipy.sparse", "coo_matrix")
 cKDTree = lazy_import("scipy.spatial", "cKDTree")
 
 __all__ = ["match_positions", "match_instances", "detection_scores", "evaluate_cloud", "evaluate_tree_list",
-           "is_tree_list", "pair_points", "read_positions", "tree_ids"]
+           "is_tree_list", "pair_points", "read_positions", "tree_ids", "TREE_LISTS"]
 
 log = logging.getLogger(__name__)
 
@@ -231,6 +232,9 @@ def match_instances(pred_ids, ref_ids, min_iou: float = 0.5, background: int = 0
 
 
 # ----------------------------------------------------------------------------------------------- files
+#: the files that hold one row per tree: stem maps, tree tables
+TREE_LISTS = (".csv", ".gpkg")
+
 _POSITION_COLUMNS = {"x": ("x", "stem_x", "field_xpj", "easting"), "y": ("y", "stem_y", "field_ypj", "northing"),
                      "height": ("height", "height_m", "ht", "h", "th", "tree_height")}  # stem_*, height_m: trees.csv
 
@@ -254,40 +258,53 @@ def _csv_rows(path, header_only: bool = False) -> tuple[list[str], list[list[str
     return [c.strip() for c in table[0]], table[1:]
 
 
-def read_positions(path) -> dict:
-    """Stem positions from a CSV with x, y (or Field_Xpj/Easting...) and optionally height columns."""
-    from pathlib import Path
+def _columns(path: Path) -> dict:
+    """Every column of a positions table by name: a CSV's cells as text (empty: missing), a GeoPackage point
+    layer's attributes with its geometry as ``x`` and ``y``."""
+    if path.suffix.lower() == ".gpkg":
+        from ..gis.gpkg_points import read_gpkg_points
 
-    path = Path(path)
+        return read_gpkg_points(path)
     try:
         header, rows = _csv_rows(path)
     except (OSError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: cannot read the positions CSV ({error})") from None
-    if not rows:
-        raise InputError(f"{path}: the positions CSV has no rows")
-    columns = {c.lower(): i for i, c in enumerate(header)}
+    return {name: [row[i].strip() if i < len(row) else "" for row in rows] for i, name in enumerate(header)}
+
+
+def read_positions(path) -> dict:
+    """Stem positions from a CSV with x, y (or Field_Xpj/Easting...) and optionally height columns, or from
+    the points of a GeoPackage layer (its height column likewise)."""
+    path = Path(path)
+    table = _columns(path)
+    if not table or not len(next(iter(table.values()))):
+        raise InputError(f"{path}: the positions table has no rows")
+    columns = {c.lower(): c for c in table}
     found = {}
     for name, aliases in _POSITION_COLUMNS.items():
         key = next((a for a in aliases if a in columns), None)
         if key is None and name != "height":
             raise InputError(f"{path}: no {name} column (looked for {', '.join(aliases)})")
         if key is not None:
-            column, at = header[columns[key]], columns[key]
-            cells = [row[at].strip() if at < len(row) else "" for row in rows]
+            column = columns[key]
             try:
-                found[name] = np.array([float(v) if v else np.nan for v in cells])  # empty: missing
-            except ValueError:
+                found[name] = np.array([np.nan if v is None or v == "" else float(v) for v in table[column]],
+                                       dtype=np.float64)  # empty: missing
+            except (TypeError, ValueError):
                 raise InputError(f"{path}: column {column!r} is not numeric") from None
             if name != "height" and not np.isfinite(found[name]).all():
-                row = int(np.flatnonzero(~np.isfinite(found[name]))[0]) + 2  # the header is line 1
-                raise InputError(f"{path}: line {row} has no {column} value")
+                row = int(np.flatnonzero(~np.isfinite(found[name]))[0])
+                where = f"feature {row + 1}" if path.suffix.lower() == ".gpkg" else f"line {row + 2}"  # header: 1
+                raise InputError(f"{path}: {where} has no {column} value")
     return found
 
 
 def is_tree_list(path) -> bool:
-    """Whether a CSV is a list of trees (one row per tree) rather than a point cloud as text: its header names
-    x and y columns that :func:`read_positions` knows, and a tree height or no z column (forestseg's
-    ``trees.csv``, a field inventory, another program's tree map)."""
+    """Whether a file is a list of trees (one row per tree) rather than a point cloud: a GeoPackage, or a CSV
+    whose header names x and y columns that :func:`read_positions` knows, and a tree height or no z column
+    (forestseg's ``trees.csv``, a field inventory, another program's tree map)."""
+    if Path(path).suffix.lower() == ".gpkg":
+        return True
     try:
         header, _ = _csv_rows(path, header_only=True)
     except (OSError, UnicodeDecodeError):

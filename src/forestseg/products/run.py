@@ -408,10 +408,10 @@ def _run_in_memory(inputs, out_dir, config, given, reference, overwrite, quiet, 
 
         evaluation = None
         if reference:
-            from ..evaluation.matching import evaluate_cloud
+            from ..evaluation.matching import TREE_LISTS, evaluate_cloud
 
             try:
-                evaluation = evaluate_cloud(cloud, reference, positions=Path(reference).suffix.lower() == ".csv")
+                evaluation = evaluate_cloud(cloud, reference, positions=Path(reference).suffix.lower() in TREE_LISTS)
             except ForestsegError as error:
                 if "treeID" not in cloud.attrs:
                     skipped["evaluation"] = str(error)
