@@ -80,6 +80,14 @@ def kept_fields(paths, names, command: str = "run") -> list[dict]:
     return kept
 
 
+def with_input_copies(chunk: PointCloud, kept: dict) -> PointCloud:
+    """`chunk` with a copy of each of its fields in `kept` under the copy's name ({field: NAME_input}, as
+    :func:`kept_fields` gives them per file), before a tiled command writes its own values over them."""
+    if not kept:
+        return chunk
+    return chunk.with_fields(**{new: np.asarray(chunk.attrs[old]) for old, new in kept.items()})
+
+
 class InputFieldsKept:
     """How a tiled command writes its outputs (``finish`` of :func:`forestseg.engine.tiling.run_tiled`): per
     input file, {field: NAME_input} of its fields the command writes too, kept before the command's values go
@@ -90,10 +98,7 @@ class InputFieldsKept:
         self.kept = kept
 
     def chunk(self, file_index: int, chunk: PointCloud, values: dict) -> PointCloud:
-        kept = self.kept[file_index]
-        if kept:
-            chunk = chunk.with_fields(**{new: np.asarray(chunk.attrs[old]) for old, new in kept.items()})
-        return chunk.with_fields(**values)
+        return with_input_copies(chunk, self.kept[file_index]).with_fields(**values)
 
     def result(self) -> None:
         return None

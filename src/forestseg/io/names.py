@@ -43,8 +43,10 @@ def standard_fields(attrs: dict) -> dict:
 
 
 def _in_type(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    if dtype.kind == "f" or values.dtype == dtype or not values.size:
-        return values.astype(dtype) if dtype.kind == "f" else values
+    if dtype.kind == "f":
+        return values.astype(dtype)
+    if values.dtype == dtype or not values.size:
+        return values
     info = np.iinfo(dtype)
     whole = np.isfinite(values).all() and (values == np.round(values)).all()
     if whole and values.min() >= info.min and values.max() <= info.max:

@@ -27,7 +27,7 @@ import numpy as np
 from .. import io, report
 from ..core import outputs as output_files
 from ..core.errors import ForestsegError, InvalidParameterError
-from ..core.fields import kept_fields
+from ..core.fields import kept_fields, with_input_copies
 from ..core.progress import Progress
 from ..core.version import __version__
 from ..engine.tiling import TILING_PARAMS, check_tiling, cluster, default_tile_size, run_tiled, scan_inputs
@@ -212,9 +212,7 @@ class RunFinish:
         self._reset()
 
     def chunk(self, file_index, chunk, values):
-        kept = self.kept[file_index]
-        if kept:
-            chunk = chunk.with_fields(**{new: np.asarray(chunk[old]) for old, new in kept.items()})
+        chunk = with_input_copies(chunk, self.kept[file_index])
         cls = np.asarray(values["forestseg_class"])
         height = np.asarray(values["HeightAboveGround"], dtype=np.float64)
         layer = np.asarray(values["layer"])
