@@ -140,6 +140,9 @@ def test_trees_keeps_the_input_field_with_one_warning(lidr_plot, tmp_path, capsy
     assert main(["trees", str(path), "-o", str(out), "--method", "chm", "-q", *tiles]) == 0
     warnings = [line for line in capsys.readouterr().err.splitlines() if "treeID_input" in line]
     assert len(warnings) == 1
+    # the same line in memory and over tiles, naming the file
+    assert warnings[0].endswith("trees: the input's field treeID is kept as treeID_input (forestseg writes its own "
+                                f"treeID): {path.name}")
     las = laspy.read(out)
     np.testing.assert_array_equal(las["treeID_input"], tree_id)
     assert (str(las.header.version), las.point_format.id) == ("1.2", 1)

@@ -51,7 +51,8 @@ def settle_inputs(cloud: PointCloud, copies: dict, command: str) -> PointCloud:
             attrs[name] = attrs.pop(kept) if name not in attrs else attrs[name]
             attrs.pop(kept, None)
             continue
-        log.warning("%s: the input's field %s is kept as %s (forestseg writes its own %s)", command, name, kept, name)
+        log.warning("%s: the input's field %s is kept as %s (forestseg writes its own %s): %s", command, name, kept,
+                    name, Path(cloud.source).name)
     return PointCloud(cloud.xyz, attrs, cloud.header, cloud.source)
 
 
