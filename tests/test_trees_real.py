@@ -182,6 +182,18 @@ def test_dense_scan_with_hidden_stems_takes_the_crowns_from_above():
     np.testing.assert_array_equal(out["treeID"], chm["treeID"])
     assert match_instances(out["treeID"], ref[keep])["f1"] >= 0.9
 
+
+def test_one_broad_crown_with_many_tops_over_its_one_stem_is_one_tree():
+    # aRchi Tree_1 as delivered (no ground): a leaf-off broadleaf whose branches give 9 CHM tops, 1 stem for
+    # them, fewer than min_stem_share; the stem reaches every top, so the stems are seen, not hidden
+    from forestseg import read
+
+    tree = read(str(shared_data("singletrees", "aRchi", "Tree_1_point_cloud.las")))
+    out, table, info = segment_trees(tree, GAESegmenter(), return_info=True)
+    assert info["stem_share"] < GAESegmenter().config()["min_stem_share"] and info["stem_reach"] == 1.0
+    assert "crowns" not in info and len(table["treeID"]) == 1  # the CHM's crowns: 6 trees
+    assert np.mean(out["treeID"] > 0) > 0.98
+
 def test_same_seed_same_trees_other_seed_runs_too():
     cloud, _ = make_plot(seed=3, size=15.0, density=400.0)
     cloud = _without_ids(cloud)

@@ -45,7 +45,7 @@ _GAE_PRESETS = {
                   lr=0.01, epochs=250, max_train_edges=2_000_000, partition="components", threshold=0.5,
                   edge_cost="gae", horizontal_weight=1.0, cost_floor=0.05, stem_seeds=False, max_stem_offset=3.0,
                   crown_ratio=0.35, join_distance=0.0, negatives="uniform", merge_tops=False,
-                  airborne_crowns=False, min_stem_share=0.0, min_relative_height=0.0,
+                  airborne_crowns=False, min_stem_share=0.0, min_stem_reach=0.0, min_relative_height=0.0,
                   min_tree_height=2.0,
                   min_tree_voxels=5, attach_low_points=False),
     # Measured best on real scans (benchmarks/real_trees.py): the seeded geodesic cut on edge lengths.
@@ -56,7 +56,7 @@ _GAE_PRESETS = {
                     lr=0.01, epochs=30, max_train_edges=1_000_000, partition="seeded", threshold=0.5,
                     edge_cost="length", horizontal_weight=8.0, cost_floor=0.05, stem_seeds=True,
                     max_stem_offset=3.0, crown_ratio=0.5, join_distance=3.0, negatives="crowns", merge_tops=True,
-                    airborne_crowns=True, min_stem_share=0.15, min_relative_height=0.25,
+                    airborne_crowns=True, min_stem_share=0.15, min_stem_reach=0.8, min_relative_height=0.25,
                     min_tree_height=2.0, min_tree_voxels=5, attach_low_points=True),
 }
 
@@ -112,8 +112,10 @@ class GAESegmenter(Configurable):
     :class:`CHMSegmenter` grown from the same tops: a scan from above shows crowns, not the stems and
     branches the graph follows. Dense data whose stems are hidden are treated the same way: when
     :func:`find_stems` finds fewer stems than `min_stem_share` of the CHM tops (a drone over a closed canopy:
-    spanner's UAS clip, 2 stems for 20 tops, where its backpack scan shows 28 for 23 and its TLS scan 10 for 7),
-    the trees are the CHM crowns; the share measured is ``stem_share`` in the info.
+    spanner's UAS clip, 2 stems for 20 tops, where its backpack scan shows 28 for 23 and its TLS scan 10 for 7)
+    and those stems reach fewer than `min_stem_reach` of the tops (the UAS clip's 2 reach 0.6; the one stem
+    of aRchi's broad crown reaches its 9 tops), the trees are the CHM crowns; the share and the reach measured
+    are ``stem_share`` and ``stem_reach`` in the info.
 
     ``negatives="crowns"``: half of the autoencoder's negative pairs are the graph edges that join two
     different trees when the seeds grow without the decoder (those edges are then no positives); "uniform":
@@ -163,6 +165,9 @@ class GAESegmenter(Configurable):
         Param("airborne_crowns", **_preset("on airborne data the trees are the CHM crowns", bool)),
         Param("min_stem_share", **_preset("with airborne_crowns, dense data with fewer stems than this share of "
                                           "the CHM tops take the CHM crowns too", float, low=0)),
+        Param("min_stem_reach", **_preset("... unless the stems seen reach this share of the tops or more (a top "
+                                          "within max(max_stem_offset, crown_ratio x its height) of a stem: one "
+                                          "broad crown has many tops over its stem)", float, low=0, high=1)),
         Param("min_relative_height", **_preset("segments lower than this share of the median segment height are "
                                                "understorey, not trees", float, low=0, high=1)),
         Param("join_distance", **_preset("graph nodes no seed reaches, min_tree_height or higher, join the tree "
@@ -244,9 +249,15 @@ class GAESegmenter(Configurable):
                 share = len(np.unique(stem_of[stem_of > 0])) / max(len(canopy[0]), 1)
                 ctx.info.update(stem_share=round(share, 3))
                 if share < cfg["min_stem_share"]:
-                    # the scan sees the crowns but (almost) none of their stems: crowns from above, as airborne
-                    ctx.info.update(crowns="CHM (stems hidden)")
-                    return CHMSegmenter(min_height=cfg["min_tree_height"], **DENSE_SETTINGS).segment(ctx)
+                    apex = _apexes(ctx.hag[tall], canopy)
+                    reach = _stem_reach(ctx.xyz[:, :2], stem_of, ctx.xyz[tall][apex, :2], ctx.hag[tall][apex],
+                                        cfg["max_stem_offset"], cfg["crown_ratio"])
+                    ctx.info.update(stem_reach=round(reach, 3))
+                    if reach < cfg["min_stem_reach"]:
+                        # the scan sees the crowns but (almost) none of their stems: crowns from above, as
+                        # airborne; a broad crown's many tops over the one stem seen are one tree (aRchi Tree_1)
+                        ctx.info.update(crowns="CHM (stems hidden)")
+                        return CHMSegmenter(min_height=cfg["min_tree_height"], **DENSE_SETTINGS).segment(ctx)
             veg = veg | (stem_of > 0)
         idx = np.flatnonzero(veg)
         centroids, vox, counts = voxel_downsample(ctx.xyz[idx], cfg["voxel_size"])
@@ -364,13 +375,32 @@ def _one_crown(xyz, hag, piece, crown_ratio):
     return group.astype(np.int64)
 
 
-def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
-    """Graph nodes of the CHM tree tops (`canopy`: CHMSegmenter.tops of the points): the node nearest to the
-    highest point of each top's cell."""
+def _stem_reach(stem_xy, stem_of, top_xy, top_height, max_stem_offset, crown_ratio) -> float:
+    """The share of the tops (`top_xy`, `top_height`) within max(max_stem_offset, crown_ratio x their height) in
+    plan of a stem's centre (`stem_of`: stem label per point of `stem_xy`, 0 none): the reach in which a top
+    belongs to a stem's tree when the seeds are placed."""
+    stem = stem_of > 0
+    if not len(top_xy) or not stem.any():
+        return 0.0
+    _, label = np.unique(stem_of[stem], return_inverse=True)
+    count = np.bincount(label)
+    centre = np.column_stack([np.bincount(label, weights=stem_xy[stem, a]) / count for a in range(2)])
+    distance, _ = cKDTree(centre).query(top_xy)
+    return float(np.mean(distance <= np.maximum(max_stem_offset, crown_ratio * top_height)))
+
+
+def _apexes(pts_hag, canopy) -> np.ndarray:
+    """The index of the highest point of each top's cell (`canopy`: CHMSegmenter.tops of the points)."""
     tops, chm, _, cell = canopy
     cell_key = cell[:, 0] * chm.shape[1] + cell[:, 1]
     top_key = tops[:, 0] * chm.shape[1] + tops[:, 1]
-    apex = argmax_per_group(cell_key, pts_hag, int(cell_key.max()) + 1)[top_key]
+    return argmax_per_group(cell_key, pts_hag, int(cell_key.max()) + 1)[top_key]
+
+
+def _top_nodes(pts_xyz, pts_hag, node_xyz, canopy):
+    """Graph nodes of the CHM tree tops (`canopy`: CHMSegmenter.tops of the points): the node nearest to the
+    highest point of each top's cell."""
+    apex = _apexes(pts_hag, canopy)
     if not len(apex):
         return np.zeros(0, dtype=np.int64)
     _, nodes = cKDTree(node_xyz).query(pts_xyz[apex])
