@@ -194,6 +194,7 @@ def test_one_broad_crown_with_many_tops_over_its_one_stem_is_one_tree():
     assert "crowns" not in info and len(table["treeID"]) == 1  # the CHM's crowns: 6 trees
     assert np.mean(out["treeID"] > 0) > 0.98
 
+
 def test_same_seed_same_trees_other_seed_runs_too():
     cloud, _ = make_plot(seed=3, size=15.0, density=400.0)
     cloud = _without_ids(cloud)
