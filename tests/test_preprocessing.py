@@ -147,6 +147,46 @@ def test_the_cloth_reaches_the_upper_side_of_a_slope():
     assert prepare(PointCloud(xyz))[2].terrain_slope_percent == pytest.approx(20.0, abs=0.5)  # reported
 
 
+def test_stand_ins_fill_only_the_cells_far_from_every_point_at_the_nearest_lowest_height():
+    from scipy.spatial import cKDTree
+    from forestseg.preprocessing.ground import stand_ins
+
+    rng = np.random.default_rng(4)
+    west = np.column_stack([rng.uniform(0, 10, 2000), rng.uniform(0, 10, 2000), rng.uniform(1.0, 3.0, 2000)])
+    east = np.column_stack([rng.uniform(50, 60, 2000), rng.uniform(0, 10, 2000), rng.uniform(5.0, 9.0, 2000)])
+    xyz = np.vstack([west, east])
+    added = stand_ins(xyz, 1.0, 5.0)
+    # the 1 m cells (from the points' minimum) whose centre lies more than 5 m from every occupied cell's, by a
+    # k-d tree over the occupied cells
+    lo = xyz[:, :2].min(axis=0)
+    occupied = np.unique(np.floor((xyz[:, :2] - lo) / 1.0), axis=0) + 0.5
+    grid = np.stack(np.meshgrid(np.arange(60), np.arange(10), indexing="ij"), axis=-1).reshape(-1, 2) + 0.5
+    far = grid[cKDTree(occupied).query(grid)[0] > 5.0]
+    assert len(far) > 250  # the gap, less 5 m on either side
+    np.testing.assert_allclose(np.sort(added[:, 0]), np.sort(far[:, 0] + lo[0]))
+    assert set(map(tuple, np.round(added[:, :2] - lo, 6))) == set(map(tuple, np.round(far, 6)))
+    # each at the lowest point of the nearest occupied cell (the one in its row at the patch's edge)
+    cell_of = np.floor((xyz[:, :2] - lo) / 1.0)
+    _, nearest = cKDTree(occupied).query(added[:, :2] - lo)
+    lowest = [xyz[(cell_of == occupied[i] - 0.5).all(axis=1), 2].min() for i in nearest]
+    np.testing.assert_array_equal(added[:, 2], lowest)
+    assert len(stand_ins(west, 1.0, 5.0)) == 0  # no gap, no stand-in
+
+
+def test_csf_across_a_wide_gap_finds_the_ground_of_both_sides_and_no_stand_in():
+    rng = np.random.default_rng(5)
+    patches = []
+    for x0 in (0.0, 200.0):  # two fields 190 m apart: the gap's cells are stand-ins for the cloth
+        g = np.column_stack([rng.uniform(x0, x0 + 10, 3000), rng.uniform(0, 10, 3000), rng.normal(0, 0.03, 3000)])
+        v = np.column_stack([rng.uniform(x0, x0 + 10, 3000), rng.uniform(0, 10, 3000), rng.uniform(2, 15, 3000)])
+        patches += [g, v]
+    xyz = np.vstack(patches)
+    truth = np.concatenate([np.full(3000, True), np.full(3000, False)] * 2)
+    found = CSF().ground_mask(xyz)
+    assert found.shape == (len(xyz),)
+    assert found[truth].mean() > 0.99 and found[~truth].mean() < 0.01
+
+
 def test_backpack_ground_on_a_slope_agrees_with_the_vendor_ground_of_the_airborne_scan():
     # spanner's patch rises 7 m across; its MLS clip has no classes, its ALS clip the vendor's ground
     from forestseg.preprocessing import ground_model

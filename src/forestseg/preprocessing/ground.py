@@ -65,6 +65,8 @@ class CSF(Configurable):
         if self.detrend:
             slope_x, slope_y, offset = terrain_plane(local)
             local[:, 2] -= local[:, 0] * slope_x + local[:, 1] * slope_y + offset
+        n = len(local)
+        local = np.vstack([local, stand_ins(local, float(self.cloth_resolution), FAR_FROM_POINTS)])
         # the C++ filter holds the GIL for its whole run (minutes on a fine cloth): in the main thread, where
         # Ctrl-C and SIGTERM are handled, a large cloth runs in a child process that the signal ends
         if cells > CHILD_CLOTH_CELLS and threading.current_thread() is threading.main_thread():
@@ -72,8 +74,41 @@ class CSF(Configurable):
         else:
             ground = _csf_ground(settings, local)
         mask = np.zeros(len(xyz), dtype=bool)
-        mask[ground] = True
+        mask[ground[ground < n]] = True
         return mask
+
+
+#: A cloth cell farther than this (m) from every point gets a stand-in point (:func:`stand_ins`): the C++
+#: library fills each empty cell by searching outwards from it, a cost that grows with the square of a gap's
+#: area (water, gaps between flight lines, an extract of vegetation only: SA1's 154 k points over 842 x 2193 m
+#: ran for more than 16 minutes at 1 m, 34 s with them). Far enough that no cloth near the points changes.
+FAR_FROM_POINTS = 20.0
+
+
+def stand_ins(xyz: np.ndarray, cell: float, far: float) -> np.ndarray:
+    """(m, 3) points for CSF only, never in its output: one at the centre of each `cell`-wide cell farther than
+    `far` from every cell that holds a point of `xyz` (cells from the points' minimum), at the lowest height of
+    the nearest such cell, where the library's own search of the gap would find the cloth's height."""
+    from scipy import ndimage
+
+    none = np.zeros((0, 3))
+    if not len(xyz):
+        return none
+    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+    ij = np.floor((xyz[:, :2] - lo) / cell).astype(np.int64)
+    shape = tuple(ij.max(axis=0) + 1)
+    lowest = np.full(shape[0] * shape[1], np.inf)
+    np.minimum.at(lowest, ij[:, 0] * shape[1] + ij[:, 1], xyz[:, 2])
+    lowest = lowest.reshape(shape)
+    empty = np.isinf(lowest)
+    if not empty.any():
+        return none
+    distance, (near_i, near_j) = ndimage.distance_transform_edt(empty, return_indices=True)
+    far_i, far_j = np.nonzero(distance * cell > far)
+    if not len(far_i):
+        return none
+    centre = lo + (np.column_stack([far_i, far_j]) + 0.5) * cell
+    return np.column_stack([np.minimum(centre, hi), lowest[near_i[far_i, far_j], near_j[far_i, far_j]]])
 
 
 CHILD_CLOTH_CELLS = 200_000  # about 2 s of cloth simulation: larger cloths run in a child process
