@@ -244,13 +244,13 @@ class GAESegmenter(Configurable):
         if use_stems:
             # stems are searched low, where even small trees with low crowns show them; their points join
             # the graph below the understorey cut, so each stem reaches up into its crown
-            stem_of, _ = find_stems(ctx.xyz, np.where(ctx.vegetation(-np.inf), ctx.hag, -1.0))
+            stem_of, stem_centres = find_stems(ctx.xyz, np.where(ctx.vegetation(-np.inf), ctx.hag, -1.0))
             if share_rule:
                 share = len(np.unique(stem_of[stem_of > 0])) / max(len(canopy[0]), 1)
                 ctx.info.update(stem_share=round(share, 3))
                 if share < cfg["min_stem_share"]:
                     apex = _apexes(ctx.hag[tall], canopy)
-                    reach = _stem_reach(ctx.xyz[:, :2], stem_of, ctx.xyz[tall][apex, :2], ctx.hag[tall][apex],
+                    reach = _stem_reach(stem_centres, ctx.xyz[tall][apex, :2], ctx.hag[tall][apex],
                                         cfg["max_stem_offset"], cfg["crown_ratio"])
                     ctx.info.update(stem_reach=round(reach, 3))
                     if reach < cfg["min_stem_reach"]:
@@ -375,17 +375,13 @@ def _one_crown(xyz, hag, piece, crown_ratio):
     return group.astype(np.int64)
 
 
-def _stem_reach(stem_xy, stem_of, top_xy, top_height, max_stem_offset, crown_ratio) -> float:
+def _stem_reach(stem_centres, top_xy, top_height, max_stem_offset, crown_ratio) -> float:
     """The share of the tops (`top_xy`, `top_height`) within max(max_stem_offset, crown_ratio x their height) in
-    plan of a stem's centre (`stem_of`: stem label per point of `stem_xy`, 0 none): the reach in which a top
-    belongs to a stem's tree when the seeds are placed."""
-    stem = stem_of > 0
-    if not len(top_xy) or not stem.any():
+    plan of a stem's centre (:func:`find_stems`' centres): the reach in which a top belongs to a stem's tree
+    when the seeds are placed."""
+    if not len(top_xy) or not len(stem_centres):
         return 0.0
-    _, label = np.unique(stem_of[stem], return_inverse=True)
-    count = np.bincount(label)
-    centre = np.column_stack([np.bincount(label, weights=stem_xy[stem, a]) / count for a in range(2)])
-    distance, _ = cKDTree(centre).query(top_xy)
+    distance, _ = cKDTree(stem_centres).query(top_xy)
     return float(np.mean(distance <= np.maximum(max_stem_offset, crown_ratio * top_height)))
 
 
